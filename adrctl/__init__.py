@@ -1,0 +1,22 @@
+"""adrctl: Action Decomposition Regular, exact linear equality constraints for any RL policy.
+
+`import adrctl` loads the models and solvers only; `adrctl.rl` brings gymnasium and torch.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from adrctl.errors import AdrctlError, DimensionError, InfeasibleError, ModelError, SolverError
+from adrctl.models.linear import LinearConstraints, LinearDynamics
+
+__all__ = [
+    "AdrctlError",
+    "DimensionError",
+    "InfeasibleError",
+    "LinearConstraints",
+    "LinearDynamics",
+    "ModelError",
+    "SolverError",
+    "__version__",
+]

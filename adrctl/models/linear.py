@@ -1,0 +1,190 @@
+"""Plain-array problem data shared by every solver: `LinearDynamics` and `LinearConstraints`.
+
+This module imports numpy only, so the solvers never depend on CasADi.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from adrctl._validation import FloatArray, check_array, check_time
+from adrctl.errors import DimensionError
+
+
+def _frozen(arr: FloatArray) -> FloatArray:
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class LinearDynamics:
+    """Affine dynamics `x_{t+1} = Fs x_t + Fa a_t + f1` (paper F_s, F_a, f_1).
+
+    The arrays are copied to read-only float64 on construction; `f1` defaults to zero.
+    """
+
+    Fs: FloatArray
+    Fa: FloatArray
+    f1: FloatArray = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        Fs = check_array("Fs", self.Fs, (None, None), copy=True)
+        nx = Fs.shape[0]
+        if Fs.shape != (nx, nx):
+            raise DimensionError(f"Fs: expected a square shape ({nx}, {nx}), got {Fs.shape}")
+        Fa = check_array("Fa", self.Fa, (nx, None), copy=True)
+        f1 = np.zeros(nx) if self.f1 is None else check_array("f1", self.f1, (nx,), copy=True)
+        object.__setattr__(self, "Fs", _frozen(Fs))
+        object.__setattr__(self, "Fa", _frozen(Fa))
+        object.__setattr__(self, "f1", _frozen(f1))
+
+    @property
+    def nx(self) -> int:
+        """State dimension."""
+        return int(self.Fs.shape[0])
+
+    @property
+    def nu(self) -> int:
+        """Action dimension."""
+        return int(self.Fa.shape[1])
+
+    def step(self, x: Any, a: Any) -> FloatArray:
+        """Next state `Fs x + Fa a + f1` (a new array)."""
+        x = check_array("x", x, (self.nx,))
+        a = check_array("a", a, (self.nu,))
+        return self.Fs @ x + self.Fa @ a + self.f1
+
+
+def expand_dynamics(
+    dynamics: LinearDynamics | Sequence[LinearDynamics], horizon: int
+) -> list[LinearDynamics]:
+    """Return one `LinearDynamics` per step: a single one is repeated `horizon` times.
+
+    Raises:
+        DimensionError: a list of the wrong length, or steps of different sizes.
+    """
+    if isinstance(dynamics, LinearDynamics):
+        return [dynamics] * horizon
+    steps = list(dynamics)
+    if len(steps) != horizon:
+        raise DimensionError(
+            f"dynamics: expected one LinearDynamics or a list of {horizon}, got a list of {len(steps)}"
+        )
+    for t, d in enumerate(steps):
+        if not isinstance(d, LinearDynamics):
+            raise DimensionError(f"dynamics[{t}]: expected LinearDynamics, got {type(d).__name__}")
+        if (d.nx, d.nu) != (steps[0].nx, steps[0].nu):
+            raise DimensionError(
+                f"dynamics[{t}]: expected nx={steps[0].nx}, nu={steps[0].nu}, got nx={d.nx}, nu={d.nu}"
+            )
+    return steps
+
+
+class LinearConstraints:
+    """Stage constraints `Gs[t] x_t + Ga[t] a_t + g1[t] = 0` (t < T) and `GsT x_T + g1T = 0`.
+
+    Lists have length T (the horizon); a stage without constraint has 0-row arrays.
+    `nx` and `nu` are read from the arrays, or given when every stage is empty and T = 0.
+    All arrays are copied to read-only float64.
+    """
+
+    def __init__(
+        self,
+        Gs: Sequence[Any],
+        Ga: Sequence[Any],
+        g1: Sequence[Any],
+        GsT: Any = None,
+        g1T: Any = None,
+        *,
+        nx: int | None = None,
+        nu: int | None = None,
+    ) -> None:
+        Gs, Ga, g1 = list(Gs), list(Ga), list(g1)
+        horizon = len(Gs)
+        if len(Ga) != horizon or len(g1) != horizon:
+            raise DimensionError(
+                f"Ga, g1: expected lists of length {horizon} like Gs, got {len(Ga)} and {len(g1)}"
+            )
+        if nx is None:
+            if horizon:
+                nx = int(np.shape(Gs[0])[-1]) if np.ndim(Gs[0]) == 2 else None
+            elif GsT is not None and np.ndim(GsT) == 2:
+                nx = int(np.shape(GsT)[1])
+        if nu is None and horizon and np.ndim(Ga[0]) == 2:
+            nu = int(np.shape(Ga[0])[1])
+        if nx is None or nu is None:
+            raise DimensionError("nx, nu: cannot be read from the arrays; pass nx= and nu=")
+        self.nx, self.nu = int(nx), int(nu)
+        self.Gs: list[FloatArray] = []
+        self.Ga: list[FloatArray] = []
+        self.g1: list[FloatArray] = []
+        for t in range(horizon):
+            gs = check_array(f"Gs[{t}]", Gs[t], (None, self.nx), copy=True)
+            c = gs.shape[0]
+            self.Gs.append(_frozen(gs))
+            self.Ga.append(_frozen(check_array(f"Ga[{t}]", Ga[t], (c, self.nu), copy=True)))
+            self.g1.append(_frozen(check_array(f"g1[{t}]", g1[t], (c,), copy=True)))
+        if GsT is None:
+            GsT = np.zeros((0, self.nx))
+            if g1T is not None:
+                raise DimensionError("g1T: given without GsT")
+        gst = check_array("GsT", GsT, (None, self.nx), copy=True)
+        g1T = np.zeros(gst.shape[0]) if g1T is None else g1T
+        self.GsT: FloatArray = _frozen(gst)
+        self.g1T: FloatArray = _frozen(check_array("g1T", g1T, (gst.shape[0],), copy=True))
+
+    @property
+    def horizon(self) -> int:
+        """Number of stages T (the terminal constraint acts on x_T)."""
+        return len(self.Gs)
+
+    def count(self, t: int) -> int:
+        """Number of constraint rows at stage `t` (`t = horizon` is the terminal one)."""
+        t = check_time("t", t, 0, self.horizon)
+        return int(self.GsT.shape[0] if t == self.horizon else self.Gs[t].shape[0])
+
+    def residual(self, t: int, x: Any, a: Any = None) -> FloatArray:
+        """Residual `Gs x + Ga a + g1` at stage `t`; at `t = horizon`, `GsT x + g1T` (a unused)."""
+        t = check_time("t", t, 0, self.horizon)
+        x = check_array("x", x, (self.nx,))
+        if t == self.horizon:
+            return self.GsT @ x + self.g1T
+        a = check_array("a", a, (self.nu,))
+        return self.Gs[t] @ x + self.Ga[t] @ a + self.g1[t]
+
+    def violation(self, xs: Any, us: Any) -> FloatArray:
+        """Per-stage 2-norms of the residuals, shape (T+1,): stages 0..T-1, then the terminal one.
+
+        `xs` has T+1 rows (x_0..x_T) and `us` T rows.
+        """
+        T = self.horizon
+        xs = check_array("xs", xs, (T + 1, self.nx))
+        us = check_array("us", us, (T, self.nu))
+        out = np.empty(T + 1)
+        for t in range(T):
+            r = self.Gs[t] @ xs[t] + self.Ga[t] @ us[t] + self.g1[t]
+            out[t] = float(np.linalg.norm(r))
+        out[T] = float(np.linalg.norm(self.GsT @ xs[T] + self.g1T))
+        return out
+
+    def check_dynamics(self, dynamics: LinearDynamics | Sequence[LinearDynamics]) -> list[LinearDynamics]:
+        """Return the per-step dynamics after checking they match these constraints' sizes."""
+        steps = expand_dynamics(dynamics, self.horizon)
+        first = dynamics if isinstance(dynamics, LinearDynamics) else (steps[0] if steps else None)
+        if first is not None and (first.nx, first.nu) != (self.nx, self.nu):
+            raise DimensionError(
+                f"dynamics: expected nx={self.nx}, nu={self.nu} as the constraints, "
+                f"got nx={first.nx}, nu={first.nu}"
+            )
+        return steps
+
+    def __repr__(self) -> str:
+        counts = [self.count(t) for t in range(self.horizon + 1)]
+        return f"LinearConstraints(horizon={self.horizon}, nx={self.nx}, nu={self.nu}, rows={counts})"
+
+
+__all__ = ["LinearConstraints", "LinearDynamics", "expand_dynamics"]
