@@ -39,7 +39,11 @@ def check_array(
         DimensionError: naming the argument, the expected and the found shape or value.
     """
     try:
-        arr = np.array(value, dtype=np.float64, copy=True) if copy else np.asarray(value, dtype=np.float64)
+        arr = (
+            np.array(value, dtype=np.float64, copy=True)
+            if copy
+            else np.asarray(value, dtype=np.float64)
+        )
     except (TypeError, ValueError) as exc:
         raise DimensionError(f"{name}: expected a real array, got {type(value).__name__}") from exc
     if shape is not None:
@@ -52,9 +56,7 @@ def check_array(
             )
     if finite and arr.size and not np.isfinite(arr).all():
         bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
-        raise DimensionError(
-            f"{name}: expected finite values, found {arr[bad]} at index {bad}"
-        )
+        raise DimensionError(f"{name}: expected finite values, found {arr[bad]} at index {bad}")
     return arr
 
 

@@ -1,1 +1,21 @@
+"""Symbolic CasADi models, constraint schedules and the per-step linear data they produce."""
 
+from adrctl.models.cartpole import cartpole
+from adrctl.models.constraints import ConstraintSchedule
+from adrctl.models.double_integrator import double_integrator
+from adrctl.models.linear import LinearConstraints, LinearDynamics
+from adrctl.models.particle import particle
+from adrctl.models.symbolic import SymbolicModel
+from adrctl.models.tasks import intermediate_station, keep_straight
+
+__all__ = [
+    "ConstraintSchedule",
+    "LinearConstraints",
+    "LinearDynamics",
+    "SymbolicModel",
+    "cartpole",
+    "double_integrator",
+    "intermediate_station",
+    "keep_straight",
+    "particle",
+]

@@ -72,14 +72,16 @@ def expand_dynamics(
     steps = list(dynamics)
     if len(steps) != horizon:
         raise DimensionError(
-            f"dynamics: expected one LinearDynamics or a list of {horizon}, got a list of {len(steps)}"
+            f"dynamics: expected one LinearDynamics or a list of {horizon}, "
+            f"got a list of {len(steps)}"
         )
     for t, d in enumerate(steps):
         if not isinstance(d, LinearDynamics):
             raise DimensionError(f"dynamics[{t}]: expected LinearDynamics, got {type(d).__name__}")
         if (d.nx, d.nu) != (steps[0].nx, steps[0].nu):
             raise DimensionError(
-                f"dynamics[{t}]: expected nx={steps[0].nx}, nu={steps[0].nu}, got nx={d.nx}, nu={d.nu}"
+                f"dynamics[{t}]: expected nx={steps[0].nx}, nu={steps[0].nu}, "
+                f"got nx={d.nx}, nu={d.nu}"
             )
     return steps
 
@@ -171,7 +173,9 @@ class LinearConstraints:
         out[T] = float(np.linalg.norm(self.GsT @ xs[T] + self.g1T))
         return out
 
-    def check_dynamics(self, dynamics: LinearDynamics | Sequence[LinearDynamics]) -> list[LinearDynamics]:
+    def check_dynamics(
+        self, dynamics: LinearDynamics | Sequence[LinearDynamics]
+    ) -> list[LinearDynamics]:
         """Return the per-step dynamics after checking they match these constraints' sizes."""
         steps = expand_dynamics(dynamics, self.horizon)
         first = dynamics if isinstance(dynamics, LinearDynamics) else (steps[0] if steps else None)
@@ -184,7 +188,9 @@ class LinearConstraints:
 
     def __repr__(self) -> str:
         counts = [self.count(t) for t in range(self.horizon + 1)]
-        return f"LinearConstraints(horizon={self.horizon}, nx={self.nx}, nu={self.nu}, rows={counts})"
+        return (
+            f"LinearConstraints(horizon={self.horizon}, nx={self.nx}, nu={self.nu}, rows={counts})"
+        )
 
 
 __all__ = ["LinearConstraints", "LinearDynamics", "expand_dynamics"]

@@ -1,0 +1,55 @@
+"""A nonlinear cart-pole (continuous ODE, `rk4`), to exercise linearisation along trajectories."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import casadi as cs
+
+from adrctl.errors import ModelError
+from adrctl.models.symbolic import SymbolicModel
+
+
+def cartpole_ode(
+    x: cs.SX,
+    u: cs.SX,
+    cart_mass: float = 1.0,
+    pole_mass: float = 0.1,
+    pole_length: float = 0.5,
+    gravity: float = 9.81,
+) -> cs.SX:
+    """Cart-pole ODE right-hand side (Barto et al. 1983 equations, as in gymnasium's CartPole).
+
+    State `[x, theta, xdot, thetadot]` (theta = 0 upright), action: horizontal force [N] (1).
+    `pole_length` is the half-length [m].
+    """
+    theta, xdot, thetadot = x[1], x[2], x[3]
+    total = cart_mass + pole_mass
+    temp = (u[0] + pole_mass * pole_length * thetadot**2 * cs.sin(theta)) / total
+    thetaacc = (gravity * cs.sin(theta) - cs.cos(theta) * temp) / (
+        pole_length * (4.0 / 3.0 - pole_mass * cs.cos(theta) ** 2 / total)
+    )
+    xacc = temp - pole_mass * pole_length * thetaacc * cs.cos(theta) / total
+    return cs.vertcat(xdot, thetadot, xacc, thetaacc)
+
+
+def cartpole(
+    dt: float = 0.02,
+    method: Literal["euler", "rk4"] = "rk4",
+    cart_mass: float = 1.0,
+    pole_mass: float = 0.1,
+    pole_length: float = 0.5,
+    gravity: float = 9.81,
+) -> SymbolicModel:
+    """Nonlinear cart-pole discretised with `method` over `dt` [s]; see `cartpole_ode`."""
+    for name, value in (
+        ("cart_mass", cart_mass),
+        ("pole_mass", pole_mass),
+        ("pole_length", pole_length),
+    ):
+        if not value > 0:
+            raise ModelError(f"{name}: expected a positive value, got {value!r}")
+    x = cs.SX.sym("x", 4)
+    u = cs.SX.sym("u", 1)
+    xdot = cartpole_ode(x, u, cart_mass, pole_mass, pole_length, gravity)
+    return SymbolicModel.continuous(x, u, xdot, dt=dt, method=method, name="cartpole")

@@ -1,0 +1,176 @@
+"""`ConstraintSchedule`: equality constraints `g(x_t, u_t) = 0` placed at time steps.
+
+`add(expr, at=...)` places a CasADi expression (or a callable `(x, u) -> expr`) at one step, a set
+of steps or the terminal state; `linearize()` returns the per-stage `LinearConstraints`
+(Gs, Ga, g1) that every solver consumes. Affine constraints are exact; nonlinear ones are
+linearised along a nominal trajectory.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as cs
+import numpy as np
+
+from adrctl._validation import FloatArray, check_array
+from adrctl.errors import DimensionError, ModelError
+from adrctl.models.linear import LinearConstraints
+from adrctl.models.symbolic import Symbolic, SymbolicModel, as_expression, free_symbols
+
+Expression = Symbolic | Callable[[Symbolic, Symbolic], Symbolic]
+
+
+@dataclass(frozen=True)
+class _Entry:
+    name: str
+    steps: tuple[int, ...]
+    rows: int
+    linear: bool
+    function: Any  # cs.Function (x, u) -> (g, dg/dx, dg/du)
+
+
+class ConstraintSchedule:
+    """Equality constraints of a model over a horizon of T steps.
+
+    Stage t (0..T-1) constrains (x_t, u_t); the terminal stage (t = T) constrains x_T alone.
+    Several constraints at one stage are stacked in the order they were added.
+    """
+
+    def __init__(self, model: SymbolicModel, horizon: int) -> None:
+        if not isinstance(model, SymbolicModel):
+            raise ModelError(f"model: expected a SymbolicModel, got {type(model).__name__}")
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 0:
+            raise DimensionError(f"horizon: expected a non-negative integer, got {horizon!r}")
+        self.model = model
+        self.horizon = int(horizon)
+        self._entries: list[_Entry] = []
+
+    def _steps(self, at: int | Iterable[int] | str) -> tuple[int, ...]:
+        T = self.horizon
+        if isinstance(at, str):
+            if at != "terminal":
+                raise ModelError(
+                    f"at: expected an int, an iterable of ints or 'terminal', got {at!r}"
+                )
+            return (T,)
+        raw = [at] if isinstance(at, (int, np.integer)) else list(at)
+        steps: list[int] = []
+        for s in raw:
+            if isinstance(s, bool) or not isinstance(s, (int, np.integer)):
+                raise ModelError(f"at: expected integer time steps, got {s!r}")
+            if not 0 <= int(s) <= T:
+                raise ModelError(f"at: expected time steps in 0..{T} (horizon), got {int(s)}")
+            steps.append(int(s))
+        if not steps:
+            raise ModelError("at: expected at least one time step, got none")
+        return tuple(sorted(set(steps)))
+
+    def add(
+        self, expr: Expression, at: int | Iterable[int] | str, name: str | None = None
+    ) -> ConstraintSchedule:
+        """Add the constraint `expr = 0` at the steps `at` and return the schedule.
+
+        Args:
+            expr: a CasADi expression in `model.x`, `model.u`, or a callable `(x, u) -> expr`.
+            at: a step, an iterable of steps in 0..horizon, or "terminal" (step `horizon`).
+            name: a label used in error messages.
+        """
+        m = self.model
+        label = name or f"constraint {len(self._entries)}"
+        if callable(expr) and not isinstance(expr, (cs.SX, cs.MX)):
+            expr = expr(m.x, m.u)
+        g = as_expression(label, expr, m.x)
+        if g.size2() != 1 and g.size1() == 1:
+            g = g.T
+        if g.size2() != 1:
+            raise DimensionError(f"{label}: expected a column expression (c, 1), got {g.shape}")
+        extra = free_symbols(g, m.x, m.u)
+        if extra:
+            raise ModelError(f"{label}: depends on symbols other than x and u: {', '.join(extra)}")
+        steps = self._steps(at)
+        if self.horizon in steps and cs.depends_on(g, m.u):
+            raise ModelError(
+                f"{label}: a terminal constraint (t = {self.horizon}) may depend on x only, "
+                "not on u"
+            )
+        xu = cs.vertcat(m.x, m.u)
+        fun = cs.Function(
+            f"{m.name}_{label.replace(' ', '_')}",
+            [m.x, m.u],
+            [g, cs.jacobian(g, m.x), cs.jacobian(g, m.u)],
+            ["x", "u"],
+            ["g", "Gs", "Ga"],
+        )
+        self._entries.append(_Entry(label, steps, int(g.size1()), bool(cs.is_linear(g, xu)), fun))
+        return self
+
+    @property
+    def is_linear(self) -> bool:
+        """Whether every constraint is affine, so `linearize()` needs no trajectory."""
+        return all(e.linear for e in self._entries)
+
+    def rows(self, t: int) -> int:
+        """Number of constraint rows at step `t` (t = horizon: terminal)."""
+        return sum(e.rows for e in self._entries if t in e.steps)
+
+    def linearize(self, xs: Any = None, us: Any = None) -> LinearConstraints:
+        """Per-stage linear data `Gs x + Ga u + g1` of every constraint.
+
+        Args:
+            xs: nominal states, shape (T+1, nx); needed only for nonlinear constraints.
+            us: nominal actions, shape (T, nu); needed only for nonlinear constraints.
+        """
+        m, T = self.model, self.horizon
+        if xs is not None or us is not None:
+            if xs is None or us is None:
+                raise ModelError("xs, us: give both nominal states and actions, or neither")
+            xs = check_array("xs", xs, (T + 1, m.nx))
+            us = check_array("us", us, (T, m.nu))
+        Gs: list[list[FloatArray]] = [[] for _ in range(T + 1)]
+        Ga: list[list[FloatArray]] = [[] for _ in range(T + 1)]
+        g1: list[list[FloatArray]] = [[] for _ in range(T + 1)]
+        zx, zu = np.zeros(m.nx), np.zeros(m.nu)
+        for e in self._entries:
+            for t in e.steps:
+                if e.linear:
+                    x, u = zx, zu
+                elif xs is None or us is None:
+                    raise ModelError(
+                        f"xs, us: {e.name} at t = {t} is nonlinear; pass a nominal trajectory "
+                        f"xs ({T + 1}, {m.nx}) and us ({T}, {m.nu}) to linearize it"
+                    )
+                else:
+                    x, u = xs[t], (us[t] if t < T else zu)
+                val, jx, ju = (np.array(v, dtype=np.float64) for v in e.function(x, u))
+                jx, ju = jx.reshape(e.rows, m.nx), ju.reshape(e.rows, m.nu)
+                Gs[t].append(jx)
+                Ga[t].append(ju)
+                g1[t].append(val.ravel() - jx @ x - ju @ u)
+
+        def stack(parts: list[FloatArray], cols: int) -> FloatArray:
+            return np.vstack(parts) if parts else np.zeros((0, cols))
+
+        def stack1(parts: list[FloatArray]) -> FloatArray:
+            return np.concatenate(parts) if parts else np.zeros(0)
+
+        return LinearConstraints(
+            Gs=[stack(Gs[t], m.nx) for t in range(T)],
+            Ga=[stack(Ga[t], m.nu) for t in range(T)],
+            g1=[stack1(g1[t]) for t in range(T)],
+            GsT=stack(Gs[T], m.nx),
+            g1T=stack1(g1[T]),
+            nx=m.nx,
+            nu=m.nu,
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"ConstraintSchedule({self.model.name!r}, horizon={self.horizon}, "
+            f"rows={[self.rows(t) for t in range(self.horizon + 1)]})"
+        )
+
+
+__all__ = ["ConstraintSchedule", "LinearConstraints"]

@@ -1,0 +1,210 @@
+"""`SymbolicModel`: discrete-time dynamics defined with CasADi, linearised by CasADi Jacobians.
+
+The step map and its Jacobians are built once, as named `casadi.Function`s, and evaluated with
+numbers afterwards. `linearize(x, a)` returns `LinearDynamics(Fs, Fa, f1)` with
+`f1 = f(x̄, ā) − Fs x̄ − Fa ā`; for a model that is affine in (x, u) the data are constant and
+exact (`f1 = f(0, 0)`), whatever the point.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Literal
+
+import casadi as cs
+import numpy as np
+
+from adrctl._validation import FloatArray, check_array
+from adrctl.errors import DimensionError, ModelError
+from adrctl.models.linear import LinearDynamics
+
+Symbolic = Any  # casadi.SX or casadi.MX
+
+
+def check_symbol(name: str, sym: Symbolic) -> int:
+    """Return the length of the column symbol `sym`, or raise a typed error naming `name`."""
+    if not isinstance(sym, (cs.SX, cs.MX)):
+        raise ModelError(f"{name}: expected a CasADi SX or MX symbol, got {type(sym).__name__}")
+    if not sym.is_valid_input():
+        raise ModelError(f"{name}: expected purely symbolic entries (cs.SX.sym), got an expression")
+    if sym.size2() != 1:
+        raise DimensionError(f"{name}: expected a column symbol of shape (n, 1), got {sym.shape}")
+    return int(sym.size1())
+
+
+def free_symbols(expr: Symbolic, *allowed: Symbolic) -> list[str]:
+    """Names of the symbols of `expr` that are none of the entries of `allowed`."""
+    known = {str(s) for a in allowed for s in cs.symvar(a)}
+    return sorted({str(s) for s in cs.symvar(expr)} - known)
+
+
+def as_expression(name: str, expr: Any, like: Symbolic) -> Symbolic:
+    """Convert numbers to a constant CasADi expression of the symbol type of `like`."""
+    if isinstance(expr, (cs.SX, cs.MX)):
+        return expr
+    try:
+        return type(like)(cs.DM(np.asarray(expr, dtype=np.float64)))
+    except (TypeError, ValueError, NotImplementedError) as exc:
+        raise ModelError(
+            f"{name}: expected a CasADi expression, got {type(expr).__name__}"
+        ) from exc
+
+
+def _column(name: str, expr: Symbolic, rows: int | None) -> Symbolic:
+    if expr.size2() != 1 and expr.size1() == 1:
+        expr = expr.T
+    if expr.size2() != 1 or (rows is not None and expr.size1() != rows):
+        want = f"({rows}, 1)" if rows is not None else "(n, 1)"
+        raise DimensionError(f"{name}: expected shape {want}, got {expr.shape}")
+    return expr
+
+
+class SymbolicModel:
+    """Discrete-time dynamics `x_{t+1} = f(x_t, u_t)` from CasADi symbols.
+
+    Build one with `SymbolicModel.discrete` or `SymbolicModel.continuous`.
+
+    Attributes:
+        nx: state dimension.
+        nu: action dimension.
+        x: the state symbol, a column of length nx.
+        u: the action symbol, a column of length nu.
+        x_next: the step expression in `x`, `u`.
+        name: the model's name (prefix of its CasADi functions).
+        dt: the time step [s], or None for a model given in discrete time.
+        is_linear: whether the step is affine in (x, u), so its linear data are exact everywhere.
+    """
+
+    def __init__(
+        self, x: Symbolic, u: Symbolic, x_next: Symbolic, *, name: str, dt: float | None = None
+    ) -> None:
+        self.nx = check_symbol("x", x)
+        self.nu = check_symbol("u", u)
+        x_next = _column("x_next", as_expression("x_next", x_next, x), self.nx)
+        extra = free_symbols(x_next, x, u)
+        if extra:
+            raise ModelError(f"x_next: depends on symbols other than x and u: {', '.join(extra)}")
+        self.x, self.u, self.x_next, self.name, self.dt = x, u, x_next, str(name), dt
+        xu = cs.vertcat(x, u)
+        self.is_linear = bool(cs.is_linear(x_next, xu))
+        self._step = cs.Function(f"{self.name}_step", [x, u], [x_next], ["x", "u"], ["x_next"])
+        self._linearize = cs.Function(
+            f"{self.name}_linearize",
+            [x, u],
+            [x_next, cs.jacobian(x_next, x), cs.jacobian(x_next, u)],
+            ["x", "u"],
+            ["x_next", "Fs", "Fa"],
+        )
+        self._exact: LinearDynamics | None = None
+        if self.is_linear:
+            self._exact = self._evaluate(np.zeros(self.nx), np.zeros(self.nu))
+
+    @classmethod
+    def discrete(
+        cls,
+        x: Symbolic,
+        u: Symbolic,
+        x_next: Symbolic,
+        name: str = "model",
+        dt: float | None = None,
+    ) -> SymbolicModel:
+        """Model from a discrete-time step expression `x_next(x, u)`; `dt` [s] is informative."""
+        return cls(x, u, x_next, name=name, dt=dt)
+
+    @classmethod
+    def continuous(
+        cls,
+        x: Symbolic,
+        u: Symbolic,
+        xdot: Symbolic,
+        dt: float,
+        method: Literal["euler", "rk4"] = "euler",
+        name: str = "model",
+    ) -> SymbolicModel:
+        """Model from an ODE `xdot(x, u)`, discretised with step `dt` [s], `u` held constant.
+
+        `method="euler"` is explicit Euler; `"rk4"` the classical fourth-order Runge-Kutta step.
+        """
+        nx = check_symbol("x", x)
+        check_symbol("u", u)
+        if not (isinstance(dt, (int, float, np.floating)) and np.isfinite(dt) and dt > 0):
+            raise ModelError(f"dt: expected a positive time step, got {dt!r}")
+        xdot = _column("xdot", as_expression("xdot", xdot, x), nx)
+        extra = free_symbols(xdot, x, u)
+        if extra:
+            raise ModelError(f"xdot: depends on symbols other than x and u: {', '.join(extra)}")
+        ode = cs.Function(f"{name}_ode", [x, u], [xdot])
+        h = float(dt)
+        if method == "euler":
+            x_next = x + h * ode(x, u)
+        elif method == "rk4":
+            k1 = ode(x, u)
+            k2 = ode(x + h / 2 * k1, u)
+            k3 = ode(x + h / 2 * k2, u)
+            k4 = ode(x + h * k3, u)
+            x_next = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        else:
+            raise ModelError(f"method: expected 'euler' or 'rk4', got {method!r}")
+        return cls(x, u, x_next, name=name, dt=h)
+
+    def _evaluate(self, x: FloatArray, a: FloatArray) -> LinearDynamics:
+        values = [np.array(v, dtype=np.float64) for v in self._linearize(x, a)]
+        x_next, Fs, Fa = values[0].ravel(), values[1], values[2]
+        f1 = x_next - Fs @ x - Fa @ a
+        return LinearDynamics(Fs=Fs, Fa=Fa, f1=f1)
+
+    def step(self, x: Any, a: Any) -> FloatArray:
+        """Next state `f(x, a)` as a new array of shape (nx,)."""
+        x = check_array("x", x, (self.nx,))
+        a = check_array("a", a, (self.nu,))
+        return np.array(self._step(x, a), dtype=np.float64).ravel()
+
+    def linearize(self, x: Any = None, a: Any = None) -> LinearDynamics:
+        """Linear data `(Fs, Fa, f1)` at (x, a); exact, and needs no point, for linear models."""
+        if self._exact is not None and x is None and a is None:
+            return self._exact
+        if x is None or a is None:
+            raise ModelError(
+                f"x, a: the model {self.name!r} is nonlinear; linearize needs a point (x, a)"
+            )
+        x = check_array("x", x, (self.nx,))
+        a = check_array("a", a, (self.nu,))
+        if self._exact is not None:
+            return self._exact
+        return self._evaluate(x, a)
+
+    def linearize_along(self, xs: Any, us: Any) -> list[LinearDynamics]:
+        """Linear data at each (x_t, u_t) of a nominal trajectory, one per step.
+
+        `us` has T rows; `xs` has T or T+1 rows (a final state is ignored).
+        """
+        us = check_array("us", us, (None, self.nu))
+        T = us.shape[0]
+        xs = check_array("xs", xs, (None, self.nx))
+        if xs.shape[0] not in (T, T + 1):
+            raise DimensionError(
+                f"xs: expected shape ({T}, {self.nx}) or ({T + 1}, {self.nx}), got {xs.shape}"
+            )
+        if self._exact is not None:
+            return [self._exact] * T
+        return [self._evaluate(xs[t], us[t]) for t in range(T)]
+
+    def rollout(self, x0: Any, us: Any) -> FloatArray:
+        """States x_0..x_T, shape (T+1, nx), of the nonlinear model under actions `us`."""
+        x = check_array("x0", x0, (self.nx,))
+        us = check_array("us", us, (None, self.nu))
+        xs = [x]
+        for a in us:
+            xs.append(np.array(self._step(xs[-1], a), dtype=np.float64).ravel())
+        return np.vstack(xs)
+
+    def function(self) -> Callable[..., Any]:
+        """The named CasADi step function `(x, u) -> x_next`."""
+        return self._step
+
+    def __repr__(self) -> str:
+        kind = "linear" if self.is_linear else "nonlinear"
+        return f"SymbolicModel({self.name!r}, nx={self.nx}, nu={self.nu}, dt={self.dt}, {kind})"
+
+
+__all__ = ["LinearDynamics", "SymbolicModel"]
