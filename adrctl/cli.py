@@ -1,0 +1,83 @@
+"""The `adrctl` command: a thin layer over the library; every command is also a Python call.
+
+Each subcommand lives in its own module, imported only when that subcommand runs, so
+`adrctl --help` and `adrctl validate` never load torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# name: (module, function adding the arguments, function running the command, help line)
+COMMANDS: dict[str, tuple[str, str, str, str]] = {
+    "demo": (
+        "adrctl.demo",
+        "add_arguments",
+        "command",
+        "end-to-end run: model, plan, validation, training, plot",
+    ),
+    "validate": (
+        "adrctl.solvers.validate",
+        "add_arguments",
+        "command",
+        "compare ADR with constrained LQR and KKT",
+    ),
+    "train": (
+        "adrctl.rl.experiment",
+        "add_train_arguments",
+        "train_command",
+        "train DDPG, DDPG+ADR or DDPG+shaping",
+    ),
+    "plot": (
+        "adrctl.rl.plots",
+        "add_plot_arguments",
+        "plot_command",
+        "plot learning curves of runs (Figs. 5, 6)",
+    ),
+    "reproduce": (
+        "adrctl.rl.experiment",
+        "add_reproduce_arguments",
+        "reproduce_command",
+        "rerun the paper's experiments, table of claims",
+    ),
+    "bench": (
+        "adrctl.bench",
+        "add_arguments",
+        "command",
+        "speed of ADR against the alternatives, as ratios",
+    ),
+}
+
+
+def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; only the `selected` subcommand's module is imported."""
+    from adrctl import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="adrctl",
+        description="Action Decomposition Regular: safe RL under equality constraints.",
+    )
+    parser.add_argument("--version", action="version", version=f"adrctl {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, add, _run, help_text) in COMMANDS.items():
+        sp = sub.add_parser(name, help=help_text, description=help_text)
+        if name == selected:
+            getattr(importlib.import_module(module), add)(sp)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the `adrctl` command line; returns the exit status."""
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    selected = next((a for a in args_in if not a.startswith("-")), None)
+    parser = build_parser(selected if selected in COMMANDS else None)
+    args = parser.parse_args(args_in)
+    module, _add, run, _help = COMMANDS[args.command]
+    return int(getattr(importlib.import_module(module), run)(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
