@@ -38,6 +38,13 @@ def check_array(
     Raises:
         DimensionError: naming the argument, the expected and the found shape or value.
     """
+    # Refused before conversion: numpy makes None a NaN, parses strings, drops imaginary parts.
+    dtype = getattr(value, "dtype", None)
+    if value is None or isinstance(value, (str, bytes)):
+        found = "None" if value is None else type(value).__name__
+        raise DimensionError(f"{name}: expected a real array, got {found}")
+    if dtype is not None and getattr(dtype, "kind", "f") in "USc":
+        raise DimensionError(f"{name}: expected a real array, got dtype {dtype}")
     try:
         arr = (
             np.array(value, dtype=np.float64, copy=True)

@@ -18,7 +18,13 @@ import numpy as np
 from adrctl._validation import FloatArray, check_array
 from adrctl.errors import DimensionError, ModelError
 from adrctl.models.linear import LinearConstraints
-from adrctl.models.symbolic import Symbolic, SymbolicModel, as_expression, free_symbols
+from adrctl.models.symbolic import (
+    Symbolic,
+    SymbolicModel,
+    as_expression,
+    free_symbols,
+    function_name,
+)
 
 Expression = Symbolic | Callable[[Symbolic, Symbolic], Symbolic]
 
@@ -56,7 +62,12 @@ class ConstraintSchedule:
                     f"at: expected an int, an iterable of ints or 'terminal', got {at!r}"
                 )
             return (T,)
-        raw = [at] if isinstance(at, (int, np.integer)) else list(at)
+        try:
+            raw = [at] if isinstance(at, (int, np.integer)) else list(at)
+        except TypeError as exc:
+            raise ModelError(
+                f"at: expected an int, an iterable of ints or 'terminal', got {at!r}"
+            ) from exc
         steps: list[int] = []
         for s in raw:
             if isinstance(s, bool) or not isinstance(s, (int, np.integer)):
@@ -98,7 +109,7 @@ class ConstraintSchedule:
             )
         xu = cs.vertcat(m.x, m.u)
         fun = cs.Function(
-            f"{m.name}_{label.replace(' ', '_')}",
+            function_name(m.name, label),
             [m.x, m.u],
             [g, cs.jacobian(g, m.x), cs.jacobian(g, m.u)],
             ["x", "u"],

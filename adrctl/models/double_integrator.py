@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import casadi as cs
+import numpy as np
 
 from adrctl.errors import ModelError
 from adrctl.models.symbolic import SymbolicModel
@@ -13,10 +14,11 @@ def double_integrator(n: int = 2, dt: float = 0.1) -> SymbolicModel:
 
     `p ← p + dt·v + dt²/2·a`, `v ← v + dt·a`.
     """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ModelError(f"n: expected a positive integer, got {n!r}")
-    if not dt > 0:
+    if not (dt > 0 and np.isfinite(dt)):
         raise ModelError(f"dt: expected a positive time step, got {dt!r}")
+    n = int(n)
     x = cs.SX.sym("x", 2 * n)
     a = cs.SX.sym("a", n)
     p, v = x[:n], x[n:]

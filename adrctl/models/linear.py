@@ -113,11 +113,11 @@ class LinearConstraints:
             )
         if nx is None:
             if horizon:
-                nx = int(np.shape(Gs[0])[-1]) if np.ndim(Gs[0]) == 2 else None
-            elif GsT is not None and np.ndim(GsT) == 2:
-                nx = int(np.shape(GsT)[1])
-        if nu is None and horizon and np.ndim(Ga[0]) == 2:
-            nu = int(np.shape(Ga[0])[1])
+                nx = check_array("Gs[0]", Gs[0], (None, None)).shape[1]
+            elif GsT is not None:
+                nx = check_array("GsT", GsT, (None, None)).shape[1]
+        if nu is None and horizon:
+            nu = check_array("Ga[0]", Ga[0], (None, None)).shape[1]
         if nx is None or nu is None:
             raise DimensionError("nx, nu: cannot be read from the arrays; pass nx= and nu=")
         self.nx, self.nu = int(nx), int(nu)

@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import Literal
 
 import casadi as cs
+import numpy as np
 
 from adrctl.errors import ModelError
 from adrctl.models.symbolic import SymbolicModel
@@ -39,11 +40,13 @@ def particle(
     """
     if variant not in VARIANTS:
         raise ModelError(f"variant: expected one of {VARIANTS}, got {variant!r}")
-    for name, value, low in (("dt", dt, 0.0), ("mass", mass, 0.0)):
-        if not value > low:
+    for name, value in (("dt", dt), ("mass", mass)):
+        if not (value > 0.0 and np.isfinite(value)):
             raise ModelError(f"{name}: expected a positive value, got {value!r}")
     if not 0.0 <= damping < 1.0:
         raise ModelError(f"damping: expected a value in [0, 1), got {damping!r}")
+    if not np.isfinite(sensitivity):
+        raise ModelError(f"sensitivity: expected a finite value, got {sensitivity!r}")
     x = cs.SX.sym("x", 4)
     a = cs.SX.sym("a", 5)
     p, v = x[0:2], x[2:4]

@@ -8,6 +8,7 @@ exact (`f1 = f(0, 0)`), whatever the point.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -32,15 +33,49 @@ def check_symbol(name: str, sym: Symbolic) -> int:
     return int(sym.size1())
 
 
+def _symbol_key(sym: Symbolic) -> int:
+    # Symbols are told apart by identity, not by name: two `SX.sym("x")` are different symbols.
+    return int(sym.element_hash()) if isinstance(sym, cs.SX) else hash(sym)
+
+
 def free_symbols(expr: Symbolic, *allowed: Symbolic) -> list[str]:
-    """Names of the symbols of `expr` that are none of the entries of `allowed`."""
-    known = {str(s) for a in allowed for s in cs.symvar(a)}
-    return sorted({str(s) for s in cs.symvar(expr)} - known)
+    """Names of the symbols of `expr` that are none of the entries of `allowed`.
+
+    Symbols are compared by identity, so a different symbol that merely shares a name with an
+    allowed one (say the `x` of another model) is reported as free.
+    """
+    known = {_symbol_key(s) for a in allowed for s in cs.symvar(a)}
+    return sorted({str(s) for s in cs.symvar(expr) if _symbol_key(s) not in known})
+
+
+def function_name(*parts: str) -> str:
+    """A valid CasADi function name from `parts` (letters, digits, single underscores)."""
+    text = re.sub(r"_+", "_", re.sub(r"[^0-9A-Za-z]", "_", "_".join(parts))).strip("_")
+    return text if text[:1].isalpha() else f"f_{text}".rstrip("_")
+
+
+def check_inputs(x: Symbolic, u: Symbolic) -> tuple[int, int]:
+    """Return `(nx, nu)` of the column symbols `x`, `u`: one CasADi type, no shared entry."""
+    nx, nu = check_symbol("x", x), check_symbol("u", u)
+    if type(x) is not type(u):
+        raise ModelError(
+            f"u: expected a CasADi {type(x).__name__} symbol like x, got {type(u).__name__}"
+        )
+    in_x = {_symbol_key(s) for s in cs.symvar(x)}
+    shared = sorted({str(s) for s in cs.symvar(u) if _symbol_key(s) in in_x})
+    if shared:
+        raise ModelError(f"u: shares symbols with x: {', '.join(shared)}")
+    return nx, nu
 
 
 def as_expression(name: str, expr: Any, like: Symbolic) -> Symbolic:
     """Convert numbers to a constant CasADi expression of the symbol type of `like`."""
     if isinstance(expr, (cs.SX, cs.MX)):
+        if type(expr) is not type(like):
+            raise ModelError(
+                f"{name}: expected a CasADi {type(like).__name__} expression like the "
+                f"symbols, got {type(expr).__name__}"
+            )
         return expr
     try:
         return type(like)(cs.DM(np.asarray(expr, dtype=np.float64)))
@@ -48,6 +83,13 @@ def as_expression(name: str, expr: Any, like: Symbolic) -> Symbolic:
         raise ModelError(
             f"{name}: expected a CasADi expression, got {type(expr).__name__}"
         ) from exc
+
+
+def _positive(value: Any) -> bool:
+    """Whether `value` is a finite positive real number (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        return False
+    return bool(np.isfinite(value) and value > 0)
 
 
 def _column(name: str, expr: Symbolic, rows: int | None) -> Symbolic:
@@ -78,8 +120,9 @@ class SymbolicModel:
     def __init__(
         self, x: Symbolic, u: Symbolic, x_next: Symbolic, *, name: str, dt: float | None = None
     ) -> None:
-        self.nx = check_symbol("x", x)
-        self.nu = check_symbol("u", u)
+        self.nx, self.nu = check_inputs(x, u)
+        if dt is not None and not _positive(dt):
+            raise ModelError(f"dt: expected a positive time step or None, got {dt!r}")
         x_next = _column("x_next", as_expression("x_next", x_next, x), self.nx)
         extra = free_symbols(x_next, x, u)
         if extra:
@@ -87,9 +130,11 @@ class SymbolicModel:
         self.x, self.u, self.x_next, self.name, self.dt = x, u, x_next, str(name), dt
         xu = cs.vertcat(x, u)
         self.is_linear = bool(cs.is_linear(x_next, xu))
-        self._step = cs.Function(f"{self.name}_step", [x, u], [x_next], ["x", "u"], ["x_next"])
+        self._step = cs.Function(
+            function_name(self.name, "step"), [x, u], [x_next], ["x", "u"], ["x_next"]
+        )
         self._linearize = cs.Function(
-            f"{self.name}_linearize",
+            function_name(self.name, "linearize"),
             [x, u],
             [x_next, cs.jacobian(x_next, x), cs.jacobian(x_next, u)],
             ["x", "u"],
@@ -125,15 +170,14 @@ class SymbolicModel:
 
         `method="euler"` is explicit Euler; `"rk4"` the classical fourth-order Runge-Kutta step.
         """
-        nx = check_symbol("x", x)
-        check_symbol("u", u)
-        if not (isinstance(dt, (int, float, np.floating)) and np.isfinite(dt) and dt > 0):
+        nx, _ = check_inputs(x, u)
+        if not _positive(dt):
             raise ModelError(f"dt: expected a positive time step, got {dt!r}")
         xdot = _column("xdot", as_expression("xdot", xdot, x), nx)
         extra = free_symbols(xdot, x, u)
         if extra:
             raise ModelError(f"xdot: depends on symbols other than x and u: {', '.join(extra)}")
-        ode = cs.Function(f"{name}_ode", [x, u], [xdot])
+        ode = cs.Function(function_name(name, "ode"), [x, u], [xdot])
         h = float(dt)
         if method == "euler":
             x_next = x + h * ode(x, u)
@@ -163,6 +207,10 @@ class SymbolicModel:
         """Linear data `(Fs, Fa, f1)` at (x, a); exact, and needs no point, for linear models."""
         if self._exact is not None and x is None and a is None:
             return self._exact
+        if self._exact is not None and (x is None or a is None):
+            raise ModelError(
+                f"x, a: give both or neither; the model {self.name!r} is linear and needs no point"
+            )
         if x is None or a is None:
             raise ModelError(
                 f"x, a: the model {self.name!r} is nonlinear; linearize needs a point (x, a)"
