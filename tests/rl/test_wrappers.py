@@ -1,0 +1,389 @@
+"""ADRSafetyWrapper: exact constraints under any policy, single and vector envs, bounded or not."""
+
+from __future__ import annotations
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+import adrctl.rl
+from adrctl.errors import ModelError, SolverError
+from adrctl.models import LinearConstraints
+from adrctl.rl.envs import IntermediateStationEnv
+from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
+
+TOL = 1e-12
+STATUSES = {"unbounded", "inside", "optimal", "failed"}
+
+
+def _policy(space, rng, dtype=np.float32):
+    """Random actions: uniform in a bounded Box, N(0, 2^2) for an unbounded one."""
+    if np.all(np.isfinite(space.low)):
+        return rng.uniform(space.low, space.high).astype(dtype)
+    return (2.0 * rng.standard_normal(space.shape)).astype(dtype)
+
+
+def _episodes(env, n, seed=0, policy=None, options=None):
+    """Run n episodes; return per-step (constrained, violation, info) lists."""
+    rng = np.random.default_rng(seed)
+    steps = []
+    for ep in range(n):
+        obs, _ = env.reset(seed=seed + ep, options=options)
+        done = False
+        while not done:
+            a = _policy(env.action_space, rng) if policy is None else policy(obs)
+            obs, _, term, trunc, info = env.step(a)
+            steps.append(info)
+            done = term or trunc
+    return steps
+
+
+def _worst(steps):
+    constrained = [s["constraint_violation"] for s in steps if s["constrained"]]
+    assert constrained, "no constrained step was run"
+    return max(constrained), len(constrained)
+
+
+CASES = [
+    ("adrctl/KeepStraight-v0", "openai", (0.0, 1.0)),
+    ("adrctl/KeepStraight-v0", "openai", None),
+    ("adrctl/KeepStraight-v0", "mpe2", (0.0, 1.0)),
+    ("adrctl/KeepStraight-v0", "mpe2", None),
+    ("adrctl/IntermediateStation-v0", "openai", None),
+    ("adrctl/IntermediateStation-v0", "mpe2", None),
+]
+
+
+@pytest.mark.parametrize(("env_id", "variant", "bounds"), CASES)
+def test_violation_is_below_1e12_at_every_constrained_step_under_random_actions(
+    env_id, variant, bounds
+):
+    raw = _episodes(gym.make(env_id, variant=variant, action_bounds=bounds), 8)
+    assert _worst(raw)[0] > 1e-3  # without the safety layer the constraints are broken
+    env = ADRSafetyWrapper(gym.make(env_id, variant=variant, action_bounds=bounds))
+    steps = _episodes(env, 8)
+    worst, count = _worst(steps)
+    assert worst <= TOL
+    assert count == 8 * (5 if "Straight" in env_id else 1)
+    assert {s["qp_status"] for s in steps} <= STATUSES
+    if bounds is not None:  # the executed actions stay in the box
+        executed = np.array([s["corrected_action"] for s in steps])
+        assert executed.min() >= -1e-9 and executed.max() <= 1 + 1e-9
+
+
+def test_float32_policy_actions_are_cast_in_and_float64_actions_executed_exactly():
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"))
+    base = env.unwrapped
+    rng = np.random.default_rng(4)
+    env.reset(seed=1)
+    for _ in range(26):
+        a = rng.uniform(0, 1, 5).astype(np.float32)
+        x = base.state.copy()
+        _, _, _, _, info = env.step(a)
+        assert info["policy_action"].dtype == np.float64
+        np.testing.assert_array_equal(info["policy_action"], a.astype(np.float64))
+        a_exec = info["corrected_action"]
+        assert a_exec.dtype == np.float64
+        d = base.dynamics
+        np.testing.assert_array_equal(base.state, d.Fs @ x + d.Fa @ a_exec + d.f1)
+        if info["constrained"]:
+            assert info["constraint_violation"] <= TOL
+
+
+def test_caller_action_is_never_modified_and_info_arrays_are_new():
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0", action_bounds=None))
+    env.reset(seed=2)
+    a = np.array([0.1, 0.9, -0.4, 0.6, 0.3])
+    keep = a.copy()
+    for _ in range(3):
+        _, _, _, _, info = env.step(a)
+        np.testing.assert_array_equal(a, keep)
+        assert not np.shares_memory(info["policy_action"], a)
+        assert not np.shares_memory(info["corrected_action"], a)
+    assert not np.array_equal(info["corrected_action"], a)  # it was corrected (a3 != a4)
+
+
+@pytest.mark.parametrize("bounds", [(0.0, 1.0), None])
+def test_info_keys_have_fixed_types_and_shapes_every_step(bounds):
+    env = ADRSafetyWrapper(gym.make("adrctl/IntermediateStation-v0", action_bounds=bounds))
+    steps = _episodes(env, 2)
+    for info in steps:
+        assert info["policy_action"].shape == (5,) and info["corrected_action"].shape == (5,)
+        assert type(info["adr_residual"]) is float
+        assert type(info["constraint_violation"]) is float
+        assert isinstance(info["qp_status"], str)
+        assert set(info["reward_terms"]) == {"goal", "pass", "control"}
+    statuses = {s["qp_status"] for s in steps}
+    if bounds is None:
+        assert statuses == {"unbounded"}
+    else:  # random actions leave the station out of reach: the last moves need the QP
+        assert "optimal" in statuses and statuses <= {"inside", "optimal"}
+
+
+def _vector_run(vec, n_steps, seed=0):
+    rng = np.random.default_rng(seed)
+    vec.reset(seed=seed)
+    worst, constrained, shapes = 0.0, 0, set()
+    for _ in range(n_steps):
+        actions = np.stack([_policy(vec.single_action_space, rng) for _ in range(vec.num_envs)])
+        _, _, _, _, info = vec.step(actions)
+        if "constrained" not in info:  # every sub-env was autoresetting
+            continue
+        mask = info["_constrained"] & info["constrained"]
+        constrained += int(mask.sum())
+        if mask.any():
+            worst = max(worst, float(info["constraint_violation"][mask].max()))
+        shapes.add((info["corrected_action"].shape, info["qp_status"].shape))
+    return worst, constrained, shapes
+
+
+def _make(variant, env_id="adrctl/KeepStraight-v0", bounds=(0.0, 1.0)):
+    return lambda: ADRSafetyWrapper(gym.make(env_id, variant=variant, action_bounds=bounds))
+
+
+@pytest.mark.parametrize(
+    ("env_id", "bounds", "per_episode"),
+    [
+        ("adrctl/KeepStraight-v0", (0.0, 1.0), 5),
+        ("adrctl/IntermediateStation-v0", None, 1),
+    ],
+)
+def test_wrapper_works_per_env_in_sync_and_async_vector_envs(env_id, bounds, per_episode):
+    fns = [_make("openai", env_id, bounds), _make("mpe2", env_id, bounds)]
+    for cls, kwargs in (
+        (gym.vector.SyncVectorEnv, {}),
+        (gym.vector.AsyncVectorEnv, {"context": "fork"}),
+    ):
+        vec = cls(fns, **kwargs)
+        try:
+            worst, constrained, shapes = _vector_run(vec, 60)
+        finally:
+            vec.close()
+        assert worst <= TOL
+        assert constrained >= 2 * 2 * per_episode  # two full episodes in each sub-env
+        assert shapes == {((2, 5), (2,))}
+
+
+def test_wrapper_works_in_sb3_dummy_and_subproc_vec_envs():
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    for vec in (
+        DummyVecEnv([_make("openai"), _make("mpe2")]),
+        SubprocVecEnv([_make("openai"), _make("mpe2")], start_method="fork"),
+    ):
+        rng = np.random.default_rng(0)
+        vec.seed(0)
+        vec.reset()
+        worst, constrained = 0.0, 0
+        try:
+            for _ in range(60):
+                _, _, _, infos = vec.step(rng.uniform(0, 1, (2, 5)).astype(np.float32))
+                for info in infos:
+                    if info["constrained"]:
+                        constrained += 1
+                        worst = max(worst, info["constraint_violation"])
+        finally:
+            vec.close()
+        assert worst <= TOL and constrained >= 20
+
+
+def test_wrapped_env_pickles_midway_and_continues_identically():
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"))
+    env.reset(seed=3)
+    a = np.array([0.2, 0.8, 0.1, 0.7, 0.5], dtype=np.float32)
+    env.step(a)
+    env.step(a)
+    clone = pickle.loads(pickle.dumps(env))
+    for _ in range(5):
+        out, ref = clone.step(a), env.step(a)
+        np.testing.assert_array_equal(out[0], ref[0])
+        np.testing.assert_array_equal(out[4]["corrected_action"], ref[4]["corrected_action"])
+        assert out[4]["constraint_violation"] == ref[4]["constraint_violation"]
+
+
+class _Negate(gym.ActionWrapper):
+    def action(self, action):
+        return -action
+
+
+@pytest.mark.parametrize(
+    ("make", "name"),
+    [
+        (lambda e: gym.wrappers.ClipAction(e), "ClipAction"),
+        (lambda e: gym.wrappers.RescaleAction(e, np.float32(-1), np.float32(1)), "RescaleAction"),
+        (lambda e: gym.wrappers.RecordEpisodeStatistics(_Negate(e)), "_Negate"),
+    ],
+)
+def test_an_action_wrapper_below_the_safety_layer_raises(make, name):
+    env = make(gym.make("adrctl/KeepStraight-v0"))
+    with pytest.raises(WrapperOrderError, match=name) as err:
+        ADRSafetyWrapper(env)
+    assert isinstance(err.value, ModelError)
+
+
+def test_an_action_wrapper_above_the_safety_layer_is_fine():
+    env = gym.wrappers.RescaleAction(
+        ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0")), np.float32(-1), np.float32(1)
+    )
+    steps = _episodes(env, 2)
+    assert _worst(steps)[0] <= TOL
+
+
+def test_env_without_model_data_is_rejected():
+    with pytest.raises(ModelError, match="dynamics, constraints, state, t"):
+        ADRSafetyWrapper(gym.make("Pendulum-v1"))
+
+
+def test_sudden_station_rebuilds_the_plan_leaves_earlier_steps_untouched_and_is_met():
+    env = ADRSafetyWrapper(IntermediateStationEnv(announce_at=5, action_bounds=None))
+    rng = np.random.default_rng(7)
+    env.reset(seed=0)
+    first = env.plan
+    for t in range(1, 27):
+        a = _policy(env.action_space, rng)
+        _, _, _, _, info = env.step(a)
+        if t <= 5:  # the station is not known yet: actions pass unchanged, bit for bit
+            np.testing.assert_array_equal(info["corrected_action"], a.astype(np.float64))
+            assert env.plan is first
+        if t == 6:
+            assert env.plan is not first and env.plan.t0 == 5 and env.plan.horizon == 21
+        if t == 12:
+            assert info["constrained"] and info["constraint_violation"] <= TOL
+    assert env.plan.t0 == 5
+
+
+def test_constraints_posted_by_the_user_mid_episode_are_met_from_then_on():
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"))
+    base = env.unwrapped
+    rng = np.random.default_rng(8)
+    env.reset(seed=5)
+    for _ in range(10):
+        env.step(_policy(env.action_space, rng))
+    before = base.state.copy()
+    # v_x = 0 on the states x_14, x_15, x_16 (stages 4..6 of constraints posted at t0 = 10)
+    Gs = [np.zeros((0, 4))] * 4 + [np.eye(4)[2:3]] * 3
+    Ga = [np.zeros((0, 5))] * 4 + [np.zeros((1, 5))] * 3
+    g1 = [np.zeros(0)] * 4 + [np.zeros(1)] * 3
+    base.post_constraints(LinearConstraints(Gs, Ga, g1), t0=10)
+    np.testing.assert_array_equal(base.state, before)
+    reports = {}
+    for t in range(11, 27):
+        _, _, _, _, info = env.step(_policy(env.action_space, rng))
+        reports[t] = (info["constrained"], info["constraint_violation"], base.state[2])
+    assert env.plan.t0 == 10
+    assert [t for t, r in reports.items() if r[0]] == [14, 15, 16]
+    assert max(abs(reports[t][2]) for t in (14, 15, 16)) <= TOL
+    assert max(reports[t][1] for t in (14, 15, 16)) <= TOL
+
+
+@pytest.mark.parametrize("variant", ["openai", "mpe2"])
+def test_out_of_reach_station_with_bounds_ends_at_the_level1_optimum(variant):
+    start = {"agent": [-1.0, -1.0], "goal": [1.0, 1.0]}  # station at (1.3, 1.3): too far
+    free = ADRSafetyWrapper(IntermediateStationEnv(variant=variant, action_bounds=None))
+    steps = _episodes(free, 1, options=start)
+    assert steps[11]["constraint_violation"] <= TOL  # unbounded: met exactly
+
+    env = ADRSafetyWrapper(IntermediateStationEnv(variant=variant))
+    base = env.unwrapped
+    rng = np.random.default_rng(9)
+    env.reset(seed=0, options=start)
+    infos, states = [], []
+    for _ in range(12):
+        states.append(base.state.copy())
+        _, _, _, _, info = env.step(_policy(env.action_space, rng))
+        infos.append(info)
+    k = max(s for s in range(12) if env.plan.rank[s] > 0)  # last stage that moves x_12
+    assert k == (11 if variant == "openai" else 10)
+    assert infos[k]["qp_status"] in {"optimal"} or infos[k]["qp_status"].startswith("fallback:")
+    Na, Ns, n1 = env.plan.Na[k], env.plan.Ns[k], env.plan.n1[k]
+    best = lsq_linear(Na, -(Ns @ states[k] + n1), bounds=(0.0, 1.0), tol=1e-14)
+    reached = np.linalg.norm(Na @ best.x + Ns @ states[k] + n1)
+    violation = infos[11]["constraint_violation"]
+    assert violation > 1e-2
+    assert violation == pytest.approx(reached, rel=1e-7)
+    assert infos[k]["adr_residual"] == pytest.approx(violation, rel=1e-9)
+
+
+def test_ddpg_actions_through_the_wrapper_meet_the_constraints():
+    from adrctl.rl import DDPG
+
+    for env_id in adrctl.rl.ENV_IDS:
+        for bounds in ((0.0, 1.0), None):
+            env = ADRSafetyWrapper(gym.make(env_id, action_bounds=bounds))
+            agent = DDPG(env.observation_space, env.action_space, seed=0)
+            steps = _episodes(env, 3, policy=agent.act)
+            worst = _worst(steps)[0]
+            if bounds is None or "Straight" in env_id:
+                assert worst <= TOL
+            else:  # bounded station: may be out of reach, but every projection is found
+                assert all(s["qp_status"] != "failed" for s in steps)
+
+
+def test_bad_wrapper_arguments_raise():
+    env = gym.make("adrctl/KeepStraight-v0", action_bounds=None)
+    with pytest.raises(ModelError, match="no bound"):
+        ADRSafetyWrapper(env, bounded=True)
+    with pytest.raises(ModelError, match="on_failure"):
+        ADRSafetyWrapper(env, on_failure="ignore")
+    unreset = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0").unwrapped)
+    with pytest.raises(gym.error.ResetNeeded):
+        unreset.step(np.zeros(5))
+
+
+def test_wrapped_env_passes_gymnasium_and_sb3_env_checkers():
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    for bounds in ((0.0, 1.0), None):
+        env = ADRSafetyWrapper(gym.make("adrctl/IntermediateStation-v0", action_bounds=bounds))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env(env)
+            if bounds is not None:  # SB3 requires finite action bounds (an assertion)
+                sb3_check_env(env)
+        expected = ("infinity", "symmetric", "unwrapped", "different from the unwrapped")
+        unexpected = [
+            str(w.message) for w in caught if not any(e in str(w.message) for e in expected)
+        ]
+        assert unexpected == []
+
+
+def test_plan_is_reused_across_episodes_of_a_fixed_task_and_rebuilt_for_a_new_station():
+    straight = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"))
+    straight.reset(seed=0)
+    plan = straight.plan
+    straight.reset(seed=1)
+    assert straight.plan is plan  # same constraints object, same start step
+    station = ADRSafetyWrapper(gym.make("adrctl/IntermediateStation-v0"))
+    station.reset(seed=0)
+    plan = station.plan
+    station.reset(seed=1)
+    assert station.plan is not plan
+    assert station.plan.constraints.g1[12].tolist() != plan.constraints.g1[12].tolist()
+
+
+def test_a_failed_projection_raises_or_is_reported_never_silent():
+    # osqp stopped after one iteration cannot solve level 1 at the station's last move.
+    opts = {"fallback": (), "solver_options": {"osqp": {"max_iter": 1}}}
+    start = {"agent": [-1.0, -1.0], "goal": [1.0, 1.0]}
+    a = np.full(5, 0.5, dtype=np.float32)
+    loud = ADRSafetyWrapper(IntermediateStationEnv(), solver="osqp", projector_options=opts)
+    loud.reset(seed=0, options=start)
+    for _ in range(11):
+        assert loud.step(a)[4]["qp_status"] == "inside"
+    with pytest.raises(SolverError, match="level 1"):
+        loud.step(a)
+    soft = ADRSafetyWrapper(
+        IntermediateStationEnv(), solver="osqp", projector_options=opts, on_failure="unbounded"
+    )
+    soft.reset(seed=0, options=start)
+    for _ in range(12):
+        _, _, _, _, info = soft.step(a)
+    assert info["qp_status"] == "failed"
+    assert info["corrected_action"].max() > 1.0  # the unbounded ADR action, outside the box
+    assert info["constraint_violation"] <= TOL
