@@ -23,6 +23,7 @@ scalars, strings or fixed-shape arrays, and it pickles (the plan and projector a
 from __future__ import annotations
 
 from collections.abc import Sequence
+from time import perf_counter
 from typing import Any, Literal
 
 import gymnasium as gym
@@ -56,6 +57,9 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
     - `"qp_status"`: "unbounded" (no action bounds, no QP), "inside" (the ADR action lay in the
       bounds), "optimal" (lexicographic QP solved by the primary backend), "fallback:<solver>"
       (solved by a fallback backend) or "failed" (see `on_failure`).
+
+    `safety_seconds` and `safety_calls` count the wall time [s] and the number of corrections
+    made by `step`, so the layer's own cost can be measured inside a training run.
 
     Args:
         env: the environment; `env.unwrapped` must provide `dynamics` (a `LinearDynamics` or one
@@ -126,6 +130,8 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         elif projector_options:
             raise ModelError("projector_options: given, but the wrapper is not bounded")
         self.plan: ADRPlan | None = None
+        self.safety_seconds = 0.0  # cumulative wall time inside the correction [s]
+        self.safety_calls = 0
         self._version: Any = None
         self._planned: tuple[Any, Any, int] | None = None  # (constraints, dynamics, t) planned
 
@@ -198,7 +204,10 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Correct `action` (never modified) and step the environment with the float64 result."""
+        start = perf_counter()
         policy, corrected, residual, status = self.correct(action)
+        self.safety_seconds += perf_counter() - start
+        self.safety_calls += 1
         obs, reward, terminated, truncated, info = self.env.step(corrected)
         info = dict(info)
         info["policy_action"] = policy

@@ -11,26 +11,30 @@ with the sign `u_t = K[t] x_t + k[t]` (dlqr's `K` is the negative: `u = -K x`).
 
 Derivation (backward in t; all symbols of step t unless marked). The cost-to-go is a quadratic
 `V_t(x) = x' S_t x + 2 s_t' x + c_t`, exact on the feasible set `{x : H_t x + h_t = 0}` (the
-constraint-to-go), with `S_T = Qf`, `s_T = 0`, `c_T = 0` and `[H_T h_T]` the compressed terminal rows.
+constraint-to-go), with `S_T = Qf`, `s_T = 0`, `c_T = 0` and `[H_T h_T]` the compressed
+terminal rows.
 
 1. Stack the stage constraint and the constraint-to-go of the next state::
 
        N_s = [Gs; H' Fs],  N_a = [Ga; H' Fa],  n_1 = [g1; H' f1 + h'],     (H', h' at t+1)
 
    so every feasible `(x, u)` meets `N_s x + N_a u + n_1 = 0`.
-2. SVD `N_a = U diag(sigma) V'`; rank r = #{sigma_i > rtol * sigma_max([N_s N_a])} (a zero
-   block has rank 0). `P = V[:, :r]`, `Z = V[:, r:]`. The least-squares particular action
+2. SVD `N_a = U diag(sigma) V'`; rank r = #{sigma_i > rtol * scale}, scale = the larger of
+   sigma_max([N_s N_a]) and the size of the data before cancellation,
+   max(||[Gs Ga g1]||, ||[H' h']|| ||[[Fs Fa f1]; [0 0 1]]||): a stack that is zero in exact
+   arithmetic but made of round-off (H' Fa = 1e-17) gets rank 0, and so does a zero block.
+   `P = V[:, :r]`, `Z = V[:, r:]`. The least-squares particular action
    `u_p = -N_a^+ (N_s x + n_1) = K_p x + k_p` (rank-r pseudo-inverse) fixes the constraint part
    `P' u`; every constraint-meeting action is `u = u_p + Z w`.
 3. What `u_p` cannot cancel is the new constraint-to-go: `U_perp' (N_s x + n_1) = 0`. Its rows
    are compressed to an orthonormal row-space basis scaled by the singular values (so
    `||H x + h||` equals the residual norm): SVD of `U_perp' [N_s n_1]`, keep the rows with
-   singular values above `rtol * sigma_max([N_s N_a n_1])`. At most nx+1 rows survive;
-   round-off rows and redundant constraints vanish here.
+   singular values above `rtol` times the same scale (with n_1 included). At most nx+1 rows
+   survive; round-off rows and redundant constraints vanish here.
 4. Stage Q-function with the next cost-to-go (primes at t+1)::
 
        Qxx = Q + Fs' S' Fs,  Quu = R + Fa' S' Fa,  Qxu = N + Fs' S' Fa,
-       qx = Fs' (S' f1 + s'),  qu = Fa' (S' f1 + s'),   const = f1' S' f1 + 2 s'' f1 + c'.
+       qx = Fs' (S' f1 + s'),  qu = Fa' (S' f1 + s'),   const = f1' S' f1 + 2 f1' s' + c'.
 
    The affine term f1 enters `qx`, `qu` and `const` (Laine & Tomlin drop it from the cost-to-go).
 5. Free part: minimise over w with `u = K_p x + k_p + Z w`::
@@ -46,6 +50,19 @@ constraint-to-go), with `S_T = Qf`, `s_T = 0`, `c_T = 0` and `[H_T h_T]` the com
 
        S = Qxx + K' Qux + Qxu K + K' Quu K   (stored as (S + S')/2),
        s = qx + K' qu + Qxu k + K' Quu k,    c = const + 2 qu' k + k' Quu k.
+
+7. Where the constraint-to-go has rows, the cost-to-go is composed with the orthogonal projection
+   onto `{x : H_t x + h_t = 0}`: equal on that set (the only place it is ever evaluated) and free
+   of curvature off it.
+
+Square-root form (`method="sqrt"`, the default when `[[Q, N], [N', R]]` and Qf are positive
+semidefinite): the cost-to-go is kept as a factor, `V_t(x) = ||M_t [x; 1]||^2`, and the stage
+Q-function as one least-squares residual `||E x + D u + e||^2` (`E = [C_x; M_x Fs]`,
+`D = [C_u; M_x Fa]`, `e = [0; M_x f1 + m]`, `C' C = [[Q, N], [N', R]]`). Step 5 becomes a QR
+of `D Z` (`D Z` of full column rank <=> `Z' Quu Z > 0`), and the new factor is the part of the
+residual orthogonal to `D Z`, compressed by QR to at most nx+1 rows. This is the same
+minimiser as steps 4-6, but it never squares the conditioning: when near-singular constraints
+make the cost-to-go stiff, the plain form loses digits in `S, s, c` (seen: 2e-9 against 1e-12).
 
 The problem is feasible from x_0 exactly when `H_0 x_0 + h_0 = 0`; then the affine law meets
 every constraint and is optimal. `finite_horizon_lqr` is the same recursion without constraints
@@ -68,6 +85,9 @@ from adrctl.solvers.trajectory import Trajectory
 DEFAULT_RTOL = 1e-10
 """Relative tolerance of the rank decisions (singular values above rtol·scale count)."""
 
+METHODS = ("auto", "sqrt", "riccati")
+"""Numerical variants of the backward pass (see `ConstrainedLQR`)."""
+
 DEFAULT_FEASIBILITY_TOL = 1e-8
 """Relative tolerance on the constraint-to-go residual of an initial state."""
 
@@ -76,6 +96,8 @@ def _weights(
     name: str, value: Any, horizon: int, rows: int, cols: int, *, symmetric: bool
 ) -> tuple[list[FloatArray], FloatArray | None]:
     """Return per-step weights (length `horizon`) and the single matrix when one was given."""
+    if isinstance(value, (list, tuple)) and not value and horizon == 0:
+        return [], None
     arr = check_array(name, value)
     if arr.ndim == 2:
         arr = check_array(name, arr, (rows, cols), copy=True)
@@ -98,7 +120,9 @@ def _check_symmetric(name: str, M: FloatArray, symmetric: bool) -> None:
     gap = float(np.max(np.abs(M - M.T))) if M.size else 0.0
     scale = float(np.max(np.abs(M))) if M.size else 0.0
     if gap > 1e-10 * max(scale, 1.0):
-        raise ModelError(f"{name}: expected a symmetric matrix, found max |{name} - {name}'| = {gap:.3g}")
+        raise ModelError(
+            f"{name}: expected a symmetric matrix, found max |{name} - {name}'| = {gap:.3g}"
+        )
 
 
 def _stage_weights(
@@ -156,6 +180,7 @@ class _Pass:
     S: list[FloatArray]
     s: list[FloatArray]
     c: list[float]
+    factor: list[FloatArray] | None = None  # sqrt: V_t(x) = ||factor[t] [x; 1]||^2
 
 
 def _compress(M: FloatArray, tol: float, nx: int) -> tuple[FloatArray, FloatArray]:
@@ -168,6 +193,90 @@ def _compress(M: FloatArray, tol: float, nx: int) -> tuple[FloatArray, FloatArra
     return rows[:, :nx].copy(), rows[:, nx].copy()
 
 
+@dataclass(frozen=True)
+class _ConstraintStep:
+    """Steps (1)-(3) at one stage: the particular action and the new constraint-to-go."""
+
+    Kp: FloatArray
+    kp: FloatArray
+    P: FloatArray
+    Z: FloatArray
+    rank: int
+    H: FloatArray
+    h: FloatArray
+
+
+def _constraint_step(
+    constraints: LinearConstraints,
+    t: int,
+    d: LinearDynamics,
+    Hn: FloatArray,
+    hn: FloatArray,
+    rtol: float,
+) -> _ConstraintStep:
+    nx, nu = constraints.nx, constraints.nu
+    Ns_ = np.vstack([constraints.Gs[t], Hn @ d.Fs])
+    Na = np.vstack([constraints.Ga[t], Hn @ d.Fa])
+    n1 = np.concatenate([constraints.g1[t], Hn @ d.f1 + hn])
+    if not Na.shape[0]:
+        return _ConstraintStep(
+            np.zeros((nu, nx)), np.zeros(nu), np.zeros((nu, 0)), np.eye(nu), 0,
+            np.zeros((0, nx)), np.zeros(0),
+        )  # fmt: skip
+    # Scales before cancellation: the floor below which an entry of the stack is round-off.
+    Hnorm = float(np.linalg.norm(np.hstack([Hn, hn[:, None]]), 2)) if Hn.size else 0.0
+    F = np.zeros((nx + 1, nx + nu + 1))
+    F[:nx, :nx], F[:nx, nx : nx + nu], F[:nx, -1], F[nx, -1] = d.Fs, d.Fa, d.f1, 1.0
+    G = np.hstack([constraints.Gs[t], constraints.Ga[t], constraints.g1[t][:, None]])
+    floor = max(float(np.linalg.norm(G, 2)) if G.size else 0.0, Hnorm * float(np.linalg.norm(F, 2)))
+    # (2) constraint part: rank-revealing SVD of N_a.
+    U, sig, Vt = np.linalg.svd(Na, full_matrices=True)
+    scale_a = max(float(np.linalg.norm(np.hstack([Ns_, Na]), 2)), floor)
+    r = int(np.count_nonzero(sig > rtol * scale_a))
+    V = Vt.T
+    inv = V[:, :r] / sig[:r]
+    Ur = U[:, :r]
+    # (3) constraint-to-go: what u_p cannot cancel, compressed.
+    tol_h = rtol * max(float(np.linalg.norm(np.hstack([Ns_, Na, n1[:, None]]), 2)), floor)
+    H, h = _compress(U[:, r:].T @ np.hstack([Ns_, n1[:, None]]), tol_h, nx)
+    return _ConstraintStep(
+        Kp=-inv @ (Ur.T @ Ns_),
+        kp=-inv @ (Ur.T @ n1),
+        P=V[:, :r].copy(),
+        Z=V[:, r:].copy(),
+        rank=r,
+        H=H,
+        h=h,
+    )
+
+
+def _projection(H: FloatArray, h: FloatArray, rtol: float) -> tuple[FloatArray, FloatArray]:
+    """`(Pi, x0)` with `Pi x + x0` the orthogonal projection of x onto `{x : H x + h = 0}`."""
+    Hp = np.linalg.pinv(H, rcond=rtol)
+    return np.eye(H.shape[1]) - Hp @ H, -Hp @ h
+
+
+class _NotPSDError(ModelError):
+    """A stage or terminal weight is not positive semidefinite (method='sqrt' cannot factor it)."""
+
+
+def _psd_factor(W: FloatArray) -> FloatArray | None:
+    """`C` with `C' C = W` (rows: the positive eigenvalues), or None if W is not PSD."""
+    lam, V = np.linalg.eigh(_sym(W))
+    scale = float(np.abs(lam).max(initial=0.0))
+    if lam.size and lam.min() < -1e-12 * scale:
+        return None
+    keep = lam > 0.0
+    return np.sqrt(lam[keep])[:, None] * V[:, keep].T
+
+
+def _r_factor(M: FloatArray) -> FloatArray:
+    """Upper-triangular R (at most cols rows) with `R' R = M' M`."""
+    if M.shape[0] <= M.shape[1]:
+        return M
+    return np.asarray(np.linalg.qr(M, mode="r"), dtype=np.float64)
+
+
 def _backward(
     steps: Sequence[LinearDynamics],
     constraints: LinearConstraints,
@@ -177,12 +286,15 @@ def _backward(
     Qf: FloatArray,
     rtol: float,
     *,
+    method: str = "riccati",
     couple_free: bool = True,
 ) -> _Pass:
     """The corrected recursion of the module docstring.
 
-    `couple_free=False` reproduces the published free-part formula (the coupling of the
-    particular and the free part through R is dropped); it exists for the tests only.
+    `method="riccati"` carries `S, s, c`; `method="sqrt"` carries a factor `M` with
+    `V(x) = ||M [x; 1]||^2` and solves the free part by QR (needs PSD stage weights).
+    `couple_free=False` (riccati only) reproduces the published free-part formula (the
+    coupling of the particular and the free part through R is dropped), for the tests.
     """
     T, nx, nu = constraints.horizon, constraints.nx, constraints.nu
     K: list[FloatArray] = [np.zeros((nu, nx))] * T
@@ -200,62 +312,103 @@ def _backward(
     scale = float(np.linalg.norm(terminal, 2)) if terminal.size else 0.0
     H[T], h[T] = _compress(terminal, rtol * scale, nx)
     S[T] = _sym(np.array(Qf, dtype=np.float64))
+    sqrt = method == "sqrt"
+    if sqrt:
+        factors: dict[tuple[int, int, int], FloatArray] = {}
+        Cf = _psd_factor(S[T])
+        if Cf is None:
+            raise _NotPSDError("Qf: expected a positive semidefinite matrix for method='sqrt'")
+        M = np.hstack([Cf, np.zeros((Cf.shape[0], 1))])
+        factor: list[FloatArray] = [M] * (T + 1)
 
     for t in range(T - 1, -1, -1):
         d = steps[t]
         Fs, Fa, f1 = d.Fs, d.Fa, d.f1
-        Hn, hn, Sn, sn = H[t + 1], h[t + 1], S[t + 1], s[t + 1]
-        Ns_ = np.vstack([constraints.Gs[t], Hn @ Fs])
-        Na = np.vstack([constraints.Ga[t], Hn @ Fa])
-        n1 = np.concatenate([constraints.g1[t], Hn @ f1 + hn])
-        rows = Na.shape[0]
+        cs = _constraint_step(constraints, t, d, H[t + 1], h[t + 1], rtol)
+        Kp, kp, Z_t = cs.Kp, cs.kp, cs.Z
+        H[t], h[t] = cs.H, cs.h
 
-        # (2) constraint part: rank-revealing SVD of N_a.
-        if rows:
-            U, sig, Vt = np.linalg.svd(Na, full_matrices=True)
-            block = float(np.linalg.norm(np.hstack([Ns_, Na]), 2))
-            r = int(np.count_nonzero(sig > rtol * block))
+        if sqrt:
+            # (4)-(6) as least squares: q(x, u) = ||E x + D u + e||^2.
+            key = (id(Qs[t]), id(Rs[t]), id(Ns[t]))
+            if key not in factors:
+                C = _psd_factor(np.block([[Qs[t], Ns[t]], [Ns[t].T, Rs[t]]]))
+                if C is None:
+                    raise _NotPSDError(
+                        f"Q, R, N: the stage weight [[Q, N], [N', R]] at t={t} is not positive "
+                        "semidefinite; use method='riccati'"
+                    )
+                factors[key] = C
+            C = factors[key]
+            Mx, m = M[:, :nx], M[:, nx]
+            D = np.vstack([C[:, nx:], Mx @ Fa])
+            E2 = np.vstack([C[:, :nx], Mx @ Fs]) + D @ Kp
+            e2 = np.concatenate([np.zeros(C.shape[0]), Mx @ f1 + m]) + D @ kp
+            DZ = D @ Z_t
+            nz = Z_t.shape[1]
+            if nz:
+                sv = np.linalg.svd(DZ, compute_uv=False)
+                if DZ.shape[0] < nz or sv[-1] <= 1e-13 * max(float(np.linalg.norm(D, 2)), 1e-300):
+                    smallest = 0.0 if DZ.shape[0] < nz else float(sv[-1]) ** 2
+                    raise ModelError(
+                        f"R: Z' (R + Fa' S Fa) Z is not positive definite at t={t} (smallest "
+                        f"eigenvalue {smallest:.3g}); R must be positive definite on the free "
+                        "subspace of the constraints"
+                    )
+                Qq, Rq = np.linalg.qr(DZ, mode="complete")
+                Q1, Q2 = Qq[:, :nz], Qq[:, nz:]
+                Wg = -np.linalg.solve(Rq[:nz], Q1.T @ np.hstack([E2, e2[:, None]]))
+                rest = Q2.T @ np.hstack([E2, e2[:, None]])
+            else:
+                Wg = np.zeros((0, nx + 1))
+                rest = np.hstack([E2, e2[:, None]])
+            K_t = Kp + Z_t @ Wg[:, :nx]
+            k_t = kp + Z_t @ Wg[:, nx]
+            M = _r_factor(rest)
+            if H[t].shape[0]:
+                Pi, x0 = _projection(H[t], h[t], rtol)
+                lift = np.zeros((nx + 1, nx + 1))
+                lift[:nx, :nx], lift[:nx, nx], lift[nx, nx] = Pi, x0, 1.0
+                M = _r_factor(M @ lift)
+            factor[t] = M
+            S[t] = _sym(M[:, :nx].T @ M[:, :nx])
+            s[t] = M[:, :nx].T @ M[:, nx]
+            c[t] = float(M[:, nx] @ M[:, nx])
         else:
-            U, sig, Vt = np.zeros((0, 0)), np.zeros(0), np.eye(nu)
-            r = 0
-        V = Vt.T
-        P_t, Z_t = V[:, :r], V[:, r:]
-        inv = P_t / sig[:r] if r else np.zeros((nu, 0))
-        Ur = U[:, :r]
-        Kp = -inv @ (Ur.T @ Ns_)
-        kp = -inv @ (Ur.T @ n1)
-
-        # (3) constraint-to-go: what u_p cannot cancel, compressed.
-        if rows:
-            full = np.hstack([Ns_, Na, n1[:, None]])
-            tol_h = rtol * float(np.linalg.norm(full, 2))
-            Up = U[:, r:]
-            H[t], h[t] = _compress(Up.T @ np.hstack([Ns_, n1[:, None]]), tol_h, nx)
-
-        # (4) Q-function with the affine term f1.
-        SFa = Sn @ Fa
-        Qxx = Qs[t] + Fs.T @ Sn @ Fs
-        Quu = Rs[t] + Fa.T @ SFa
-        Qxu = Ns[t] + Fs.T @ SFa
-        lin = Sn @ f1 + sn
-        qx = Fs.T @ lin
-        qu = Fa.T @ lin
-        const = float(f1 @ Sn @ f1 + 2.0 * sn @ f1 + c[t + 1])
-
-        # (5) free part, coupled to the particular part through Quu (R included).
-        Qcouple = Quu if couple_free else Fa.T @ SFa
-        rhs = np.hstack([(Qxu.T + Qcouple @ Kp), (Qcouple @ kp + qu)[:, None]])
-        W = -_free_solve(Z_t.T @ Quu @ Z_t, Z_t.T @ rhs, t)
-        K_t = Kp + Z_t @ W[:, :nx]
-        k_t = kp + Z_t @ W[:, nx]
-
-        # (6) cost-to-go, stored symmetrically.
-        QuuK = Quu @ K_t
-        S[t] = _sym(Qxx + K_t.T @ Qxu.T + Qxu @ K_t + K_t.T @ QuuK)
-        s[t] = qx + K_t.T @ qu + Qxu @ k_t + QuuK.T @ k_t
-        c[t] = const + float(2.0 * qu @ k_t + k_t @ Quu @ k_t)
-        K[t], k[t], P[t], Z[t], rank[t] = K_t, k_t, P_t, Z_t, r
-    return _Pass(K=K, k=k, P=P, Z=Z, rank=rank, H=H, h=h, S=S, s=s, c=c)
+            # (4) Q-function with the affine term f1.
+            Sn, sn = S[t + 1], s[t + 1]
+            SFa = Sn @ Fa
+            Qxx = Qs[t] + Fs.T @ Sn @ Fs
+            Quu = Rs[t] + Fa.T @ SFa
+            Qxu = Ns[t] + Fs.T @ SFa
+            lin = Sn @ f1 + sn
+            qx = Fs.T @ lin
+            qu = Fa.T @ lin
+            const = float(f1 @ Sn @ f1 + 2.0 * sn @ f1 + c[t + 1])
+            # (5) free part, coupled to the particular part through Quu (R included).
+            Qcouple = Quu if couple_free else Fa.T @ SFa
+            rhs = np.hstack([(Qxu.T + Qcouple @ Kp), (Qcouple @ kp + qu)[:, None]])
+            Wg = -_free_solve(Z_t.T @ Quu @ Z_t, Z_t.T @ rhs, t)
+            K_t = Kp + Z_t @ Wg[:, :nx]
+            k_t = kp + Z_t @ Wg[:, nx]
+            # (6) cost-to-go, stored symmetrically, restricted to the feasible set.
+            QuuK = Quu @ K_t
+            St = _sym(Qxx + K_t.T @ Qxu.T + Qxu @ K_t + K_t.T @ QuuK)
+            st = qx + K_t.T @ qu + Qxu @ k_t + QuuK.T @ k_t
+            ct = const + float(2.0 * qu @ k_t + k_t @ Quu @ k_t)
+            if H[t].shape[0]:
+                Pi, x0 = _projection(H[t], h[t], rtol)
+                Sx0 = St @ x0
+                St, st, ct = (
+                    _sym(Pi.T @ St @ Pi),
+                    Pi.T @ (Sx0 + st),
+                    float(ct + x0 @ Sx0 + 2.0 * st @ x0),
+                )
+            S[t], s[t], c[t] = St, st, ct
+        K[t], k[t], P[t], Z[t], rank[t] = K_t, k_t, cs.P, Z_t, cs.rank
+    return _Pass(
+        K=K, k=k, P=P, Z=Z, rank=rank, H=H, h=h, S=S, s=s, c=c, factor=factor if sqrt else None
+    )
 
 
 def _check_rtol(rtol: float) -> float:
@@ -279,8 +432,14 @@ class ConstrainedLQR:
         Qf: terminal weight (nx, nx); defaults to Q (the last one when per step).
         N: optional state-action cross weight (nx, nu), or a list of T of them.
         rtol: relative tolerance of the rank decisions and of the row compression.
+        method: "sqrt" (square-root form: the cost-to-go as a factor, free part by QR; needs
+            positive semidefinite `[[Q, N], [N', R]]` and Qf), "riccati" (the plain recursion
+            on S, s, c; needs only convexity on the free subspace) or "auto" (sqrt when the
+            weights allow it). Both give the same answer; sqrt keeps more digits when the
+            constraints make the cost-to-go stiff.
 
     Attributes:
+        method: the backward pass used ("sqrt" or "riccati").
         K, k: gains per step t < T, shapes (nu, nx) and (nu,).
         P, Z: orthonormal bases of the constraint part and the free part of the action at t.
         rank: rank of the stacked action map `N_a` at t.
@@ -302,7 +461,10 @@ class ConstrainedLQR:
         *,
         N: Any = None,
         rtol: float = DEFAULT_RTOL,
+        method: str = "auto",
     ) -> None:
+        if method not in METHODS:
+            raise DimensionError(f"method: expected one of {METHODS}, got {method!r}")
         if not isinstance(constraints, LinearConstraints):
             raise DimensionError(
                 f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
@@ -312,11 +474,19 @@ class ConstrainedLQR:
         self.rtol = _check_rtol(rtol)
         T, nx, nu = constraints.horizon, constraints.nx, constraints.nu
         self.Q, self.R, self.N, self.Qf = _stage_weights(Q, R, N, Qf, T, nx, nu)
-        result = _backward(self.dynamics, constraints, self.Q, self.R, self.N, self.Qf, self.rtol)
+        args = (self.dynamics, constraints, self.Q, self.R, self.N, self.Qf, self.rtol)
+        if method == "auto":
+            try:
+                result, self.method = _backward(*args, method="sqrt"), "sqrt"
+            except _NotPSDError:
+                result, self.method = _backward(*args, method="riccati"), "riccati"
+        else:
+            result, self.method = _backward(*args, method=method), method
         self.K, self.k = result.K, result.k
         self.P, self.Z, self.rank = result.P, result.Z, result.rank
         self.H, self.h = result.H, result.h
         self.S, self.s, self.c = result.S, result.s, result.c
+        self._factor = result.factor
 
     @property
     def horizon(self) -> int:
@@ -334,13 +504,13 @@ class ConstrainedLQR:
         return self.constraints.nu
 
     def action(self, t: int, x: Any) -> FloatArray:
-        """Optimal action `K[t] x + k[t]` at step t < T (a new array; feasibility is not checked)."""
+        """Optimal action `K[t] x + k[t]` at step t < T (feasibility of x is not checked)."""
         t = check_time("t", t, 0, self.horizon - 1)
         x = check_array("x", x, (self.nx,))
         return self.K[t] @ x + self.k[t]
 
     def residual(self, t: int, x: Any) -> FloatArray:
-        """Constraint-to-go residual `H[t] x + h[t]` (zero iff x can still meet every constraint)."""
+        """Constraint-to-go residual `H[t] x + h[t]` (zero iff x can still meet all constraints)."""
         t = check_time("t", t, 0, self.horizon)
         x = check_array("x", x, (self.nx,))
         return self.H[t] @ x + self.h[t]
@@ -349,6 +519,9 @@ class ConstrainedLQR:
         """Optimal cost-to-go from state x at step t (meaningful where `residual(t, x) = 0`)."""
         t = check_time("t", t, 0, self.horizon)
         x = check_array("x", x, (self.nx,))
+        if self._factor is not None:  # a sum of squares: no cancellation
+            v = self._factor[t] @ np.append(x, 1.0)
+            return float(v @ v)
         return float(x @ self.S[t] @ x + 2.0 * self.s[t] @ x + self.c[t])
 
     def cost(self, xs: Any, us: Any) -> float:

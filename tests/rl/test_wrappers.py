@@ -387,3 +387,12 @@ def test_a_failed_projection_raises_or_is_reported_never_silent():
     assert info["qp_status"] == "failed"
     assert info["corrected_action"].max() > 1.0  # the unbounded ADR action, outside the box
     assert info["constraint_violation"] <= TOL
+
+
+def test_safety_time_counts_every_corrected_step():
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"))
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step(env.action_space.sample())
+    assert env.safety_calls == 10
+    assert 0.0 < env.safety_seconds < 10.0

@@ -1,0 +1,350 @@
+r"""The whole horizon as one sparse equality-constrained QP, solved from its KKT system.
+
+Variables `z = [x_0, ..., x_T, u_0, ..., u_{T-1}]`; cost `z' W z` (the cost of `ConstrainedLQR`:
+`sum_t x'Q x + u'R u + 2 x'N u + x_T' Qf x_T`, no factor 1/2) and equality rows `A z = b`:
+
+- initial:  `x_0 = x0`                                   (nx rows, multiplier "initial")
+- dynamics: `x_{t+1} - Fs_t x_t - Fa_t u_t = f1_t`       (nx rows per t, "dynamics" (T, nx))
+- stage:    `Gs_t x_t + Ga_t u_t = -g1_t`                ("stage", a list of T arrays)
+- terminal: `GsT x_T = -g1T`                             ("terminal")
+
+Lagrangian `L = z'W z + lambda'(A z - b)`; KKT: `[[2W, A'], [A, 0]] [z; lambda] = [0; b]`.
+
+Redundant rows. The initial and dynamics rows are always independent; the stage and terminal
+rows may not be, and then the KKT matrix is singular. They are tested on the condensed
+Jacobian `G_red` (each constraint row as a function of the actions alone, the states eliminated
+through the dynamics; dense, rows x T·nu): a column-pivoted QR of `G_red'` keeps a maximal set of
+independent rows (|R_ii| > rtol·max(|R_00|, ||G||)); the others are dropped and get multiplier
+0 (the multipliers of redundant rows are not unique; this is one valid choice). The reduced KKT
+matrix is factorised sparse (SuperLU) and refined once. If a dropped row is not met at the
+solution, the rows are inconsistent: `InfeasibleError` carries the smallest reachable
+violation `min_u ||G_red u - d_red||`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from adrctl._validation import FloatArray, check_array
+from adrctl.errors import DimensionError, InfeasibleError, SolverError
+from adrctl.models.linear import LinearConstraints, LinearDynamics
+from adrctl.solvers.lqr import DEFAULT_RTOL, _check_rtol, _stage_weights, trajectory_cost
+from adrctl.solvers.trajectory import Trajectory
+
+DEFAULT_FEASIBILITY_TOL = 1e-8
+"""Relative tolerance on the violation of dropped (dependent) rows (infeasibility test)."""
+
+
+class _Layout:
+    """Indices of the stacked variables z = [x_0..x_T, u_0..u_{T-1}]."""
+
+    def __init__(self, T: int, nx: int, nu: int) -> None:
+        self.T, self.nx, self.nu = T, nx, nu
+        self.n = (T + 1) * nx + T * nu
+
+    def x(self, t: int) -> slice:
+        return slice(t * self.nx, (t + 1) * self.nx)
+
+    def u(self, t: int) -> slice:
+        start = (self.T + 1) * self.nx + t * self.nu
+        return slice(start, start + self.nu)
+
+
+class _Triplets:
+    """COO assembly of a sparse matrix from dense blocks."""
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.shape = shape
+        self.rows: list[Any] = []
+        self.cols: list[Any] = []
+        self.vals: list[Any] = []
+
+    def add(self, r0: int, c: slice, block: FloatArray) -> None:
+        block = np.atleast_2d(block)
+        if not block.size:
+            return
+        ii, jj = np.nonzero(block)
+        self.rows.append(r0 + ii)
+        self.cols.append(c.start + jj)
+        self.vals.append(block[ii, jj])
+
+    def matrix(self) -> sp.csr_matrix:
+        if not self.vals:
+            return sp.csr_matrix(self.shape)
+        return sp.csr_matrix(
+            (np.concatenate(self.vals), (np.concatenate(self.rows), np.concatenate(self.cols))),
+            shape=self.shape,
+        )
+
+
+def _hessian(
+    lay: _Layout,
+    Q: Sequence[FloatArray],
+    R: Sequence[FloatArray],
+    N: Sequence[FloatArray],
+    Qf: FloatArray,
+) -> sp.csr_matrix:
+    """Sparse symmetric W with cost z' W z."""
+    W = _Triplets((lay.n, lay.n))
+    for t in range(lay.T):
+        xi, ui = lay.x(t), lay.u(t)
+        W.add(xi.start, xi, Q[t])
+        W.add(ui.start, ui, R[t])
+        W.add(xi.start, ui, N[t])
+        W.add(ui.start, xi, N[t].T)
+    xT = lay.x(lay.T)
+    W.add(xT.start, xT, Qf)
+    return W.matrix()
+
+
+def _rows(
+    lay: _Layout, steps: Sequence[LinearDynamics], lc: LinearConstraints, x0: FloatArray
+) -> tuple[sp.csr_matrix, FloatArray, sp.csr_matrix, FloatArray, list[tuple[int, int]]]:
+    """(A_dyn, b_dyn) for initial+dynamics rows and (G, bG) for stage+terminal rows with labels."""
+    T, nx = lay.T, lay.nx
+    A = _Triplets(((T + 1) * nx, lay.n))
+    b = np.empty((T + 1) * nx)
+    A.add(0, lay.x(0), np.eye(nx))
+    b[0:nx] = x0
+    for t in range(T):
+        r0 = (t + 1) * nx
+        A.add(r0, lay.x(t + 1), np.eye(nx))
+        A.add(r0, lay.x(t), -steps[t].Fs)
+        A.add(r0, lay.u(t), -steps[t].Fa)
+        b[r0 : r0 + nx] = steps[t].f1
+    total = sum(lc.count(t) for t in range(T + 1))
+    G = _Triplets((total, lay.n))
+    bG = np.empty(total)
+    labels: list[tuple[int, int]] = []
+    i = 0
+    for t in range(T + 1):
+        c = lc.count(t)
+        if not c:
+            continue
+        if t < T:
+            G.add(i, lay.x(t), lc.Gs[t])
+            G.add(i, lay.u(t), lc.Ga[t])
+            bG[i : i + c] = -lc.g1[t]
+        else:
+            G.add(i, lay.x(T), lc.GsT)
+            bG[i : i + c] = -lc.g1T
+        labels.extend((t, j) for j in range(c))
+        i += c
+    return A.matrix(), b, G.matrix(), bG, labels
+
+
+def _condensed(
+    lay: _Layout, steps: Sequence[LinearDynamics], lc: LinearConstraints, x0: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """`G_red u = d_red`: every stage/terminal row with the states eliminated (dense)."""
+    T, nx, nu = lay.T, lay.nx, lay.nu
+    Xu = np.zeros((nx, T * nu))  # d x_t / d u
+    xc = x0.copy()  # x_t with u = 0
+    blocks: list[FloatArray] = []
+    rhs: list[FloatArray] = []
+    for t in range(T + 1):
+        if t == T:
+            blocks.append(lc.GsT @ Xu)
+            rhs.append(-lc.g1T - lc.GsT @ xc)
+            break
+        if lc.count(t):
+            Gt = lc.Gs[t] @ Xu
+            Gt[:, t * nu : (t + 1) * nu] += lc.Ga[t]
+            blocks.append(Gt)
+            rhs.append(-lc.g1[t] - lc.Gs[t] @ xc)
+        d = steps[t]
+        Xu = d.Fs @ Xu
+        Xu[:, t * nu : (t + 1) * nu] += d.Fa
+        xc = d.Fs @ xc + d.f1
+    if not blocks:
+        return np.zeros((0, T * nu)), np.zeros(0)
+    return np.vstack(blocks), np.concatenate(rhs)
+
+
+def _independent_rows(G_red: FloatArray, scale: float, rtol: float) -> FloatArray:
+    """Indices of a maximal set of numerically independent rows (pivoted QR of G_red')."""
+    m, n = G_red.shape
+    if m == 0:
+        return np.zeros(0, dtype=int)
+    if n == 0:
+        return np.zeros(0, dtype=int)
+    _, Rq, piv = sla.qr(G_red.T, mode="economic", pivoting=True)
+    diag = np.abs(np.diag(Rq))
+    ref = max(float(diag[0]) if diag.size else 0.0, scale)
+    r = int(np.count_nonzero(diag > rtol * ref))
+    return np.sort(piv[:r])
+
+
+def _min_violation(G_red: FloatArray, d_red: FloatArray, scale: float, rtol: float) -> float:
+    """`min_u ||G_red u - d_red||` with the same rank decision."""
+    if G_red.shape[1] == 0:
+        return float(np.linalg.norm(d_red))
+    U, sig, _ = np.linalg.svd(G_red, full_matrices=True)
+    ref = max(float(sig[0]) if sig.size else 0.0, scale)
+    r = int(np.count_nonzero(sig > rtol * ref))
+    return float(np.linalg.norm(U[:, r:].T @ d_red))
+
+
+def _check_solver(solver: str) -> Any:
+    import qpsolvers
+
+    if not isinstance(solver, str) or solver not in qpsolvers.available_solvers:
+        raise SolverError(
+            f"solver: expected one of qpsolvers.available_solvers {qpsolvers.available_solvers}, "
+            f"got {solver!r}"
+        )
+    return qpsolvers
+
+
+def solve_kkt(
+    dynamics: LinearDynamics | Sequence[LinearDynamics],
+    constraints: LinearConstraints,
+    Q: Any,
+    R: Any,
+    Qf: Any,
+    x0: Any,
+    *,
+    N: Any = None,
+    solver: str | None = None,
+    solver_options: Mapping[str, Any] | None = None,
+    rtol: float = DEFAULT_RTOL,
+    tol: float = DEFAULT_FEASIBILITY_TOL,
+) -> Trajectory:
+    """Solve the full-horizon equality-constrained LQ problem in one sparse KKT system.
+
+    Args:
+        dynamics: one `LinearDynamics` or a list of T of them.
+        constraints: the `LinearConstraints` (horizon T).
+        Q: state weight (nx, nx) or a list of T of them, as in `ConstrainedLQR`.
+        R: action weight (nu, nu) or a list of T of them.
+        Qf: terminal weight (nx, nx); None: Q (the last one when per step).
+        x0: initial state (nx,).
+        N: optional state-action cross weight (nx, nu) or a list of T of them.
+        solver: None for the built-in sparse KKT solve, or a name in
+            `qpsolvers.available_solvers` to solve the same QP (independent rows) through
+            `qpsolvers.solve_problem` as a second opinion.
+        solver_options: keyword arguments for that backend (e.g. tolerances), passed to
+            `qpsolvers.solve_problem`; only with `solver`.
+        rtol: relative tolerance of the dependent-row detection.
+        tol: relative tolerance on the violation of dropped rows (infeasibility test).
+
+    Returns:
+        `Trajectory(xs, us, cost)`; extras: "multipliers" (dict with "initial" (nx,),
+        "dynamics" (T, nx), "stage" (list of T arrays), "terminal"), "dropped_rows" (list of
+        (t, row) pairs; t = T is terminal), "kkt_residual" (inf-norm of the full KKT residual,
+        all rows), "solver".
+
+    Raises:
+        InfeasibleError: inconsistent constraints; `residual` is the smallest reachable violation.
+        SolverError: unknown `solver`, a failed backend, or a singular reduced KKT matrix.
+        DimensionError, ModelError: bad inputs, as `ConstrainedLQR`.
+    """
+    if not isinstance(constraints, LinearConstraints):
+        raise DimensionError(
+            f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
+        )
+    qp = _check_solver(solver) if solver is not None else None
+    if solver_options and qp is None:
+        raise SolverError("solver_options: given without solver=")
+    rtol = _check_rtol(rtol)
+    steps = constraints.check_dynamics(dynamics)
+    T, nx, nu = constraints.horizon, constraints.nx, constraints.nu
+    x0 = check_array("x0", x0, (nx,), copy=True)
+    Qs, Rs, Ns, Qf_arr = _stage_weights(Q, R, N, Qf, T, nx, nu)
+    lay = _Layout(T, nx, nu)
+    W = _hessian(lay, Qs, Rs, Ns, Qf_arr)
+    A_dyn, b_dyn, G, bG, labels = _rows(lay, steps, constraints, x0)
+
+    G_red, d_red = _condensed(lay, steps, constraints, x0)
+    G_scale = float(spla.norm(G, np.inf)) if G.nnz else 0.0
+    keep = _independent_rows(G_red, G_scale, rtol)
+    dropped = np.setdiff1d(np.arange(G.shape[0]), keep)
+
+    A_keep = sp.vstack([A_dyn, G[keep]], format="csc")
+    b_keep = np.concatenate([b_dyn, bG[keep]])
+    m = A_keep.shape[0]
+
+    if qp is None:
+        KKT = sp.bmat([[2.0 * W, A_keep.T], [A_keep, None]], format="csc")
+        rhs = np.concatenate([np.zeros(lay.n), b_keep])
+        try:
+            lu = spla.splu(KKT)
+        except RuntimeError as exc:
+            raise SolverError(
+                "solve_kkt: the reduced KKT matrix is singular; R + (terms of Q) must be "
+                "positive definite on the null space of the constraints"
+            ) from exc
+        sol = lu.solve(rhs)
+        sol += lu.solve(rhs - KKT @ sol)  # one step of iterative refinement
+        if not np.isfinite(sol).all():
+            raise SolverError("solve_kkt: the KKT solve returned non-finite values")
+        z, lam_keep = sol[: lay.n], sol[lay.n :]
+        used = "scipy.sparse.linalg.splu"
+    else:
+        problem = qp.Problem(P=sp.csc_matrix(2.0 * W), q=np.zeros(lay.n), A=A_keep, b=b_keep)
+        try:
+            solution = qp.solve_problem(problem, solver=solver, **dict(solver_options or {}))
+        except Exception as exc:  # backends raise their own exception types
+            raise SolverError(f"solver {solver!r} failed: {exc}") from exc
+        if not solution.found or solution.x is None or solution.y is None:
+            raise SolverError(f"solver {solver!r} found no solution (found={solution.found})")
+        z = np.asarray(solution.x, dtype=np.float64)
+        lam_keep = np.asarray(solution.y, dtype=np.float64)
+        used = str(solver)
+
+    # Infeasibility: the dropped rows must hold at the solution.
+    if dropped.size:
+        viol = G[dropped] @ z - bG[dropped]
+        worst = float(np.linalg.norm(viol))
+        scale = 1.0 + G_scale * float(np.linalg.norm(z, np.inf)) + float(np.linalg.norm(bG))
+        if worst > tol * scale:
+            residual = _min_violation(G_red, d_red, G_scale, rtol)
+            bad = [labels[i] for i in dropped[np.abs(viol) > tol * scale]]
+            raise InfeasibleError(
+                f"constraints: inconsistent rows (t, row) {bad[:5]}; the smallest reachable "
+                f"violation is {residual:.3g}",
+                residual=residual,
+            )
+
+    lam_G = np.zeros(G.shape[0])
+    lam_G[keep] = lam_keep[A_dyn.shape[0] : m]
+    lam_dyn = lam_keep[: A_dyn.shape[0]]
+    A_full = sp.vstack([A_dyn, G], format="csr")
+    lam_full = np.concatenate([lam_dyn, lam_G])
+    stationarity = 2.0 * (W @ z) + A_full.T @ lam_full
+    primal = A_full @ z - np.concatenate([b_dyn, bG])
+    kkt_residual = float(
+        max(np.abs(stationarity).max(initial=0.0), np.abs(primal).max(initial=0.0))
+    )
+
+    xs = np.vstack([z[lay.x(t)] for t in range(T + 1)])
+    us = np.vstack([z[lay.u(t)] for t in range(T)]) if T else np.zeros((0, nu))
+    stage: list[FloatArray] = []
+    i = 0
+    for t in range(T):
+        c = constraints.count(t)
+        stage.append(lam_G[i : i + c].copy())
+        i += c
+    multipliers = {
+        "initial": lam_dyn[:nx].copy(),
+        "dynamics": lam_dyn[nx:].reshape(T, nx).copy(),
+        "stage": stage,
+        "terminal": lam_G[i:].copy(),
+    }
+    extras = {
+        "multipliers": multipliers,
+        "dropped_rows": [labels[j] for j in dropped],
+        "kkt_residual": kkt_residual,
+        "solver": used,
+    }
+    cost = trajectory_cost(xs, us, Qs, Rs, Ns, Qf_arr)
+    return Trajectory(xs=xs, us=us, cost=cost, extras=extras)
+
+
+__all__ = ["solve_kkt"]

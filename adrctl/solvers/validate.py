@@ -1,0 +1,495 @@
+"""Validate ADR against equality-constrained LQR and the full KKT solve (`adrctl validate`).
+
+Per seed (a new initial state, goal or random problem) the figures are:
+
+(i)   `lqr_kkt_xs`, `lqr_kkt_us`, `lqr_kkt_cost`: ConstrainedLQR vs solve_kkt, max difference of
+      states and actions (relative to max(1, max |.|)) and of the cost (relative to max(1, |J|));
+(ii)  `violation_lqr`, `violation_kkt`, `violation_adr`: worst constraint violation (2-norm per
+      stage) of the LQR rollout, the KKT solution and of ADR-corrected random-action rollouts;
+(iii) `adr_fixed_point`: max |plan.correct(t, x*_t, u*_t) - u*_t| along the optimal trajectory
+      (every feasible trajectory meets the stacked constraint, so the optimum is a fixed point);
+(iv)  `adr_lqr_constraint_part`: max |P' plan.correct(t, x*_t, a) - P' u*_t| for random actions a,
+      P = plan.P[t]: ADR's constraint part of the action equals the LQR's at the same state.
+
+Each figure is the maximum over seeds and passes when it is at most its tolerance.
+
+Deliberately inconsistent input (`inject_error`, CLI `--inject-error`), to check that the
+validation can fail: "constraint" shifts the offset g1 of the first constraint row by 0.1 in the
+data given to solve_kkt and ADR (ConstrainedLQR and the violation figures keep the true one);
+"dynamics" scales Fa by 1.01 in the data given to solve_kkt and ADR (the rollouts use the
+true dynamics). Either must make figures fail.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from adrctl._validation import FloatArray
+from adrctl.errors import AdrctlError, DimensionError
+from adrctl.models.linear import LinearConstraints, LinearDynamics
+from adrctl.solvers.kkt import solve_kkt
+from adrctl.solvers.lqr import ConstrainedLQR
+
+MODELS = ("particle", "double-integrator", "random")
+TASKS = ("keep-straight", "intermediate-station")
+INJECTIONS = ("constraint", "dynamics")
+
+TOLERANCES: dict[str, float] = {
+    "lqr_kkt_xs": 1e-8,
+    "lqr_kkt_us": 1e-8,
+    "lqr_kkt_cost": 1e-8,
+    "violation_lqr": 1e-8,
+    "violation_kkt": 1e-8,
+    "violation_adr": 1e-8,
+    "adr_fixed_point": 1e-9,
+    "adr_lqr_constraint_part": 1e-9,
+}
+"""Default tolerance of every figure (override any with `validate(tolerances=...)`)."""
+
+DESCRIPTIONS: dict[str, str] = {
+    "lqr_kkt_xs": "(i) LQR vs KKT, states (rel.)",
+    "lqr_kkt_us": "(i) LQR vs KKT, actions (rel.)",
+    "lqr_kkt_cost": "(i) LQR vs KKT, cost (rel.)",
+    "violation_lqr": "(ii) constraint violation, LQR",
+    "violation_kkt": "(ii) constraint violation, KKT",
+    "violation_adr": "(ii) constraint violation, ADR random actions",
+    "adr_fixed_point": "(iii) ADR fixed point at the optimum",
+    "adr_lqr_constraint_part": "(iv) P'u, ADR vs LQR",
+}
+
+
+@dataclass(frozen=True)
+class Problem:
+    """An equality-constrained LQ problem: data, weights, initial state, a feasible reference."""
+
+    dynamics: list[LinearDynamics]
+    constraints: LinearConstraints
+    Q: Any
+    R: Any
+    Qf: FloatArray
+    x0: FloatArray
+    N: Any = None
+    xs_ref: FloatArray | None = None
+    us_ref: FloatArray | None = None
+
+
+def random_problem(
+    seed: int | np.random.Generator,
+    *,
+    nx: int = 4,
+    nu: int = 3,
+    horizon: int = 10,
+    max_rows: int | None = None,
+    redundant: bool = True,
+    cross: bool = True,
+    affine: bool = True,
+    terminal: bool = True,
+    time_varying: bool = True,
+) -> Problem:
+    """A random stable system with random mixed constraints, feasible from x0 by construction.
+
+    Dynamics have spectral radius 0.95 (bounded states); a random reference trajectory from x0
+    defines the offsets g1, so it meets every constraint. Stage rows are mixed: state-only,
+    action-only and mixed rows. `redundant` appends a random combination of the rows of each
+    constrained stage (and a scaled copy of a terminal row). Weights come from one random
+    positive definite matrix per step `[[Q, N], [N', R]]` (R non-diagonal; `cross=False` drops N).
+
+    Args:
+        seed: an int or a numpy Generator.
+        nx: state size.
+        nu: action size.
+        horizon: number of stages T.
+        max_rows: most independent rows per stage (default nu + 1, so some stages are
+            over-determined in the action and leave a constraint-to-go).
+        redundant: append dependent rows.
+        cross: include a state-action cross weight N.
+        affine: include a nonzero affine term f1.
+        terminal: include terminal constraints.
+        time_varying: per-step dynamics and weights (lists) instead of constant ones.
+    """
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    T = int(horizon)
+    max_rows = nu + 1 if max_rows is None else int(max_rows)
+
+    def one_system() -> LinearDynamics:
+        A = rng.normal(size=(nx, nx))
+        rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+        A *= 0.95 / max(rho, 1e-12)
+        B = rng.normal(size=(nx, nu))
+        f1 = 0.3 * rng.normal(size=nx) if affine else np.zeros(nx)
+        return LinearDynamics(A, B, f1)
+
+    def one_weight() -> tuple[FloatArray, FloatArray, FloatArray]:
+        L = rng.normal(size=(nx + nu, nx + nu))
+        M = L @ L.T / (nx + nu) + 0.1 * np.eye(nx + nu)
+        N = M[:nx, nx:] if cross else np.zeros((nx, nu))
+        R = M[nx:, nx:]
+        Q = M[:nx, :nx] if cross else M[:nx, :nx] + 0.0
+        return Q, R, N
+
+    first = one_system()
+    dynamics = [one_system() if time_varying and t else first for t in range(T)]
+    x0 = rng.normal(size=nx)
+    xs = np.empty((T + 1, nx))
+    us = rng.normal(size=(T, nu))
+    xs[0] = x0
+    for t in range(T):
+        xs[t + 1] = dynamics[t].step(xs[t], us[t])
+
+    Gs: list[FloatArray] = []
+    Ga: list[FloatArray] = []
+    g1: list[FloatArray] = []
+    for t in range(T):
+        c = int(rng.integers(0, max_rows + 1))
+        gs = rng.normal(size=(c, nx))
+        ga = rng.normal(size=(c, nu))
+        kinds = rng.integers(0, 3, size=c)  # 0 mixed, 1 state-only, 2 action-only
+        gs[kinds == 2] = 0.0
+        ga[kinds == 1] = 0.0
+        if redundant and c:
+            w = rng.normal(size=c)
+            gs = np.vstack([gs, w @ gs])
+            ga = np.vstack([ga, w @ ga])
+        Gs.append(gs)
+        Ga.append(ga)
+        g1.append(-(gs @ xs[t] + ga @ us[t]))
+    if terminal:
+        GsT = rng.normal(size=(int(rng.integers(1, nx + 1)), nx))
+        if redundant:
+            GsT = np.vstack([GsT, 2.0 * GsT[0]])
+        g1T = -GsT @ xs[T]
+    else:
+        GsT, g1T = np.zeros((0, nx)), np.zeros(0)
+    lc = LinearConstraints(Gs, Ga, g1, GsT, g1T, nx=nx, nu=nu)
+
+    weights = [one_weight() for _ in range(T if time_varying else 1)]
+    if time_varying:
+        Q: Any = [w[0] for w in weights]
+        R: Any = [w[1] for w in weights]
+        N: Any = [w[2] for w in weights] if cross else None
+    else:
+        Q, R = weights[0][0], weights[0][1]
+        N = weights[0][2] if cross else None
+    Lf = rng.normal(size=(nx, nx))
+    Qf = Lf @ Lf.T / nx + 0.1 * np.eye(nx)
+    return Problem(dynamics, lc, Q, R, Qf, x0, N=N, xs_ref=xs, us_ref=us)
+
+
+def physical_problem(model: str, task: str, seed: int) -> Problem:
+    """The particle or double-integrator model under a paper task, with a random start (and goal).
+
+    Cost: `Q = diag(1, 1, 0.1, 0.1)`, `Qf = 10 Q`, and a non-diagonal positive definite
+    `R = 0.01 (I + 0.3·11'/nu)` (control effort, as the paper's 0.01 ||a||²).
+    """
+    from adrctl.models import double_integrator, particle
+    from adrctl.models.tasks import EPISODE_LENGTH, intermediate_station, keep_straight
+
+    rng = np.random.default_rng(seed)
+    if model == "particle":
+        m = particle(variant="openai")
+    elif model == "double-integrator":
+        m = double_integrator(n=2, dt=0.1)
+    else:
+        raise DimensionError(f"model: expected one of {MODELS}, got {model!r}")
+    horizon = EPISODE_LENGTH
+    if task == "keep-straight":
+        sched = keep_straight(m, horizon=horizon)
+    elif task == "intermediate-station":
+        goal = rng.uniform(-1.0, 1.0, size=2)
+        sched = intermediate_station(m, goal, horizon=horizon)
+    else:
+        raise DimensionError(f"task: expected one of {TASKS}, got {task!r}")
+    lc = sched.linearize()
+    nx, nu = m.nx, m.nu
+    lin = m.linearize(np.zeros(nx), np.zeros(nu))
+    x0 = np.concatenate([rng.uniform(-1.0, 1.0, size=2), rng.uniform(-0.5, 0.5, size=nx - 2)])
+    Q = np.diag([1.0, 1.0, 0.1, 0.1])
+    R = 0.01 * (np.eye(nu) + 0.3 * np.ones((nu, nu)) / nu)
+    return Problem([lin] * horizon, lc, Q, R, 10.0 * Q, x0)
+
+
+def _perturbed(
+    problem: Problem, inject: str | None
+) -> tuple[list[LinearDynamics], LinearConstraints]:
+    """The dynamics and constraints handed to solve_kkt and ADR (wrong on purpose if `inject`)."""
+    dyn, lc = problem.dynamics, problem.constraints
+    if inject is None:
+        return dyn, lc
+    if inject == "dynamics":
+        return [LinearDynamics(d.Fs, 1.01 * d.Fa, d.f1) for d in dyn], lc
+    g1 = [np.array(g) for g in lc.g1]
+    g1T = np.array(lc.g1T)
+    for t in range(lc.horizon):
+        if g1[t].size:
+            g1[t][0] += 0.1
+            break
+    else:
+        if g1T.size:
+            g1T[0] += 0.1
+    perturbed = LinearConstraints(list(lc.Gs), list(lc.Ga), g1, lc.GsT, g1T, nx=lc.nx, nu=lc.nu)
+    return dyn, perturbed
+
+
+@dataclass(frozen=True)
+class Figure:
+    """One validation figure: its value (max over seeds) against its tolerance."""
+
+    name: str
+    value: float
+    tolerance: float
+    description: str = ""
+
+    @property
+    def passed(self) -> bool:
+        """Within tolerance (a NaN or infinite value fails)."""
+        return math.isfinite(self.value) and self.value <= self.tolerance
+
+
+@dataclass(frozen=True)
+class ValidationReport:
+    """All figures of one validation run; `passed` when every figure is within tolerance."""
+
+    model: str
+    task: str
+    seeds: int
+    inject_error: str | None
+    figures: tuple[Figure, ...]
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def passed(self) -> bool:
+        """Every figure within its tolerance."""
+        return all(f.passed for f in self.figures)
+
+    def figure(self, name: str) -> Figure:
+        """The figure called `name`."""
+        for f in self.figures:
+            if f.name == name:
+                return f
+        raise KeyError(name)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict (non-finite values become strings "inf"/"nan")."""
+
+        def num(v: float) -> float | str:
+            return v if math.isfinite(v) else str(v)
+
+        return {
+            "model": self.model,
+            "task": self.task,
+            "seeds": self.seeds,
+            "inject_error": self.inject_error,
+            "passed": self.passed,
+            "figures": {
+                f.name: {
+                    "value": num(f.value),
+                    "tolerance": f.tolerance,
+                    "passed": f.passed,
+                    "description": f.description,
+                }
+                for f in self.figures
+            },
+            "notes": list(self.notes),
+        }
+
+    def table(self) -> str:
+        """A human-readable table, one figure per line, and the verdict."""
+        head = f"adrctl validate: model={self.model} task={self.task} seeds={self.seeds}"
+        if self.inject_error:
+            head += f" inject_error={self.inject_error}"
+        width = max(len(f.description or f.name) for f in self.figures)
+        lines = [head, f"{'figure':<{width}}  {'value':>10}  {'tolerance':>9}  result"]
+        for f in self.figures:
+            label = f.description or f.name
+            lines.append(
+                f"{label:<{width}}  {f.value:>10.3g}  {f.tolerance:>9.1g}  "
+                f"{'ok' if f.passed else 'FAIL'}"
+            )
+        lines.extend(f"note: {n}" for n in self.notes)
+        lines.append("PASSED" if self.passed else "FAILED")
+        return "\n".join(lines)
+
+
+def _rel(a: FloatArray, b: FloatArray) -> float:
+    if a.size == 0:
+        return 0.0
+    return float(np.abs(a - b).max() / max(1.0, float(np.abs(b).max())))
+
+
+def _seed_figures(
+    problem: Problem, inject: str | None, rng: np.random.Generator, rollouts: int
+) -> tuple[dict[str, float], list[str]]:
+    """Figures of one seed; a part that raises an `AdrctlError` leaves its figures at inf."""
+    from adrctl.solvers.adr import ADRPlan
+
+    lc = problem.constraints
+    T = lc.horizon
+    out = dict.fromkeys(TOLERANCES, math.inf)
+    notes: list[str] = []
+    try:
+        lqr = ConstrainedLQR(problem.dynamics, lc, problem.Q, problem.R, problem.Qf, N=problem.N)
+        opt = lqr.rollout(problem.x0)
+    except AdrctlError as exc:
+        return out, [f"ConstrainedLQR: {type(exc).__name__}: {exc}"]
+    out["violation_lqr"] = float(lc.violation(opt.xs, opt.us).max())
+    dyn_ref, lc_ref = _perturbed(problem, inject)
+
+    try:
+        kkt = solve_kkt(dyn_ref, lc_ref, problem.Q, problem.R, problem.Qf, problem.x0, N=problem.N)
+        out["lqr_kkt_xs"] = _rel(opt.xs, kkt.xs)
+        out["lqr_kkt_us"] = _rel(opt.us, kkt.us)
+        out["lqr_kkt_cost"] = abs(opt.cost - kkt.cost) / max(1.0, abs(kkt.cost))
+        out["violation_kkt"] = float(lc.violation(kkt.xs, kkt.us).max())
+    except AdrctlError as exc:
+        notes.append(f"solve_kkt: {type(exc).__name__}: {exc}")
+
+    try:
+        plan = ADRPlan(dyn_ref, lc_ref)
+        scale_u = max(1.0, float(np.abs(opt.us).max())) if T else 1.0
+        fixed, part = 0.0, 0.0
+        for t in range(T):
+            x, u = opt.xs[t], opt.us[t]
+            fixed = max(fixed, float(np.abs(plan.correct(t, x, u) - u).max()) / scale_u)
+            P = np.asarray(plan.P[t])
+            a = rng.normal(size=lc.nu) * scale_u
+            corrected = plan.correct(t, x, a)
+            part = max(part, float(np.abs(P.T @ corrected - P.T @ u).max(initial=0.0)) / scale_u)
+        out["adr_fixed_point"] = fixed
+        out["adr_lqr_constraint_part"] = part
+        worst = 0.0
+        for _ in range(rollouts):
+            xs = np.empty((T + 1, lc.nx))
+            us = np.empty((T, lc.nu))
+            xs[0] = problem.x0
+            for t in range(T):
+                us[t] = plan.correct(t, xs[t], rng.normal(size=lc.nu) * scale_u)
+                xs[t + 1] = problem.dynamics[t].step(xs[t], us[t])
+            worst = max(worst, float(lc.violation(xs, us).max()))
+        out["violation_adr"] = worst
+    except AdrctlError as exc:
+        notes.append(f"ADRPlan: {type(exc).__name__}: {exc}")
+    return out, notes
+
+
+def validate(
+    model: str = "particle",
+    task: str = "keep-straight",
+    seeds: int = 3,
+    *,
+    seed: int = 0,
+    inject_error: str | None = None,
+    rollouts: int = 5,
+    tolerances: Mapping[str, float] | None = None,
+) -> ValidationReport:
+    """Compare ADR, ConstrainedLQR and solve_kkt on a model and task over several seeds.
+
+    Args:
+        model: "particle" (MPE, the paper's), "double-integrator" or "random" (a random stable
+            system with random mixed, redundant and terminal constraints; `task` is then unused).
+        task: "keep-straight" or "intermediate-station" (the paper's Appendix B tasks).
+        seeds: number of seeds (each: a new start, goal or random problem).
+        seed: first seed.
+        inject_error: None, "constraint" or "dynamics": feed solve_kkt and ADR deliberately
+            inconsistent data (see the module docstring); the report must then fail.
+        rollouts: ADR-corrected random-action rollouts per seed.
+        tolerances: overrides of `TOLERANCES` entries.
+
+    Returns:
+        A `ValidationReport` with every figure as the maximum over seeds. A solver error on a
+        seed (e.g. the injected data became infeasible) fails the affected figures (value inf)
+        and is recorded in `notes`.
+    """
+    if model not in MODELS:
+        raise DimensionError(f"model: expected one of {MODELS}, got {model!r}")
+    if task not in TASKS:
+        raise DimensionError(f"task: expected one of {TASKS}, got {task!r}")
+    if inject_error is not None and inject_error not in INJECTIONS:
+        raise DimensionError(
+            f"inject_error: expected None or one of {INJECTIONS}, got {inject_error!r}"
+        )
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise DimensionError(f"seeds: expected a positive integer, got {seeds!r}")
+    tol = dict(TOLERANCES)
+    for name, value in (tolerances or {}).items():
+        if name not in tol:
+            raise DimensionError(f"tolerances: expected keys among {sorted(tol)}, got {name!r}")
+        tol[name] = float(value)
+
+    worst = dict.fromkeys(TOLERANCES, 0.0)
+    notes: list[str] = []
+    for s in range(seed, seed + seeds):
+        problem = random_problem(s) if model == "random" else physical_problem(model, task, s)
+        rng = np.random.default_rng(10_000 + s)
+        figures, seed_notes = _seed_figures(problem, inject_error, rng, rollouts)
+        notes.extend(f"seed {s}: {n}" for n in seed_notes)
+        for name, value in figures.items():
+            worst[name] = max(worst[name], value) if math.isfinite(value) else math.inf
+    figures_out = tuple(
+        Figure(name, worst[name], tol[name], DESCRIPTIONS[name]) for name in TOLERANCES
+    )
+    return ValidationReport(
+        model=model,
+        task="random" if model == "random" else task,
+        seeds=seeds,
+        inject_error=inject_error,
+        figures=figures_out,
+        notes=tuple(notes),
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the `adrctl validate` options to `parser`."""
+    parser.add_argument("--model", choices=MODELS, default="particle", help="system to validate on")
+    parser.add_argument(
+        "--task", choices=TASKS, default="keep-straight", help="constraint task (not for 'random')"
+    )
+    parser.add_argument("--seeds", type=int, default=3, help="number of seeds")
+    parser.add_argument("--seed", type=int, default=0, help="first seed")
+    parser.add_argument(
+        "--inject-error",
+        choices=INJECTIONS,
+        default=None,
+        help="feed KKT and ADR deliberately inconsistent data; validation must then fail",
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def command(args: argparse.Namespace) -> int:
+    """Run `adrctl validate`: exit status 0 when all figures pass, 1 otherwise, 2 on bad input."""
+    try:
+        report = validate(
+            model=args.model,
+            task=args.task,
+            seeds=args.seeds,
+            seed=args.seed,
+            inject_error=args.inject_error,
+        )
+    except DimensionError as exc:
+        print(f"adrctl validate: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print(report.table())
+    return 0 if report.passed else 1
+
+
+__all__ = [
+    "TOLERANCES",
+    "Figure",
+    "Problem",
+    "ValidationReport",
+    "add_arguments",
+    "command",
+    "physical_problem",
+    "random_problem",
+    "validate",
+]
