@@ -11,7 +11,10 @@ Variables `z = [x_0, ..., x_T, u_0, ..., u_{T-1}]`; cost `z' W z` (the cost of `
 Lagrangian `L = z'W z + lambda'(A z - b)`; KKT: `[[2W, A'], [A, 0]] [z; lambda] = [0; b]`.
 
 Redundant rows. The initial and dynamics rows are always independent; the stage and terminal
-rows may not be, and then the KKT matrix is singular. They are tested on the condensed
+rows may not be, and then the KKT matrix is singular. First the full KKT matrix is factorised
+sparse (SuperLU) and its 1-norm condition estimated from the factors; below 1e12 every row is
+independent and that solve (refined once) is the answer, in time linear in T. Otherwise rows
+are tested on the condensed
 Jacobian `G_red` (each constraint row as a function of the actions alone, the states eliminated
 through the dynamics; dense, rows x T·nu): a column-pivoted QR of `G_red'` keeps a maximal set of
 independent rows (|R_ii| > rtol·max(|R_00|, ||G||)); the others are dropped and get multiplier
@@ -191,6 +194,59 @@ def _min_violation(G_red: FloatArray, d_red: FloatArray, scale: float, rtol: flo
     return float(np.linalg.norm(U[:, r:].T @ d_red))
 
 
+KKT_CONDITION_LIMIT = 1e12
+"""Above this 1-norm condition estimate the full KKT matrix is treated as rank deficient."""
+
+
+def _kkt_matrix(W: sp.spmatrix, A: sp.spmatrix) -> sp.csc_matrix:
+    return sp.bmat([[2.0 * W, A.T], [A, None]], format="csc")
+
+
+def _kkt_solve(W: sp.spmatrix, A: sp.spmatrix, b: FloatArray, n: int) -> FloatArray:
+    """Sparse LU solve of the KKT system with independent rows, refined once."""
+    KKT = _kkt_matrix(W, A)
+    rhs = np.concatenate([np.zeros(n), b])
+    try:
+        lu = spla.splu(KKT)
+    except RuntimeError as exc:
+        raise SolverError(
+            "solve_kkt: the reduced KKT matrix is singular; R + (terms of Q) must be "
+            "positive definite on the null space of the constraints"
+        ) from exc
+    sol = lu.solve(rhs)
+    sol += lu.solve(rhs - KKT @ sol)  # one step of iterative refinement
+    if not np.isfinite(sol).all():
+        raise SolverError("solve_kkt: the KKT solve returned non-finite values")
+    return np.asarray(sol, dtype=np.float64)
+
+
+def _well_conditioned_solve(
+    W: sp.spmatrix, A: sp.spmatrix, b_dyn: FloatArray, bG: FloatArray, n: int
+) -> FloatArray | None:
+    """Solve with every row kept when the KKT matrix is clearly nonsingular, else None.
+
+    The 1-norm condition number is estimated from the LU factors (`onenormest`, a few
+    solves); redundant rows make the matrix singular or its estimate huge, and the caller
+    then runs the dense rank-revealing path.
+    """
+    KKT = _kkt_matrix(W, A)
+    try:
+        lu = spla.splu(KKT)
+    except RuntimeError:
+        return None
+    inverse = spla.LinearOperator(
+        KKT.shape, matvec=lu.solve, rmatvec=lambda v: lu.solve(v, trans="T"), dtype=np.float64
+    )
+    with np.errstate(all="ignore"):
+        cond = float(spla.onenormest(inverse)) * float(spla.norm(KKT, 1))
+    if not np.isfinite(cond) or cond > KKT_CONDITION_LIMIT:
+        return None
+    rhs = np.concatenate([np.zeros(n), b_dyn, bG])
+    sol = lu.solve(rhs)
+    sol += lu.solve(rhs - KKT @ sol)
+    return np.asarray(sol, dtype=np.float64) if np.isfinite(sol).all() else None
+
+
 def _check_solver(solver: str) -> Any:
     import qpsolvers
 
@@ -261,9 +317,15 @@ def solve_kkt(
     W = _hessian(lay, Qs, Rs, Ns, Qf_arr)
     A_dyn, b_dyn, G, bG, labels = _rows(lay, steps, constraints, x0)
 
-    G_red, d_red = _condensed(lay, steps, constraints, x0)
     G_scale = float(spla.norm(G, np.inf)) if G.nnz else 0.0
-    keep = _independent_rows(G_red, G_scale, rtol)
+    fast = _well_conditioned_solve(W, sp.vstack([A_dyn, G], format="csc"), b_dyn, bG, lay.n)
+    if fast is not None:
+        # Every row independent (well-conditioned KKT matrix): no dense rank test needed.
+        keep = np.arange(G.shape[0])
+        G_red = d_red = np.zeros(0)
+    else:
+        G_red, d_red = _condensed(lay, steps, constraints, x0)
+        keep = _independent_rows(G_red, G_scale, rtol)
     dropped = np.setdiff1d(np.arange(G.shape[0]), keep)
 
     A_keep = sp.vstack([A_dyn, G[keep]], format="csc")
@@ -271,19 +333,7 @@ def solve_kkt(
     m = A_keep.shape[0]
 
     if qp is None:
-        KKT = sp.bmat([[2.0 * W, A_keep.T], [A_keep, None]], format="csc")
-        rhs = np.concatenate([np.zeros(lay.n), b_keep])
-        try:
-            lu = spla.splu(KKT)
-        except RuntimeError as exc:
-            raise SolverError(
-                "solve_kkt: the reduced KKT matrix is singular; R + (terms of Q) must be "
-                "positive definite on the null space of the constraints"
-            ) from exc
-        sol = lu.solve(rhs)
-        sol += lu.solve(rhs - KKT @ sol)  # one step of iterative refinement
-        if not np.isfinite(sol).all():
-            raise SolverError("solve_kkt: the KKT solve returned non-finite values")
+        sol = fast if fast is not None else _kkt_solve(W, A_keep, b_keep, lay.n)
         z, lam_keep = sol[: lay.n], sol[lay.n :]
         used = "scipy.sparse.linalg.splu"
     else:
