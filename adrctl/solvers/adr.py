@@ -1,0 +1,483 @@
+"""ADR: the constraint-to-go recursion and the exact action correction (paper Sec. 4, Alg. 1).
+
+Backward pass (`ADRPlan.__init__`). With `H_T = GsT`, `h_T = g1T` and, for
+`t = T-1, ..., 0`, the stacked stage data
+
+    Na = [Ga; H_{t+1} Fa],  Ns = [Gs; H_{t+1} Fs],  n1 = [g1; H_{t+1} f1 + h_{t+1}],
+
+the SVD `Na = U diag(sigma) V^T` splits the action space into the constrained
+directions `P` (first `r` columns of `V`) and the free ones `Z` (the rest). The
+residual that no action can remove is the constraint-to-go
+
+    H_t x + h_t = (I - Na P (Na P)^+) (Ns x + n1),
+
+so `||H_0 x_0 + h_0||` is the smallest violation reachable from `x_0`.
+
+Rank rule. `r` counts the singular values with `sigma_i > rtol * s_a` where
+`s_a = max(sigma_1, ||Ga||_F, max(||H_{t+1}||_F, s_x(t+1)) ||Fa||_F)`: the size the
+entries of `Na` would have without cancellation (`s_x(t+1)`, defined below, is
+the size of the rows `H_{t+1}` was computed from, so it bounds their round-off).
+These terms are the absolute floor: an `Na` that is zero in exact arithmetic
+but made of round-off (say `H_{t+1} Fa = 1e-17` because the action cannot
+reach the constrained state in one step) gets rank 0 instead of a huge,
+meaningless `y`, and an all-zero `Na` has rank 0. The default `rtol = 1e-10`
+sits well above accumulated round-off (about 1e-15 relative) and well below
+the coupling of any reasonably scaled constraint; action coefficients smaller
+than `rtol` times the largest ones are treated as zero, so rescale rows whose
+sizes differ by more than about `1 / rtol` before planning.
+
+Compression. `B = U_perp^T [Ns n1]` (the part of the stacked rows the action
+cannot remove) is replaced by at most `nx + 1` rows with the same
+`||B [x; 1]||` for every `x`: with the SVD of its state part
+`B_x = Q diag(s) W^T`, the rows `[diag(s) W^T, Q^T b_1]` for
+`s > rtol * s_x`, `s_x = max(||Gs||_F, ||H_{t+1}||_F ||Fs||_F)` (the size of the
+state coefficients before projection), plus one constant row `[0 ... 0, c0]`
+holding the rest of `b_1`. `c0 > 0` only when the rows contradict each other for
+every state (say `a = 0` and `a = 1` at once), and it is kept only when
+`c0 > rtol * s_c`, `s_c = max(||[Gs g1]||_F, ||[H_{t+1} h_{t+1}]||_F ||[[Fs f1]; [0 1]]||_F)`.
+Dropping round-off-sized singular values means a redundant or already-enforced
+row is never mistaken for a new constraint; the exact zeros of the constant row
+mean the round-off of a contradiction cannot grow, stage after stage, into a
+spurious action coupling. Each stage stores only matrices of at most
+`c_t + nx + 1` rows, so memory is linear in T and independent of how many
+constraints lie ahead.
+
+Forward correction (`ADRPlan.correct`). `a_hat = P y + Z Z^T a` with
+`y = -(Na P)^+ (Ns x + n1)`, precomputed per stage as one affine map
+`a_hat = M a + K x + k` (`M = Z Z^T`, `K = -P (Na P)^+ Ns`, `k = -P (Na P)^+ n1`).
+`a_hat` is the Euclidean projection of `a` onto the minimisers of
+`||Na a + Ns x + n1||`. When the constraints can be met from `x` (feasible) this
+set is `{a : Na a + Ns x + n1 = 0}`; when they cannot (start off the feasible
+set, contradictory rows), it is the paper's least-squares action and the
+violation left at the stage is `expected_residual(t, x) = ||H_t x + h_t||`.
+Since `||H_t x + h_t||^2` is exactly the smallest sum of squared residuals of
+stages t..T reachable from `x` (a dynamic-programming value; compression keeps
+it), a corrected rollout from `x0` attains the least-squares optimum
+`infeasibility(x0)` over whole action sequences, whatever the policy proposes.
+The hot path never raises for infeasibility. A stage with `r = 0` (no
+constraint now, or none the action can influence) returns the action unchanged,
+bit for bit, as a new float64 array.
+
+Sudden constraints (paper Sec. 5.1, second type). Constraints that arrive at
+absolute time `t0` for the stages `t0, ..., t0 + T - 1` (terminal at `t0 + T`)
+are planned with `ADRPlan(dynamics, constraints, t0=t0)` from that moment on;
+`correct(t, ...)` takes absolute times and passes actions through unchanged for
+`t < t0` and `t >= t0 + T`, so the stages before `t0` are untouched.
+`plan.feasible(x_t0)` tells whether the current state can still meet them.
+Stage k of time-varying dynamics (a list) is `dynamics[k]`, i.e. absolute time
+`t0 + k`. For example, a "keep v_y = 0 for 5 steps" signal received at t = 12:
+
+    plan = ADRPlan(model_lin, constraints_for_next_5_steps, t0=12)
+    if not plan.feasible(x):          # least-squares actions from here on
+        ...
+    a = plan.correct(t, x, policy(x))  # t = 12, 13, ...; unchanged before 12
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from adrctl._validation import FloatArray, check_array, check_time
+from adrctl.errors import DimensionError
+from adrctl.models.linear import LinearConstraints, LinearDynamics
+from adrctl.solvers.trajectory import Trajectory
+
+_F64 = np.dtype(np.float64)
+_TINY = float(np.finfo(np.float64).tiny)
+_EPS = float(np.finfo(np.float64).eps)
+_TIME_MIN, _TIME_MAX = -sys.maxsize, sys.maxsize
+_ndarray = np.ndarray
+_asarray = np.asarray
+_array = np.array
+_concat = np.concatenate
+_isfinite = math.isfinite
+
+
+def _frozen(arr: FloatArray) -> FloatArray:
+    arr.setflags(write=False)
+    return arr
+
+
+def _fro(arr: FloatArray) -> float:
+    flat = arr.ravel()
+    return math.sqrt(float(flat.dot(flat)))
+
+
+def _compress(Hh: FloatArray, scale_x: float, scale_c: float, rtol: float) -> FloatArray:
+    """Compress `Hh = [H h]` to at most nx state rows and one constant row, keeping `||H x + h||`.
+
+    With `H = U diag(s) V^T`, the rows `diag(s) V^T x + U^T h` for `s > rtol * scale_x` keep
+    the state-dependent part; the rest of `U^T h` folds into one row `[0 ... 0, c0]`, the
+    violation no state can remove (nonzero only for infeasible stacks). Its zero coefficients
+    are exact, so round-off there can never grow into a spurious action coupling upstream.
+    Returns the compressed `[H h]`.
+    """
+    nx = Hh.shape[1] - 1
+    if Hh.shape[0] == 0:
+        return np.zeros((0, nx + 1))
+    U, s, Vt = np.linalg.svd(Hh[:, :nx], full_matrices=True)
+    q = int(np.count_nonzero(s > max(rtol * max(scale_x, float(s[0]) if s.size else 0.0), _TINY)))
+    proj = U.T @ Hh[:, nx]
+    c0 = _fro(proj[q:])
+    keep_c0 = c0 > max(rtol * scale_c, _TINY)
+    out = np.zeros((q + 1, nx + 1)) if keep_c0 else np.empty((q, nx + 1))
+    out[:q, :nx] = s[:q, None] * Vt[:q]
+    out[:q, nx] = proj[:q]
+    if keep_c0:
+        out[q, nx] = c0
+    return out
+
+
+@dataclass(frozen=True)
+class AffineMap:
+    """The correction of one stage as an affine map `a_hat = M a + K x + k`.
+
+    `M` is (nu, nu), `K` is (nu, nx), `k` is (nu,); read-only views into the plan.
+    """
+
+    M: FloatArray
+    K: FloatArray
+    k: FloatArray
+
+
+class ADRPlan:
+    """Action Decomposition Regular: the backward recursion and the per-step action correction.
+
+    Args:
+        dynamics: one `LinearDynamics` (time-invariant) or a list of T (stage k uses entry k).
+        constraints: the stage and terminal constraints over the horizon T.
+        rtol: relative tolerance of the rank decision and the row compression (see module doc).
+        t0: absolute time at which stage 0 of `constraints` applies; `correct` takes absolute times.
+
+    Attributes (lists indexed by the relative stage k = t - t0):
+        Na, Ns, n1: stacked stage data, k = 0..T-1.
+        P, Z: constrained and free right singular vectors of `Na[k]`, (nu, r) and (nu, nu - r).
+        S, U: the r kept singular values and left singular vectors, `Na P = U diag(S)`.
+        rank: r per stage.
+        H, h: compressed constraint-to-go, k = 0..T (k = T is the terminal one), <= nx + 1 rows.
+
+    Raises:
+        DimensionError: dynamics and constraints of different sizes, or a bad `rtol` or `t0`.
+    """
+
+    def __init__(
+        self,
+        dynamics: LinearDynamics | Sequence[LinearDynamics],
+        constraints: LinearConstraints,
+        *,
+        rtol: float = 1e-10,
+        t0: int = 0,
+    ) -> None:
+        if not isinstance(constraints, LinearConstraints):
+            raise DimensionError(
+                f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
+            )
+        steps = constraints.check_dynamics(dynamics)
+        if isinstance(rtol, bool) or not isinstance(rtol, (int, float, np.floating)):
+            raise DimensionError(f"rtol: expected a float in (0, 1), got {rtol!r}")
+        if not 0.0 < float(rtol) < 1.0:
+            raise DimensionError(f"rtol: expected a float in (0, 1), got {rtol!r}")
+        self.rtol = float(rtol)
+        self.t0 = check_time("t0", t0, _TIME_MIN, _TIME_MAX)
+        if self.t0 < 0:
+            raise DimensionError(f"t0: expected an absolute time step >= 0, got {self.t0}")
+        self.constraints = constraints
+        self.dynamics: list[LinearDynamics] = steps
+        self.nx, self.nu = constraints.nx, constraints.nu
+        self.horizon = T = constraints.horizon
+        nx, nu = self.nx, self.nu
+
+        self.Na: list[FloatArray] = [np.empty((0, nu))] * T
+        self.Ns: list[FloatArray] = [np.empty((0, nx))] * T
+        self.n1: list[FloatArray] = [np.empty(0)] * T
+        self.P: list[FloatArray] = [np.empty((nu, 0))] * T
+        self.Z: list[FloatArray] = [np.empty((nu, nu))] * T
+        self.S: list[FloatArray] = [np.empty(0)] * T
+        self.U: list[FloatArray] = [np.empty((0, 0))] * T
+        self.rank: list[int] = [0] * T
+        self.H: list[FloatArray] = [np.empty((0, nx))] * (T + 1)
+        self.h: list[FloatArray] = [np.empty(0)] * (T + 1)
+        # Hot path data: W[k] = [M K k] (None for a pass-through stage), and the batch transposes.
+        self._W: list[FloatArray | None] = [None] * T
+        self._MT: list[FloatArray | None] = [None] * T
+        self._KT: list[FloatArray | None] = [None] * T
+
+        eye = _frozen(np.eye(nu))
+        no_p = _frozen(np.zeros((nu, 0)))
+        no_s = _frozen(np.zeros(0))
+        # Rows are kept augmented: [H h] acts on [x; 1], a stage block [Ga Gs g1] on [a; x; 1].
+        Hh = np.hstack([constraints.GsT, constraints.g1T[:, None]])
+        scale_x = _fro(constraints.GsT)  # size of the state coefficients before projection
+        Hh = _compress(Hh, scale_x, _fro(Hh), self.rtol)
+        rel_next = self.rtol  # relative round-off level of H_{t+1} against scale_x
+        self.H[T], self.h[T] = _frozen(Hh[:, :nx]), _frozen(Hh[:, nx])
+        dyn: dict[int, tuple[FloatArray, float, float, float]] = {}
+        for k in range(T - 1, -1, -1):
+            d = steps[k]
+            if id(d) not in dyn:
+                Phi = np.zeros((nx + 1, nu + nx + 1))  # [x+; 1] = Phi [a; x; 1]
+                Phi[:nx, :nu], Phi[:nx, nu:-1], Phi[:nx, -1], Phi[nx, -1] = d.Fa, d.Fs, d.f1, 1.0
+                norm_Fs = _fro(d.Fs)
+                dyn[id(d)] = (
+                    Phi,
+                    norm_Fs,
+                    math.sqrt(norm_Fs**2 + _fro(d.f1) ** 2 + 1.0),
+                    _fro(d.Fa),
+                )
+            Phi, norm_Fs, norm_phi, norm_Fa = dyn[id(d)]
+            Gs, Ga, g1 = constraints.Gs[k], constraints.Ga[k], constraints.g1[k]
+            c = Gs.shape[0]
+            stacked = np.empty((c + Hh.shape[0], nu + nx + 1))
+            stacked[:c, :nu], stacked[:c, nu:-1], stacked[:c, -1] = Ga, Gs, g1
+            np.dot(Hh, Phi, out=stacked[c:])
+            Na, B = stacked[:, :nu], stacked[:, nu:]  # B = [Ns n1]
+            norm_H, norm_Hh = _fro(Hh[:, :nx]), _fro(Hh)
+            norm_Gs, norm_g1 = _fro(Gs), _fro(g1)
+            scale_Ga = _fro(Ga)
+            scale_HFa = max(norm_H, scale_x) * norm_Fa
+            scale_x = max(norm_Gs, norm_H * norm_Fs)
+            scale_c = max(math.hypot(norm_Gs, norm_g1), norm_Hh * norm_phi)
+            r = 0
+            if stacked.shape[0]:
+                Ufull, sig, Vt = np.linalg.svd(Na, full_matrices=True)
+                sig1 = float(sig[0]) if sig.size else 0.0
+                tau = max(self.rtol * max(scale_Ga, sig1), rel_next * scale_HFa, _TINY)
+                r = int(np.count_nonzero(sig > tau))
+            if r == 0:
+                self.P[k], self.Z[k], self.S[k] = no_p, eye, no_s
+                self.U[k] = _frozen(np.zeros((stacked.shape[0], 0)))
+                B_perp = B
+                rel_next = self.rtol
+            else:
+                Ur, Sr = Ufull[:, :r], sig[:r]
+                P = np.ascontiguousarray(Vt[:r].T)
+                Z = np.ascontiguousarray(Vt[r:].T)
+                W = np.empty((nu, nu + nx + 1))  # [M K k]
+                W[:, :nu] = Z @ Z.T
+                W[:, nu:] = -(P @ ((Ur.T @ B) / Sr[:, None]))  # -P (Na P)^+ [Ns n1]
+                self._W[k] = _frozen(W)
+                self._MT[k] = _frozen(np.ascontiguousarray(W[:, :nu].T))
+                self._KT[k] = _frozen(np.ascontiguousarray(W[:, nu:-1].T))
+                self.P[k], self.Z[k] = _frozen(P), _frozen(Z)
+                self.S[k], self.U[k] = _frozen(Sr.copy()), _frozen(np.ascontiguousarray(Ur))
+                B_perp = Ufull[:, r:].T @ B
+                # U_perp carries round-off of about eps * cond(Na P): rows below it are noise.
+                rel_next = max(self.rtol, _EPS * float(sig[0] / sig[r - 1]))
+            self.rank[k] = r
+            _frozen(stacked)
+            self.Na[k], self.Ns[k], self.n1[k] = stacked[:, :nu], stacked[:, nu:-1], stacked[:, -1]
+            Hh = _frozen(_compress(B_perp, scale_x, scale_c, rel_next))
+            self.H[k], self.h[k] = Hh[:, :nx], Hh[:, nx]
+
+        self._xshape: tuple[int, ...] = (nx,)
+        self._ashape: tuple[int, ...] = (nu,)
+        self._one = _frozen(np.ones(1))
+
+    # ------------------------------------------------------------------ hot path
+
+    def correct(self, t: int, x: Any, a: Any) -> FloatArray:
+        """Return the corrected action `P y + Z Z^T a` at absolute time `t` (a new float64 array).
+
+        Outside `t0 <= t < t0 + horizon`, and at stages of rank 0, `a` comes back unchanged
+        (bit for bit). When the constraints cannot be met from `x`, the least-squares action.
+
+        Args:
+            t: absolute time step (an integer).
+            x: state, shape (nx,).
+            a: the policy's action, shape (nu,).
+
+        Raises:
+            DimensionError: a non-integer `t`, wrong shapes or non-finite `x` or `a`.
+        """
+        if type(t) is not int:
+            t = check_time("t", t, _TIME_MIN, _TIME_MAX)
+        if type(x) is not _ndarray:
+            x = _to_array("x", x)
+        if type(a) is not _ndarray:
+            a = _to_array("a", a)
+        if x.shape != self._xshape or a.shape != self._ashape:
+            self._check_inputs(x, a)
+        k = t - self.t0
+        W = self._W[k] if 0 <= k < self.horizon else None
+        if W is None:
+            out: FloatArray = _array(a, dtype=_F64)
+            if not _isfinite(out.dot(out) + x.dot(x)):
+                self._check_inputs(x, a)
+            return out
+        out = W.dot(_concat((a, x, self._one)))
+        if out.dtype is not _F64 or not _isfinite(out.dot(out)):
+            self._check_inputs(x, a)
+        return out
+
+    def correct_batch(self, t: int, X: Any, A: Any) -> FloatArray:
+        """Correct N actions at once: row i of the result is `correct(t, X[i], A[i])`.
+
+        Args:
+            t: absolute time step, shared by all rows.
+            X: states, shape (N, nx).
+            A: actions, shape (N, nu).
+
+        Raises:
+            DimensionError: a non-integer `t`, wrong shapes or non-finite entries.
+        """
+        if type(t) is not int:
+            t = check_time("t", t, _TIME_MIN, _TIME_MAX)
+        if type(X) is not _ndarray:
+            X = _to_array("X", X)
+        if type(A) is not _ndarray:
+            A = _to_array("A", A)
+        if X.ndim != 2 or X.shape[1] != self.nx:
+            check_array("X", X, (None, self.nx))
+        if A.shape != (X.shape[0], self.nu):
+            check_array("A", A, (X.shape[0], self.nu))
+        k = t - self.t0
+        MT = self._MT[k] if 0 <= k < self.horizon else None
+        if MT is None:
+            out: FloatArray = _array(A, dtype=_F64)
+            fx = X.ravel()
+            fo = out.ravel()
+            if not _isfinite(fo.dot(fo) + fx.dot(fx)):
+                self._check_batch(X, A)
+            return out
+        KT = self._KT[k]
+        W = self._W[k]
+        if KT is None or W is None:  # pragma: no cover - set together with MT
+            raise RuntimeError("inconsistent plan")
+        out = A.dot(MT)
+        out += X.dot(KT)
+        out += W[:, -1]
+        fo = out.ravel()
+        if out.dtype is not _F64 or not _isfinite(fo.dot(fo)):
+            self._check_batch(X, A)
+        return out
+
+    # ------------------------------------------------------------------ queries
+
+    def constrained(self, t: int) -> bool:
+        """Whether the correction at absolute time `t` can change an action (rank > 0)."""
+        t = check_time("t", t, _TIME_MIN, _TIME_MAX)
+        k = t - self.t0
+        return 0 <= k < self.horizon and self.rank[k] > 0
+
+    def affine_map(self, t: int) -> AffineMap:
+        """The correction at absolute time `t` as `a_hat = M a + K x + k` (identity if passing)."""
+        t = check_time("t", t, _TIME_MIN, _TIME_MAX)
+        k = t - self.t0
+        W = self._W[k] if 0 <= k < self.horizon else None
+        if W is None:
+            return AffineMap(
+                _frozen(np.eye(self.nu)),
+                _frozen(np.zeros((self.nu, self.nx))),
+                _frozen(np.zeros(self.nu)),
+            )
+        nu = self.nu
+        return AffineMap(W[:, :nu], W[:, nu : nu + self.nx], W[:, -1])
+
+    def stage_residual(self, t: int, x: Any, a: Any) -> FloatArray:
+        """The stacked residual `Na a + Ns x + n1` at absolute time `t` (empty outside the plan)."""
+        k = self._stage(t, allow_terminal=False)
+        x = check_array("x", x, self._xshape)
+        a = check_array("a", a, self._ashape)
+        if k is None:
+            return np.zeros(0)
+        return self.Na[k] @ a + self.Ns[k] @ x + self.n1[k]
+
+    def expected_residual(self, t: int, x: Any) -> float:
+        """The violation `||H_t x + h_t||` that `correct` leaves at absolute time `t`.
+
+        It is the least-squares minimum over `a` of `||Na a + Ns x + n1||` (0 when the
+        constraints can be met from `x`); at `t = t0 + horizon` it is the terminal violation,
+        and 0 outside the plan.
+        """
+        k = self._stage(t, allow_terminal=True)
+        x = check_array("x", x, self._xshape)
+        if k is None:
+            return 0.0
+        return float(np.linalg.norm(self.H[k] @ x + self.h[k]))
+
+    def infeasibility(self, x0: Any) -> float:
+        """`||H_0 x0 + h_0||`: the smallest 2-norm of all stacked residuals reachable from `x0`.
+
+        0 when every constraint can be met from `x0` at t0. The constraint-to-go keeps the
+        squared residual exactly, so this is the least-squares optimum over all action
+        sequences, and a corrected rollout from `x0` attains it whatever the policy does.
+        """
+        return self.expected_residual(self.t0, check_array("x0", x0, self._xshape))
+
+    def feasible(self, x0: Any, tol: float = 1e-9) -> bool:
+        """Whether every constraint can be met from `x0` at time t0.
+
+        Relative test: `infeasibility(x0) <= tol * (1 + ||H_0||_F ||x0|| + ||h_0||)`.
+        """
+        x0 = check_array("x0", x0, self._xshape)
+        scale = 1.0 + _fro(self.H[0]) * float(np.linalg.norm(x0)) + float(np.linalg.norm(self.h[0]))
+        return self.infeasibility(x0) <= float(tol) * scale
+
+    def rollout(self, x0: Any, actions: Any) -> Trajectory:
+        """Run the plan's dynamics from `x0` at t0, correcting each of the T policy actions.
+
+        Returns a `Trajectory` with the corrected actions; `cost` is the total squared
+        correction `sum ||a_hat - a||^2`, `extras["policy_actions"]` the raw actions and
+        `extras["violation"]` the per-stage constraint violation (T+1 values).
+        """
+        T = self.horizon
+        x = check_array("x0", x0, self._xshape)
+        raw = check_array("actions", actions, (T, self.nu))
+        xs = np.empty((T + 1, self.nx))
+        us = np.empty((T, self.nu))
+        xs[0] = x
+        for k in range(T):
+            us[k] = self.correct(self.t0 + k, xs[k], raw[k])
+            d = self.dynamics[k]
+            xs[k + 1] = d.Fs @ xs[k] + d.Fa @ us[k] + d.f1
+        cost = float(np.sum((us - raw) ** 2))
+        violation = self.constraints.violation(xs, us)
+        return Trajectory(xs, us, cost, {"policy_actions": raw.copy(), "violation": violation})
+
+    def __repr__(self) -> str:
+        return (
+            f"ADRPlan(horizon={self.horizon}, nx={self.nx}, nu={self.nu}, t0={self.t0}, "
+            f"rank={self.rank}, rtol={self.rtol:g})"
+        )
+
+    # ------------------------------------------------------------------ slow paths
+
+    def _stage(self, t: int, *, allow_terminal: bool) -> int | None:
+        t = check_time("t", t, _TIME_MIN, _TIME_MAX)
+        k = t - self.t0
+        last = self.horizon if allow_terminal else self.horizon - 1
+        return k if 0 <= k <= last else None
+
+    def _check_inputs(self, x: FloatArray, a: FloatArray) -> None:
+        """Raise a precise `DimensionError` for `x` or `a`; return if both are fine (overflow)."""
+        _check_real("x", x)
+        _check_real("a", a)
+        check_array("x", x, self._xshape)
+        check_array("a", a, self._ashape)
+
+    def _check_batch(self, X: FloatArray, A: FloatArray) -> None:
+        _check_real("X", X)
+        _check_real("A", A)
+        check_array("X", X, (None, self.nx))
+        check_array("A", A, (X.shape[0], self.nu))
+
+
+def _to_array(name: str, value: Any) -> FloatArray:
+    try:
+        return _asarray(value, dtype=_F64)
+    except (TypeError, ValueError) as exc:
+        raise DimensionError(f"{name}: expected a real array, got {type(value).__name__}") from exc
+
+
+def _check_real(name: str, arr: FloatArray) -> None:
+    if np.iscomplexobj(arr):
+        raise DimensionError(f"{name}: expected real values, got dtype {arr.dtype}")
+
+
+__all__ = ["ADRPlan", "AffineMap"]
