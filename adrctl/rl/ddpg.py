@@ -1,0 +1,655 @@
+"""DDPG (Lillicrap et al., 2015) in torch, with the paper's hyperparameters as defaults.
+
+Read top to bottom: config, networks, replay buffer, agent (act, observe, update,
+state), and the episode loop `run_episode`.
+
+The paper (Appendix C) fixes Adam with learning rate 1e-2, discount 0.95, batch 1024,
+two hidden layers of 64 ReLU units, a buffer of 1e6 transitions and 26-step episodes,
+and says it builds on the MADDPG code (Lowe et al., 2017, github.com/openai/maddpg).
+Everything the paper leaves open is taken from that code where it has an answer:
+
+- one gradient step every 100 environment steps (`maddpg.py`: ``if not t % 100 == 0``),
+  only once the buffer holds ``batch_size * max_episode_len`` transitions (26 624 with the
+  defaults, i.e. 1024 episodes of warm-up: ``max_replay_buffer_len``);
+- Polyak target update with rate ``tau = 0.01`` (``polyak = 1.0 - 1e-2``) after every
+  gradient step, for actor and critic;
+- gradient clipping to norm 0.5 *per parameter tensor* (``minimize_and_clip`` uses
+  ``tf.clip_by_norm`` on each variable's gradient, not a global norm);
+- actor regularisation ``1e-3 * mean(z**2)`` on the actor's pre-squash output ``z``
+  (``p_reg`` in ``p_train``), which keeps the squashing away from saturation;
+- Glorot-uniform weights and zero biases (``tf.contrib.layers.fully_connected`` defaults);
+- the critic sees ``(obs, action)`` and the actor loss is ``-mean Q(s, mu(s))`` on the
+  same minibatch, critic first, then actor, then both targets.
+
+Where MADDPG has no answer for a deterministic actor on a continuous ``Box`` we choose,
+and document:
+
+- exploration: Gaussian noise of standard deviation ``exploration_noise`` times the
+  half-width of the action box (TD3's convention; MADDPG samples its stochastic
+  Gumbel-softmax / Gaussian policy head instead), clipped to the box; the same noisy
+  policy acts during warm-up (as in MADDPG, which never samples uniform actions);
+- output squashing: ``low + (high - low) * (tanh(z) + 1) / 2`` for a bounded ``Box``;
+  an unbounded ``Box`` gets a linear output ``action_scale * z`` (``action_scale`` also
+  sets the noise scale there); a ``Box`` with some infinite and some finite bounds is
+  rejected;
+- the target action is the deterministic target actor's (DDPG), not a sample;
+- ``terminated`` stops bootstrapping, ``truncated`` (the 26-step time limit) does not.
+
+The replay buffer stores the *executed* action by default (``store="executed"``): with a
+safety layer the environment runs the corrected action, and the critic must learn the
+value of what was executed, Q(s, a_executed); storing the raw policy action
+(``store="policy"``, Stable-Baselines3's behaviour) teaches it the value of actions that
+never ran. `run_episode` passes ``info["corrected_action"]`` when present.
+
+Reproducibility: `DDPG` owns a torch generator (network initialisation) and a numpy
+generator (exploration noise, minibatch indices); `state_dict` holds both, the networks,
+targets, optimisers, buffer contents and counters, so a restored agent continues exactly
+as the original. The numpy generator is seeded with ``[seed, 0xDD96]`` so its stream
+differs from an environment seeded with the same integer. torch runs on the CPU; the
+thread count is left to the caller (results are bitwise reproducible for a fixed count).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+
+from adrctl._validation import check_array
+from adrctl.errors import DimensionError
+
+StoreMode = Literal["executed", "policy"]
+
+# Mixed into the seed of the agent's numpy generator so that it never draws the same
+# stream as an environment reset with the same integer seed.
+_RNG_SALT = 0xDD96
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    """Hyperparameters of `DDPG`; defaults are the paper's (Appendix C) and MADDPG's."""
+
+    actor_lr: float = 1e-2
+    """Adam learning rate of the actor (paper: 1e-2)."""
+    critic_lr: float = 1e-2
+    """Adam learning rate of the critic (paper: 1e-2)."""
+    gamma: float = 0.95
+    """Discount factor (paper: 0.95)."""
+    batch_size: int = 1024
+    """Minibatch size of one gradient step (paper: 1024)."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden ReLU layer widths of actor and critic (paper: two layers of 64)."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity in transitions (paper: 1e6)."""
+    episode_length: int = 26
+    """Episode length [steps]; only used for the default warm-up (paper: 26)."""
+    update_every: int = 100
+    """Environment steps between gradient steps (MADDPG: 100)."""
+    learning_starts: int | None = None
+    """Transitions stored before the first update; None: batch_size * episode_length (MADDPG)."""
+    tau: float = 0.01
+    """Polyak rate of the target networks, applied after every update (MADDPG: 0.01)."""
+    exploration_noise: float = 0.1
+    """Gaussian noise std as a fraction of the action box half-width (our choice)."""
+    grad_clip: float | None = 0.5
+    """Max gradient norm per parameter tensor; None disables (MADDPG: 0.5)."""
+    actor_reg: float = 1e-3
+    """Weight of mean(z**2) on the actor's pre-squash output z (MADDPG: 1e-3)."""
+    action_scale: float = 1.0
+    """Unbounded Box only: action = action_scale * z and the noise scale (our choice)."""
+    store: StoreMode = "executed"
+    """Action written to the buffer: "executed" (corrected, default) or "policy" (raw)."""
+
+    def __post_init__(self) -> None:
+        positive = {
+            "actor_lr": self.actor_lr,
+            "critic_lr": self.critic_lr,
+            "batch_size": self.batch_size,
+            "buffer_size": self.buffer_size,
+            "episode_length": self.episode_length,
+            "update_every": self.update_every,
+            "action_scale": self.action_scale,
+        }
+        for name, value in positive.items():
+            if not value > 0:
+                raise ValueError(f"DDPGConfig.{name}: expected a positive value, got {value!r}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"DDPGConfig.gamma: expected a value in [0, 1], got {self.gamma!r}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"DDPGConfig.tau: expected a value in (0, 1], got {self.tau!r}")
+        for name, value in (
+            ("exploration_noise", self.exploration_noise),
+            ("actor_reg", self.actor_reg),
+        ):
+            if not value >= 0:
+                raise ValueError(f"DDPGConfig.{name}: expected a value >= 0, got {value!r}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(
+                f"DDPGConfig.grad_clip: expected a positive value or None, got {self.grad_clip!r}"
+            )
+        if self.learning_starts is not None and self.learning_starts < 1:
+            raise ValueError(
+                "DDPGConfig.learning_starts: expected an integer >= 1 or None, "
+                f"got {self.learning_starts!r}"
+            )
+        if self.store not in ("executed", "policy"):
+            raise ValueError(
+                f'DDPGConfig.store: expected "executed" or "policy", got {self.store!r}'
+            )
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        if not self.hidden_sizes or min(self.hidden_sizes) < 1:
+            raise ValueError(
+                "DDPGConfig.hidden_sizes: expected one or more positive widths, "
+                f"got {self.hidden_sizes!r}"
+            )
+
+    @property
+    def warmup(self) -> int:
+        """Transitions needed before the first update (`learning_starts` or MADDPG's rule)."""
+        if self.learning_starts is not None:
+            return self.learning_starts
+        return self.batch_size * self.episode_length
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-compatible dict of the fields."""
+        d = asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DDPGConfig:
+        """Inverse of `to_dict`."""
+        d = dict(d)
+        if "hidden_sizes" in d:
+            d["hidden_sizes"] = tuple(d["hidden_sizes"])
+        return cls(**d)
+
+
+# --------------------------------------------------------------------------- networks
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def _glorot_(module: nn.Module, generator: torch.Generator) -> None:
+    """Glorot-uniform weights and zero biases, as MADDPG's fully connected layers."""
+    for layer in module.modules():
+        if isinstance(layer, nn.Linear):
+            nn.init.xavier_uniform_(layer.weight, generator=generator)
+            nn.init.zeros_(layer.bias)
+
+
+class Actor(nn.Module):
+    """Deterministic policy mu(s): an MLP whose output z is squashed into the action box."""
+
+    low: torch.Tensor
+    high: torch.Tensor
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden_sizes: tuple[int, ...],
+        low: NDArray[np.float32] | None,
+        high: NDArray[np.float32] | None,
+        action_scale: float,
+    ) -> None:
+        super().__init__()
+        self.net = _mlp([obs_dim, *hidden_sizes, act_dim])
+        self.bounded = low is not None and high is not None
+        lo = np.zeros(act_dim, np.float32) if low is None else low
+        hi = np.ones(act_dim, np.float32) if high is None else high
+        self.register_buffer("low", torch.as_tensor(lo, dtype=torch.float32))
+        self.register_buffer("high", torch.as_tensor(hi, dtype=torch.float32))
+        self.action_scale = float(action_scale)
+
+    def pre_squash(self, obs: torch.Tensor) -> torch.Tensor:
+        """The network output z before squashing, shape (batch, act_dim)."""
+        out: torch.Tensor = self.net(obs)
+        return out
+
+    def squash(self, z: torch.Tensor) -> torch.Tensor:
+        """Map z into the action box (bounded) or scale it (unbounded)."""
+        if self.bounded:
+            return self.low + (self.high - self.low) * (torch.tanh(z) + 1.0) / 2.0
+        return self.action_scale * z
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Action mu(s), shape (batch, act_dim)."""
+        return self.squash(self.pre_squash(obs))
+
+
+class Critic(nn.Module):
+    """Action value Q(s, a): an MLP on the concatenated observation and action."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = _mlp([obs_dim + act_dim, *hidden_sizes, 1])
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q values, shape (batch,)."""
+        out: torch.Tensor = self.net(torch.cat([obs, action], dim=-1))
+        return out.squeeze(-1)
+
+
+# ---------------------------------------------------------------------- replay buffer
+
+
+class ReplayBuffer:
+    """Preallocated ring buffer of float32 transitions (obs, action, reward, next_obs, done)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int) -> None:
+        self.capacity = int(capacity)
+        # np.zeros maps lazily: untouched pages of a 1e6-transition buffer cost no memory.
+        self.obs = np.zeros((self.capacity, obs_dim), np.float32)
+        self.actions = np.zeros((self.capacity, act_dim), np.float32)
+        self.rewards = np.zeros(self.capacity, np.float32)
+        self.next_obs = np.zeros((self.capacity, obs_dim), np.float32)
+        self.dones = np.zeros(self.capacity, np.float32)
+        self.pos = 0
+        self.size = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(
+        self,
+        obs: NDArray[Any],
+        action: NDArray[Any],
+        reward: float,
+        next_obs: NDArray[Any],
+        done: bool,
+    ) -> None:
+        """Store one transition (copies; overwrites the oldest when full)."""
+        i = self.pos
+        self.obs[i] = obs
+        self.actions[i] = action
+        self.rewards[i] = reward
+        self.next_obs[i] = next_obs
+        self.dones[i] = float(done)
+        self.pos = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, torch.Tensor]:
+        """Uniform minibatch with replacement (as MADDPG's `make_index`)."""
+        idx = rng.integers(0, self.size, size=batch_size)
+        return {
+            "obs": torch.from_numpy(self.obs[idx]),
+            "actions": torch.from_numpy(self.actions[idx]),
+            "rewards": torch.from_numpy(self.rewards[idx]),
+            "next_obs": torch.from_numpy(self.next_obs[idx]),
+            "dones": torch.from_numpy(self.dones[idx]),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """The stored transitions (only the filled part) and the write position."""
+        n = self.size
+        return {
+            "obs": torch.from_numpy(self.obs[:n].copy()),
+            "actions": torch.from_numpy(self.actions[:n].copy()),
+            "rewards": torch.from_numpy(self.rewards[:n].copy()),
+            "next_obs": torch.from_numpy(self.next_obs[:n].copy()),
+            "dones": torch.from_numpy(self.dones[:n].copy()),
+            "pos": self.pos,
+            "size": self.size,
+            "capacity": self.capacity,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what `state_dict` returned (same capacity and dimensions)."""
+        if int(state["capacity"]) != self.capacity:
+            raise DimensionError(
+                f"replay buffer: expected capacity {self.capacity}, got {int(state['capacity'])}"
+            )
+        n = int(state["size"])
+        for name in ("obs", "actions", "rewards", "next_obs", "dones"):
+            dst = getattr(self, name)
+            src = state[name].numpy() if isinstance(state[name], torch.Tensor) else state[name]
+            if src.shape[1:] != dst.shape[1:] or src.shape[0] != n:
+                raise DimensionError(
+                    f"replay buffer {name}: expected shape ({n}, *{dst.shape[1:]}), "
+                    f"got {tuple(src.shape)}"
+                )
+            dst[:n] = src  # rows past `size` are never sampled: left as they are
+        self.size = n
+        self.pos = int(state["pos"])
+
+
+# ------------------------------------------------------------------------------ agent
+
+
+def _box(name: str, space: gym.Space[Any]) -> gym.spaces.Box:
+    if not isinstance(space, gym.spaces.Box):
+        raise DimensionError(f"{name}: expected a gymnasium Box, got {space!r}")
+    return space
+
+
+class DDPG:
+    """Deep Deterministic Policy Gradient on one `Box` observation and action space.
+
+    Args:
+        observation_space: a `gymnasium.spaces.Box` (flattened to a vector).
+        action_space: a 1-D `gymnasium.spaces.Box`, fully bounded or fully unbounded.
+        config: the hyperparameters.
+        seed: seeds network initialisation, exploration noise and minibatch sampling.
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.Space[Any],
+        action_space: gym.Space[Any],
+        config: DDPGConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.config = DDPGConfig() if config is None else config
+        obs_box = _box("observation_space", observation_space)
+        act_box = _box("action_space", action_space)
+        if len(act_box.shape) != 1:
+            raise DimensionError(
+                f"action_space: expected a 1-D Box, got shape {tuple(act_box.shape)}"
+            )
+        self.obs_dim = int(np.prod(obs_box.shape))
+        self.act_dim = int(act_box.shape[0])
+        low = np.asarray(act_box.low, np.float64)
+        high = np.asarray(act_box.high, np.float64)
+        finite = np.isfinite(low) & np.isfinite(high)
+        self.low: NDArray[np.float32] | None
+        self.high: NDArray[np.float32] | None
+        if finite.all():
+            self.low, self.high = low.astype(np.float32), high.astype(np.float32)
+            self.noise_scale = self.config.exploration_noise * (high - low) / 2.0
+        elif not (np.isfinite(low) | np.isfinite(high)).any():
+            self.low = self.high = None
+            scale = self.config.exploration_noise * self.config.action_scale
+            self.noise_scale = np.full(self.act_dim, scale)
+        else:
+            raise DimensionError(
+                "action_space: expected all bounds finite or all infinite, got "
+                f"low={act_box.low}, high={act_box.high}"
+            )
+        self.seed = int(seed)
+        self.torch_generator = torch.Generator().manual_seed(self.seed)
+        self.rng = np.random.default_rng([self.seed, _RNG_SALT])
+
+        cfg = self.config
+        self.actor = Actor(
+            self.obs_dim, self.act_dim, cfg.hidden_sizes, self.low, self.high, cfg.action_scale
+        )
+        self.critic = Critic(self.obs_dim, self.act_dim, cfg.hidden_sizes)
+        _glorot_(self.actor, self.torch_generator)
+        _glorot_(self.critic, self.torch_generator)
+        self.actor_target = Actor(
+            self.obs_dim, self.act_dim, cfg.hidden_sizes, self.low, self.high, cfg.action_scale
+        )
+        self.critic_target = Critic(self.obs_dim, self.act_dim, cfg.hidden_sizes)
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+
+        self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, cfg.buffer_size)
+        self._actor_params = list(self.actor.parameters())
+        self._numpy_weights: list[NDArray[np.float32]] = []
+        self._numpy_version: list[int] = []
+        self.steps = 0
+        """Environment steps observed so far."""
+        self.updates = 0
+        """Gradient steps done so far."""
+
+    # ---------------------------------------------------------------- acting
+
+    def act(self, obs: Any, explore: bool = True) -> NDArray[np.float32]:
+        """Action for one observation: mu(obs), plus clipped Gaussian noise when `explore`.
+
+        Returns a new float32 array of shape (act_dim,) inside the action space.
+        """
+        x = check_array("obs", obs).reshape(-1)
+        if x.size != self.obs_dim:
+            raise DimensionError(f"obs: expected {self.obs_dim} entries, got {x.size}")
+        a = self._numpy_actor(x.astype(np.float32)).astype(np.float64)
+        if explore and self.config.exploration_noise > 0:
+            a = a + self.noise_scale * self.rng.standard_normal(self.act_dim)
+        if self.low is not None and self.high is not None:
+            return np.minimum(np.maximum(a.astype(np.float32), self.low), self.high)
+        return a.astype(np.float32)
+
+    def _numpy_actor(self, x: NDArray[np.float32]) -> NDArray[np.float32]:
+        """mu(x) for one observation, on a numpy copy of the actor's weights.
+
+        A torch forward pass costs about 45 us per call against 5 us in numpy, and acting
+        happens every step. The copy is refreshed whenever a parameter changed (torch bumps
+        a tensor's version counter on every in-place update: optimiser steps, loading).
+        """
+        version = [p._version for p in self._actor_params]
+        if version != self._numpy_version:
+            self._numpy_weights = [p.detach().numpy().copy() for p in self._actor_params]
+            self._numpy_version = version
+        w = self._numpy_weights
+        h: NDArray[Any] = x
+        for i in range(0, len(w), 2):
+            h = w[i] @ h + w[i + 1]
+            if i < len(w) - 2:
+                h = np.maximum(h, 0.0)
+        if self.low is not None and self.high is not None:
+            h = self.low + (self.high - self.low) * (np.tanh(h) + 1.0) / 2.0
+        else:
+            h = self.config.action_scale * h
+        return h.astype(np.float32, copy=False)
+
+    # -------------------------------------------------------------- learning
+
+    def observe(
+        self,
+        obs: Any,
+        action: Any,
+        reward: float,
+        next_obs: Any,
+        terminated: bool,
+        truncated: bool,
+    ) -> dict[str, float] | None:
+        """Store a transition; every `update_every` steps after warm-up, do one update.
+
+        `action` is the action to learn from: the executed (corrected) one by default, see
+        `DDPGConfig.store`. `truncated` does not stop bootstrapping; `terminated` does.
+
+        Returns:
+            The losses of the update when one ran, else None.
+        """
+        del truncated  # a time limit is not a terminal state: the target still bootstraps
+        self.buffer.add(
+            np.asarray(obs, np.float32).reshape(-1),
+            np.asarray(action, np.float32).reshape(-1),
+            float(reward),
+            np.asarray(next_obs, np.float32).reshape(-1),
+            bool(terminated),
+        )
+        self.steps += 1
+        if len(self.buffer) >= self.config.warmup and self.steps % self.config.update_every == 0:
+            return self.update()
+        return None
+
+    def update(self) -> dict[str, float]:
+        """One gradient step of critic then actor on a minibatch, then the Polyak updates.
+
+        Returns:
+            "critic_loss", "actor_loss" (including the regulariser), "q_mean".
+        """
+        cfg = self.config
+        if len(self.buffer) == 0:
+            raise ValueError("update: the replay buffer is empty; observe transitions first")
+        b = self.buffer.sample(self.rng, cfg.batch_size)
+
+        # Critic: regress Q(s, a) on r + gamma * (1 - terminated) * Q'(s', mu'(s')).
+        with torch.no_grad():
+            next_q = self.critic_target(b["next_obs"], self.actor_target(b["next_obs"]))
+            target = b["rewards"] + cfg.gamma * (1.0 - b["dones"]) * next_q
+        q = self.critic(b["obs"], b["actions"])
+        critic_loss = ((q - target) ** 2).mean()
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self._clip(self.critic)
+        self.critic_optimizer.step()
+
+        # Actor: ascend Q(s, mu(s)) with MADDPG's small penalty on the pre-squash output.
+        z = self.actor.pre_squash(b["obs"])
+        actor_loss = -self.critic(b["obs"], self.actor.squash(z)).mean()
+        actor_loss = actor_loss + cfg.actor_reg * (z**2).mean()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        self._clip(self.actor)
+        self.actor_optimizer.step()
+
+        with torch.no_grad():
+            for net, target_net in (
+                (self.actor, self.actor_target),
+                (self.critic, self.critic_target),
+            ):
+                for p, tp in zip(net.parameters(), target_net.parameters(), strict=True):
+                    tp.mul_(1.0 - cfg.tau).add_(p, alpha=cfg.tau)
+        self.updates += 1
+        return {
+            "critic_loss": float(critic_loss.item()),
+            "actor_loss": float(actor_loss.item()),
+            "q_mean": float(q.mean().item()),
+        }
+
+    def _clip(self, net: nn.Module) -> None:
+        if self.config.grad_clip is None:
+            return
+        for p in net.parameters():  # per tensor, as MADDPG's tf.clip_by_norm on each variable
+            if p.grad is not None:
+                torch.nn.utils.clip_grad_norm_(p, self.config.grad_clip)
+
+    # ------------------------------------------------------------------ state
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue bitwise identically (loadable with weights_only)."""
+        return {
+            "config": self.config.to_dict(),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "steps": self.steps,
+            "updates": self.updates,
+            "seed": self.seed,
+            "numpy_rng": self.rng.bit_generator.state,
+            "torch_rng": self.torch_generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what `state_dict` returned; the config must match this agent's."""
+        if DDPGConfig.from_dict(state["config"]) != self.config:
+            raise ValueError(
+                "state: its DDPGConfig differs from this agent's; build the agent with "
+                f"DDPGConfig.from_dict(state['config']) (found {state['config']})"
+            )
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.actor_target.load_state_dict(state["actor_target"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.steps = int(state["steps"])
+        self.updates = int(state["updates"])
+        self.seed = int(state["seed"])
+        self.rng.bit_generator.state = state["numpy_rng"]
+        self.torch_generator.set_state(state["torch_rng"])
+
+
+# ---------------------------------------------------------------------- episode loop
+
+
+@dataclass(frozen=True)
+class EpisodeStats:
+    """One episode of `run_episode`."""
+
+    episode_return: float
+    """Sum of the environment's original rewards (info["original_reward"] when present)."""
+    train_return: float
+    """Sum of the rewards the agent learned from (differs from the above under shaping)."""
+    violation_sum: float
+    """Sum over steps of info["constraint_violation"] (missing counts as 0)."""
+    max_violation: float
+    """Largest per-step info["constraint_violation"]."""
+    length: int
+    """Number of steps."""
+    wall_time: float
+    """Duration of the episode [s]."""
+    losses: dict[str, float] = field(default_factory=dict)
+    """Losses of the last update during the episode, empty if none ran."""
+
+
+def run_episode(
+    env: gym.Env[Any, Any],
+    agent: DDPG,
+    *,
+    explore: bool = True,
+    learn: bool = True,
+    seed: int | None = None,
+) -> EpisodeStats:
+    """Run one episode of `agent` on `env`, storing and learning when `learn`.
+
+    The buffer receives ``info["corrected_action"]`` when the environment reports it and
+    ``agent.config.store == "executed"`` (the default), else the policy action.
+
+    Args:
+        env: a gymnasium environment with the agent's spaces.
+        agent: the DDPG agent.
+        explore: add exploration noise to the actions.
+        learn: store transitions and update (`DDPG.observe`).
+        seed: passed to `env.reset`; give it once, at the first episode, then None.
+    """
+    start = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    episode_return = train_return = violation_sum = max_violation = 0.0
+    length = 0
+    losses: dict[str, float] = {}
+    store_executed = agent.config.store == "executed"
+    while True:
+        action = agent.act(obs, explore=explore)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        violation = float(info.get("constraint_violation", 0.0))
+        episode_return += float(info.get("original_reward", reward))
+        train_return += float(reward)
+        violation_sum += violation
+        max_violation = max(max_violation, violation)
+        length += 1
+        if learn:
+            stored = info.get("corrected_action", action) if store_executed else action
+            out = agent.observe(obs, stored, float(reward), next_obs, terminated, truncated)
+            if out is not None:
+                losses = out
+        obs = next_obs
+        if terminated or truncated:
+            break
+    return EpisodeStats(
+        episode_return=episode_return,
+        train_return=train_return,
+        violation_sum=violation_sum,
+        max_violation=max_violation,
+        length=length,
+        wall_time=time.perf_counter() - start,
+        losses=losses,
+    )
+
+
+__all__ = ["DDPG", "Actor", "Critic", "DDPGConfig", "EpisodeStats", "ReplayBuffer", "run_episode"]

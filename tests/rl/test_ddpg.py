@@ -1,0 +1,285 @@
+"""DDPG: defaults, acting, update schedule, state round trip, episode loop, learning."""
+
+from __future__ import annotations
+
+import io
+from dataclasses import replace
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from adrctl.errors import DimensionError
+from adrctl.rl.ddpg import DDPG, DDPGConfig, ReplayBuffer, run_episode
+
+OBS = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
+BOX = gym.spaces.Box(0.0, 1.0, (5,), np.float32)
+FREE = gym.spaces.Box(-np.inf, np.inf, (5,), np.float32)
+SMALL = DDPGConfig(batch_size=16, learning_starts=16, update_every=4, buffer_size=1000)
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Any:
+    """Tiny networks: one thread is fastest, and two spin badly on a loaded 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _feed(agent: DDPG, n: int, seed: int = 0) -> None:
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        obs = rng.normal(size=4)
+        agent.observe(obs, agent.act(obs), float(rng.normal()), rng.normal(size=4), False, False)
+
+
+def _params(agent: DDPG) -> list[torch.Tensor]:
+    nets = (agent.actor, agent.critic, agent.actor_target, agent.critic_target)
+    return [p.detach().clone() for net in nets for p in net.parameters()]
+
+
+def test_defaults_are_the_papers_and_maddpgs_hyperparameters() -> None:
+    cfg = DDPGConfig()
+    assert (cfg.actor_lr, cfg.critic_lr, cfg.gamma, cfg.batch_size) == (1e-2, 1e-2, 0.95, 1024)
+    assert cfg.hidden_sizes == (64, 64)
+    assert (cfg.buffer_size, cfg.episode_length) == (1_000_000, 26)
+    assert (cfg.update_every, cfg.tau, cfg.grad_clip, cfg.actor_reg) == (100, 0.01, 0.5, 1e-3)
+    assert cfg.warmup == 1024 * 26  # MADDPG: batch_size * max_episode_len
+    assert cfg.store == "executed"
+    agent = DDPG(OBS, BOX)
+    linear = [m for m in agent.actor.net if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linear] == [(4, 64), (64, 64), (64, 5)]
+    assert sum(isinstance(m, torch.nn.ReLU) for m in agent.critic.net) == 2
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"gamma": 1.5}, "gamma"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"tau": 0.0}, "tau"),
+        ({"store": "raw"}, "store"),
+        ({"hidden_sizes": ()}, "hidden_sizes"),
+        ({"grad_clip": -1.0}, "grad_clip"),
+    ],
+)
+def test_config_rejects_bad_values_naming_the_field(kwargs: dict[str, Any], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        DDPGConfig(**kwargs)
+
+
+def test_config_dict_round_trip() -> None:
+    cfg = DDPGConfig(hidden_sizes=(32, 16), store="policy", learning_starts=7)
+    assert DDPGConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_spaces_are_checked() -> None:
+    with pytest.raises(DimensionError, match="action_space"):
+        DDPG(OBS, gym.spaces.Discrete(3))
+    mixed = gym.spaces.Box(np.array([0, -np.inf], np.float32), np.array([1, np.inf], np.float32))
+    with pytest.raises(DimensionError, match="all bounds finite or all infinite"):
+        DDPG(OBS, mixed)
+    with pytest.raises(DimensionError, match="obs: expected 4 entries"):
+        DDPG(OBS, BOX).act(np.zeros(3))
+
+
+def test_bounded_actions_are_float32_inside_the_box_and_match_the_torch_actor() -> None:
+    agent = DDPG(OBS, BOX, SMALL, seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        obs = 3 * rng.normal(size=4)
+        a = agent.act(obs)
+        assert a.dtype == np.float32 and a.shape == (5,)
+        assert np.all(a >= BOX.low) and np.all(a <= BOX.high)
+        greedy = agent.act(obs, explore=False)
+        with torch.no_grad():
+            ref = agent.actor(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+        np.testing.assert_allclose(greedy, ref, atol=1e-6)
+
+
+def test_unbounded_actions_are_the_scaled_linear_output() -> None:
+    agent = DDPG(OBS, FREE, DDPGConfig(action_scale=3.0), seed=2)
+    obs = np.array([0.5, -1.0, 2.0, 0.1])
+    with torch.no_grad():
+        z = agent.actor.pre_squash(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+    np.testing.assert_allclose(agent.act(obs, explore=False), 3.0 * z, rtol=1e-5, atol=1e-6)
+    assert not np.array_equal(agent.act(obs), agent.act(obs))  # noise is drawn per call
+
+
+def test_numpy_policy_follows_the_actor_through_updates_and_loading() -> None:
+    agent = DDPG(OBS, BOX, SMALL, seed=3)
+    obs = np.array([0.3, -0.2, 0.7, 1.1])
+    before = agent.act(obs, explore=False)
+    _feed(agent, 40)
+    assert agent.updates > 0
+    after = agent.act(obs, explore=False)
+    with torch.no_grad():
+        ref = agent.actor(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+    np.testing.assert_allclose(after, ref, atol=1e-6)
+    assert not np.allclose(before, after)
+    fresh = DDPG(OBS, BOX, SMALL, seed=99)
+    fresh.load_state_dict(agent.state_dict())
+    np.testing.assert_array_equal(fresh.act(obs, explore=False), after)
+
+
+def test_updates_run_every_update_every_steps_once_warm() -> None:
+    cfg = DDPGConfig(batch_size=8, learning_starts=50, update_every=10, buffer_size=500)
+    agent = DDPG(OBS, BOX, cfg)
+    _feed(agent, 103)
+    expected = sum(1 for step in range(1, 104) if step >= 50 and step % 10 == 0)
+    assert agent.steps == 103
+    assert agent.updates == expected == 6
+
+
+def test_update_moves_targets_by_tau_towards_the_networks() -> None:
+    agent = DDPG(OBS, BOX, SMALL, seed=4)
+    _feed(agent, 15)  # below warm-up: no update yet
+    assert agent.updates == 0
+    target_before = [p.detach().clone() for p in agent.critic_target.parameters()]
+    losses = agent.update()
+    assert set(losses) == {"critic_loss", "actor_loss", "q_mean"}
+    tau = SMALL.tau
+    for tb, p, tp in zip(
+        target_before, agent.critic.parameters(), agent.critic_target.parameters(), strict=True
+    ):
+        torch.testing.assert_close(tp, (1 - tau) * tb + tau * p.detach())
+
+
+def test_state_dict_round_trip_continues_bitwise_identically() -> None:
+    a = DDPG(OBS, BOX, SMALL, seed=5)
+    _feed(a, 60, seed=1)
+    blob = io.BytesIO()
+    torch.save(a.state_dict(), blob)
+    blob.seek(0)
+    b = DDPG(OBS, BOX, SMALL, seed=123)  # different seed: everything must come from the state
+    b.load_state_dict(torch.load(blob, weights_only=True))
+    assert (b.steps, b.updates, len(b.buffer)) == (a.steps, a.updates, len(a.buffer))
+    for pa, pb in zip(_params(a), _params(b), strict=True):
+        assert torch.equal(pa, pb)
+    # The same future: same noise, same minibatches, same parameters.
+    _feed(a, 40, seed=2)
+    _feed(b, 40, seed=2)
+    obs = np.ones(4)
+    np.testing.assert_array_equal(a.act(obs), b.act(obs))
+    for pa, pb in zip(_params(a), _params(b), strict=True):
+        assert torch.equal(pa, pb)
+    sa, sb = a.actor_optimizer.state_dict()["state"], b.actor_optimizer.state_dict()["state"]
+    for k in sa:
+        assert torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"])
+
+
+def test_load_state_dict_rejects_another_config() -> None:
+    state = DDPG(OBS, BOX, SMALL).state_dict()
+    with pytest.raises(ValueError, match="DDPGConfig differs"):
+        DDPG(OBS, BOX, DDPGConfig()).load_state_dict(state)
+
+
+def test_replay_buffer_wraps_around_and_round_trips() -> None:
+    buf = ReplayBuffer(2, 1, capacity=5)
+    for i in range(7):
+        buf.add(np.full(2, i), np.full(1, i), float(i), np.full(2, i + 1), i == 6)
+    assert (len(buf), buf.pos) == (5, 2)
+    assert sorted(buf.rewards.tolist()) == [2.0, 3.0, 4.0, 5.0, 6.0]  # the oldest two overwritten
+    other = ReplayBuffer(2, 1, capacity=5)
+    other.load_state_dict(buf.state_dict())
+    np.testing.assert_array_equal(other.obs, buf.obs)
+    np.testing.assert_array_equal(other.dones, buf.dones)
+    assert (len(other), other.pos) == (5, 2)
+    with pytest.raises(DimensionError, match="capacity"):
+        ReplayBuffer(2, 1, capacity=6).load_state_dict(buf.state_dict())
+
+
+class _HalvingSafetyLayer(gym.Wrapper[Any, Any, Any, Any]):
+    """Test wrapper in the role of a safety layer and a shaping wrapper on Pendulum.
+
+    Executes half the policy action, doubles the reward it returns, and reports what it
+    did in info like `ADRSafetyWrapper` / `RewardShapingWrapper` do.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any]) -> None:
+        super().__init__(env)
+        self.log: list[dict[str, Any]] = []
+
+    def step(self, action: Any) -> Any:
+        executed = 0.5 * np.asarray(action, dtype=np.float64)
+        obs, reward, terminated, truncated, info = self.env.step(executed.astype(np.float32))
+        violation = float(abs(executed[0]))
+        info = dict(info, corrected_action=executed, policy_action=np.array(action))
+        info.update(original_reward=float(reward), constraint_violation=violation)
+        self.log.append({"policy": np.array(action), "executed": executed, "reward": reward})
+        return obs, 2.0 * float(reward), terminated, truncated, info
+
+
+@pytest.mark.parametrize("store", ["executed", "policy"])
+def test_run_episode_stores_the_executed_action_unless_told_otherwise(store: str) -> None:
+    env = _HalvingSafetyLayer(gym.make("Pendulum-v1", max_episode_steps=30))
+    cfg = DDPGConfig(store=store, learning_starts=10_000, buffer_size=100)  # type: ignore[arg-type]
+    agent = DDPG(env.observation_space, env.action_space, cfg, seed=0)
+    stats = run_episode(env, agent, seed=0)
+    assert stats.length == len(env.log) == 30 == len(agent.buffer)
+    key = "executed" if store == "executed" else "policy"
+    stored = np.array([row[key] for row in env.log], dtype=np.float32)
+    np.testing.assert_array_equal(agent.buffer.actions[:30], stored)
+
+
+def test_run_episode_reports_original_return_and_violations() -> None:
+    env = _HalvingSafetyLayer(gym.make("Pendulum-v1", max_episode_steps=20))
+    agent = DDPG(env.observation_space, env.action_space, SMALL, seed=0)
+    stats = run_episode(env, agent, seed=3)
+    original = [float(row["reward"]) for row in env.log]
+    violations = [abs(float(row["executed"][0])) for row in env.log]
+    assert stats.episode_return == pytest.approx(sum(original), rel=1e-12)
+    assert stats.train_return == pytest.approx(2 * sum(original), rel=1e-12)
+    assert stats.violation_sum == pytest.approx(sum(violations), rel=1e-12)
+    assert stats.max_violation == max(violations)
+    assert stats.wall_time > 0
+
+
+def test_run_episode_without_learning_stores_nothing() -> None:
+    env = gym.make("Pendulum-v1", max_episode_steps=10)
+    agent = DDPG(env.observation_space, env.action_space, SMALL, seed=0)
+    stats = run_episode(env, agent, learn=False, explore=False, seed=0)
+    assert (stats.length, len(agent.buffer), agent.steps) == (10, 0, 0)
+    assert stats.violation_sum == 0.0  # Pendulum posts no constraint_violation
+
+
+def test_buffer_holds_the_corrected_actions_of_the_adr_wrapper() -> None:
+    """Keep straight inside ADR: stored actions satisfy v_y = 0 (a3 = a4 from rest)."""
+    rl = pytest.importorskip("adrctl.rl")
+    wrappers = pytest.importorskip("adrctl.rl.wrappers")
+    env = wrappers.ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"))
+    assert rl is not None
+    agent = DDPG(env.observation_space, env.action_space, SMALL, seed=0)
+    stats = run_episode(env, agent, learn=True, seed=0)
+    assert stats.max_violation <= 1e-12
+    first = agent.buffer.actions[:5]  # the five constrained moves
+    np.testing.assert_allclose(first[:, 3], first[:, 4], atol=1e-6)
+    raw = DDPG(env.observation_space, env.action_space, replace(SMALL, store="policy"), seed=0)
+    run_episode(env, raw, seed=0)
+    assert np.abs(raw.buffer.actions[:5, 3] - raw.buffer.actions[:5, 4]).max() > 1e-3
+
+
+def test_short_seeded_run_learns_pendulum() -> None:
+    """Later returns beat early ones: DDPG swings the pendulum up within 25 episodes."""
+    env = gym.make("Pendulum-v1")
+    cfg = DDPGConfig(
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+        gamma=0.99,
+        batch_size=128,
+        tau=0.005,
+        update_every=1,
+        learning_starts=1000,
+        episode_length=200,
+    )
+    agent = DDPG(env.observation_space, env.action_space, cfg, seed=0)
+    returns = [
+        run_episode(env, agent, seed=0 if ep == 0 else None).episode_return for ep in range(25)
+    ]
+    early, late = np.mean(returns[:5]), np.mean(returns[-5:])
+    assert late > early + 500, (early, late)
+    greedy = [run_episode(env, agent, explore=False, learn=False).episode_return for _ in range(3)]
+    assert np.mean(greedy) > early + 500

@@ -1,0 +1,431 @@
+"""Experiments: run layout, per-episode CSV, checkpoints, resume, parallel runs, CLI, reproduce."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+import adrctl.rl  # noqa: F401  (registers the environments)
+from adrctl.rl.ddpg import DDPGConfig
+from adrctl.rl.experiment import (
+    CSV_COLUMNS,
+    QUICK_SETUP,
+    ReproduceSetup,
+    add_reproduce_arguments,
+    add_train_arguments,
+    check_claims,
+    find_runs,
+    parse_seeds,
+    reproduce,
+    reproduce_command,
+    run_dir,
+    run_experiment,
+    run_many,
+    summarize,
+    train_command,
+)
+
+FULL = os.environ.get("ADRCTL_EXPERIMENT", "").lower() == "full"
+
+# Small enough to update within a few episodes of 26 steps: resume must restore real learning.
+FAST = DDPGConfig(batch_size=32, learning_starts=104, update_every=5, buffer_size=5000)
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Any:
+    """Runs use one torch thread, as `run_experiment` and the worker processes do."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _rows(directory: Path) -> list[dict[str, str]]:
+    with open(directory / "progress.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _results(directory: Path) -> list[tuple[str, ...]]:
+    """Every column but wall_time, as written (exact text of the floats)."""
+    keep = [c for c in CSV_COLUMNS if c != "wall_time"]
+    return [tuple(row[c] for c in keep) for row in _rows(directory)]
+
+
+def _checkpoint_tensors(directory: Path) -> dict[str, torch.Tensor]:
+    agent = torch.load(directory / "checkpoint.pt", weights_only=True)["agent"]
+    out = {}
+    for net in ("actor", "critic", "actor_target", "critic_target"):
+        for name, value in agent[net].items():
+            out[f"{net}.{name}"] = value
+    for opt in ("actor_optimizer", "critic_optimizer"):
+        for k, st in agent[opt]["state"].items():
+            out[f"{opt}.{k}.exp_avg_sq"] = st["exp_avg_sq"]
+    for name in ("obs", "actions", "rewards", "next_obs", "dones"):
+        out[f"buffer.{name}"] = agent["buffer"][name]
+    out["torch_rng"] = agent["torch_rng"]
+    return out
+
+
+# -------------------------------------------------------------------------- seeds, CLI
+
+
+@pytest.mark.parametrize(
+    ("text", "seeds"),
+    [
+        ("0-4", [0, 1, 2, 3, 4]),
+        ("3", [3]),
+        ("0,2,5-7", [0, 2, 5, 6, 7]),
+        (" 4 , 1-2 ", [1, 2, 4]),
+        ("1-3,2-4", [1, 2, 3, 4]),
+        ("7-7", [7]),
+    ],
+)
+def test_parse_seeds_reads_ranges_and_lists(text: str, seeds: list[int]) -> None:
+    assert parse_seeds(text) == seeds
+
+
+@pytest.mark.parametrize("text", ["", "4-2", "a", "1,,2", "-1", "0-x", "1.5"])
+def test_parse_seeds_rejects_malformed_text(text: str) -> None:
+    with pytest.raises(ValueError, match="seeds"):
+        parse_seeds(text)
+
+
+def test_train_arguments_accept_repeats_comma_lists_and_ranges() -> None:
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    args = parser.parse_args(
+        [
+            "--task",
+            "keep-straight",
+            "--method",
+            "ddpg,ddpg+adr",
+            "--method",
+            "ddpg",
+            "--seeds",
+            "0-2,5",
+            "--episodes",
+            "3",
+        ]
+    )
+    assert args.seeds == [0, 1, 2, 5]
+    assert args.method == ["ddpg,ddpg+adr", "ddpg"]
+    assert (args.out, args.workers, args.variant, args.resume) == ("runs", 2, "openai", False)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--task", "keep-straight", "--method", "ddpg", "--seeds", "3-1"])
+
+
+def test_train_command_runs_each_task_method_and_seed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    argv = "--task keep-straight --method ddpg,ddpg+adr --seeds 0-1 --episodes 3 --workers 1"
+    args = parser.parse_args([*argv.split(), "--out", str(tmp_path), "--no-progress"])
+    assert train_command(args) == 0
+    table = capsys.readouterr().out
+    for method in ("ddpg", "ddpg+adr"):
+        for seed in (0, 1):
+            d = run_dir(tmp_path, "keep-straight", method, seed)
+            assert len(_rows(d)) == 3
+            assert (d / "checkpoint.pt").exists() and (d / "config.json").exists()
+            assert f"| keep-straight | {method} | {seed} | 3 |" in table
+    bad = parser.parse_args([*argv.replace("ddpg,", "td3,").split(), "--out", str(tmp_path)])
+    assert train_command(bad) == 2
+    assert "td3" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ runs and resume
+
+
+def test_run_logs_one_row_per_episode_with_the_original_return(tmp_path: Path) -> None:
+    d = run_experiment(
+        "intermediate-station", "ddpg+shaping", 0, 4, tmp_path, config=FAST, progress=False
+    )
+    assert d == run_dir(tmp_path, "intermediate-station", "ddpg+shaping", 0)
+    rows = _rows(d)
+    assert [int(r["episode"]) for r in rows] == [0, 1, 2, 3]
+    assert list(rows[0]) == list(CSV_COLUMNS)
+    # No update runs in episode 0 (warm-up 104 steps), so plain DDPG with the same seed takes
+    # the same actions there and must log the same original return. Potential-based shaping
+    # only moves the station penalty in time: its undiscounted sum telescopes to the original.
+    plain = run_experiment(
+        "intermediate-station", "ddpg", 0, 1, tmp_path, config=FAST, progress=False
+    )
+    assert rows[0]["return"] == _rows(plain)[0]["return"]
+    for r in rows:
+        assert float(r["train_return"]) == pytest.approx(float(r["return"]), rel=1e-9)
+    assert float(rows[0]["violation_sum"]) > 0
+
+
+def test_existing_run_needs_resume(tmp_path: Path) -> None:
+    run_experiment("keep-straight", "ddpg", 0, 1, tmp_path, config=FAST, progress=False)
+    with pytest.raises(FileExistsError, match="resume"):
+        run_experiment("keep-straight", "ddpg", 0, 2, tmp_path, config=FAST, progress=False)
+    with pytest.raises(FileExistsError, match="resume"):
+        run_many("keep-straight", "ddpg", [0], 2, tmp_path, config=FAST, progress=False)
+
+
+def test_resume_rejects_a_checkpoint_of_another_setup(tmp_path: Path) -> None:
+    run_experiment("keep-straight", "ddpg", 0, 2, tmp_path, config=FAST, progress=False)
+    with pytest.raises(ValueError, match="another setup"):
+        run_experiment(
+            "keep-straight", "ddpg", 0, 4, tmp_path, resume=True, progress=False, config=None
+        )
+
+
+@pytest.mark.parametrize(
+    ("task", "method"),
+    [
+        ("keep-straight", "ddpg+adr"),
+        ("intermediate-station", "ddpg"),
+        ("intermediate-station", "ddpg+shaping"),
+    ],
+)
+def test_resume_continues_to_the_uninterrupted_result(
+    tmp_path: Path, task: str, method: str
+) -> None:
+    """N episodes in one go == N/2, then resume to N: same CSV rows, same parameters, buffer."""
+    n = 24
+    whole = run_experiment(
+        task, method, 3, n, tmp_path / "whole", checkpoint_every=5, config=FAST, progress=False
+    )
+    part = tmp_path / "parts"
+    run_experiment(task, method, 3, n // 2, part, checkpoint_every=5, config=FAST, progress=False)
+    halves = run_experiment(
+        task, method, 3, n, part, resume=True, checkpoint_every=5, config=FAST, progress=False
+    )
+    assert len(_results(halves)) == n
+    assert _results(halves) == _results(whole)
+    a, b = _checkpoint_tensors(whole), _checkpoint_tensors(halves)
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    wall = [float(r["wall_time"]) for r in _rows(halves)]
+    assert wall == sorted(wall)  # counted over both segments
+
+
+def test_resume_drops_rows_written_after_the_last_checkpoint(tmp_path: Path) -> None:
+    whole = run_experiment(
+        "keep-straight",
+        "ddpg",
+        1,
+        12,
+        tmp_path / "whole",
+        checkpoint_every=4,
+        config=FAST,
+        progress=False,
+    )
+    part = tmp_path / "part"
+    d = run_experiment(
+        "keep-straight", "ddpg", 1, 8, part, checkpoint_every=4, config=FAST, progress=False
+    )
+    # Rows of episodes 8 and 9 that a run wrote before dying, with no checkpoint after them.
+    with open(d / "progress.csv", "a", newline="") as f:
+        f.write("8,-1.0,0.0,0.0,0.0,-1.0\n9,-2.0,0.0,0.0,0.0,-2.0\n")
+    run_experiment(
+        "keep-straight",
+        "ddpg",
+        1,
+        12,
+        part,
+        resume=True,
+        checkpoint_every=4,
+        config=FAST,
+        progress=False,
+    )
+    assert _results(d) == _results(whole)
+
+
+def test_finished_run_resumes_to_itself(tmp_path: Path) -> None:
+    d = run_experiment("keep-straight", "ddpg", 0, 3, tmp_path, config=FAST, progress=False)
+    before = (d / "progress.csv").read_text()
+    run_experiment("keep-straight", "ddpg", 0, 3, tmp_path, resume=True, config=FAST)
+    assert (d / "progress.csv").read_text() == before
+
+
+KILL_CONFIG = DDPGConfig(batch_size=128, learning_starts=104, update_every=1, buffer_size=5000)
+_KILLED_RUN = textwrap.dedent(
+    """
+    import sys
+    from adrctl.rl.ddpg import DDPGConfig
+    from adrctl.rl.experiment import run_experiment
+    cfg = DDPGConfig(batch_size=128, learning_starts=104, update_every=1, buffer_size=5000)
+    run_experiment("keep-straight", "ddpg+adr", 2, int(sys.argv[2]), sys.argv[1],
+                   checkpoint_every=7, config=cfg, progress=False)
+    """
+)
+
+
+def test_killed_run_keeps_its_flushed_rows_and_resumes_to_the_same_result(
+    tmp_path: Path,
+) -> None:
+    """SIGKILL mid-run: every finished episode is in the CSV; resume gives the full result."""
+    n = 40
+    script = tmp_path / "run.py"
+    script.write_text(_KILLED_RUN)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, str(script), str(killed), str(n)])
+    d = run_dir(killed, "keep-straight", "ddpg+adr", 2)
+    try:
+        while proc.poll() is None:
+            if (d / "progress.csv").exists() and len(_rows(d)) >= 10:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run finished before it could be interrupted"
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    seen = _results(d)
+    assert 10 <= len(seen) < n
+
+    # The same run here, uninterrupted (one torch thread in both processes: same numbers).
+    whole = run_experiment(
+        "keep-straight",
+        "ddpg+adr",
+        2,
+        n,
+        tmp_path / "whole",
+        checkpoint_every=7,
+        config=KILL_CONFIG,
+        progress=False,
+    )
+    reference = _results(whole)
+    assert seen == reference[: len(seen)]  # flushed rows, bitwise the uninterrupted ones
+    run_experiment(
+        "keep-straight",
+        "ddpg+adr",
+        2,
+        n,
+        killed,
+        resume=True,
+        checkpoint_every=7,
+        config=KILL_CONFIG,
+        progress=False,
+    )
+    assert _results(d) == reference
+
+
+def test_parallel_runs_match_sequential_ones_and_failures_are_reported(tmp_path: Path) -> None:
+    par = tmp_path / "par"
+    # A file where one run's directory goes: that run fails in its worker, the others finish
+    # and the failure is reported after them.
+    blocked = run_dir(par, "keep-straight", "ddpg", 2)
+    blocked.parent.mkdir(parents=True)
+    blocked.write_text("not a directory")
+    with pytest.raises(RuntimeError, match=r"1 of 6 runs failed: keep-straight/ddpg/seed2"):
+        run_many(
+            "keep-straight",
+            ["ddpg", "ddpg+adr"],
+            [0, 1, 2],
+            6,
+            par,
+            workers=2,
+            config=FAST,
+            progress=False,
+        )
+    for method, seed in [
+        ("ddpg", 0),
+        ("ddpg", 1),
+        ("ddpg+adr", 0),
+        ("ddpg+adr", 1),
+        ("ddpg+adr", 2),
+    ]:
+        d = run_dir(par, "keep-straight", method, seed)
+        seq = run_experiment(
+            "keep-straight", method, seed, 6, tmp_path / "seq", config=FAST, progress=False
+        )
+        assert len(_results(d)) == 6
+        assert _results(d) == _results(seq)
+    seeds = [run_dir(par, "keep-straight", "ddpg", s) for s in (0, 1)]
+    assert _results(seeds[0]) != _results(seeds[1])
+
+
+def test_shaping_without_a_station_is_rejected_before_anything_runs(tmp_path: Path) -> None:
+    # Reward shaping is defined by the station's potential (Section 6.2.2): keep straight has none.
+    with pytest.raises(ValueError, match="station_reward"):
+        run_many("keep-straight", ["ddpg", "ddpg+shaping"], [0], 2, tmp_path, progress=False)
+    assert not any(tmp_path.iterdir())
+
+
+def test_run_many_returns_the_run_directories_in_order(tmp_path: Path) -> None:
+    dirs = run_many(
+        "keep-straight",
+        ["ddpg+adr", "ddpg"],
+        [1, 0],
+        2,
+        tmp_path,
+        workers=1,
+        config=FAST,
+        progress=False,
+    )
+    assert [d.relative_to(tmp_path).as_posix() for d in dirs] == [
+        "keep-straight/ddpg+adr/seed1",
+        "keep-straight/ddpg+adr/seed0",
+        "keep-straight/ddpg/seed1",
+        "keep-straight/ddpg/seed0",
+    ]
+
+
+def test_unknown_names_are_rejected_before_anything_runs(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="task"):
+        run_many("keep-curvy", "ddpg", [0], 1, tmp_path)
+    with pytest.raises(ValueError, match="method"):
+        run_experiment("keep-straight", "td3", 0, 1, tmp_path)
+    with pytest.raises(ValueError, match="episodes"):
+        run_experiment("keep-straight", "ddpg", 0, 0, tmp_path)
+    assert not any(tmp_path.iterdir())
+
+
+# ------------------------------------------------------------------------ reproduce
+
+
+@pytest.mark.experiment
+def test_reproduce_writes_the_claims_table_and_keeps_adr_exact(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Short form: tiny runs through `reproduce`. ADRCTL_EXPERIMENT=full: `reproduce --quick`."""
+    if FULL:
+        parser = argparse.ArgumentParser()
+        add_reproduce_arguments(parser)
+        args = parser.parse_args(["--quick", "--out", str(tmp_path), "--no-progress"])
+        assert reproduce_command(args) == 0
+        out = capsys.readouterr().out
+        assert "elapsed:" in out and (tmp_path / "reproduce.md").read_text() in out
+        setup = QUICK_SETUP
+        summaries = [summarize(log) for log in find_runs(tmp_path)]
+        claims = check_claims(summaries)
+    else:
+        methods = ("ddpg", "ddpg+adr", "ddpg+shaping")
+        setup = {
+            "keep-straight": ReproduceSetup(methods[:2], (0, 1), 30, FAST),
+            "intermediate-station": ReproduceSetup(methods, (0,), 20, FAST),
+        }
+        report = reproduce(tmp_path, setup=setup, workers=2, progress=False)
+        assert report.table_path.read_text() == report.markdown
+        assert all(p.exists() and p.stat().st_size > 0 for p in report.figures)
+        summaries, claims = report.summaries, report.claims
+    verdicts = {(c.task, c.claim): c.reproduced for c in claims}
+    assert len(verdicts) == 6 and None not in verdicts.values()
+    # By construction, whatever the training does: ADR keeps keep-straight exact.
+    exact = [v for (_, c), v in verdicts.items() if "round-off level in every" in c]
+    assert exact == [True]
+    n_runs = sum(len(s.methods) * len(s.seeds) for s in setup.values())
+    assert len(summaries) == n_runs
+    adr = [s for s in summaries if s.task == "keep-straight" and s.method == "ddpg+adr"]
+    assert adr and all(s.exact_episodes == s.episodes for s in adr)
+    plain = [s for s in summaries if s.task == "keep-straight" and s.method == "ddpg"]
+    assert plain and all(s.final_violation > 1e-6 for s in plain)
+    assert all(np.isfinite(s.mean_return) for s in summaries)

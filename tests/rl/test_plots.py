@@ -1,0 +1,129 @@
+"""Learning-curve figures: two panels per task, log violations, one line per method."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.lines import Line2D
+
+from adrctl.rl.experiment import CSV_COLUMNS, run_dir
+from adrctl.rl.plots import (
+    VIOLATION_FLOOR,
+    add_plot_arguments,
+    make_figure,
+    plot_command,
+    plot_runs,
+    seed_quantiles,
+    smooth_curve,
+)
+
+EPISODES = 40
+
+
+def _write_run(root: Path, task: str, method: str, seed: int, returns, violations) -> None:
+    d = run_dir(root, task, method, seed)
+    d.mkdir(parents=True)
+    with open(d / "progress.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CSV_COLUMNS)
+        for i, (r, v) in enumerate(zip(returns, violations, strict=True)):
+            w.writerow([i, repr(float(r)), repr(float(v)), repr(float(v)), f"{0.1 * i:.3f}", r])
+
+
+@pytest.fixture
+def runs(tmp_path: Path) -> dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]:
+    """Three seeds of DDPG (violations > 0) and DDPG+ADR (exact zeros) on keep straight."""
+    rng = np.random.default_rng(0)
+    data = {}
+    for seed in range(3):
+        ep = np.arange(EPISODES)
+        ddpg = (-1000 + 20 * ep + rng.normal(0, 50, EPISODES), rng.uniform(0.1, 1.0, EPISODES))
+        adr = (-100 + 2 * ep + rng.normal(0, 5, EPISODES), np.zeros(EPISODES))
+        for method, (r, v) in (("ddpg", ddpg), ("ddpg+adr", adr)):
+            _write_run(tmp_path, "keep-straight", method, seed, r, v)
+            data[(method, seed)] = (r, v)
+    return data
+
+
+def _method_lines(ax) -> dict[str, Line2D]:
+    return {ln.get_label(): ln for ln in ax.get_lines() if not ln.get_label().startswith("_")}
+
+
+def test_figure_has_a_reward_and_a_log_violation_panel_with_one_line_per_method(
+    tmp_path: Path, runs
+) -> None:
+    fig = make_figure(tmp_path, smooth=1)
+    assert len(fig.axes) == 2
+    reward_ax, violation_ax = fig.axes
+    assert reward_ax.get_yscale() == "linear"
+    assert violation_ax.get_yscale() == "log"
+    for ax in (reward_ax, violation_ax):
+        assert sorted(_method_lines(ax)) == ["DDPG (3 seeds)", "DDPG+ADR (3 seeds)"]
+
+
+def test_lines_are_the_median_across_seeds_and_zeros_sit_at_the_floor(tmp_path: Path, runs) -> None:
+    fig = make_figure(tmp_path, smooth=1)
+    reward_ax, violation_ax = fig.axes
+    for method, label in (("ddpg", "DDPG (3 seeds)"), ("ddpg+adr", "DDPG+ADR (3 seeds)")):
+        returns = np.stack([runs[(method, s)][0] for s in range(3)])
+        line = _method_lines(reward_ax)[label]
+        np.testing.assert_allclose(line.get_ydata(), np.median(returns, axis=0), rtol=1e-12)
+        np.testing.assert_array_equal(line.get_xdata(), np.arange(1, EPISODES + 1))
+    adr = _method_lines(violation_ax)["DDPG+ADR (3 seeds)"].get_ydata()
+    np.testing.assert_array_equal(adr, np.full(EPISODES, VIOLATION_FLOOR))
+    ddpg = _method_lines(violation_ax)["DDPG (3 seeds)"].get_ydata()
+    assert np.all(ddpg >= 0.1) and np.all(ddpg <= 1.0)
+    bands = violation_ax.collections  # one 25-75 % band per method
+    assert len(bands) == 2
+
+
+def test_smoothing_is_a_trailing_moving_average() -> None:
+    np.testing.assert_allclose(smooth_curve(np.array([1.0, 2, 3, 4]), 2), [1, 1.5, 2.5, 3.5])
+    np.testing.assert_allclose(smooth_curve(np.array([3.0, 0, 0, 3]), 3), [3, 1.5, 1, 1])
+    x = np.arange(7.0)
+    np.testing.assert_array_equal(smooth_curve(x, 1), x)
+
+
+def test_seed_quantiles_use_the_seeds_that_reached_each_episode() -> None:
+    med, lo, hi = seed_quantiles([np.array([1.0, 2.0, 3.0]), np.array([3.0, 4.0])])
+    np.testing.assert_allclose(med, [2.0, 3.0, 3.0])
+    np.testing.assert_allclose(lo, [1.5, 2.5, 3.0])
+    np.testing.assert_allclose(hi, [2.5, 3.5, 3.0])
+
+
+def test_several_tasks_get_a_row_each_and_task_selects_one(tmp_path: Path, runs) -> None:
+    _write_run(tmp_path, "intermediate-station", "ddpg+shaping", 0, np.ones(5), np.ones(5))
+    assert len(make_figure(tmp_path).axes) == 4
+    fig = make_figure(tmp_path, task="intermediate-station")
+    assert len(fig.axes) == 2
+    assert list(_method_lines(fig.axes[0])) == ["DDPG+shaping (1 seeds)"]
+    one_task = make_figure(tmp_path / "keep-straight")  # a task's own directory works too
+    assert len(one_task.axes) == 2
+
+
+def test_plot_runs_writes_a_png(tmp_path: Path, runs) -> None:
+    out = plot_runs(tmp_path, tmp_path / "figs" / "fig.png", smooth=5)
+    assert out == tmp_path / "figs" / "fig.png"
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_command(tmp_path: Path, runs, capsys: pytest.CaptureFixture[str]) -> None:
+    parser = argparse.ArgumentParser()
+    add_plot_arguments(parser)
+    args = parser.parse_args([str(tmp_path), "-o", str(tmp_path / "f.png"), "--smooth", "3"])
+    assert plot_command(args) == 0
+    assert capsys.readouterr().out.strip() == str(tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 0
+
+
+def test_missing_runs_and_bad_smoothing_are_reported(tmp_path: Path, runs) -> None:
+    with pytest.raises(FileNotFoundError, match=r"no progress\.csv"):
+        make_figure(tmp_path, task="keep-curvy")
+    with pytest.raises(FileNotFoundError, match="runs_dir"):
+        make_figure(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="smooth"):
+        make_figure(tmp_path, smooth=0)
