@@ -38,3 +38,40 @@ def test_unknown_command_is_rejected_with_usage(capsys):
         main(["no-such-command"])
     assert exc.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_demo_runs_end_to_end_and_reports_exact_constraints(tmp_path):
+    """The main job: model, plan, validation and a short DDPG vs DDPG+ADR run with a plot."""
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "adrctl.cli",
+            "demo",
+            "--train-episodes",
+            "1100",
+            "--episodes",
+            "300",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    text = out.stdout
+    without = float(text.split("without ADR")[1].split()[0])
+    with_adr = float(text.split("with ADR")[1].split()[0])
+    assert without > 1e-3 and with_adr <= 1e-12
+    assert "PASSED" in text and "all checks passed" in text
+    rows = {ln.split()[0]: ln.split() for ln in text.splitlines() if ln.strip().startswith("ddpg")}
+    assert set(rows) == {"ddpg", "ddpg+adr"}
+    assert float(rows["ddpg+adr"][3]) <= 1e-12  # worst episode violation with ADR
+    assert int(rows["ddpg+adr"][4]) == 1100  # every episode at round-off
+    assert (tmp_path / "keep-straight.png").stat().st_size > 10_000
+
+
+def test_demo_without_training_stops_after_validation(tmp_path):
+    assert main(["demo", "--no-train", "--episodes", "200", "--out", str(tmp_path)]) == 0
+    assert not (tmp_path / "runs").exists()

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from adrctl.rl.ddpg import DDPG, DDPGConfig
+from adrctl.rl.ddpg import DDPG, DDPGConfig, EpisodeStats, run_episode
 from adrctl.rl.envs import IntermediateStationEnv, KeepStraightEnv, ParticleWorldEnv
+from adrctl.rl.experiment import reproduce, run_experiment, run_many
 from adrctl.rl.shaping import RewardShapingWrapper
 from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
 
@@ -27,9 +28,14 @@ __all__ = [
     "ENV_IDS",
     "ADRSafetyWrapper",
     "DDPGConfig",
+    "EpisodeStats",
     "IntermediateStationEnv",
     "KeepStraightEnv",
     "ParticleWorldEnv",
     "RewardShapingWrapper",
     "WrapperOrderError",
+    "reproduce",
+    "run_episode",
+    "run_experiment",
+    "run_many",
 ]
