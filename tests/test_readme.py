@@ -37,3 +37,22 @@ def test_readme_example_runs_and_prints_the_linear_data(tmp_path):
     assert "rows=[1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 2]" in out
     g1T = re.search(r"g1T = \[(.*?)\]", out).group(1)
     np.testing.assert_allclose(np.array(g1T.split(), dtype=float), [-1.0, 0.0])
+
+
+def test_adr_and_wrapper_examples_run_and_meet_the_constraint(tmp_path):
+    blocks = _blocks("python")[1:]
+    assert len(blocks) == 2
+    script = tmp_path / "more.py"
+    script.write_text(
+        blocks[0]
+        + "\nimport numpy as np\n"
+        + "x1 = model.step([0.2, -0.5, 0.0, 0.0], a_hat)\n"
+        + "print('vy1', abs(x1[3]))\n"
+        + blocks[1]
+    )
+    out = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=True
+    ).stdout.splitlines()
+    assert float(out[0].split()[1]) <= 1e-15
+    violation, status = out[1].split()[:2]
+    assert float(violation) <= 1e-12 and status in {"inside", "optimal"}
