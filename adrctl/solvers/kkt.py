@@ -26,6 +26,7 @@ violation `min_u ||G_red u - d_red||`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -197,24 +198,73 @@ def _min_violation(G_red: FloatArray, d_red: FloatArray, scale: float, rtol: flo
 KKT_CONDITION_LIMIT = 1e12
 """Above this 1-norm condition estimate the full KKT matrix is treated as rank deficient."""
 
+_KKT_REGULARISATION = 1e-14
+"""Relative size delta / ||KKT|| of the quasi-definite shift of the screening factorisation."""
+
+
+DENSE_KKT_LIMIT = 4000
+"""Largest ill-conditioned reduced KKT system solved densely (LAPACK) instead of raising."""
+
 
 def _kkt_matrix(W: sp.spmatrix, A: sp.spmatrix) -> sp.csc_matrix:
     return sp.bmat([[2.0 * W, A.T], [A, None]], format="csc")
+
+
+def _condition_screen(KKT: sp.csc_matrix, n: int) -> float:
+    """1-norm condition estimate of KKT from the LU factors of `KKT + delta diag(I_n, -I_m)`.
+
+    SuperLU must never see an exactly singular matrix: on some singular KKT matrices
+    (redundant constraint rows, a singular reduced Hessian) `scipy.sparse.linalg.splu` reads
+    out of bounds and kills the interpreter (SIGSEGV, seen with scipy 1.17.1) instead of
+    raising "Factor is exactly singular". The shifted matrix is quasi-definite for a positive
+    semi-definite W, hence nonsingular and safe to factorise; it differs from KKT by
+    delta = 1e-14 ||KKT||_1, so a singular KKT gives an estimate of order 1e14 and a
+    well-conditioned one about its own condition number. Only a matrix that passes
+    `KKT_CONDITION_LIMIT` here is factorised itself. Returns inf when the shifted matrix
+    cannot be factorised either.
+    """
+    N = KKT.shape[0]
+    scale = float(spla.norm(KKT, 1)) if KKT.nnz else 0.0
+    delta = _KKT_REGULARISATION * max(scale, 1.0)
+    shift = np.concatenate([np.full(n, delta), np.full(N - n, -delta)])
+    try:
+        lu = spla.splu((KKT + sp.diags(shift)).tocsc())
+    except RuntimeError:
+        return math.inf
+    inverse = spla.LinearOperator(
+        KKT.shape, matvec=lu.solve, rmatvec=lambda v: lu.solve(v, trans="T"), dtype=np.float64
+    )
+    with np.errstate(all="ignore"):
+        cond = float(spla.onenormest(inverse)) * scale
+    return cond if np.isfinite(cond) else math.inf
 
 
 def _kkt_solve(W: sp.spmatrix, A: sp.spmatrix, b: FloatArray, n: int) -> FloatArray:
     """Sparse LU solve of the KKT system with independent rows, refined once."""
     KKT = _kkt_matrix(W, A)
     rhs = np.concatenate([np.zeros(n), b])
-    try:
-        lu = spla.splu(KKT)
-    except RuntimeError as exc:
-        raise SolverError(
-            "solve_kkt: the reduced KKT matrix is singular; R + (terms of Q) must be "
-            "positive definite on the null space of the constraints"
-        ) from exc
-    sol = lu.solve(rhs)
-    sol += lu.solve(rhs - KKT @ sol)  # one step of iterative refinement
+    singular = SolverError(
+        "solve_kkt: the reduced KKT matrix is singular; R + (terms of Q) must be "
+        "positive definite on the null space of the constraints"
+    )
+    if _condition_screen(KKT, n) > KKT_CONDITION_LIMIT:
+        # Never hand a possibly singular matrix to SuperLU (see _condition_screen): an
+        # ill-conditioned but nonsingular reduced system is solved densely by LAPACK instead.
+        if KKT.shape[0] > DENSE_KKT_LIMIT:
+            raise singular
+        dense = KKT.toarray()
+        try:
+            sol = sla.solve(dense, rhs)
+        except (sla.LinAlgError, ValueError) as exc:
+            raise singular from exc
+        sol += sla.solve(dense, rhs - dense @ sol)
+    else:
+        try:
+            lu = spla.splu(KKT)
+        except RuntimeError as exc:
+            raise singular from exc
+        sol = lu.solve(rhs)
+        sol += lu.solve(rhs - KKT @ sol)  # one step of iterative refinement
     if not np.isfinite(sol).all():
         raise SolverError("solve_kkt: the KKT solve returned non-finite values")
     return np.asarray(sol, dtype=np.float64)
@@ -225,21 +275,17 @@ def _well_conditioned_solve(
 ) -> FloatArray | None:
     """Solve with every row kept when the KKT matrix is clearly nonsingular, else None.
 
-    The 1-norm condition number is estimated from the LU factors (`onenormest`, a few
-    solves); redundant rows make the matrix singular or its estimate huge, and the caller
-    then runs the dense rank-revealing path.
+    The 1-norm condition number is estimated first on a shifted, always nonsingular copy
+    (`_condition_screen`: `onenormest`, a few solves); redundant rows make the matrix
+    singular and its estimate huge, and the caller then runs the dense rank-revealing path.
+    Only a matrix that passes is factorised (SuperLU may crash on a singular one).
     """
     KKT = _kkt_matrix(W, A)
+    if _condition_screen(KKT, n) > KKT_CONDITION_LIMIT:
+        return None
     try:
         lu = spla.splu(KKT)
     except RuntimeError:
-        return None
-    inverse = spla.LinearOperator(
-        KKT.shape, matvec=lu.solve, rmatvec=lambda v: lu.solve(v, trans="T"), dtype=np.float64
-    )
-    with np.errstate(all="ignore"):
-        cond = float(spla.onenormest(inverse)) * float(spla.norm(KKT, 1))
-    if not np.isfinite(cond) or cond > KKT_CONDITION_LIMIT:
         return None
     rhs = np.concatenate([np.zeros(n), b_dyn, bG])
     sol = lu.solve(rhs)
