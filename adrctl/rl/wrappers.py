@@ -8,6 +8,10 @@ needs that state and reports into `info`.
 Per step: the policy's action is cast to float64 (a new array, the caller's is never touched),
 corrected by the plan (`ADRPlan.correct`, or with a bounded action space `correct_bounded`, the
 lexicographic projection of paper Section 5.2) and sent as float64 to the environment below.
+The common steps are short cuts of exactly that: at a stage the plan leaves unconstrained
+(rank 0) the action passes unchanged without calling the plan, and with bounds an ADR action
+that already lies in them (within the projector's `tol`, the fast path of `project`) is executed
+without building a QP.
 The plan is built at reset and rebuilt, from the current step on (`t0 = t`), whenever the
 environment posts new constraints (its `constraints_version` changes).
 
@@ -22,6 +26,7 @@ scalars, strings or fixed-shape arrays, and it pickles (the plan and projector a
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from time import perf_counter
 from typing import Any, Literal
@@ -30,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 from adrctl._validation import FloatArray, check_array
-from adrctl.errors import ModelError, SolverError
+from adrctl.errors import DimensionError, ModelError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.rl.envs.particle_world import ResetNeededError
 from adrctl.rl.envs.timeline import constraints_tail
@@ -38,6 +43,10 @@ from adrctl.solvers.adr import ADRPlan
 from adrctl.solvers.lexqp import Box, LexicographicProjector, correct_bounded
 
 _REQUIRED = ("dynamics", "constraints", "state", "t")
+_F64 = np.dtype(np.float64)
+_ndarray = np.ndarray
+_sqrt = math.sqrt
+_isfinite = math.isfinite
 
 
 class WrapperOrderError(ModelError):
@@ -49,11 +58,22 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
 
     `info` adds, per step:
 
-    - `"policy_action"`: the action received, as float64, shape (nu,);
-    - `"corrected_action"`: the action executed by the environment below, float64, shape (nu,);
-    - `"adr_residual"`: `||Na a + Ns x + n1||` at the executed action, the stacked residual of
-      the current stage's constraints and the constraint-to-go (0 when no constraint is ahead;
-      > 0 when the constraints cannot be met any more, e.g. out of reach with bounded actions);
+    - `"policy_action"`: the action received, as float64, shape (nu,) (a new array);
+    - `"corrected_action"`: the action executed by the environment below, float64, shape (nu,)
+      (the very array sent to it, new at every step; nothing inside the wrapper refers to it);
+    - `"adr_residual"`: `||Na a + Ns x + n1||` at the executed action `a`, the stacked residual
+      of the current stage's constraints and the constraint-to-go (0 outside the plan and at
+      stages without rows; > 0 when the constraints cannot be met any more, e.g. out of reach
+      with bounded actions). When the executed action is ADR's own (status "unbounded",
+      "inside", or "failed" under `on_failure="unbounded"`), that residual is the
+      least-squares minimum over actions, which the correction attains, and it is reported
+      from the plan as the value of `plan.expected_residual(t, x) = ||H_t x + h_t||` (exactly
+      0.0 where `H_t` has no rows, e.g. when the stage's stacked `Na` has full row rank; else
+      the compressed rows the action cannot remove); it equals the measured value up to
+      round-off and the rank tolerance `rtol`.
+      After a projection ("optimal", "fallback:<solver>", "failed" with the level-1 point) it
+      is measured at the executed action (`BoundedCorrection.residual`). The environment's
+      own `"constraint_violation"` is always measured on the states and actions;
     - `"qp_status"`: "unbounded" (no action bounds, no QP), "inside" (the ADR action lay in the
       bounds), "optimal" (lexicographic QP solved by the primary backend), "fallback:<solver>"
       (solved by a fallback backend) or "failed" (see `on_failure`).
@@ -101,6 +121,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         gym.Wrapper.__init__(self, env)
         _check_no_action_wrapper_below(env)
         base = env.unwrapped
+        self._base = base  # read at every step: cached, not looked up through the chain
         missing = [name for name in _REQUIRED if not hasattr(base, name)]
         if missing:
             raise ModelError(
@@ -116,6 +137,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         self.on_failure = on_failure
         self.rtol = float(rtol)
         self.nu = int(space.shape[0])
+        self._shape: tuple[int, ...] = (self.nu,)
         low = np.asarray(space.low, dtype=np.float64)
         high = np.asarray(space.high, dtype=np.float64)
         finite = bool(np.isfinite(low).any() or np.isfinite(high).any())
@@ -134,12 +156,15 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         self.safety_calls = 0
         self._version: Any = None
         self._planned: tuple[Any, Any, int] | None = None  # (constraints, dynamics, t) planned
+        # Per stage of the plan, what `correct` needs (see `_stage_data`).
+        self._stages: list[_StageData | None] = []
+        self._xshape: tuple[int, ...] = ()
 
     # -- the plan ------------------------------------------------------------------------------
 
     def _build_plan(self) -> None:
         """Plan the remaining constraints from the current step t (stage 0 = absolute t)."""
-        base = self.env.unwrapped
+        base = self._base
         t = int(base.t)  # type: ignore[attr-defined]
         constraints: LinearConstraints = base.constraints  # type: ignore[attr-defined]
         dynamics: LinearDynamics | Sequence[LinearDynamics] = base.dynamics  # type: ignore[attr-defined]
@@ -156,7 +181,10 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         self._planned = (constraints, dynamics, t)
         if not isinstance(dynamics, LinearDynamics):
             dynamics = list(dynamics)[t:]
-        self.plan = ADRPlan(dynamics, constraints_tail(constraints, t), rtol=self.rtol, t0=t)
+        plan = ADRPlan(dynamics, constraints_tail(constraints, t), rtol=self.rtol, t0=t)
+        self.plan = plan
+        self._stages = [_stage_data(plan, k) for k in range(plan.horizon)]
+        self._xshape = (plan.nx,)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -170,27 +198,64 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
 
     def correct(self, action: Any) -> tuple[FloatArray, FloatArray, float, str]:
         """The action that `step` would execute now: (policy, corrected, residual, status)."""
-        base = self.env.unwrapped
-        if self.plan is None:
+        plan = self.plan
+        if plan is None:
             raise ResetNeededError("ADRSafetyWrapper: call reset() before step()")
+        base = self._base
         if getattr(base, "constraints_version", None) != self._version:
             self._build_plan()
-        plan = self.plan
-        if plan is None:  # pragma: no cover - set by _build_plan
-            raise ResetNeededError("ADRSafetyWrapper: no plan")
-        a = check_array("action", action, (self.nu,), copy=True)
-        x = np.asarray(base.state, dtype=np.float64)  # type: ignore[attr-defined]
-        t = int(base.t)  # type: ignore[attr-defined]
-        if self.projector is None:
-            corrected = plan.correct(t, x, a)
-            return a, corrected, _stage_residual(plan, t, x, corrected), "unbounded"
+            plan = self.plan
+            if plan is None:  # pragma: no cover - set by _build_plan
+                raise ResetNeededError("ADRSafetyWrapper: no plan")
+        # The policy's action as a new float64 array (never the caller's).
+        if type(action) is _ndarray and action.dtype.kind in "fiu":
+            a = action.astype(_F64)  # always a copy
+            if a.shape != self._shape:
+                check_array("action", action, self._shape)  # raises the standard message
+        else:
+            a = check_array("action", action, self._shape, copy=True)
+        x = base.state  # type: ignore[attr-defined]
+        if type(x) is not _ndarray or x.dtype is not _F64:
+            x = np.asarray(x, dtype=_F64)
+        t = base.t  # type: ignore[attr-defined]
+        if type(t) is not int:
+            t = int(t)
+        k = t - plan.t0
+        stages = self._stages
+        stage = stages[k] if 0 <= k < len(stages) else None
+        if stage is None or stage[0]:
+            # Rank 0 or outside the plan: ADRPlan.correct returns the action unchanged, bit for
+            # bit, as a new array; so does this shortcut, after the same checks of x and a.
+            corrected = a.copy()
+            done = x.shape == self._xshape and _isfinite(sum(a.tolist()) + sum(x.tolist()))
+        else:
+            done = False
+        if not done:  # a constrained stage, or a bad input (or sums that overflowed)
+            try:
+                corrected = plan.correct(t, x, a)
+            except DimensionError:
+                check_array("action", a, self._shape)  # name the action if it is the culprit
+                raise
+        # ||H_k x + h_k||, what ADR's action leaves (see the class docstring).
+        if stage is None or stage[1] is None:
+            residual = 0.0
+        elif stage[3]:  # one row: a dot product
+            residual = abs(float(stage[1].dot(x)) + stage[2])
+        else:
+            r = stage[1].dot(x)
+            r += stage[2]
+            residual = _sqrt(r.dot(r))
+        projector = self.projector
+        if projector is None:
+            return a, corrected, residual, "unbounded"
+        if projector._gap(corrected) <= projector.tol:  # in the bounds: executed as is, no QP
+            return a, corrected, residual, "inside"
         try:
-            bc = correct_bounded(plan, t, x, a, self.projector)
+            bc = correct_bounded(plan, t, x, a, projector)
         except SolverError:
             if self.on_failure == "raise":
                 raise
-            corrected = plan.correct(t, x, a)
-            return a, corrected, _stage_residual(plan, t, x, corrected), "failed"
+            return a, corrected, residual, "failed"
         proj = bc.projection
         if not proj.found:
             status = "failed"
@@ -200,7 +265,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             status = f"fallback:{proj.solver}"
         else:
             status = "optimal"
-        return a, np.array(bc.action, dtype=np.float64), float(bc.residual), status
+        return a, bc.action, bc.residual, status
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Correct `action` (never modified) and step the environment with the float64 result."""
@@ -211,17 +276,27 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         obs, reward, terminated, truncated, info = self.env.step(corrected)
         info = dict(info)
         info["policy_action"] = policy
-        info["corrected_action"] = corrected.copy()
+        info["corrected_action"] = corrected
         info["adr_residual"] = residual
         info["qp_status"] = status
         return obs, reward, terminated, truncated, info
 
 
-def _stage_residual(plan: ADRPlan, t: int, x: FloatArray, a: FloatArray) -> float:
-    k = t - plan.t0
-    if not 0 <= k < plan.horizon or plan.Na[k].shape[0] == 0:
-        return 0.0
-    return float(np.linalg.norm(plan.Na[k] @ a + plan.Ns[k] @ x + plan.n1[k]))
+# (passes, H_k, h_k, one_row) of stage k: whether it passes actions unchanged (rank 0), and the
+# rows of the residual ||H_k x + h_k|| that ADR's action leaves there (H_k None when that is
+# identically 0; a single row is kept as a vector and a float, the cheapest to evaluate).
+_StageData = tuple[bool, FloatArray | None, Any, bool]
+
+
+def _stage_data(plan: ADRPlan, k: int) -> _StageData | None:
+    """The per-stage data of `correct`; None for a rank-0 stage without residual rows."""
+    passes = plan.rank[k] == 0
+    H, h = plan.H[k], plan.h[k]
+    if H.shape[0] == 0:
+        return None if passes else (False, None, None, False)
+    if H.shape[0] == 1:
+        return (passes, H[0], float(h[0]), True)
+    return (passes, H, h, False)
 
 
 def _check_no_action_wrapper_below(env: gym.Env[Any, Any]) -> None:

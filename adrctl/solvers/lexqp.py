@@ -20,6 +20,7 @@ import math
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from operator import sub
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -484,11 +485,41 @@ class LexicographicProjector:
         self._C, self._d = action_set.rows
         lo, hi = action_set.lower, action_set.upper
         self._has_box = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
+        # Membership test of `_gap` for a pure box (no general rows): the bounds as floats,
+        # one pair when they are the same for every coordinate (Box(0, 1) of the MPE actions).
+        self._box: tuple[list[float], list[float]] | None = None
+        self._box_uniform: tuple[float, float] | None = None
+        if action_set._A_unit.shape[0] == 0:  # zero rows of A (0 <= b) constrain nothing
+            lo_l, hi_l = lo.tolist(), hi.tolist()
+            self._box = (lo_l, hi_l)
+            if len(set(lo_l)) <= 1 and len(set(hi_l)) <= 1 and lo_l:
+                self._box_uniform = (lo_l[0], hi_l[0])
 
     @property
     def chain(self) -> tuple[str, ...]:
         """Backends in the order they are tried: the primary one, then the fallbacks."""
         return (self.solver, *self.fallback)
+
+    def _gap(self, a: FloatArray) -> float:
+        """How far `a` lies outside D: `max(C a - d)` over the unit rows (-inf without rows).
+
+        The cheap membership test of the fast path (`a` lies in D up to `tol` when the gap is
+        `<= tol`); `a` must already be a finite float64 array of shape (nu,) (not checked).
+        For a box it compares the coordinates with the bounds directly, with the same floating
+        point operations as the rows `a_i - upper_i` and `lower_i - a_i`, so the value is
+        exactly that of `C a - d`.
+        """
+        uniform = self._box_uniform
+        if uniform is not None:
+            v = a.tolist()
+            return max(max(v) - uniform[1], uniform[0] - min(v))
+        box = self._box
+        if box is not None:
+            v = a.tolist()
+            if not v:
+                return -math.inf
+            return max(max(map(sub, v, box[1])), max(map(sub, box[0], v)))
+        return max((self._C @ a - self._d).tolist())  # a is finite: no NaN; faster than .max()
 
     # -- data per (P, weights) ---------------------------------------------------------------
 
@@ -699,16 +730,14 @@ class LexicographicProjector:
         """
         try:
             a = np.asarray(a_hat, dtype=np.float64)
-            ok = a.shape == self._shape and math.isfinite(a @ a)
+            ok = a.shape == self._shape and math.isfinite(a.dot(a))
         except (TypeError, ValueError):
             ok = False
         if not ok:
             a = check_array("a_hat", a_hat, (self._nu,))
         stage = self._stage(P, weights)
         # Fast path: already in D (up to tol).
-        if not self._d.size:
-            return Projection(a.copy(), True, _INSIDE, None, False, "inside", 0.0, 0.0, 0.0)
-        gap = max((self._C @ a - self._d).tolist())  # a is finite: no NaN; faster than .max()
+        gap = self._gap(a)
         if gap <= self.tol:
             return Projection(
                 a.copy(), True, _INSIDE, None, False, "inside", 0.0, 0.0, max(gap, 0.0)
@@ -831,35 +860,49 @@ def correct_bounded(
     weights=plan.S[k])` with `k = t - plan.t0`. At a stage outside the plan, or of rank 0,
     there is no constraint part: the result is the Euclidean projection of `a_hat` (which
     is `a` there) onto D, i.e. level 2 alone, and the residual is that of the stage's rows
-    (0 outside the plan).
+    (0 outside the plan). When `a_hat` lies in D (the usual case) no QP runs and the
+    residual is computed once, since both actions are the same.
 
     Raises:
         DimensionError: bad shapes or time (from the plan or the projector).
         SolverError: see `LexicographicProjector.project`.
     """
-    if projector.action_set.nu != plan.nu:
+    if projector._nu != plan.nu:
         raise DimensionError(
             f"projector: expected an action set in R^{plan.nu} like the plan, "
             f"got R^{projector.action_set.nu}"
         )
-    a_hat = np.asarray(plan.correct(t, x, a), dtype=np.float64)
-    k = int(t) - int(plan.t0)
-    x_arr = check_array("x", x, (plan.nx,))
-    if 0 <= k < int(plan.horizon) and int(plan.rank[k]) > 0:
+    # plan.correct checks t, x and a (shapes, finiteness) and returns a new float64 array.
+    a_hat = plan.correct(t, x, a)
+    if type(x) is not np.ndarray or x.dtype != np.float64:
+        x = check_array("x", x, (plan.nx,))  # a list, float32, ...: converted once more
+    k = int(t) - plan.t0
+    rows = plan.Na[k].shape[0] if 0 <= k < plan.horizon else 0
+    gap = projector._gap(a_hat)
+    if gap <= projector.tol:  # fast path of `project`: no QP, the action is a_hat itself
+        res = Projection(
+            a_hat.copy(), True, _INSIDE, None, False, "inside", 0.0, 0.0, max(gap, 0.0)
+        )
+        if not rows:
+            return BoundedCorrection(res.action, res, 0.0, a_hat, 0.0)
+        r = plan.Na[k].dot(a_hat)
+        r += plan.Ns[k].dot(x) + plan.n1[k]
+        residual = math.sqrt(r.dot(r))
+        return BoundedCorrection(res.action, res, residual, a_hat, residual)
+    if rows and plan.rank[k] > 0:
         res = projector.project(a_hat, plan.P[k], weights=plan.S[k])
     else:
         res = projector.project(
             a_hat, _NO_P[plan.nu] if plan.nu < len(_NO_P) else np.zeros((plan.nu, 0))
         )
-    if 0 <= k < int(plan.horizon):
-        Na, Ns, n1 = plan.Na[k], plan.Ns[k], plan.n1[k]
-        base = Ns @ x_arr + n1
-        after = Na @ res.action + base
-        before = Na @ a_hat + base
-        residual = math.sqrt(float(after @ after))
-        unbounded = math.sqrt(float(before @ before))
-    else:
-        residual = unbounded = 0.0
+    if not rows:
+        return BoundedCorrection(res.action, res, 0.0, a_hat, 0.0)
+    Na = plan.Na[k]
+    base = plan.Ns[k].dot(x) + plan.n1[k]
+    after = Na.dot(res.action) + base
+    before = Na.dot(a_hat) + base
+    residual = math.sqrt(after.dot(after))
+    unbounded = math.sqrt(before.dot(before))
     return BoundedCorrection(res.action, res, residual, a_hat, unbounded)
 
 

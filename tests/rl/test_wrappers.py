@@ -10,7 +10,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 import adrctl.rl
-from adrctl.errors import ModelError, SolverError
+from adrctl.errors import DimensionError, ModelError, SolverError
 from adrctl.models import LinearConstraints
 from adrctl.rl.envs import IntermediateStationEnv
 from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
@@ -396,3 +396,180 @@ def test_safety_time_counts_every_corrected_step():
         env.step(env.action_space.sample())
     assert env.safety_calls == 10
     assert 0.0 < env.safety_seconds < 10.0
+
+
+def _stage_measure(plan, t, x, a):
+    """(||Na a + Ns x + n1||, a size for the round-off) of absolute step t's stacked rows."""
+    k = t - plan.t0
+    if not 0 <= k < plan.horizon:
+        return 0.0, 1.0
+    Na, Ns, n1 = plan.Na[k], plan.Ns[k], plan.n1[k]
+    size = 1.0 + np.abs(Na) @ np.abs(a) + np.abs(Ns) @ np.abs(x) + np.abs(n1)
+    return float(np.linalg.norm(Na @ a + Ns @ x + n1)), float(np.max(size, initial=1.0))
+
+
+def _face_policy(space, rng):
+    """Random actions, a third of their entries on the faces of a bounded Box, and often
+    a3 = a4 on one face (the ADR action then lies outside by round-off only)."""
+    a = _policy(space, rng, np.float64)
+    if np.all(np.isfinite(space.low)):
+        on = rng.random(a.shape) < 0.33
+        a[on] = np.where(rng.random(a.shape) < 0.5, space.low, space.high)[on]
+        if rng.random() < 0.3:
+            a[3:5] = space.low[3] if rng.random() < 0.5 else space.high[3]
+    return a
+
+
+@pytest.mark.parametrize(("env_id", "variant", "bounds"), CASES)
+def test_adr_residual_is_the_stacked_residual_at_the_executed_action(env_id, variant, bounds):
+    env = ADRSafetyWrapper(gym.make(env_id, variant=variant, action_bounds=bounds))
+    base = env.unwrapped
+    rng = np.random.default_rng(11)
+    zeros = 0
+    for ep in range(4):
+        env.reset(seed=ep)
+        for _ in range(26):
+            x, t = base.state.copy(), base.t
+            _, _, _, _, info = env.step(_face_policy(env.action_space, rng))
+            measured, size = _stage_measure(env.plan, t, x, info["corrected_action"])
+            assert abs(info["adr_residual"] - measured) <= 1e-12 * size
+            k = t - env.plan.t0
+            if env.plan.H[k].shape[0] == 0 and info["qp_status"] in {"unbounded", "inside"}:
+                assert info["adr_residual"] == 0.0  # full row rank: identically zero
+                zeros += 1
+    assert zeros >= 4 * 20
+
+
+@pytest.mark.parametrize("variant", ["openai", "mpe2"])
+def test_adr_residual_reports_an_infeasible_posted_constraint(variant):
+    # p_x(x_11) = 5, posted at t = 10: out of one step's reach in mpe2 (the action cannot move
+    # the position in the same step), met exactly in openai (unbounded actions).
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0", variant=variant, action_bounds=None))
+    base = env.unwrapped
+    rng = np.random.default_rng(12)
+    env.reset(seed=3)
+    for _ in range(10):
+        env.step(_policy(env.action_space, rng))
+    base.post_constraints(
+        LinearConstraints([np.eye(4)[:1]], [np.zeros((1, 5))], [np.array([-5.0])]), t0=11
+    )
+    x = base.state.copy()
+    _, _, _, _, info = env.step(_policy(env.action_space, rng))
+    measured, size = _stage_measure(env.plan, 10, x, info["corrected_action"])
+    assert abs(info["adr_residual"] - measured) <= 1e-12 * size
+    if variant == "mpe2":
+        assert info["adr_residual"] > 1.0
+        assert info["adr_residual"] == pytest.approx(info["constraint_violation"], rel=1e-12)
+        assert info["adr_residual"] == pytest.approx(abs(base.state[0] - 5.0), rel=1e-12)
+    else:
+        assert info["adr_residual"] <= 1e-12 and info["constraint_violation"] <= 1e-12
+
+
+@pytest.mark.parametrize(("env_id", "variant", "bounds"), CASES)
+def test_every_step_executes_exactly_what_the_plan_and_the_projection_give(env_id, variant, bounds):
+    # The wrapper's shortcuts (rank-0 stages, actions already in the box) against the
+    # definition: plan.correct, then correct_bounded when bounded, computed before the step.
+    from adrctl.solvers.lexqp import correct_bounded
+
+    env = ADRSafetyWrapper(gym.make(env_id, variant=variant, action_bounds=bounds))
+    base = env.unwrapped
+    rng = np.random.default_rng(13)
+    statuses, near = set(), 0
+    for ep in range(4):
+        env.reset(seed=ep)
+        for _ in range(26):
+            a = _face_policy(env.action_space, rng).astype(np.float32)
+            x, t = base.state.copy(), base.t
+            if env.projector is None:
+                expected = env.plan.correct(t, x, a)
+            else:
+                ref = correct_bounded(env.plan, t, x, a, env.projector)
+                expected = ref.action
+                near += 0.0 < env.projector._gap(ref.unbounded_action) <= env.projector.tol
+            _, _, _, _, info = env.step(a)
+            np.testing.assert_array_equal(info["corrected_action"], expected)
+            np.testing.assert_array_equal(info["policy_action"], a.astype(np.float64))
+            if env.projector is not None:
+                assert (info["qp_status"] == "inside") == ref.projection.inside
+                if not ref.projection.inside:
+                    assert info["adr_residual"] == ref.residual
+            statuses.add(info["qp_status"])
+    if bounds is None:
+        assert statuses == {"unbounded"}
+    else:  # some ADR actions lay outside the box by round-off: "inside" (within tol) as well
+        assert "inside" in statuses and statuses <= {"inside", "optimal"} and near > 0
+
+
+class _Recorder(gym.Wrapper):
+    """A pass-through wrapper (not an action wrapper) that keeps the actions it receives."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.received = []
+
+    def step(self, action):
+        self.received.append(action)
+        return self.env.step(action)
+
+
+def test_corrected_action_in_info_is_the_new_array_sent_to_the_environment():
+    for bounds in ((0.0, 1.0), None):
+        recorder = _Recorder(gym.make("adrctl/KeepStraight-v0", action_bounds=bounds))
+        env = ADRSafetyWrapper(recorder)
+        env.reset(seed=4)
+        a = np.array([0.1, 0.9, 0.4, 0.6, 0.3], dtype=np.float32)
+        infos = [env.step(a)[4] for _ in range(8)]  # constrained and pass-through stages
+        for i, info in enumerate(infos):
+            assert info["corrected_action"] is recorder.received[i]
+            assert info["corrected_action"].dtype == np.float64
+            assert not np.shares_memory(info["corrected_action"], info["policy_action"])
+            assert not np.shares_memory(info["corrected_action"], a)
+            assert not any(
+                np.shares_memory(info["corrected_action"], other["corrected_action"])
+                for other in infos[:i]
+            )
+        np.testing.assert_array_equal(infos[7]["corrected_action"], a.astype(np.float64))
+
+
+@pytest.mark.parametrize("bounds", [(0.0, 1.0), None])
+@pytest.mark.parametrize("steps", [0, 7])  # a constrained stage, and a pass-through one
+def test_bad_actions_and_states_raise_naming_the_argument_at_every_stage(bounds, steps):
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0", action_bounds=bounds))
+    env.reset(seed=5)
+    for _ in range(steps):
+        env.step(np.full(5, 0.5))
+    bad = [
+        (np.array([0.5, np.nan, 0.5, 0.5, 0.5]), r"action: expected finite values.*\(1,\)"),
+        (np.array([0.5, 0.5, 0.5, np.inf, 0.5], dtype=np.float32), "action: expected finite"),
+        (np.zeros(4), r"action: expected shape \(5,\), got \(4,\)"),
+        (np.zeros((1, 5)), r"action: expected shape \(5,\), got \(1, 5\)"),
+        (np.zeros(5, dtype=complex), "action: expected a real array, got dtype complex128"),
+        ("abcde", "action: expected a real array"),
+        ([0.5, 0.5, None, 0.5, 0.5], "action: expected"),
+    ]
+    for action, message in bad:
+        with pytest.raises(DimensionError, match=message):
+            env.step(action)
+    assert env.unwrapped.t == steps  # nothing was executed
+    listed = env.correct([0.5, 0.5, 0.5, 0.5, 0.5])[1]
+    np.testing.assert_array_equal(listed, env.correct(np.full(5, 0.5))[1])
+    np.testing.assert_array_equal(
+        env.correct(np.full(5, 1, dtype=np.int64))[1], env.correct(np.ones(5))[1]
+    )
+    env.unwrapped.state = np.array([0.0, np.nan, 0.0, 0.0])
+    with pytest.raises(DimensionError, match="x: expected finite"):
+        env.step(np.full(5, 0.5))
+    env.unwrapped.state = np.zeros(3)
+    with pytest.raises(DimensionError, match=r"x: expected shape \(4,\)"):
+        env.step(np.full(5, 0.5))
+
+
+def test_huge_finite_actions_pass_unchanged_where_nothing_is_constrained():
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0", action_bounds=None))
+    env.reset(seed=6)
+    for _ in range(7):
+        env.step(np.zeros(5))
+    huge = np.array([1e300, -1e300, 1e300, 1e300, 0.0])  # its squared sums overflow
+    policy, corrected, residual, status = env.correct(huge)
+    np.testing.assert_array_equal(corrected, huge)
+    assert residual == 0.0 and status == "unbounded" and corrected is not policy

@@ -149,6 +149,128 @@ def test_action_inside_the_set_is_returned_unchanged_as_a_copy():
     assert a_hat[0] == 0.5
 
 
+def _sets_for_the_gap(rng, nu):
+    """Uniform and mixed boxes (some infinite bounds), a polytope with a zero row, and the
+    random sets of `random_set` (boxes, polytopes, intersections)."""
+    lo, hi = -rng.uniform(0.1, 1.5, nu), rng.uniform(0.1, 1.5, nu)
+    lo[rng.random(nu) < 0.3] = -np.inf
+    hi[rng.random(nu) < 0.3] = np.inf
+    zero_row = np.vstack([np.zeros((1, nu)), rng.standard_normal((2, nu))])
+    return [
+        Box(0.0, 1.0, shape=(nu,)),
+        Box(-np.inf, np.inf, shape=(nu,)),
+        Box(lo, hi),
+        Polytope(zero_row, [1.0, 2.0, 2.0]),
+        random_set(rng, nu),
+    ]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=SEEDS)
+def test_fast_membership_gap_equals_the_largest_row_violation_exactly(seed):
+    # `_gap` (the fast path's membership test) must give bit for bit max(C a - d) of the
+    # unit rows, so the fast path decides "inside" exactly as the full test does.
+    rng = np.random.default_rng(seed)
+    nu = int(rng.integers(1, 7))
+    for D in _sets_for_the_gap(rng, nu):
+        proj = LexicographicProjector(D)
+        C, d = D.rows
+        for a in (
+            rng.normal(0.0, 1.5, nu),
+            np.clip(rng.normal(0.5, 1.0, nu), 0.0, 1.0),  # on the bounds of Box(0, 1)
+            np.clip(rng.normal(0.0, 1.0, nu), D.lower, D.upper) + rng.choice([0, 1e-17], nu),
+        ):
+            expected = max((C @ a - d).tolist()) if d.size else -np.inf
+            assert proj._gap(a) == expected
+            assert max(proj._gap(a), 0.0) == D.violation(a)
+
+
+def test_actions_within_tol_of_the_set_take_the_fast_path_with_their_violation():
+    proj = LexicographicProjector(Box(0.0, 1.0, shape=(3,)))
+    P = np.linalg.qr(np.array([[1.0], [1.0], [0.0]]))[0]
+    for a_hat, violation in (([0.2, 1.0 + 4e-10, 0.0], 4e-10), ([-3e-17, 0.5, 0.5], 3e-17)):
+        res = proj.project(np.array(a_hat), P)
+        assert res.inside and res.solver is None and np.array_equal(res.action, a_hat)
+        assert res.violation == pytest.approx(violation, rel=1e-6)
+    outside = proj.project(np.array([0.2, 1.0 + 1e-6, 0.0]), P)
+    assert outside.status == "solved" and outside.violation <= 1e-9
+
+
+def _random_bounded_plan(rng):
+    """A random plan (nx = 3, nu = 4) with constraints at stages 0 and 2, horizon 4."""
+    nx, nu = 3, 4
+    dyn = LinearDynamics(
+        Fs=0.5 * rng.standard_normal((nx, nx)), Fa=rng.standard_normal((nx, nu)),
+        f1=0.1 * rng.standard_normal(nx),
+    )  # fmt: skip
+    rows = [1, 0, 2, 0]
+    lc = LinearConstraints(
+        [0.3 * rng.standard_normal((c, nx)) for c in rows],
+        [rng.standard_normal((c, nu)) for c in rows],
+        [0.2 * rng.standard_normal(c) for c in rows],
+    )
+    return ADRPlan(dyn, lc)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=SEEDS, metric=st.sampled_from(["paper", "residual"]))
+def test_correct_bounded_equals_the_projection_of_the_adr_action_with_measured_residuals(
+    seed, metric
+):
+    # The fast path (a_hat in D) and the QP path of correct_bounded against their definition:
+    # project(plan.correct(...)) and the stacked residuals measured at both actions.
+    rng = np.random.default_rng(seed)
+    plan = _random_bounded_plan(rng)
+    proj = LexicographicProjector(Box(-1.0, 1.0, shape=(4,)), metric=metric)
+    for t in range(-1, plan.horizon + 1):
+        x = rng.standard_normal(3)
+        a = rng.uniform(-1.2, 1.2, 4) * rng.choice([0.1, 1.0])  # inside D, or near its faces
+        out = correct_bounded(plan, t, x, a, proj)
+        a_hat = plan.correct(t, x, a)
+        k = t - plan.t0
+        if 0 <= k < plan.horizon and plan.rank[k] > 0:
+            ref = proj.project(a_hat, plan.P[k], weights=plan.S[k])
+        else:
+            ref = proj.project(a_hat, np.zeros((4, 0)))
+        assert np.array_equal(out.unbounded_action, a_hat)
+        assert np.array_equal(out.action, ref.action) and out.action is not out.unbounded_action
+        assert out.projection.status == ref.status and out.projection.levels == ref.levels
+        assert out.projection.violation == ref.violation
+        assert (out.projection.f1, out.projection.f2) == (ref.f1, ref.f2)
+        if 0 <= k < plan.horizon:
+            Na, Ns, n1 = plan.Na[k], plan.Ns[k], plan.n1[k]
+            scale = 1e-12 * (1.0 + np.abs(Na).sum() + np.abs(Ns).sum() + np.abs(n1).sum())
+            assert abs(out.residual - np.linalg.norm(Na @ out.action + Ns @ x + n1)) <= scale
+            assert abs(out.unbounded_residual - np.linalg.norm(Na @ a_hat + Ns @ x + n1)) <= scale
+        else:
+            assert out.residual == out.unbounded_residual == 0.0
+        if ref.inside:
+            assert out.residual == out.unbounded_residual
+
+
+def test_correct_bounded_converts_and_checks_the_state_as_before():
+    plan = station_plan([0.0, 0.0])
+    proj = LexicographicProjector(Box(0.0, 1.0, shape=(5,)))
+    a = np.full(5, 0.5)
+    x = np.array([0.1, -0.2, 0.4, -0.2])
+    x32 = x.astype(np.float32)
+    for t in (0, 3):  # a QP, then the fast path outside the plan
+        ref = correct_bounded(plan, t, x, a, proj)
+        got = correct_bounded(plan, t, x.tolist(), a, proj)
+        assert np.array_equal(got.action, ref.action) and got.residual == ref.residual
+        ref32 = correct_bounded(plan, t, x32.astype(np.float64), a, proj)
+        got32 = correct_bounded(plan, t, x32, a, proj)
+        assert np.array_equal(got32.action, ref32.action) and got32.residual == ref32.residual
+    with pytest.raises(DimensionError, match="x: expected a real array"):
+        correct_bounded(plan, 3, x.astype(complex), a, proj)  # outside the plan too
+    with pytest.raises(DimensionError, match=r"x: expected shape \(4,\)"):
+        correct_bounded(plan, 0, np.zeros(3), a, proj)
+    with pytest.raises(DimensionError, match="x: expected finite"):
+        correct_bounded(plan, 3, np.full(4, np.nan), a, proj)
+    with pytest.raises(DimensionError, match="projector: expected an action set in R\\^5"):
+        correct_bounded(plan, 0, x, np.zeros(5), LexicographicProjector(Box(0.0, 1.0, (4,))))
+
+
 # ---------------------------------------------------------------------------------------------
 # (c): lexicographic optimality against an independent solve
 # ---------------------------------------------------------------------------------------------
