@@ -7,11 +7,19 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from adrctl.errors import AdrctlError, DimensionError, InfeasibleError, ModelError, SolverError
+from adrctl.errors import (
+    AdrctlError,
+    ConfigError,
+    DimensionError,
+    InfeasibleError,
+    ModelError,
+    SolverError,
+)
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 
 __all__ = [
     "AdrctlError",
+    "ConfigError",
     "DimensionError",
     "InfeasibleError",
     "LinearConstraints",

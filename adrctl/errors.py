@@ -23,8 +23,19 @@ class InfeasibleError(AdrctlError, ValueError):
         self.residual = float(residual)
 
 
+class ConfigError(AdrctlError, ValueError):
+    """An option or configuration value is unknown or out of range."""
+
+
 class SolverError(AdrctlError, ValueError):
     """A numerical backend is unknown, missing or failed."""
 
 
-__all__ = ["AdrctlError", "DimensionError", "InfeasibleError", "ModelError", "SolverError"]
+__all__ = [
+    "AdrctlError",
+    "ConfigError",
+    "DimensionError",
+    "InfeasibleError",
+    "ModelError",
+    "SolverError",
+]

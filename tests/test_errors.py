@@ -128,3 +128,15 @@ def test_check_time_accepts_python_and_numpy_integers_in_range() -> None:
 def test_check_time_messages(t: object, match: str) -> None:
     with pytest.raises(DimensionError, match=match):
         check_time("t", t, 0, 5)
+
+
+def test_bad_rl_configuration_raises_config_error_naming_the_field():
+    from adrctl.errors import ConfigError
+    from adrctl.rl.ddpg import DDPGConfig
+    from adrctl.rl.experiment import parse_seeds
+
+    assert issubclass(ConfigError, AdrctlError) and issubclass(ConfigError, ValueError)
+    with pytest.raises(ConfigError, match=r"DDPGConfig\.gamma: expected a value in \[0, 1\]"):
+        DDPGConfig(gamma=2.0)
+    with pytest.raises(ConfigError, match="seeds: expected"):
+        parse_seeds("zero-four")

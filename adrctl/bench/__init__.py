@@ -37,6 +37,7 @@ from typing import Any
 
 from adrctl.bench.machine import describe, machine_info
 from adrctl.bench.threads import limit_threads
+from adrctl.errors import ConfigError
 
 FIGURES = ("online", "batch", "backward", "bounded", "overhead")
 
@@ -348,7 +349,7 @@ def run_benchmarks(
     """
     unknown = [f for f in figures if f not in FIGURES]
     if unknown:
-        raise ValueError(f"figures: expected names from {FIGURES}, got {unknown}")
+        raise ConfigError(f"figures: expected names from {FIGURES}, got {unknown}")
     start = time.perf_counter()
     results: dict[str, Any] = {
         "config": asdict(config),

@@ -62,7 +62,7 @@ from numpy.typing import NDArray
 from torch import nn
 
 from adrctl._validation import check_array
-from adrctl.errors import DimensionError
+from adrctl.errors import ConfigError, DimensionError
 
 StoreMode = Literal["executed", "policy"]
 
@@ -118,33 +118,33 @@ class DDPGConfig:
         }
         for name, value in positive.items():
             if not value > 0:
-                raise ValueError(f"DDPGConfig.{name}: expected a positive value, got {value!r}")
+                raise ConfigError(f"DDPGConfig.{name}: expected a positive value, got {value!r}")
         if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"DDPGConfig.gamma: expected a value in [0, 1], got {self.gamma!r}")
+            raise ConfigError(f"DDPGConfig.gamma: expected a value in [0, 1], got {self.gamma!r}")
         if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"DDPGConfig.tau: expected a value in (0, 1], got {self.tau!r}")
+            raise ConfigError(f"DDPGConfig.tau: expected a value in (0, 1], got {self.tau!r}")
         for name, value in (
             ("exploration_noise", self.exploration_noise),
             ("actor_reg", self.actor_reg),
         ):
             if not value >= 0:
-                raise ValueError(f"DDPGConfig.{name}: expected a value >= 0, got {value!r}")
+                raise ConfigError(f"DDPGConfig.{name}: expected a value >= 0, got {value!r}")
         if self.grad_clip is not None and not self.grad_clip > 0:
-            raise ValueError(
+            raise ConfigError(
                 f"DDPGConfig.grad_clip: expected a positive value or None, got {self.grad_clip!r}"
             )
         if self.learning_starts is not None and self.learning_starts < 1:
-            raise ValueError(
+            raise ConfigError(
                 "DDPGConfig.learning_starts: expected an integer >= 1 or None, "
                 f"got {self.learning_starts!r}"
             )
         if self.store not in ("executed", "policy"):
-            raise ValueError(
+            raise ConfigError(
                 f'DDPGConfig.store: expected "executed" or "policy", got {self.store!r}'
             )
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
         if not self.hidden_sizes or min(self.hidden_sizes) < 1:
-            raise ValueError(
+            raise ConfigError(
                 "DDPGConfig.hidden_sizes: expected one or more positive widths, "
                 f"got {self.hidden_sizes!r}"
             )
@@ -490,7 +490,7 @@ class DDPG:
         """
         cfg = self.config
         if len(self.buffer) == 0:
-            raise ValueError("update: the replay buffer is empty; observe transitions first")
+            raise ConfigError("update: the replay buffer is empty; observe transitions first")
         b = self.buffer.sample(self.rng, cfg.batch_size)
 
         # Critic: regress Q(s, a) on r + gamma * (1 - terminated) * Q'(s', mu'(s')).
@@ -557,7 +557,7 @@ class DDPG:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict` returned; the config must match this agent's."""
         if DDPGConfig.from_dict(state["config"]) != self.config:
-            raise ValueError(
+            raise ConfigError(
                 "state: its DDPGConfig differs from this agent's; build the agent with "
                 f"DDPGConfig.from_dict(state['config']) (found {state['config']})"
             )

@@ -49,6 +49,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from adrctl.errors import ConfigError
 from adrctl.rl.ddpg import DDPG, DDPGConfig, EpisodeStats, run_episode
 
 TASKS: dict[str, str] = {
@@ -82,7 +83,7 @@ _CHECKPOINT_FORMAT = 1
 def _check_choice(name: str, value: str, choices: Iterable[str]) -> None:
     choices = tuple(choices)
     if value not in choices:
-        raise ValueError(f"{name}: expected one of {', '.join(choices)}, got {value!r}")
+        raise ConfigError(f"{name}: expected one of {', '.join(choices)}, got {value!r}")
 
 
 def _env_id(task: str) -> str:
@@ -91,7 +92,7 @@ def _env_id(task: str) -> str:
         return TASKS[task]
     if task in gym.registry:
         return task
-    raise ValueError(
+    raise ConfigError(
         f"task: expected one of {', '.join(TASKS)} or a registered gymnasium id, got {task!r}"
     )
 
@@ -148,7 +149,7 @@ def _truncate_csv(path: Path, rows: int) -> None:
         lines = f.readlines()
     keep = lines[: 1 + rows]
     if len(keep) < 1 + rows:
-        raise ValueError(
+        raise ConfigError(
             f"{path}: expected at least {rows} episode rows to resume from, found {len(keep) - 1}"
         )
     tmp = path.with_name(path.name + ".tmp")
@@ -208,9 +209,9 @@ def run_experiment(
     _check_choice("method", method, METHODS)
     _check_choice("variant", variant, VARIANTS)
     if isinstance(episodes, bool) or int(episodes) != episodes or episodes < 1:
-        raise ValueError(f"episodes: expected an integer >= 1, got {episodes!r}")
+        raise ConfigError(f"episodes: expected an integer >= 1, got {episodes!r}")
     if int(checkpoint_every) != checkpoint_every or checkpoint_every < 1:
-        raise ValueError(f"checkpoint_every: expected an integer >= 1, got {checkpoint_every!r}")
+        raise ConfigError(f"checkpoint_every: expected an integer >= 1, got {checkpoint_every!r}")
     episodes, checkpoint_every, seed = int(episodes), int(checkpoint_every), int(seed)
     config = DDPGConfig() if config is None else config
     meta = _meta(task, method, seed, variant, config)
@@ -233,7 +234,7 @@ def run_experiment(
         if resume and ckpt_path.exists():
             ckpt = torch.load(ckpt_path, weights_only=True)
             if ckpt["meta"] != meta:
-                raise ValueError(
+                raise ConfigError(
                     f"{ckpt_path}: the checkpoint was written by another setup; "
                     f"expected {meta}, found {ckpt['meta']}"
                 )
@@ -366,7 +367,7 @@ def run_many(
     method_list = [methods] if isinstance(methods, str) else list(methods)
     seed_list = [int(s) for s in seeds]
     if not tasks or not method_list or not seed_list:
-        raise ValueError("run_many: expected at least one task, one method and one seed")
+        raise ConfigError("run_many: expected at least one task, one method and one seed")
     jobs = [
         {
             "task": t,
@@ -389,7 +390,7 @@ def run_many(
 def _run_jobs(jobs: list[dict[str, Any]], *, workers: int, progress: bool) -> list[Path]:
     """Run `run_experiment(**job)` for every job, `workers` processes at a time."""
     if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise ValueError(f"workers: expected an integer >= 1, got {workers!r}")
+        raise ConfigError(f"workers: expected an integer >= 1, got {workers!r}")
     built: set[tuple[str, str, str]] = set()
     for job in jobs:  # fail here, before any process starts
         key = (job["task"], job["method"], job["variant"])
@@ -486,7 +487,7 @@ def read_progress(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         reader = csv.reader(f)
         header = next(reader, None)
         if header is None:
-            raise ValueError(f"{path}: expected a CSV header, found an empty file")
+            raise ConfigError(f"{path}: expected a CSV header, found an empty file")
         rows = [r for r in reader if len(r) == len(header)]
     data = np.array(rows, dtype=np.float64).reshape(len(rows), len(header))
     return {name: data[:, j] for j, name in enumerate(header)}
@@ -562,7 +563,7 @@ def summarize(log: RunLog) -> RunSummary:
     """Summary numbers of one run."""
     n = len(log.returns)
     if n == 0:
-        raise ValueError(f"{log.task}/{log.method}/seed{log.seed}: no episodes logged")
+        raise ConfigError(f"{log.task}/{log.method}/seed{log.seed}: no episodes logged")
     tail = max(1, n // 10)
     return RunSummary(
         task=log.task,
@@ -840,20 +841,20 @@ def parse_seeds(text: str) -> list[int]:
     seeds: set[int] = set()
     parts = [p.strip() for p in str(text).split(",")]
     if not any(parts):
-        raise ValueError(f"seeds: expected e.g. '0-4' or '0,2,5-7', got {text!r}")
+        raise ConfigError(f"seeds: expected e.g. '0-4' or '0,2,5-7', got {text!r}")
     for part in parts:
         if not part:
-            raise ValueError(f"seeds: empty item in {text!r}")
+            raise ConfigError(f"seeds: empty item in {text!r}")
         lo_text, sep, hi_text = part.partition("-")
         try:
             lo = int(lo_text)
             hi = int(hi_text) if sep else lo
         except ValueError as exc:
-            raise ValueError(
+            raise ConfigError(
                 f"seeds: expected integers or ranges like '0-4', got {part!r} in {text!r}"
             ) from exc
         if lo < 0 or hi < lo:
-            raise ValueError(f"seeds: expected a range 'a-b' with 0 <= a <= b, got {part!r}")
+            raise ConfigError(f"seeds: expected a range 'a-b' with 0 <= a <= b, got {part!r}")
         seeds.update(range(lo, hi + 1))
     return sorted(seeds)
 

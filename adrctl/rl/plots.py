@@ -20,6 +20,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from adrctl.errors import ConfigError
 from adrctl.rl.experiment import RunLog, find_runs
 
 VIOLATION_FLOOR = 1e-18
@@ -82,7 +83,7 @@ def make_figure(
         where = f" for task {task!r}" if task is not None else ""
         raise FileNotFoundError(f"runs_dir: no progress.csv found under {runs_dir}{where}")
     if smooth is not None and (int(smooth) != smooth or smooth < 1):
-        raise ValueError(f"smooth: expected an integer >= 1 or None, got {smooth!r}")
+        raise ConfigError(f"smooth: expected an integer >= 1 or None, got {smooth!r}")
     tasks = sorted({log.task for log in logs})
     window = _auto_window(logs) if smooth is None else int(smooth)
 
