@@ -147,11 +147,16 @@ def env_steps(rounds: int, episodes: int) -> dict[str, Any]:
             row["env_step_us"] = v.inner.step_seconds / v.inner.steps * 1e6
             row["wrapped_step_us"] = (v.outer.step_seconds - outer0[v.name]) / n * 1e6
         out["variants"][v.name] = row
+    _add_slowdowns(out)
+    return out
+
+
+def _add_slowdowns(out: dict[str, Any]) -> None:
+    """Add to each wrapped variant its slowdown: raw steps/s over wrapped steps/s."""
     for kind in ("unbounded", "bounded"):
         raw = out["variants"][kind]["steps_per_s"]
         wrapped = out["variants"][f"{kind}+adr"]["steps_per_s"]
         out["variants"][f"{kind}+adr"]["slowdown"] = raw / wrapped
-    return out
 
 
 def ddpg_steps(rounds: int, episodes: int, warmup_steps: int) -> dict[str, Any]:
@@ -219,10 +224,7 @@ def ddpg_steps(rounds: int, episodes: int, warmup_steps: int) -> dict[str, Any]:
             else:
                 row["safety_seconds_fraction"] = None
         out["variants"][v.name] = row
-    for kind in ("unbounded", "bounded"):
-        raw = out["variants"][kind]["steps_per_s"]
-        wrapped = out["variants"][f"{kind}+adr"]["steps_per_s"]
-        out["variants"][f"{kind}+adr"]["slowdown"] = raw / wrapped
+    _add_slowdowns(out)
     return out
 
 
