@@ -140,3 +140,20 @@ def test_bad_rl_configuration_raises_config_error_naming_the_field():
         DDPGConfig(gamma=2.0)
     with pytest.raises(ConfigError, match="seeds: expected"):
         parse_seeds("zero-four")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("batch_size", 2.5, "batch_size: expected an integer"),
+        ("buffer_size", 0, "buffer_size: expected a positive value"),
+        ("gamma", "0.9", "gamma: expected a number"),
+        ("hidden_sizes", 64, "hidden_sizes: expected a tuple"),
+    ],
+)
+def test_ddpg_config_rejects_wrong_types_and_sizes(field, value, message):
+    from adrctl.errors import ConfigError
+    from adrctl.rl.ddpg import DDPGConfig
+
+    with pytest.raises(ConfigError, match=message):
+        DDPGConfig(**{field: value})

@@ -92,7 +92,13 @@ class ConstraintSchedule:
         m = self.model
         label = name or f"constraint {len(self._entries)}"
         if callable(expr) and not isinstance(expr, (cs.SX, cs.MX)):
-            expr = expr(m.x, m.u)
+            try:
+                expr = expr(m.x, m.u)
+            except TypeError as exc:
+                raise ModelError(
+                    f"expr: expected a CasADi expression or a callable (x, u) -> expression; "
+                    f"calling it with (x, u) failed: {exc}"
+                ) from exc
         g = as_expression(label, expr, m.x)
         if g.size2() != 1 and g.size1() == 1:
             g = g.T

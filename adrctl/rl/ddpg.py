@@ -107,6 +107,18 @@ class DDPGConfig:
     """Action written to the buffer: "executed" (corrected, default) or "policy" (raw)."""
 
     def __post_init__(self) -> None:
+        for name in ("batch_size", "buffer_size", "episode_length", "update_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ConfigError(f"DDPGConfig.{name}: expected an integer, got {value!r}")
+        for name in ("actor_lr", "critic_lr", "gamma", "tau", "exploration_noise", "actor_reg"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+                raise ConfigError(f"DDPGConfig.{name}: expected a number, got {value!r}")
+        if not isinstance(self.hidden_sizes, (tuple, list)):
+            raise ConfigError(
+                f"DDPGConfig.hidden_sizes: expected a tuple of widths, got {self.hidden_sizes!r}"
+            )
         positive = {
             "actor_lr": self.actor_lr,
             "critic_lr": self.critic_lr,

@@ -927,7 +927,7 @@ def train_command(args: argparse.Namespace) -> int:
             variant=args.variant,
             progress=not args.no_progress,
         )
-    except (ValueError, FileExistsError) as exc:  # bad input: nothing ran
+    except (ValueError, OSError) as exc:  # bad input (values, --out): nothing ran
         print(f"adrctl train: {exc}", file=sys.stderr)
         return 2
     except RuntimeError as exc:  # some runs failed; the others are complete

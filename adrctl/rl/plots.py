@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -167,7 +168,14 @@ def add_plot_arguments(parser: argparse.ArgumentParser) -> None:
 
 def plot_command(args: argparse.Namespace) -> int:
     """Run `adrctl plot`; print the path written. Returns the exit code."""
-    out = plot_runs(args.runs, args.output, task=args.task, smooth=args.smooth)
+    if Path(args.output).suffix.lower() != ".png":
+        print(f"adrctl plot: -o/--output: expected a .png file, got {args.output}", file=sys.stderr)
+        return 2
+    try:
+        out = plot_runs(args.runs, args.output, task=args.task, smooth=args.smooth)
+    except (ValueError, OSError) as exc:  # bad input: a missing directory, task or window
+        print(f"adrctl plot: {exc}", file=sys.stderr)
+        return 2
     print(out)
     return 0
 

@@ -352,8 +352,10 @@ class ADRPlan:
         out = A.dot(MT)
         out += X.dot(KT)
         out += W[:, -1]
-        fo = out.ravel()
-        if out.dtype is not _F64 or not _isfinite(fo.dot(fo)):
+        # The inputs are checked too: BLAS GEMM skips zero entries of MT, so a NaN action
+        # multiplied only by zeros would not reach the output.
+        fo, fa, fx = out.ravel(), A.ravel(), X.ravel()
+        if out.dtype is not _F64 or not _isfinite(fo.dot(fo) + fa.dot(fa) + fx.dot(fx)):
             self._check_batch(X, A)
         return out
 

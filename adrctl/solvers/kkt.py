@@ -383,7 +383,11 @@ def solve_kkt(
         z, lam_keep = sol[: lay.n], sol[lay.n :]
         used = "scipy.sparse.linalg.splu"
     else:
-        problem = qp.Problem(P=sp.csc_matrix(2.0 * W), q=np.zeros(lay.n), A=A_keep, b=b_keep)
+        P_qp: Any = sp.csc_matrix(2.0 * W)
+        A_qp: Any = A_keep
+        if solver not in getattr(qp, "sparse_solvers", ()):  # e.g. quadprog, daqp: dense only
+            P_qp, A_qp = P_qp.toarray(), A_keep.toarray()
+        problem = qp.Problem(P=P_qp, q=np.zeros(lay.n), A=A_qp, b=b_keep)
         try:
             solution = qp.solve_problem(problem, solver=solver, **dict(solver_options or {}))
         except Exception as exc:  # backends raise their own exception types

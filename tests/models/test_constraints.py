@@ -479,3 +479,15 @@ def test_expand_dynamics_repeats_one_and_checks_lists() -> None:
     other = LinearDynamics(Fs=np.eye(3), Fa=np.ones((3, 1)))
     with pytest.raises(DimensionError, match=r"^dynamics\[1\]: expected nx=2, nu=1, got nx=3"):
         expand_dynamics([d, other], 2)
+
+
+def test_callable_of_the_wrong_arity_raises_model_error_naming_expr():
+    import casadi as cs
+
+    from adrctl.errors import ModelError
+    from adrctl.models import ConstraintSchedule, SymbolicModel
+
+    x, u = cs.SX.sym("x", 2), cs.SX.sym("u", 1)
+    m = SymbolicModel.discrete(x, u, cs.vertcat(x[0] + u, x[1]))
+    with pytest.raises(ModelError, match=r"expr: expected a CasADi expression or a callable"):
+        ConstraintSchedule(m, 3).add(lambda x_: x_[0], at=1)

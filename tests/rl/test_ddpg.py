@@ -248,10 +248,10 @@ def test_run_episode_without_learning_stores_nothing() -> None:
 
 def test_buffer_holds_the_corrected_actions_of_the_adr_wrapper() -> None:
     """Keep straight inside ADR: stored actions satisfy v_y = 0 (a3 = a4 from rest)."""
-    rl = pytest.importorskip("adrctl.rl")
-    wrappers = pytest.importorskip("adrctl.rl.wrappers")
-    env = wrappers.ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"))
-    assert rl is not None
+    import adrctl.rl  # noqa: F401  (registers the environments)
+    from adrctl.rl.wrappers import ADRSafetyWrapper
+
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"))
     agent = DDPG(env.observation_space, env.action_space, SMALL, seed=0)
     stats = run_episode(env, agent, learn=True, seed=0)
     assert stats.max_violation <= 1e-12

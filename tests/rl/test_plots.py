@@ -127,3 +127,20 @@ def test_missing_runs_and_bad_smoothing_are_reported(tmp_path: Path, runs) -> No
         make_figure(tmp_path / "nowhere")
     with pytest.raises(ValueError, match="smooth"):
         make_figure(tmp_path, smooth=0)
+
+
+def test_plot_command_reports_bad_input_in_one_line_with_exit_2(tmp_path, capsys):
+    import argparse
+
+    from adrctl.rl.plots import plot_command
+
+    missing = argparse.Namespace(
+        runs=str(tmp_path / "none"), output=str(tmp_path / "f.png"), task=None, smooth=None
+    )
+    assert plot_command(missing) == 2
+    assert "adrctl plot:" in capsys.readouterr().err
+    wrong_suffix = argparse.Namespace(
+        runs=str(tmp_path), output=str(tmp_path / "f.txt"), task=None, smooth=None
+    )
+    assert plot_command(wrong_suffix) == 2
+    assert "expected a .png file" in capsys.readouterr().err

@@ -635,3 +635,17 @@ def test_terminal_only_plan_measures_the_terminal_violation():
     assert plan.infeasibility([1.0, 1.0]) == pytest.approx(0.0, abs=1e-15)
     assert plan.infeasibility([3.0, 1.0]) == pytest.approx(2.0, rel=1e-14)
     assert_bit_identical(plan.correct(0, [0.0, 0.0], [4.0]), [4.0])
+
+
+def test_correct_batch_rejects_nan_actions_even_where_the_free_map_is_zero():
+    # nu = 1 fully constrained: M = Z Z' = 0, and BLAS GEMM skips zero entries.
+    d = LinearDynamics(Fs=np.eye(2), Fa=np.array([[0.0], [1.0]]))
+    lc = LinearConstraints(
+        Gs=[np.zeros((0, 2)), np.array([[0.0, 1.0]])],
+        Ga=[np.zeros((0, 1)), np.zeros((1, 1))],
+        g1=[np.zeros(0), np.zeros(1)],
+    )
+    plan = ADRPlan(d, lc)
+    assert plan.rank[0] == 1
+    with pytest.raises(DimensionError, match="A: expected finite"):
+        plan.correct_batch(0, np.zeros((3, 2)), np.full((3, 1), np.nan))

@@ -129,7 +129,9 @@ def test_unreachable_terminal_state_raises_infeasible_with_the_distance():
 )
 def test_qpsolvers_backend_agrees_with_the_sparse_kkt_solve(solver, options):
     if solver not in qpsolvers.available_solvers:
-        pytest.skip(f"{solver} not installed")
+        pytest.fail(
+            f"{solver} is a dependency (clarabel core, proxsuite dev) and must be installed"
+        )
     p = random_problem(5, nx=3, nu=2, horizon=5)
     ours = solve_kkt(p.dynamics, p.constraints, p.Q, p.R, p.Qf, p.x0, N=p.N)
     theirs = solve_kkt(
@@ -175,3 +177,17 @@ def test_singular_reduced_hessian_is_reported():
     lc = LinearConstraints(*none)
     with pytest.raises(SolverError, match="singular"):
         solve_kkt(d, lc, np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.ones(1))
+
+
+def test_dense_only_qpsolvers_backend_gives_the_same_solution():
+    import qpsolvers
+
+    from adrctl.solvers.validate import random_problem
+
+    if "quadprog" not in qpsolvers.available_solvers:
+        pytest.fail("quadprog is a dev dependency and must be installed")
+    p = random_problem(1)
+    ref = solve_kkt(p.dynamics, p.constraints, p.Q, p.R, p.Qf, p.x0, N=p.N)
+    dense = solve_kkt(p.dynamics, p.constraints, p.Q, p.R, p.Qf, p.x0, N=p.N, solver="quadprog")
+    np.testing.assert_allclose(dense.us, ref.us, atol=1e-8)
+    assert dense.extras["solver"] == "quadprog"

@@ -375,8 +375,8 @@ AGREEMENT_TOL = {"clarabel": 1e-6, "quadprog": 1e-6, "proxqp": 1e-5, "piqp": 1e-
 MAY_FAIL = {"proxqp": 0.10, "osqp": 0.05}
 
 
-@pytest.mark.skipif("daqp" not in INSTALLED, reason="daqp is the reference backend")
 def test_every_installed_backend_agrees_on_200_random_problems():
+    assert "daqp" in INSTALLED, "daqp is a core dependency and the reference backend"
     candidates = (random_problem(10_000 + i) for i in range(1000))
     problems = [pb for pb in candidates if pb[0].violation(pb[2]) > 1e-6][:200]
     assert len(problems) == 200
