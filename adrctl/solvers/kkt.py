@@ -36,7 +36,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from adrctl._validation import FloatArray, check_array
-from adrctl.errors import DimensionError, InfeasibleError, SolverError
+from adrctl.errors import DimensionError, InfeasibleError, ModelError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.lqr import DEFAULT_RTOL, _check_rtol, _stage_weights, trajectory_cost
 from adrctl.solvers.trajectory import Trajectory
@@ -293,6 +293,47 @@ def _well_conditioned_solve(
     return np.asarray(sol, dtype=np.float64) if np.isfinite(sol).all() else None
 
 
+DENSE_CONVEXITY_LIMIT = 3000
+"""Largest number of variables for which a non-convex stage cost is checked on the null space."""
+
+
+def _stage_costs_psd(
+    Qs: Sequence[FloatArray], Rs: Sequence[FloatArray], Ns: Sequence[FloatArray], Qf: FloatArray
+) -> bool:
+    """Whether every stage cost [[Q, N], [N', R]] and Qf is positive semidefinite."""
+    blocks = [np.block([[Q, N], [N.T, R]]) for Q, R, N in zip(Qs, Rs, Ns, strict=True)]
+    blocks.append(Qf)
+    for B in blocks:
+        if B.size and float(np.linalg.eigvalsh(B)[0]) < -1e-12 * max(1.0, float(np.abs(B).max())):
+            return False
+    return True
+
+
+def _check_reduced_hessian(W: sp.spmatrix, A: sp.spmatrix) -> None:
+    """Raise `ModelError` unless the cost is positive definite on the null space of `A`.
+
+    Called only for non-convex stage costs (a convex one needs no check beyond the KKT
+    solve); the check is dense, so larger problems are refused rather than solved blindly.
+    """
+    n = W.shape[0]
+    if n > DENSE_CONVEXITY_LIMIT:
+        raise ModelError(
+            f"Q, R, N: the stage costs are not positive semidefinite and the problem has {n} "
+            f"variables (> {DENSE_CONVEXITY_LIMIT}), too many to check that the constrained "
+            "problem is convex; use ConstrainedLQR"
+        )
+    Zn = sla.null_space(A.toarray())
+    if Zn.shape[1] == 0:
+        return
+    H = Zn.T @ (W.toarray() @ Zn)
+    low = float(np.linalg.eigvalsh(0.5 * (H + H.T))[0])
+    if low <= 1e-12 * max(1.0, float(np.abs(H).max())):
+        raise ModelError(
+            "Q, R, N: the cost is not positive definite on the null space of the constraints "
+            f"(smallest reduced eigenvalue {low:.3g}); the KKT point would not be a minimum"
+        )
+
+
 def _check_solver(solver: str) -> Any:
     import qpsolvers
 
@@ -362,6 +403,8 @@ def solve_kkt(
     lay = _Layout(T, nx, nu)
     W = _hessian(lay, Qs, Rs, Ns, Qf_arr)
     A_dyn, b_dyn, G, bG, labels = _rows(lay, steps, constraints, x0)
+    if not _stage_costs_psd(Qs, Rs, Ns, Qf_arr):
+        _check_reduced_hessian(W, sp.vstack([A_dyn, G], format="csr"))
 
     G_scale = float(spla.norm(G, np.inf)) if G.nnz else 0.0
     fast = _well_conditioned_solve(W, sp.vstack([A_dyn, G], format="csc"), b_dyn, bG, lay.n)

@@ -191,3 +191,19 @@ def test_dense_only_qpsolvers_backend_gives_the_same_solution():
     dense = solve_kkt(p.dynamics, p.constraints, p.Q, p.R, p.Qf, p.x0, N=p.N, solver="quadprog")
     np.testing.assert_allclose(dense.us, ref.us, atol=1e-8)
     assert dense.extras["solver"] == "quadprog"
+
+
+def test_a_cost_not_convex_on_the_constraints_null_space_is_refused_not_solved():
+    from adrctl.errors import ModelError
+    from adrctl.models import ConstraintSchedule, double_integrator
+
+    m = double_integrator(2)
+    lc = ConstraintSchedule(m, 10).add(m.x[2:4], at=[1, 2]).linearize()
+    x0 = np.array([1.0, 2.0, 0.0, 0.0])
+    with pytest.raises(ModelError, match="not positive definite on the null space"):
+        solve_kkt(m.linearize(), lc, np.eye(4), -np.eye(2), None, x0)
+    # an indefinite stage cost that the constraints make convex is still solved
+    R = np.diag([1.0, -0.5])
+    lc_fix = ConstraintSchedule(m, 3).add(m.u[1], at=[0, 1, 2]).linearize()
+    sol = solve_kkt(m.linearize(), lc_fix, np.eye(4), R, None, x0)
+    np.testing.assert_allclose(sol.us[:, 1], 0.0, atol=1e-12)
