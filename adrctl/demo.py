@@ -79,11 +79,23 @@ def rollout_figures(episodes: int = 1000, seed: int = 0, variant: str = "openai"
     )
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `adrctl demo`."""
-    parser.add_argument("--episodes", type=int, default=1000, help="random-action rollouts")
     parser.add_argument(
-        "--train-episodes", type=int, default=5000, help="DDPG training episodes per method"
+        "--episodes", type=_positive_int, default=1000, help="random-action rollouts"
+    )
+    parser.add_argument(
+        "--train-episodes",
+        type=_positive_int,
+        default=5000,
+        help="DDPG training episodes per method",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--variant", choices=["openai", "mpe2"], default="openai")
