@@ -20,13 +20,7 @@ FREE = gym.spaces.Box(-np.inf, np.inf, (5,), np.float32)
 SMALL = DDPGConfig(batch_size=16, learning_starts=16, update_every=4, buffer_size=1000)
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Any:
-    """Tiny networks: one thread is fastest, and two spin badly on a loaded 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _feed(agent: DDPG, n: int, seed: int = 0) -> None:

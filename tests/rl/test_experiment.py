@@ -11,7 +11,6 @@ import sys
 import textwrap
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -43,13 +42,7 @@ FULL = os.environ.get("ADRCTL_EXPERIMENT", "").lower() == "full"
 FAST = DDPGConfig(batch_size=32, learning_starts=104, update_every=5, buffer_size=5000)
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Any:
-    """Runs use one torch thread, as `run_experiment` and the worker processes do."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _rows(directory: Path) -> list[dict[str, str]]:
