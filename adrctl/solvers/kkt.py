@@ -403,11 +403,12 @@ def solve_kkt(
     lay = _Layout(T, nx, nu)
     W = _hessian(lay, Qs, Rs, Ns, Qf_arr)
     A_dyn, b_dyn, G, bG, labels = _rows(lay, steps, constraints, x0)
+    A_full = sp.vstack([A_dyn, G], format="csc")  # every row: dynamics, then constraints
     if not _stage_costs_psd(Qs, Rs, Ns, Qf_arr):
-        _check_reduced_hessian(W, sp.vstack([A_dyn, G], format="csr"))
+        _check_reduced_hessian(W, A_full)
 
     G_scale = float(spla.norm(G, np.inf)) if G.nnz else 0.0
-    fast = _well_conditioned_solve(W, sp.vstack([A_dyn, G], format="csc"), b_dyn, bG, lay.n)
+    fast = _well_conditioned_solve(W, A_full, b_dyn, bG, lay.n)
     if fast is not None:
         # Every row independent (well-conditioned KKT matrix): no dense rank test needed.
         keep = np.arange(G.shape[0])
@@ -417,7 +418,7 @@ def solve_kkt(
         keep = _independent_rows(G_red, G_scale, rtol)
     dropped = np.setdiff1d(np.arange(G.shape[0]), keep)
 
-    A_keep = sp.vstack([A_dyn, G[keep]], format="csc")
+    A_keep = A_full if not dropped.size else sp.vstack([A_dyn, G[keep]], format="csc")
     b_keep = np.concatenate([b_dyn, bG[keep]])
     m = A_keep.shape[0]
 
@@ -458,7 +459,6 @@ def solve_kkt(
     lam_G = np.zeros(G.shape[0])
     lam_G[keep] = lam_keep[A_dyn.shape[0] : m]
     lam_dyn = lam_keep[: A_dyn.shape[0]]
-    A_full = sp.vstack([A_dyn, G], format="csr")
     lam_full = np.concatenate([lam_dyn, lam_G])
     stationarity = 2.0 * (W @ z) + A_full.T @ lam_full
     primal = A_full @ z - np.concatenate([b_dyn, bG])
