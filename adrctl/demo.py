@@ -66,12 +66,14 @@ def random_rollouts(
     return worst
 
 
-def rollout_figures(episodes: int = 1000, seed: int = 0, variant: str = "openai") -> RolloutFigures:
-    """Keep straight on the particle model: random rollouts with and without ADR."""
-    model = particle(variant)  # type: ignore[arg-type]
-    dynamics = model.linearize()
-    constraints = keep_straight(model).linearize()
-    plan = ADRPlan(dynamics, constraints)
+def rollout_figures(
+    dynamics: LinearDynamics,
+    constraints: LinearConstraints,
+    plan: ADRPlan,
+    episodes: int = 1000,
+    seed: int = 0,
+) -> RolloutFigures:
+    """The same random rollouts without and with the plan's correction."""
     return RolloutFigures(
         episodes=episodes,
         worst_uncorrected=random_rollouts(dynamics, constraints, None, episodes, seed),
@@ -156,7 +158,7 @@ def command(args: argparse.Namespace) -> int:
     ranks = [plan.rank[t] for t in range(constraints.horizon)]
     print(f"2. plan       keep straight: v_y = 0 at t = 1..5; rank of Na per step {ranks[:8]}...")
     print(f"              free direction count at t = 0: {plan.Z[0].shape[1]} of {dyn.nu}")
-    figs = rollout_figures(args.episodes, args.seed, args.variant)
+    figs = rollout_figures(dyn, constraints, plan, args.episodes, args.seed)
     print(f"3. rollouts   {figs.episodes} random-action episodes, worst constraint violation")
     print(f"              {'without ADR':>12} {figs.worst_uncorrected:10.3e}")
     print(f"              {'with ADR':>12} {figs.worst_corrected:10.3e}")
