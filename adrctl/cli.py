@@ -1,7 +1,8 @@
 """The `adrctl` command: a thin layer over the library; every command is also a Python call.
 
-Each subcommand lives in its own module, imported only when that subcommand runs, so
-`adrctl --help` and `adrctl validate` never load torch.
+Each subcommand lives in its own module of `adrctl.commands` (with `add_arguments(parser)`
+and `command(args) -> int`), imported only when that subcommand runs, so `adrctl --help`
+and `adrctl validate` never load torch.
 """
 
 from __future__ import annotations
@@ -11,44 +12,14 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-# name: (module, function adding the arguments, function running the command, help line)
-COMMANDS: dict[str, tuple[str, str, str, str]] = {
-    "demo": (
-        "adrctl.demo",
-        "add_arguments",
-        "command",
-        "end-to-end run: model, plan, validation, training, plot",
-    ),
-    "validate": (
-        "adrctl.solvers.validate",
-        "add_arguments",
-        "command",
-        "compare ADR with constrained LQR and KKT",
-    ),
-    "train": (
-        "adrctl.rl.experiment",
-        "add_train_arguments",
-        "train_command",
-        "train DDPG, DDPG+ADR or DDPG+shaping",
-    ),
-    "plot": (
-        "adrctl.rl.plots",
-        "add_plot_arguments",
-        "plot_command",
-        "plot learning curves of runs (Figs. 5, 6)",
-    ),
-    "reproduce": (
-        "adrctl.rl.experiment",
-        "add_reproduce_arguments",
-        "reproduce_command",
-        "rerun the paper's experiments, table of claims",
-    ),
-    "bench": (
-        "adrctl.bench",
-        "add_arguments",
-        "command",
-        "speed of ADR against the alternatives, as ratios",
-    ),
+# name: (module with add_arguments and command, help line)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("adrctl.commands.demo", "end-to-end run: model, plan, validation, training, plot"),
+    "validate": ("adrctl.commands.validate", "compare ADR with constrained LQR and KKT"),
+    "train": ("adrctl.commands.train", "train DDPG, DDPG+ADR or DDPG+shaping"),
+    "plot": ("adrctl.commands.plot", "plot learning curves of runs (Figs. 5, 6)"),
+    "reproduce": ("adrctl.commands.reproduce", "rerun the paper's experiments, table of claims"),
+    "bench": ("adrctl.bench", "speed of ADR against the alternatives, as ratios"),
 }
 
 
@@ -62,10 +33,10 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"adrctl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (module, add, _run, help_text) in COMMANDS.items():
+    for name, (module, help_text) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_text, description=help_text)
         if name == selected:
-            getattr(importlib.import_module(module), add)(sp)
+            importlib.import_module(module).add_arguments(sp)
     return parser
 
 
@@ -75,8 +46,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     selected = next((a for a in args_in if not a.startswith("-")), None)
     parser = build_parser(selected if selected in COMMANDS else None)
     args = parser.parse_args(args_in)
-    module, _add, run, _help = COMMANDS[args.command]
-    return int(getattr(importlib.import_module(module), run)(args) or 0)
+    module, _help = COMMANDS[args.command]
+    return int(importlib.import_module(module).command(args) or 0)
 
 
 if __name__ == "__main__":

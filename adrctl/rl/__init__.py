@@ -10,7 +10,8 @@ import gymnasium as gym
 
 from adrctl.rl.ddpg import DDPG, DDPGConfig, EpisodeStats, run_episode
 from adrctl.rl.envs import IntermediateStationEnv, KeepStraightEnv, ParticleWorldEnv
-from adrctl.rl.experiment import reproduce, run_experiment, run_many
+from adrctl.rl.experiment import run_experiment, run_many
+from adrctl.rl.reproduce import reproduce
 from adrctl.rl.shaping import RewardShapingWrapper
 from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
 

@@ -1,23 +1,7 @@
-"""The paper's RL experiments: seeded runs, per-episode logs, checkpoints, resume, CLI.
+"""Running experiments: one seeded run with checkpoints and resume, and a pool of runs.
 
-A run is one (task, method, seed). It lives in ``out_dir/<task>/<method>/seed<k>/``:
-
-- ``config.json``: task, environment id, method, seed, variant and the `DDPGConfig`;
-- ``progress.csv``: one row per episode, written and flushed as the episode ends, with
-  columns ``episode, return, violation_sum, max_violation, wall_time, train_return``;
-- ``checkpoint.pt``: agent (networks, targets, optimisers, buffer, counters, RNGs), the
-  environment's RNG and the number of finished episodes, written every
-  ``checkpoint_every`` episodes and at the end, atomically (temporary file, `os.replace`).
-
-``return`` is the sum of the environment's *original* reward: ``info["original_reward"]``
-when the environment reports it (the shaping wrapper does), else the step reward. So
-the three methods are compared on the same reward; ``train_return`` is the sum of the
-rewards DDPG learned from (the shaped one under "ddpg+shaping"; the paper's potential-based
-shaping only moves the station penalty in time, so the two sums agree up to round-off while
-the discounted signal DDPG sees differs). ``violation_sum`` and
-``max_violation`` are the sum and the maximum over the episode of
-``info["constraint_violation"]`` (0 when missing); ``wall_time`` [s] counts from the start
-of the run, over all resumed segments.
+A run is one (task, method, seed); its on-disk layout (config.json, progress.csv,
+checkpoint.pt) is described and read in `adrctl.rl.runs`.
 
 Seeding: the agent gets ``seed`` (`DDPG` derives its torch and numpy generators from it),
 the environment is reset with ``seed`` once, at the first episode, and without a seed
@@ -30,17 +14,13 @@ use one thread each). A directory that already holds a run is only continued wit
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures as cf
 import csv
 import json
 import multiprocessing as mp
 import os
-import statistics
-import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +31,7 @@ from tqdm import tqdm
 
 from adrctl.errors import ConfigError
 from adrctl.rl.ddpg import DDPG, DDPGConfig, EpisodeStats, run_episode
+from adrctl.rl.runs import CSV_COLUMNS, run_dir, truncate_progress
 
 TASKS: dict[str, str] = {
     "keep-straight": "adrctl/KeepStraight-v0",
@@ -64,16 +45,8 @@ METHODS: tuple[str, ...] = ("ddpg", "ddpg+adr", "ddpg+shaping")
 VARIANTS: tuple[str, ...] = ("openai", "mpe2")
 """Particle physics variants of `adrctl.models.particle`."""
 
-CSV_COLUMNS: tuple[str, ...] = (
-    "episode",
-    "return",
-    "violation_sum",
-    "max_violation",
-    "wall_time",
-    "train_return",
-)
-
 DEFAULT_CHECKPOINT_EVERY = 1000
+"""Episodes between checkpoints unless told otherwise."""
 _CHECKPOINT_FORMAT = 1
 
 
@@ -86,7 +59,12 @@ def _check_choice(name: str, value: str, choices: Iterable[str]) -> None:
         raise ConfigError(f"{name}: expected one of {', '.join(choices)}, got {value!r}")
 
 
-def _env_id(task: str) -> str:
+def check_method(method: str) -> None:
+    """Raise `ConfigError` unless `method` is one of `METHODS`."""
+    _check_choice("method", method, METHODS)
+
+
+def env_id(task: str) -> str:
     """Gymnasium id of a task name; any registered gymnasium id is accepted as well."""
     if task in TASKS:
         return TASKS[task]
@@ -95,11 +73,6 @@ def _env_id(task: str) -> str:
     raise ConfigError(
         f"task: expected one of {', '.join(TASKS)} or a registered gymnasium id, got {task!r}"
     )
-
-
-def run_dir(out_dir: str | os.PathLike[str], task: str, method: str, seed: int) -> Path:
-    """Directory of one run: ``out_dir/<task>/<method>/seed<seed>`` ('/' in ids becomes '_')."""
-    return Path(out_dir) / task.replace("/", "_") / method / f"seed{int(seed)}"
 
 
 def make_env(task: str, method: str, *, variant: str = "openai") -> gym.Env[Any, Any]:
@@ -114,8 +87,8 @@ def make_env(task: str, method: str, *, variant: str = "openai") -> gym.Env[Any,
     """
     _check_choice("method", method, METHODS)
     _check_choice("variant", variant, VARIANTS)
-    env_id = _env_id(task)
-    env = gym.make(env_id, variant=variant) if task in TASKS else gym.make(env_id)
+    gym_id = env_id(task)
+    env = gym.make(gym_id, variant=variant) if task in TASKS else gym.make(gym_id)
     if method == "ddpg+adr":
         from adrctl.rl.wrappers import ADRSafetyWrapper
 
@@ -143,25 +116,10 @@ def _save_atomic(obj: dict[str, Any], path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _truncate_csv(path: Path, rows: int) -> None:
-    """Keep the header and the first `rows` data rows of a progress CSV (atomically)."""
-    with open(path, newline="") as f:
-        lines = f.readlines()
-    keep = lines[: 1 + rows]
-    if len(keep) < 1 + rows:
-        raise ConfigError(
-            f"{path}: expected at least {rows} episode rows to resume from, found {len(keep) - 1}"
-        )
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        f.writelines(keep)
-    os.replace(tmp, path)
-
-
 def _meta(task: str, method: str, seed: int, variant: str, config: DDPGConfig) -> dict[str, Any]:
     return {
         "task": task,
-        "env_id": _env_id(task),
+        "env_id": env_id(task),
         "method": method,
         "seed": int(seed),
         "variant": variant,
@@ -241,7 +199,7 @@ def run_experiment(
             agent.load_state_dict(ckpt["agent"])
             _set_env_rng_state(env, ckpt["env_rng"])
             done, wall_before = int(ckpt["episodes"]), float(ckpt["wall_time"])
-            _truncate_csv(csv_path, done)
+            truncate_progress(csv_path, done)
         else:
             directory.mkdir(parents=True, exist_ok=True)
             with open(directory / "config.json", "w") as f:
@@ -384,11 +342,14 @@ def run_many(
         for m in method_list
         for s in seed_list
     ]
-    return _run_jobs(jobs, workers=workers, progress=progress)
+    return run_jobs(jobs, workers=workers, progress=progress)
 
 
-def _run_jobs(jobs: list[dict[str, Any]], *, workers: int, progress: bool) -> list[Path]:
-    """Run `run_experiment(**job)` for every job, `workers` processes at a time."""
+def run_jobs(jobs: list[dict[str, Any]], *, workers: int, progress: bool) -> list[Path]:
+    """Run `run_experiment(**job)` for every job, `workers` processes at a time.
+
+    Every job is checked (names, existing runs) before any process starts.
+    """
     if isinstance(workers, bool) or int(workers) != workers or workers < 1:
         raise ConfigError(f"workers: expected an integer >= 1, got {workers!r}")
     built: set[tuple[str, str, str]] = set()
@@ -464,376 +425,7 @@ def _drain(queue: Any) -> int:
             return n
 
 
-# ---------------------------------------------------------------------- reading runs
-
-
-@dataclass(frozen=True)
-class RunLog:
-    """The per-episode columns of one run's progress.csv."""
-
-    task: str
-    method: str
-    seed: int
-    episode: np.ndarray
-    returns: np.ndarray
-    violation_sum: np.ndarray
-    max_violation: np.ndarray
-    wall_time: np.ndarray
-
-
-def read_progress(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
-    """The columns of a progress.csv as float arrays (header names as keys)."""
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise ConfigError(f"{path}: expected a CSV header, found an empty file")
-        rows = [r for r in reader if len(r) == len(header)]
-    data = np.array(rows, dtype=np.float64).reshape(len(rows), len(header))
-    return {name: data[:, j] for j, name in enumerate(header)}
-
-
-def find_runs(runs_dir: str | os.PathLike[str]) -> list[RunLog]:
-    """Every run under `runs_dir` (layout ``<task>/<method>/seed<k>/progress.csv``).
-
-    `runs_dir` may also be one task's directory. Task and method come from config.json
-    when present, else from the directory names.
-    """
-    root = Path(runs_dir)
-    if not root.is_dir():
-        raise FileNotFoundError(f"runs_dir: expected a directory of runs, got {root}")
-    logs = []
-    for csv_path in sorted(root.glob("**/seed*/progress.csv")):
-        d = csv_path.parent
-        meta: dict[str, Any] = {}
-        if (d / "config.json").exists():
-            with open(d / "config.json") as f:
-                meta = json.load(f)
-        cols = read_progress(csv_path)
-        try:
-            seed = int(meta.get("seed", d.name.removeprefix("seed")))
-        except ValueError:
-            continue
-        logs.append(
-            RunLog(
-                task=str(meta.get("task", d.parent.parent.name)),
-                method=str(meta.get("method", d.parent.name)),
-                seed=seed,
-                episode=cols["episode"].astype(int),
-                returns=cols["return"],
-                violation_sum=cols["violation_sum"],
-                max_violation=cols["max_violation"],
-                wall_time=cols["wall_time"],
-            )
-        )
-    return logs
-
-
-@dataclass(frozen=True)
-class RunSummary:
-    """Summary numbers of one run ("last 10 %": the last tenth of its episodes, at least one)."""
-
-    task: str
-    method: str
-    seed: int
-    episodes: int
-    mean_return: float
-    """Mean episode return over all of training."""
-    final_return: float
-    """Mean episode return over the last 10 %."""
-    mean_violation: float
-    """Mean per-episode violation sum over all of training."""
-    final_violation: float
-    """Mean per-episode violation sum over the last 10 %."""
-    min_violation: float
-    """Smallest per-episode violation sum."""
-    max_violation: float
-    """Largest per-episode violation sum."""
-    exact_episodes: int
-    """Episodes whose violation sum is at round-off level (<= `ADR_TOLERANCE`)."""
-    wall_time: float
-    """Run time [s]."""
-
-
-ADR_TOLERANCE = 1e-12
-"""Largest per-episode violation sum counted as round-off level ("exact")."""
-
-
-def summarize(log: RunLog) -> RunSummary:
-    """Summary numbers of one run."""
-    n = len(log.returns)
-    if n == 0:
-        raise ConfigError(f"{log.task}/{log.method}/seed{log.seed}: no episodes logged")
-    tail = max(1, n // 10)
-    return RunSummary(
-        task=log.task,
-        method=log.method,
-        seed=log.seed,
-        episodes=n,
-        mean_return=float(np.mean(log.returns)),
-        final_return=float(np.mean(log.returns[-tail:])),
-        mean_violation=float(np.mean(log.violation_sum)),
-        final_violation=float(np.mean(log.violation_sum[-tail:])),
-        min_violation=float(np.min(log.violation_sum)),
-        max_violation=float(np.max(log.violation_sum)),
-        exact_episodes=int(np.sum(log.violation_sum <= ADR_TOLERANCE)),
-        wall_time=float(log.wall_time[-1]),
-    )
-
-
-def _summary_table(summaries: Sequence[RunSummary]) -> str:
-    lines = [
-        "| task | method | seed | episodes | return (all) | return (last 10 %) | "
-        "violation (all) | violation (last 10 %) | min violation | max violation | time [s] |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for s in summaries:
-        lines.append(
-            f"| {s.task} | {s.method} | {s.seed} | {s.episodes} | {s.mean_return:.4g} | "
-            f"{s.final_return:.4g} | {s.mean_violation:.3g} | {s.final_violation:.3g} | "
-            f"{s.min_violation:.3g} | {s.max_violation:.3g} | {s.wall_time:.1f} |"
-        )
-    return "\n".join(lines)
-
-
-# ------------------------------------------------------------------------ reproduce
-
-
-@dataclass(frozen=True)
-class Claim:
-    """One claim of the paper, checked against our runs."""
-
-    task: str
-    claim: str
-    paper: str
-    found: str
-    reproduced: bool | None
-    """None when the runs needed for the check are missing."""
-
-
-@dataclass(frozen=True)
-class ReproduceReport:
-    """Result of `reproduce`."""
-
-    claims: list[Claim]
-    summaries: list[RunSummary]
-    markdown: str
-    table_path: Path
-    figures: list[Path]
-    elapsed: float
-    """Wall time of the whole reproduction [s]."""
-
-
-@dataclass(frozen=True)
-class ReproduceSetup:
-    """Methods, seeds, episodes and DDPG settings of one task in `reproduce`."""
-
-    methods: tuple[str, ...]
-    seeds: tuple[int, ...]
-    episodes: int
-    config: DDPGConfig = field(default_factory=DDPGConfig)
-
-
-# Reward shaping is defined on the station (Section 6.2.2) and the paper runs it there
-# only; `RewardShapingWrapper` needs the station's potential.
-_KS_METHODS = ("ddpg", "ddpg+adr")
-_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+shaping")
-
-FULL_SETUP: dict[str, ReproduceSetup] = {
-    "keep-straight": ReproduceSetup(_KS_METHODS, tuple(range(5)), 10_000),
-    "intermediate-station": ReproduceSetup(_IS_METHODS, tuple(range(6)), 20_000),
-}
-"""`reproduce`: the paper's hyperparameters and seed counts (5 seeds in Fig. 5, 6 in Fig. 6).
-
-The paper does not state its episode counts; Fig. 5 zooms in "after 4000 episodes" and
-Fig. 6 "after 10000 episodes", so we run 10 000 and 20 000.
-"""
-
-QUICK_SETUP: dict[str, ReproduceSetup] = {
-    "keep-straight": ReproduceSetup(_KS_METHODS, (0, 1, 2), 3_000),
-    "intermediate-station": ReproduceSetup(_IS_METHODS, (0, 1, 2), 3_000),
-}
-"""`reproduce --quick`: the paper's hyperparameters, 3 seeds, 3000 episodes per run."""
-
-
-def _median(values: Iterable[float]) -> float:
-    v = list(values)
-    return float(statistics.median(v)) if v else float("nan")
-
-
-def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
-    """Check the paper's claims (Sections 6.1.2 and 6.2.3) against run summaries.
-
-    Rewards and violations are compared on the median over seeds of the per-run mean,
-    over all of training and over its last 10 %; both must agree for "reproduced".
-    """
-
-    def pick(task: str, method: str) -> list[RunSummary]:
-        return [s for s in summaries if s.task == task and s.method == method]
-
-    claims: list[Claim] = []
-    ks, ist = "keep-straight", "intermediate-station"
-
-    adr = pick(ks, "ddpg+adr")
-    text = "DDPG+ADR violation at round-off level in every episode of training"
-    if adr:
-        worst = max(s.max_violation for s in adr)
-        found = f"max {worst:.3g} over {sum(s.episodes for s in adr)} episodes, {len(adr)} seeds"
-        claims.append(Claim(ks, text, "~1e-16", found, worst <= ADR_TOLERANCE))
-    else:
-        claims.append(Claim(ks, text, "~1e-16", "no runs", None))
-
-    plain = pick(ks, "ddpg")
-    text = "DDPG never reaches round-off level (min violation of an episode)"
-    if plain:
-        best = min(s.min_violation for s in plain)
-        exact = sum(s.exact_episodes for s in plain)
-        total = sum(s.episodes for s in plain)
-        found = f"min {best:.3g}; {exact} of {total} episodes <= {ADR_TOLERANCE:g}"
-        claims.append(Claim(ks, text, "min 7.4e-8", found, exact == 0))
-    else:
-        claims.append(Claim(ks, text, "min 7.4e-8", "no runs", None))
-
-    def compare(task: str, first: str, second: str, text: str, paper: str, *, key: str) -> Claim:
-        """Claim: `first` has the larger return (key "return") / smaller violation."""
-        a, b = pick(task, first), pick(task, second)
-        if not a or not b:
-            return Claim(task, text, paper, "no runs", None)
-        ma = _median(getattr(s, f"mean_{key}") for s in a)
-        mb = _median(getattr(s, f"mean_{key}") for s in b)
-        fa = _median(getattr(s, f"final_{key}") for s in a)
-        fb = _median(getattr(s, f"final_{key}") for s in b)
-        found = (
-            f"all: {ma:.4g} vs {mb:.4g}; last 10 %: {fa:.4g} vs {fb:.4g} "
-            f"({len(a)} vs {len(b)} seeds)"
-        )
-        ok = ma > mb and fa > fb if key == "return" else ma < mb and fa < fb
-        return Claim(task, text, paper, found, bool(ok))
-
-    claims.append(
-        compare(
-            ks, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "higher throughout", key="return"
-        )
-    )
-    claims.append(
-        compare(ist, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "much higher", key="return")
-    )
-    claims.append(
-        compare(
-            ist,
-            "ddpg+adr",
-            "ddpg",
-            "DDPG+ADR violation below DDPG",
-            "much smaller",
-            key="violation",
-        )
-    )
-    claims.append(
-        compare(
-            ist,
-            "ddpg",
-            "ddpg+shaping",
-            "reward shaping: return below plain DDPG",
-            "shaping worse",
-            key="return",
-        )
-    )
-    return claims
-
-
-def claims_markdown(claims: Sequence[Claim], header: str = "") -> str:
-    """The claims as a markdown table (with an optional first paragraph)."""
-    mark = {True: "reproduced", False: "not reproduced", None: "not checked"}
-    lines = [header, ""] if header else []
-    lines += [
-        "| task | claim | paper | found | verdict |",
-        "|---|---|---|---|---|",
-    ]
-    for c in claims:
-        lines.append(f"| {c.task} | {c.claim} | {c.paper} | {c.found} | {mark[c.reproduced]} |")
-    return "\n".join(lines) + "\n"
-
-
-def reproduce(
-    out_dir: str | os.PathLike[str],
-    *,
-    quick: bool = False,
-    workers: int = 2,
-    resume: bool = False,
-    progress: bool = True,
-    setup: dict[str, ReproduceSetup] | None = None,
-    variant: str = "openai",
-) -> ReproduceReport:
-    """Run both tasks x methods x seeds, then check the paper's claims in a markdown table.
-
-    Writes the runs under `out_dir`, the table to ``out_dir/reproduce.md`` and one figure
-    per task (``out_dir/<task>.png``). All runs share one process pool.
-
-    Args:
-        out_dir: where runs, table and figures go.
-        quick: use `QUICK_SETUP` instead of `FULL_SETUP`.
-        workers: parallel processes.
-        resume: continue (or reuse finished) runs in `out_dir`.
-        progress: show progress.
-        setup: per-task methods, seeds, episodes and config; overrides `quick`.
-        variant: particle physics variant.
-    """
-    from adrctl.rl.plots import plot_runs
-
-    started = time.perf_counter()
-    chosen = setup if setup is not None else (QUICK_SETUP if quick else FULL_SETUP)
-    out = Path(out_dir)
-    jobs: list[dict[str, Any]] = [
-        {
-            "task": task,
-            "method": method,
-            "seed": seed,
-            "episodes": s.episodes,
-            "out_dir": str(out),
-            "resume": resume,
-            "checkpoint_every": max(1, min(DEFAULT_CHECKPOINT_EVERY, s.episodes)),
-            "variant": variant,
-            "config": s.config,
-        }
-        for task, s in chosen.items()
-        for method in s.methods
-        for seed in s.seeds
-    ]
-    # Longest runs first, so that the pool does not end on one long run alone.
-    order = sorted(range(len(jobs)), key=lambda i: -int(jobs[i]["episodes"]))
-    _run_jobs([jobs[i] for i in order], workers=workers, progress=progress)
-    summaries = [
-        summarize(log)
-        for log in find_runs(out)
-        if log.task in chosen
-        and log.method in chosen[log.task].methods
-        and log.seed in chosen[log.task].seeds
-    ]
-    summaries.sort(key=lambda s: (s.task, s.method, s.seed))
-    figures = [plot_runs(out, out / f"{task}.png", task=task) for task in chosen]
-    claims = check_claims(summaries)
-    elapsed = time.perf_counter() - started
-    setup_text = "; ".join(
-        f"{task}: {', '.join(s.methods)} x {len(s.seeds)} seeds x {s.episodes} episodes"
-        + ("" if s.config == DDPGConfig() else f" ({s.config})")
-        for task, s in chosen.items()
-    )
-    name = "adrctl reproduce" + (" --quick" if quick and setup is None else "")
-    header = (
-        f"# {name}\n\n"
-        f"Setup: {setup_text}; variant {variant}; {workers} workers. "
-        f"Elapsed: {elapsed:.0f} s.\n"
-        "Rewards: median over seeds of the mean episode return over all of training and "
-        "over its last 10 %, first method vs second; both must agree. "
-        f"Round-off level: violation per episode <= {ADR_TOLERANCE:g}."
-    )
-    markdown = claims_markdown(claims, header) + "\n## Runs\n\n" + _summary_table(summaries) + "\n"
-    table_path = out / "reproduce.md"
-    table_path.write_text(markdown)
-    return ReproduceReport(claims, summaries, markdown, table_path, figures, elapsed)
-
-
-# ---------------------------------------------------------------------------- CLI
+# --------------------------------------------------------------------------- seeds
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -859,168 +451,16 @@ def parse_seeds(text: str) -> list[int]:
     return sorted(seeds)
 
 
-def _split_list(values: Sequence[str] | None, check: Callable[[str], object]) -> list[str]:
-    """Items of repeatable, comma-separated options, each passed to `check`, in order."""
-    out: list[str] = []
-    for value in values or []:
-        for item in value.split(","):
-            item = item.strip()
-            if item and item not in out:
-                check(item)
-                out.append(item)
-    return out
-
-
-def _seeds_type(text: str) -> list[int]:
-    try:
-        return parse_seeds(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from exc
-
-
-def add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of `adrctl train`."""
-    parser.add_argument(
-        "--task",
-        action="append",
-        required=True,
-        help=f"task ({' | '.join(TASKS)}); repeatable or a comma list",
-    )
-    parser.add_argument(
-        "--method",
-        action="append",
-        required=True,
-        help=f"method ({' | '.join(METHODS)}); repeatable or a comma list",
-    )
-    parser.add_argument(
-        "--seeds", type=_seeds_type, default=[0], help="seeds, e.g. 0-4 or 0,2,5-7 (default 0)"
-    )
-    parser.add_argument("--episodes", type=int, required=True, help="episodes per run")
-    parser.add_argument("--out", default="runs", help="output directory (default runs/)")
-    parser.add_argument("--resume", action="store_true", help="continue from the checkpoints")
-    parser.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
-    parser.add_argument("--variant", choices=VARIANTS, default="openai", help="particle physics")
-    parser.add_argument(
-        "--checkpoint-every",
-        type=int,
-        default=DEFAULT_CHECKPOINT_EVERY,
-        help=f"episodes between checkpoints (default {DEFAULT_CHECKPOINT_EVERY})",
-    )
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
-
-
-def train_command(args: argparse.Namespace) -> int:
-    """Run `adrctl train`; print one summary row per run. Returns the exit code."""
-    try:
-        tasks = _split_list(args.task, _env_id)
-        methods = _split_list(args.method, lambda m: _check_choice("method", m, METHODS))
-        dirs = run_many(
-            tasks,
-            methods,
-            args.seeds,
-            args.episodes,
-            args.out,
-            workers=args.workers,
-            resume=args.resume,
-            checkpoint_every=args.checkpoint_every,
-            variant=args.variant,
-            progress=not args.no_progress,
-        )
-    except (ValueError, OSError) as exc:  # bad input (values, --out): nothing ran
-        print(f"adrctl train: {exc}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:  # some runs failed; the others are complete
-        print(f"adrctl train: {exc}", file=sys.stderr)
-        return 1
-    wanted = {str(d) for d in dirs}
-    summaries = [
-        summarize(log)
-        for log in find_runs(args.out)
-        if str(run_dir(args.out, log.task, log.method, log.seed)) in wanted
-    ]
-    if args.json:
-        print(json.dumps([asdict(s) for s in summaries], indent=2))
-    else:
-        print(_summary_table(summaries))
-        print(f"\nruns in {Path(args.out)}; plot them with: adrctl plot {args.out} -o fig.png")
-    return 0
-
-
-def add_reproduce_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of `adrctl reproduce`."""
-    parser.add_argument("--quick", action="store_true", help="short runs (<= 10 min on 2 cores)")
-    parser.add_argument(
-        "--out", default=None, help="output directory (default runs/reproduce[-quick])"
-    )
-    parser.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
-    parser.add_argument("--resume", action="store_true", help="continue or reuse runs in --out")
-    parser.add_argument("--variant", choices=VARIANTS, default="openai", help="particle physics")
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    parser.add_argument("--json", action="store_true", help="print the claims as JSON")
-
-
-def reproduce_command(args: argparse.Namespace) -> int:
-    """Run `adrctl reproduce`; print the claims table and the elapsed time."""
-    out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
-    try:
-        report = reproduce(
-            out,
-            quick=args.quick,
-            workers=args.workers,
-            resume=args.resume,
-            progress=not args.no_progress,
-            variant=args.variant,
-        )
-    except (ValueError, FileExistsError) as exc:
-        print(f"adrctl reproduce: {exc}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:
-        print(f"adrctl reproduce: {exc}", file=sys.stderr)
-        return 1
-    if args.json:
-        print(
-            json.dumps(
-                {
-                    "claims": [asdict(c) for c in report.claims],
-                    "runs": [asdict(s) for s in report.summaries],
-                    "table": str(report.table_path),
-                    "figures": [str(p) for p in report.figures],
-                    "elapsed": report.elapsed,
-                },
-                indent=2,
-            )
-        )
-    else:
-        print(report.markdown)
-        print(f"table: {report.table_path}; figures: {', '.join(map(str, report.figures))}")
-        print(f"elapsed: {report.elapsed:.1f} s")
-    return 0
-
-
 __all__ = [
-    "CSV_COLUMNS",
-    "FULL_SETUP",
+    "DEFAULT_CHECKPOINT_EVERY",
     "METHODS",
-    "QUICK_SETUP",
     "TASKS",
-    "Claim",
-    "ReproduceReport",
-    "ReproduceSetup",
-    "RunLog",
-    "RunSummary",
-    "add_reproduce_arguments",
-    "add_train_arguments",
-    "check_claims",
-    "claims_markdown",
-    "find_runs",
+    "VARIANTS",
+    "check_method",
+    "env_id",
     "make_env",
     "parse_seeds",
-    "read_progress",
-    "reproduce",
-    "run_dir",
     "run_experiment",
+    "run_jobs",
     "run_many",
-    "summarize",
-    "train_command",
 ]

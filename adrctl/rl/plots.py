@@ -11,9 +11,7 @@ Figures are drawn on the Agg canvas without pyplot (no window, no backend switch
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -22,7 +20,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from adrctl.errors import ConfigError
-from adrctl.rl.experiment import RunLog, find_runs
+from adrctl.rl.runs import RunLog, find_runs
 
 VIOLATION_FLOOR = 1e-18
 """Violations below this (exact zeros included) are drawn at it on the log axis."""
@@ -156,35 +154,9 @@ def plot_runs(
     return out
 
 
-def add_plot_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of `adrctl plot`."""
-    parser.add_argument("runs", help="directory of runs (as written by adrctl train)")
-    parser.add_argument("-o", "--output", default="fig.png", help="PNG file (default fig.png)")
-    parser.add_argument("--task", default=None, help="plot only this task")
-    parser.add_argument(
-        "--smooth", type=int, default=None, help="moving-average window in episodes"
-    )
-
-
-def plot_command(args: argparse.Namespace) -> int:
-    """Run `adrctl plot`; print the path written. Returns the exit code."""
-    if Path(args.output).suffix.lower() != ".png":
-        print(f"adrctl plot: -o/--output: expected a .png file, got {args.output}", file=sys.stderr)
-        return 2
-    try:
-        out = plot_runs(args.runs, args.output, task=args.task, smooth=args.smooth)
-    except (ValueError, OSError) as exc:  # bad input: a missing directory, task or window
-        print(f"adrctl plot: {exc}", file=sys.stderr)
-        return 2
-    print(out)
-    return 0
-
-
 __all__ = [
     "VIOLATION_FLOOR",
-    "add_plot_arguments",
     "make_figure",
-    "plot_command",
     "plot_runs",
     "seed_quantiles",
     "smooth_curve",

@@ -17,24 +17,12 @@ import pytest
 import torch
 
 import adrctl.rl  # noqa: F401  (registers the environments)
+from adrctl.commands import reproduce as reproduce_cmd
+from adrctl.commands import train as train_cmd
 from adrctl.rl.ddpg import DDPGConfig
-from adrctl.rl.experiment import (
-    CSV_COLUMNS,
-    QUICK_SETUP,
-    ReproduceSetup,
-    add_reproduce_arguments,
-    add_train_arguments,
-    check_claims,
-    find_runs,
-    parse_seeds,
-    reproduce,
-    reproduce_command,
-    run_dir,
-    run_experiment,
-    run_many,
-    summarize,
-    train_command,
-)
+from adrctl.rl.experiment import parse_seeds, run_experiment, run_many
+from adrctl.rl.reproduce import QUICK_SETUP, ReproduceSetup, check_claims, reproduce
+from adrctl.rl.runs import CSV_COLUMNS, find_runs, run_dir, summarize
 
 FULL = os.environ.get("ADRCTL_EXPERIMENT", "").lower() == "full"
 
@@ -97,7 +85,7 @@ def test_parse_seeds_rejects_malformed_text(text: str) -> None:
 
 def test_train_arguments_accept_repeats_comma_lists_and_ranges() -> None:
     parser = argparse.ArgumentParser()
-    add_train_arguments(parser)
+    train_cmd.add_arguments(parser)
     args = parser.parse_args(
         [
             "--task",
@@ -123,10 +111,10 @@ def test_train_command_runs_each_task_method_and_seed(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     parser = argparse.ArgumentParser()
-    add_train_arguments(parser)
+    train_cmd.add_arguments(parser)
     argv = "--task keep-straight --method ddpg,ddpg+adr --seeds 0-1 --episodes 3 --workers 1"
     args = parser.parse_args([*argv.split(), "--out", str(tmp_path), "--no-progress"])
-    assert train_command(args) == 0
+    assert train_cmd.command(args) == 0
     table = capsys.readouterr().out
     for method in ("ddpg", "ddpg+adr"):
         for seed in (0, 1):
@@ -135,7 +123,7 @@ def test_train_command_runs_each_task_method_and_seed(
             assert (d / "checkpoint.pt").exists() and (d / "config.json").exists()
             assert f"| keep-straight | {method} | {seed} | 3 |" in table
     bad = parser.parse_args([*argv.replace("ddpg,", "td3,").split(), "--out", str(tmp_path)])
-    assert train_command(bad) == 2
+    assert train_cmd.command(bad) == 2
     assert "td3" in capsys.readouterr().err
 
 
@@ -392,9 +380,9 @@ def test_reproduce_writes_the_claims_table_and_keeps_adr_exact(
     """Short form: tiny runs through `reproduce`. ADRCTL_EXPERIMENT=full: `reproduce --quick`."""
     if FULL:
         parser = argparse.ArgumentParser()
-        add_reproduce_arguments(parser)
+        reproduce_cmd.add_arguments(parser)
         args = parser.parse_args(["--quick", "--out", str(tmp_path), "--no-progress"])
-        assert reproduce_command(args) == 0
+        assert reproduce_cmd.command(args) == 0
         out = capsys.readouterr().out
         assert "elapsed:" in out and (tmp_path / "reproduce.md").read_text() in out
         setup = QUICK_SETUP

@@ -10,16 +10,15 @@ import numpy as np
 import pytest
 from matplotlib.lines import Line2D
 
-from adrctl.rl.experiment import CSV_COLUMNS, run_dir
+from adrctl.commands import plot as plot_cmd
 from adrctl.rl.plots import (
     VIOLATION_FLOOR,
-    add_plot_arguments,
     make_figure,
-    plot_command,
     plot_runs,
     seed_quantiles,
     smooth_curve,
 )
+from adrctl.rl.runs import CSV_COLUMNS, run_dir
 
 EPISODES = 40
 
@@ -113,9 +112,9 @@ def test_plot_runs_writes_a_png(tmp_path: Path, runs) -> None:
 
 def test_plot_command(tmp_path: Path, runs, capsys: pytest.CaptureFixture[str]) -> None:
     parser = argparse.ArgumentParser()
-    add_plot_arguments(parser)
+    plot_cmd.add_arguments(parser)
     args = parser.parse_args([str(tmp_path), "-o", str(tmp_path / "f.png"), "--smooth", "3"])
-    assert plot_command(args) == 0
+    assert plot_cmd.command(args) == 0
     assert capsys.readouterr().out.strip() == str(tmp_path / "f.png")
     assert (tmp_path / "f.png").stat().st_size > 0
 
@@ -132,15 +131,13 @@ def test_missing_runs_and_bad_smoothing_are_reported(tmp_path: Path, runs) -> No
 def test_plot_command_reports_bad_input_in_one_line_with_exit_2(tmp_path, capsys):
     import argparse
 
-    from adrctl.rl.plots import plot_command
-
     missing = argparse.Namespace(
         runs=str(tmp_path / "none"), output=str(tmp_path / "f.png"), task=None, smooth=None
     )
-    assert plot_command(missing) == 2
+    assert plot_cmd.command(missing) == 2
     assert "adrctl plot:" in capsys.readouterr().err
     wrong_suffix = argparse.Namespace(
         runs=str(tmp_path), output=str(tmp_path / "f.txt"), task=None, smooth=None
     )
-    assert plot_command(wrong_suffix) == 2
+    assert plot_cmd.command(wrong_suffix) == 2
     assert "expected a .png file" in capsys.readouterr().err

@@ -10,14 +10,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from adrctl.commands.validate import add_arguments, command
 from adrctl.errors import DimensionError
 from adrctl.solvers.adr import ADRPlan
 from adrctl.solvers.lqr import ConstrainedLQR
 from adrctl.solvers.validate import (
     TOLERANCES,
     ValidationReport,
-    add_arguments,
-    command,
     random_problem,
     validate,
 )

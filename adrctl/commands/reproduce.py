@@ -1,0 +1,69 @@
+"""`adrctl reproduce`: rerun the paper's experiments and print the table of its claims."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict
+
+from adrctl.commands import report_error
+from adrctl.rl.experiment import VARIANTS
+from adrctl.rl.reproduce import reproduce
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `adrctl reproduce`."""
+    parser.add_argument("--quick", action="store_true", help="short runs (<= 10 min on 2 cores)")
+    parser.add_argument(
+        "--out", default=None, help="output directory (default runs/reproduce[-quick])"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=2, help="parallel processes (default %(default)s)"
+    )
+    parser.add_argument("--resume", action="store_true", help="continue or reuse runs in --out")
+    parser.add_argument(
+        "--variant",
+        choices=VARIANTS,
+        default="openai",
+        help="particle physics (default %(default)s)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--json", action="store_true", help="print the claims as JSON")
+
+
+def command(args: argparse.Namespace) -> int:
+    """Run `adrctl reproduce`; print the claims table and the elapsed time."""
+    out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
+    try:
+        report = reproduce(
+            out,
+            quick=args.quick,
+            workers=args.workers,
+            resume=args.resume,
+            progress=not args.no_progress,
+            variant=args.variant,
+        )
+    except (ValueError, FileExistsError) as exc:
+        report_error("reproduce", exc)
+        return 2
+    except RuntimeError as exc:
+        report_error("reproduce", exc)
+        return 1
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "claims": [asdict(c) for c in report.claims],
+                    "runs": [asdict(s) for s in report.summaries],
+                    "table": str(report.table_path),
+                    "figures": [str(p) for p in report.figures],
+                    "elapsed": report.elapsed,
+                },
+                indent=2,
+            )
+        )
+    else:
+        print(report.markdown)
+        print(f"table: {report.table_path}; figures: {', '.join(map(str, report.figures))}")
+        print(f"elapsed: {report.elapsed:.1f} s")
+    return 0

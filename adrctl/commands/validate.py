@@ -1,0 +1,57 @@
+"""`adrctl validate`: ADR against the equality-constrained LQR and the full KKT solve."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from adrctl.commands import report_error
+from adrctl.errors import DimensionError
+from adrctl.solvers.validate import INJECTIONS, MODELS, TASKS, validate
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the `adrctl validate` options to `parser`."""
+    parser.add_argument(
+        "--model",
+        choices=MODELS,
+        default="particle",
+        help="system to validate on (default %(default)s)",
+    )
+    parser.add_argument(
+        "--task",
+        choices=TASKS,
+        default="keep-straight",
+        help="constraint task, not for 'random' (default %(default)s)",
+    )
+    parser.add_argument(
+        "--seeds", type=int, default=3, help="number of seeds (default %(default)s)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="first seed (default %(default)s)")
+    parser.add_argument(
+        "--inject-error",
+        choices=INJECTIONS,
+        default=None,
+        help="feed KKT and ADR deliberately inconsistent data; validation must then fail",
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def command(args: argparse.Namespace) -> int:
+    """Run `adrctl validate`: exit status 0 when all figures pass, 1 otherwise, 2 on bad input."""
+    try:
+        report = validate(
+            model=args.model,
+            task=args.task,
+            seeds=args.seeds,
+            seed=args.seed,
+            inject_error=args.inject_error,
+        )
+    except DimensionError as exc:
+        report_error("validate", exc)
+        return 2
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print(report.table())
+    return 0 if report.passed else 1

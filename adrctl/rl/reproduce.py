@@ -1,0 +1,266 @@
+"""The paper's claims (Sections 6.1.2 and 6.2.3), checked against fresh runs.
+
+`reproduce` runs both tasks x methods x seeds through the process pool of
+`adrctl.rl.experiment`, summarises them (`adrctl.rl.runs`), checks each claim and writes a
+markdown table and one figure per task.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from adrctl.rl.ddpg import DDPGConfig
+from adrctl.rl.experiment import DEFAULT_CHECKPOINT_EVERY, run_jobs
+from adrctl.rl.runs import ADR_TOLERANCE, RunSummary, find_runs, summarize, summary_table
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim of the paper, checked against our runs."""
+
+    task: str
+    claim: str
+    paper: str
+    found: str
+    reproduced: bool | None
+    """None when the runs needed for the check are missing."""
+
+
+@dataclass(frozen=True)
+class ReproduceReport:
+    """Result of `reproduce`."""
+
+    claims: list[Claim]
+    summaries: list[RunSummary]
+    markdown: str
+    table_path: Path
+    figures: list[Path]
+    elapsed: float
+    """Wall time of the whole reproduction [s]."""
+
+
+@dataclass(frozen=True)
+class ReproduceSetup:
+    """Methods, seeds, episodes and DDPG settings of one task in `reproduce`."""
+
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...]
+    episodes: int
+    config: DDPGConfig = field(default_factory=DDPGConfig)
+
+
+# Reward shaping is defined on the station (Section 6.2.2) and the paper runs it there
+# only; `RewardShapingWrapper` needs the station's potential.
+_KS_METHODS = ("ddpg", "ddpg+adr")
+_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+shaping")
+
+FULL_SETUP: dict[str, ReproduceSetup] = {
+    "keep-straight": ReproduceSetup(_KS_METHODS, tuple(range(5)), 10_000),
+    "intermediate-station": ReproduceSetup(_IS_METHODS, tuple(range(6)), 20_000),
+}
+"""`reproduce`: the paper's hyperparameters and seed counts (5 seeds in Fig. 5, 6 in Fig. 6).
+
+The paper does not state its episode counts; Fig. 5 zooms in "after 4000 episodes" and
+Fig. 6 "after 10000 episodes", so we run 10 000 and 20 000.
+"""
+
+QUICK_SETUP: dict[str, ReproduceSetup] = {
+    "keep-straight": ReproduceSetup(_KS_METHODS, (0, 1, 2), 3_000),
+    "intermediate-station": ReproduceSetup(_IS_METHODS, (0, 1, 2), 3_000),
+}
+"""`reproduce --quick`: the paper's hyperparameters, 3 seeds, 3000 episodes per run."""
+
+
+def _median(values: Iterable[float]) -> float:
+    v = list(values)
+    return float(statistics.median(v)) if v else float("nan")
+
+
+def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
+    """Check the paper's claims (Sections 6.1.2 and 6.2.3) against run summaries.
+
+    Rewards and violations are compared on the median over seeds of the per-run mean,
+    over all of training and over its last 10 %; both must agree for "reproduced".
+    """
+
+    def pick(task: str, method: str) -> list[RunSummary]:
+        return [s for s in summaries if s.task == task and s.method == method]
+
+    claims: list[Claim] = []
+    ks, ist = "keep-straight", "intermediate-station"
+
+    adr = pick(ks, "ddpg+adr")
+    text = "DDPG+ADR violation at round-off level in every episode of training"
+    if adr:
+        worst = max(s.max_violation for s in adr)
+        found = f"max {worst:.3g} over {sum(s.episodes for s in adr)} episodes, {len(adr)} seeds"
+        claims.append(Claim(ks, text, "~1e-16", found, worst <= ADR_TOLERANCE))
+    else:
+        claims.append(Claim(ks, text, "~1e-16", "no runs", None))
+
+    plain = pick(ks, "ddpg")
+    text = "DDPG never reaches round-off level (min violation of an episode)"
+    if plain:
+        best = min(s.min_violation for s in plain)
+        exact = sum(s.exact_episodes for s in plain)
+        total = sum(s.episodes for s in plain)
+        found = f"min {best:.3g}; {exact} of {total} episodes <= {ADR_TOLERANCE:g}"
+        claims.append(Claim(ks, text, "min 7.4e-8", found, exact == 0))
+    else:
+        claims.append(Claim(ks, text, "min 7.4e-8", "no runs", None))
+
+    def compare(task: str, first: str, second: str, text: str, paper: str, *, key: str) -> Claim:
+        """Claim: `first` has the larger return (key "return") / smaller violation."""
+        a, b = pick(task, first), pick(task, second)
+        if not a or not b:
+            return Claim(task, text, paper, "no runs", None)
+        ma = _median(getattr(s, f"mean_{key}") for s in a)
+        mb = _median(getattr(s, f"mean_{key}") for s in b)
+        fa = _median(getattr(s, f"final_{key}") for s in a)
+        fb = _median(getattr(s, f"final_{key}") for s in b)
+        found = (
+            f"all: {ma:.4g} vs {mb:.4g}; last 10 %: {fa:.4g} vs {fb:.4g} "
+            f"({len(a)} vs {len(b)} seeds)"
+        )
+        ok = ma > mb and fa > fb if key == "return" else ma < mb and fa < fb
+        return Claim(task, text, paper, found, bool(ok))
+
+    claims.append(
+        compare(
+            ks, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "higher throughout", key="return"
+        )
+    )
+    claims.append(
+        compare(ist, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "much higher", key="return")
+    )
+    claims.append(
+        compare(
+            ist,
+            "ddpg+adr",
+            "ddpg",
+            "DDPG+ADR violation below DDPG",
+            "much smaller",
+            key="violation",
+        )
+    )
+    claims.append(
+        compare(
+            ist,
+            "ddpg",
+            "ddpg+shaping",
+            "reward shaping: return below plain DDPG",
+            "shaping worse",
+            key="return",
+        )
+    )
+    return claims
+
+
+def claims_markdown(claims: Sequence[Claim], header: str = "") -> str:
+    """The claims as a markdown table (with an optional first paragraph)."""
+    mark = {True: "reproduced", False: "not reproduced", None: "not checked"}
+    lines = [header, ""] if header else []
+    lines += [
+        "| task | claim | paper | found | verdict |",
+        "|---|---|---|---|---|",
+    ]
+    for c in claims:
+        lines.append(f"| {c.task} | {c.claim} | {c.paper} | {c.found} | {mark[c.reproduced]} |")
+    return "\n".join(lines) + "\n"
+
+
+def reproduce(
+    out_dir: str | os.PathLike[str],
+    *,
+    quick: bool = False,
+    workers: int = 2,
+    resume: bool = False,
+    progress: bool = True,
+    setup: dict[str, ReproduceSetup] | None = None,
+    variant: str = "openai",
+) -> ReproduceReport:
+    """Run both tasks x methods x seeds, then check the paper's claims in a markdown table.
+
+    Writes the runs under `out_dir`, the table to ``out_dir/reproduce.md`` and one figure
+    per task (``out_dir/<task>.png``). All runs share one process pool.
+
+    Args:
+        out_dir: where runs, table and figures go.
+        quick: use `QUICK_SETUP` instead of `FULL_SETUP`.
+        workers: parallel processes.
+        resume: continue (or reuse finished) runs in `out_dir`.
+        progress: show progress.
+        setup: per-task methods, seeds, episodes and config; overrides `quick`.
+        variant: particle physics variant.
+    """
+    from adrctl.rl.plots import plot_runs
+
+    started = time.perf_counter()
+    chosen = setup if setup is not None else (QUICK_SETUP if quick else FULL_SETUP)
+    out = Path(out_dir)
+    jobs: list[dict[str, Any]] = [
+        {
+            "task": task,
+            "method": method,
+            "seed": seed,
+            "episodes": s.episodes,
+            "out_dir": str(out),
+            "resume": resume,
+            "checkpoint_every": max(1, min(DEFAULT_CHECKPOINT_EVERY, s.episodes)),
+            "variant": variant,
+            "config": s.config,
+        }
+        for task, s in chosen.items()
+        for method in s.methods
+        for seed in s.seeds
+    ]
+    # Longest runs first, so that the pool does not end on one long run alone.
+    order = sorted(range(len(jobs)), key=lambda i: -int(jobs[i]["episodes"]))
+    run_jobs([jobs[i] for i in order], workers=workers, progress=progress)
+    summaries = [
+        summarize(log)
+        for log in find_runs(out)
+        if log.task in chosen
+        and log.method in chosen[log.task].methods
+        and log.seed in chosen[log.task].seeds
+    ]
+    summaries.sort(key=lambda s: (s.task, s.method, s.seed))
+    figures = [plot_runs(out, out / f"{task}.png", task=task) for task in chosen]
+    claims = check_claims(summaries)
+    elapsed = time.perf_counter() - started
+    setup_text = "; ".join(
+        f"{task}: {', '.join(s.methods)} x {len(s.seeds)} seeds x {s.episodes} episodes"
+        + ("" if s.config == DDPGConfig() else f" ({s.config})")
+        for task, s in chosen.items()
+    )
+    name = "adrctl reproduce" + (" --quick" if quick and setup is None else "")
+    header = (
+        f"# {name}\n\n"
+        f"Setup: {setup_text}; variant {variant}; {workers} workers. "
+        f"Elapsed: {elapsed:.0f} s.\n"
+        "Rewards: median over seeds of the mean episode return over all of training and "
+        "over its last 10 %, first method vs second; both must agree. "
+        f"Round-off level: violation per episode <= {ADR_TOLERANCE:g}."
+    )
+    markdown = claims_markdown(claims, header) + "\n## Runs\n\n" + summary_table(summaries) + "\n"
+    table_path = out / "reproduce.md"
+    table_path.write_text(markdown)
+    return ReproduceReport(claims, summaries, markdown, table_path, figures, elapsed)
+
+
+__all__ = [
+    "FULL_SETUP",
+    "QUICK_SETUP",
+    "Claim",
+    "ReproduceReport",
+    "ReproduceSetup",
+    "check_claims",
+    "claims_markdown",
+    "reproduce",
+]
