@@ -44,7 +44,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "rerun the paper's experiments, table of claims",
     ),
     "bench": (
-        "adrctl.bench",
+        "adrctl.commands.bench",
         "add_arguments",
         "command",
         "speed of ADR against the alternatives, as ratios",

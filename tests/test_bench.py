@@ -3,54 +3,59 @@ compared safety layers really compute the same corrected action (no timed assert
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
 
-from adrctl.bench import FIGURES, TINY, evaluate_targets, format_table, run_benchmarks
+from adrctl.bench import SIZE_NAMES, figure_names, figures, run_benchmarks
 from adrctl.bench._timing import Method, compare, loglog_slope
 from adrctl.bench.bounded import samples as bounded_samples
+from adrctl.bench.figure import Figure, Target
 from adrctl.bench.online import DalalLayer, KKTPrefactored, KKTResolve, QPProjection, build_case
 from adrctl.bench.problems import keep_straight_problem, online_problems
 from adrctl.bench.threads import limit_threads, thread_state
-from adrctl.errors import SolverError
+from adrctl.commands.bench import format_summary, format_table
+from adrctl.errors import ConfigError, SolverError
 from adrctl.solvers.lexqp import Box, LexicographicProjector
+
+TODAYS_FIGURES = ("online", "batch", "backward", "bounded", "overhead")
 
 
 @pytest.fixture(scope="module")
-def tiny_results() -> dict:
-    return run_benchmarks(TINY)
+def tiny_run():
+    return run_benchmarks("tiny")
 
 
-def _ratios(obj, path=""):
-    """Every number stored under a key named 'ratios' or ending in '_over_<x>'."""
-    if isinstance(obj, dict):
-        for key, value in obj.items():
-            sub = f"{path}/{key}"
-            if key in ("ratios", "slowdown") or "_over_" in key:
-                yield from _numbers(value, sub)
-            else:
-                yield from _ratios(value, sub)
-    elif isinstance(obj, list):
-        for i, value in enumerate(obj):
-            yield from _ratios(value, f"{path}[{i}]")
+@pytest.fixture(scope="module")
+def tiny_json(tiny_run) -> dict:
+    return tiny_run.to_json()
 
 
-def _numbers(obj, path):
-    if isinstance(obj, dict):
-        for key, value in obj.items():
-            yield from _numbers(value, f"{path}/{key}")
-    elif obj is not None:
-        yield path, obj
+def test_every_figure_module_registers_itself_in_table_order():
+    found = figures()
+    assert all(isinstance(f, Figure) for f in found)
+    names = figure_names()
+    assert set(TODAYS_FIGURES) <= set(names)
+    assert len(set(names)) == len(names)
+    assert [f.order for f in found] == sorted(f.order for f in found)
+    for f in found:
+        for size in SIZE_NAMES:
+            config = f.sizes.get(size)
+            # Each figure's config is its own small frozen dataclass.
+            assert dataclasses.is_dataclass(config), f.name
+            with pytest.raises(dataclasses.FrozenInstanceError):
+                setattr(config, dataclasses.fields(config)[0].name, None)
 
 
-def test_tiny_run_has_every_figure_and_is_one_strict_json_object(tiny_results):
-    assert list(tiny_results["figures"]) == list(FIGURES)
-    text = json.dumps(tiny_results, allow_nan=False)  # raises on NaN or infinity
+def test_tiny_run_has_every_figure_and_is_one_strict_json_object(tiny_json):
+    assert list(tiny_json["figures"]) == list(figure_names())
+    text = json.dumps(tiny_json, allow_nan=False)  # raises on NaN or infinity
     again = json.loads(text)
-    assert again["figures"].keys() == tiny_results["figures"].keys()
+    assert again["figures"].keys() == tiny_json["figures"].keys()
     machine = again["machine"]
     for key in ("platform", "cpu", "cores", "python", "blas", "versions"):
         assert machine[key], key
@@ -58,16 +63,18 @@ def test_tiny_run_has_every_figure_and_is_one_strict_json_object(tiny_results):
         assert machine["versions"][name], name
 
 
-def test_every_ratio_is_a_positive_finite_number(tiny_results):
-    found = list(_ratios(tiny_results["figures"]))
-    assert len(found) > 20
-    for path, value in found:
-        assert isinstance(value, float | int), path
-        assert math.isfinite(value) and value > 0, (path, value)
+def test_every_figure_reports_its_ratios_as_positive_finite_numbers(tiny_run, tiny_json):
+    for fr in tiny_run.figures:
+        ratios = tiny_json["figures"][fr.figure.name]["ratios"]
+        assert ratios, fr.figure.name
+        assert ratios.keys() == fr.result.ratios.keys()
+        for key, value in ratios.items():
+            assert isinstance(value, float | int), (fr.figure.name, key)
+            assert math.isfinite(value) and value > 0, (fr.figure.name, key, value)
 
 
-def test_targets_section_reports_each_target_with_a_number_and_a_verdict(tiny_results):
-    names = {t["name"] for t in tiny_results["targets"]}
+def test_targets_section_reports_each_target_with_a_number_and_a_verdict(tiny_run, tiny_json):
+    names = {t["name"] for t in tiny_json["targets"]}
     assert {
         "correct_vs_matvec",
         "correct_vs_qp",
@@ -80,7 +87,7 @@ def test_targets_section_reports_each_target_with_a_number_and_a_verdict(tiny_re
         "lexqp_daqp",
         "lexqp_fast_path",
     } <= names
-    for t in tiny_results["targets"]:
+    for t in tiny_json["targets"]:
         assert isinstance(t["met"], bool)
         assert math.isfinite(t["value"]), t["name"]
         expected = (
@@ -89,22 +96,33 @@ def test_targets_section_reports_each_target_with_a_number_and_a_verdict(tiny_re
             else (t["value"] >= t["threshold"])
         )
         assert t["met"] == expected
-    # Recomputing from the figures gives the same verdicts.
-    again = evaluate_targets(tiny_results)
-    assert [t.met for t in again] == [t["met"] for t in tiny_results["targets"]]
+    # The run's targets are its figures' targets, in order.
+    per_figure = [t for fr in tiny_run.figures for t in fr.result.targets]
+    assert [t.name for t in tiny_run.targets] == [t.name for t in per_figure]
 
 
-def test_the_tables_name_every_figure_and_target(tiny_results):
-    text = format_table(tiny_results)
+def test_a_target_compares_in_its_direction_and_nan_never_meets_it():
+    assert Target("a", "", 1.0, 2.0, "<=").met
+    assert not Target("a", "", 3.0, 2.0, "<=").met
+    assert Target("a", "", 3.0, 2.0, ">=").met
+    assert not Target("a", "", math.nan, 2.0, ">=").met
+    assert Target("a", "", math.nan, 2.0, ">=").to_json()["value"] is None
+
+
+def test_the_tables_name_every_figure_and_target(tiny_run):
+    text = format_table(tiny_run)
     for heading in ("1. Online", "2. Batched", "3. Backward", "4. Lexicographic", "5. RL"):
         assert heading in text
-    for t in tiny_results["targets"]:
-        assert t["name"] in text
-    assert format_table(tiny_results, markdown=True).count("|---") >= 6
+    for t in tiny_run.targets:
+        assert t.name in text
+    assert format_table(tiny_run, markdown=True).count("|---") >= 6
+    summary = format_summary(tiny_run)
+    assert "correct_batch, 4096 envs" in summary
+    assert f"of {len(tiny_run.targets)}" in summary
 
 
-def test_figures_record_agreement_of_the_compared_methods(tiny_results):
-    fig = tiny_results["figures"]
+def test_figures_record_agreement_of_the_compared_methods(tiny_json):
+    fig = {name: f["record"] for name, f in tiny_json["figures"].items()}
     for name, row in fig["online"].items():
         for layer, diff in row["agreement"].items():
             assert diff < 1e-7, (name, layer, diff)
@@ -115,6 +133,30 @@ def test_figures_record_agreement_of_the_compared_methods(tiny_results):
         assert row["worst_equality_residual"] < 1e-8, backend
         assert row["worst_box_violation"] < 1e-8, backend
     assert fig["bounded"]["backends"]["daqp"]["success_rate"] == 1.0
+
+
+def test_run_benchmarks_refuses_unknown_sizes_figures_and_threads():
+    with pytest.raises(ConfigError, match="size: expected one of"):
+        run_benchmarks("huge")
+    with pytest.raises(ConfigError, match=r"figures: expected names from .*'nope'"):
+        run_benchmarks("tiny", ["nope"])
+    with pytest.raises(ConfigError, match="at least one name"):
+        run_benchmarks("tiny", [])
+    with pytest.raises(ConfigError, match="threads: expected an integer >= 0"):
+        run_benchmarks("tiny", ["batch"], threads=-3)
+    with pytest.raises(ConfigError, match=r"configs: given for figures that do not run"):
+        run_benchmarks("tiny", ["batch"], configs={"online": None})
+
+
+def test_a_figure_runs_with_a_config_of_its_own_type():
+    from adrctl.bench.batch import BatchConfig
+
+    run = run_benchmarks(
+        "tiny", ["batch"], configs={"batch": BatchConfig(rounds=2, batch_seconds=1e-5, sizes=(3,))}
+    )
+    (fr,) = run.figures
+    assert fr.config.sizes == (3,)
+    assert set(run.to_json()["figures"]["batch"]["record"]["keep_straight"]["sizes"]) == {"3"}
 
 
 @pytest.mark.parametrize("problem", online_problems(), ids=lambda p: p.name)
@@ -193,3 +235,39 @@ def test_cli_tiny_json_prints_one_object(capsys):
     out = json.loads(capsys.readouterr().out)
     assert list(out["figures"]) == ["batch"]
     assert {t["name"] for t in out["targets"]} == {"batched_throughput"}
+    assert all(isinstance(v, float) for v in out["figures"]["batch"]["ratios"].values())
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--only", ","], "--only: expected comma-separated names from"),
+        (["--only", "batch,nope"], r"--only: expected names from .*\['nope'\]"),
+        (["--threads", "-3"], r"--threads: expected an integer >= 0 .*got -3"),
+        (["--output", "MISSING/out.json"], r"--output: the folder .*MISSING' does not exist"),
+        (["--markdown", "MISSING/out.md"], r"--markdown: the folder .*MISSING' does not exist"),
+    ],
+)
+def test_cli_bad_options_are_one_line_errors_with_exit_2_before_any_run(
+    argv, message, capsys, tmp_path, monkeypatch
+):
+    from adrctl.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["bench", "--tiny", *argv]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err  # no progress line: nothing ran
+    assert re.search(message, lines[0]), lines[0]
+
+
+def test_cli_writes_output_and_markdown_files(tmp_path, capsys):
+    from adrctl.cli import main
+
+    out, md = tmp_path / "r.json", tmp_path / "r.md"
+    argv = ["bench", "--tiny", "--only", "batch", "--output", str(out), "--markdown", str(md)]
+    assert main(argv) == 0
+    assert list(json.loads(out.read_text())["figures"]) == ["batch"]
+    assert "| problem |" in md.read_text()
+    assert "1. Batched correction" in capsys.readouterr().out

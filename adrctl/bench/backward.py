@@ -23,11 +23,13 @@ import math
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from adrctl.bench._timing import loglog_slope
+from adrctl.bench.figure import Figure, FigureResult, Sizes, SummaryRow, Table, Target
 from adrctl.bench.problems import Problem, random_problem
 from adrctl.solvers.adr import ADRPlan
 from adrctl.solvers.kkt import solve_kkt
@@ -98,13 +100,25 @@ def _too_slow(
     return None
 
 
-def run(
-    horizons: tuple[int, ...] = HORIZONS,
-    *,
-    repeats: int,
-    cap_seconds: float,
-) -> dict[str, Any]:
-    """Figure 3: seconds per backward pass, exponent, per-step µs (see the module doc)."""
+#: Largest accepted scaling exponent of ADR's backward pass.
+EXPONENT_TARGET = 1.1
+
+
+@dataclass(frozen=True)
+class BackwardConfig:
+    """Sizes of the backward-pass figure."""
+
+    horizons: tuple[int, ...]
+    """Horizons T."""
+    repeats: int
+    """Runs per horizon and method."""
+    cap_seconds: float
+    """A method slower than this [s] at one horizon is not run at longer ones."""
+
+
+def measure(config: BackwardConfig) -> dict[str, Any]:
+    """The backward figure's record: seconds per pass, exponent, per-step µs (module doc)."""
+    horizons, repeats, cap_seconds = config.horizons, config.repeats, config.cap_seconds
     problems = {T: backward_problem(T) for T in horizons}
     names = ("adr", "lqr", "kkt")
     times: dict[str, dict[int, list[float]]] = {n: {T: [] for T in horizons} for n in names}
@@ -159,4 +173,98 @@ def run(
     return out
 
 
-__all__ = ["FLAT_RATIO", "HORIZONS", "backward_problem", "run"]
+def run(config: BackwardConfig) -> FigureResult:
+    """The backward figure: measure, then its ratios, targets, table and summary."""
+    b = measure(config)
+    methods = b["methods"]
+    adr = methods["adr"]
+    ratios = {
+        f"{name}.T{T}": value for name, per_T in b["ratios"].items() for T, value in per_T.items()
+    }
+    ratios["adr.per_step_last_over_first"] = adr["per_step_last_over_first"]
+    targets = (
+        Target(
+            "backward_exponent",
+            "backward-pass scaling exponent <= 1.1 (log-log fit over T)",
+            adr["exponent"],
+            EXPONENT_TARGET,
+            "<=",
+            f"lqr {methods['lqr']['exponent']:.2f}, kkt {methods['kkt']['exponent']:.2f}",
+        ),
+        Target(
+            "backward_flat",
+            "per-step backward time flat in T: per-step(T_max) / per-step(T_min) <= 1.5",
+            adr["per_step_last_over_first"],
+            FLAT_RATIO,
+            "<=",
+            "per-step µs: " + ", ".join(f"T={T}: {us:.0f}" for T, us in adr["per_step_us"].items()),
+        ),
+    )
+    rows: list[tuple[Any, ...]] = []
+    for T in b["horizons"]:
+        cells: list[Any] = [T]
+        for name in ("adr", "lqr", "kkt"):
+            cells += [
+                methods[name]["seconds"].get(str(T)),
+                methods[name]["per_step_us"].get(str(T)),
+            ]
+        rows.append(tuple(cells))
+    rows.append(
+        ("exponent", adr["exponent"], "", methods["lqr"]["exponent"], "",
+         methods["kkt"]["exponent"], "")
+    )  # fmt: skip
+    table = Table(
+        ("T", "ADR s", "ADR µs/step", "LQR s", "LQR µs/step", "KKT s", "KKT µs/step"), tuple(rows)
+    )
+    notes = tuple(
+        f"- {name} skipped at T = {T}: {why}"
+        for name in ("adr", "lqr", "kkt")
+        for T, why in methods[name]["skipped"].items()
+    )
+    T_max = max(adr["seconds"], key=int)
+    summary: list[SummaryRow] = []
+    what = f"backward pass, T = {T_max}"
+    adr_cell = f"{adr['seconds'][T_max]:.3g} s (exponent {adr['exponent']:.2f})"
+    for name, label in (("lqr", "ConstrainedLQR"), ("kkt", "solve_kkt")):
+        m = methods[name]
+        if T_max in m["seconds"]:
+            alt = f"{m['seconds'][T_max]:.3g} s (exponent {m['exponent']:.2f})"
+            ratio = f"{m['seconds'][T_max] / adr['seconds'][T_max]:.3g}x ADR's time"
+        else:
+            alt, ratio = "skipped", ""
+        summary.append(SummaryRow(what, adr_cell, label, alt, ratio))
+        what, adr_cell = "", ""
+    return FigureResult(
+        heading=f"Backward pass vs horizon (seconds; {b['problem']})",
+        ratios=ratios,
+        targets=targets,
+        tables=(table,),
+        summary=tuple(summary),
+        notes=notes,
+        record=b,
+    )
+
+
+FIGURE = Figure(
+    name="backward",
+    order=30,
+    description="the backward pass against the horizon, with ConstrainedLQR and solve_kkt",
+    sizes=Sizes(
+        full=BackwardConfig(horizons=HORIZONS, repeats=3, cap_seconds=20.0),
+        quick=BackwardConfig(horizons=(100, 300, 1000, 3000, 10000), repeats=3, cap_seconds=1.0),
+        tiny=BackwardConfig(horizons=(20, 40, 80), repeats=1, cap_seconds=1.0),
+    ),
+    run=run,
+)
+
+
+__all__ = [
+    "EXPONENT_TARGET",
+    "FIGURE",
+    "FLAT_RATIO",
+    "HORIZONS",
+    "BackwardConfig",
+    "backward_problem",
+    "measure",
+    "run",
+]

@@ -13,11 +13,13 @@ Reported as actions per second (N / time per call).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from adrctl.bench._timing import Method, compare
+from adrctl.bench.figure import Figure, FigureResult, Sizes, SummaryRow, Table, Target, worst
 from adrctl.bench.problems import keep_straight_problem, random_problem
 from adrctl.solvers.adr import ADRPlan
 
@@ -29,10 +31,28 @@ def _loop(plan: ADRPlan, t: int, X: Any, A: Any) -> list[Any]:
     return [correct(t, x, a) for x, a in zip(X, A, strict=True)]
 
 
-def run(
-    rounds: int, batch_seconds: float, sizes: tuple[int, ...] = SIZES, loop_max: int = 1024
-) -> dict[str, Any]:
-    """Figure 2: actions/s of the batched correction on keep straight and random10."""
+#: Target throughput of `correct_batch` at the largest N [actions/s].
+TARGET_ACTIONS_PER_S = 2e7
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    """Sizes of the batched-correction figure."""
+
+    rounds: int
+    """Rounds per number of environments."""
+    batch_seconds: float
+    """Target duration of one timed batch of calls [s]."""
+    sizes: tuple[int, ...] = SIZES
+    """Numbers of environments N."""
+    loop_max: int = 1024
+    """Largest N at which the Python loop of `correct` is timed."""
+
+
+def measure(config: BatchConfig) -> dict[str, Any]:
+    """The batch figure's record: actions/s of the batched correction on two problems."""
+    rounds, batch_seconds, sizes = config.rounds, config.batch_seconds, config.sizes
+    loop_max = config.loop_max
     problems = [
         keep_straight_problem(),
         random_problem(
@@ -85,4 +105,70 @@ def run(
     return out
 
 
-__all__ = ["SIZES", "run"]
+def run(config: BatchConfig) -> FigureResult:
+    """The batch figure: measure, then its ratios, target, table and summary."""
+    record = measure(config)
+    n = str(max(config.sizes))
+    ratios: dict[str, float] = {}
+    rows: list[tuple[Any, ...]] = []
+    summary: list[SummaryRow] = []
+    for name, r in record.items():
+        for size, row in r["sizes"].items():
+            aps = row["actions_per_s"]
+            for key, value in row["ratios"].items():
+                if value is not None:
+                    ratios[f"{name}.N{size}.{key}"] = value
+            rows.append(
+                (name, size, aps["correct_batch"], aps.get("loop"), aps["gemm"],
+                 row["ratios"]["correct_batch_over_gemm"])
+            )  # fmt: skip
+        top = r["sizes"][n]
+        summary.append(
+            SummaryRow(
+                f"correct_batch, {n} envs, {name}",
+                f"{top['actions_per_s']['correct_batch'] / 1e6:.3g} M actions/s",
+                "one bare GEMM (floor)",
+                f"{top['actions_per_s']['gemm'] / 1e6:.3g} M actions/s",
+                f"ADR {top['ratios']['correct_batch_over_gemm']:.3g}x",
+            )
+        )
+    v, where = worst(
+        {name: r["sizes"][n]["actions_per_s"]["correct_batch"] for name, r in record.items()},
+        False,
+    )
+    target = Target(
+        "batched_throughput",
+        f"correct_batch >= 20 M actions/s at {n} environments",
+        v,
+        TARGET_ACTIONS_PER_S,
+        ">=",
+        f"worst problem: {where}",
+    )
+    table = Table(
+        ("problem", "N", "correct_batch", "loop of correct", "one GEMM", "batch / GEMM"),
+        tuple(rows),
+    )
+    return FigureResult(
+        heading="Batched correction (actions/s)",
+        ratios=ratios,
+        targets=(target,),
+        tables=(table,),
+        summary=tuple(summary),
+        record=record,
+    )
+
+
+FIGURE = Figure(
+    name="batch",
+    order=20,
+    description="correct_batch for 1 ... 4,096 environments against a loop and one GEMM",
+    sizes=Sizes(
+        full=BatchConfig(rounds=41, batch_seconds=5e-4),
+        quick=BatchConfig(rounds=15, batch_seconds=5e-4),
+        tiny=BatchConfig(rounds=3, batch_seconds=1e-4),
+    ),
+    run=run,
+)
+
+
+__all__ = ["FIGURE", "SIZES", "TARGET_ACTIONS_PER_S", "BatchConfig", "measure", "run"]

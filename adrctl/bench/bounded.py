@@ -28,6 +28,7 @@ import sys
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,7 @@ import qpsolvers
 
 from adrctl._validation import FloatArray
 from adrctl.bench._timing import Method, compare, time_chunks
+from adrctl.bench.figure import Figure, FigureResult, Sizes, SummaryRow, Table, Target
 from adrctl.bench.problems import intermediate_station_problem
 from adrctl.errors import SolverError
 from adrctl.solvers.adr import ADRPlan
@@ -94,8 +96,21 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(devnull)
 
 
-def run(count: int, fast_rounds: int, batch_seconds: float) -> dict[str, Any]:
-    """Figure 4: per-backend median µs, success, residuals; the fast path (see module doc)."""
+@dataclass(frozen=True)
+class BoundedConfig:
+    """Sizes of the bounded-projection figure."""
+
+    samples: int
+    """Bounded projection problems per backend."""
+    fast_rounds: int
+    """Rounds of the fast-path timing."""
+    batch_seconds: float
+    """Target duration of one timed batch of fast-path calls [s]."""
+
+
+def measure(config: BoundedConfig) -> dict[str, Any]:
+    """The bounded figure's record: per-backend µs, success, residuals; the fast path."""
+    count, fast_rounds, batch_seconds = config.samples, config.fast_rounds, config.batch_seconds
     installed = [b for b in BACKENDS if b in qpsolvers.available_solvers]
     box = Box(0.0, 1.0, shape=(5,))
     projectors = {b: LexicographicProjector(box, solver=b, fallback=()) for b in installed}
@@ -167,4 +182,79 @@ def run(count: int, fast_rounds: int, batch_seconds: float) -> dict[str, Any]:
     }
 
 
-__all__ = ["BACKENDS", "run", "samples"]
+def run(config: BoundedConfig) -> FigureResult:
+    """The bounded figure: measure, then its ratios, targets, table and summary."""
+    bq = measure(config)
+    ref, backends, fp = bq["reference"], bq["backends"], bq["fast_path"]
+    ratios = {"fast_path_over_matvec": fp["fast_path_over_matvec"]}
+    for name, r in backends.items():
+        ratios[f"{name}.median_over_{ref}"] = r["median_us"] / backends[ref]["median_us"]
+    targets: tuple[Target, ...] = ()
+    summary: tuple[SummaryRow, ...] = ()
+    if "daqp" in backends:
+        d = backends["daqp"]
+        targets = (
+            Target(
+                "lexqp_daqp",
+                "lexicographic QP with daqp: median <= 100 µs per step (a_hat outside the box)",
+                d["median_us"],
+                100.0,
+                "<=",
+                f"success rate {d['success_rate']:.1%}",
+            ),
+            Target(
+                "lexqp_fast_path",
+                "lexicographic QP fast path (a_hat inside the box): median <= 5 µs",
+                fp["median_us"],
+                5.0,
+                "<=",
+                f"{fp['fast_path_over_matvec']:.1f}x one bare mat-vec",
+            ),
+        )
+        summary = (
+            SummaryRow(
+                "bounded step, lexicographic QP",
+                f"{d['median_us']:.3g} µs (daqp)",
+                "fast path (a_hat inside)",
+                f"{fp['median_us']:.3g} µs",
+                "",
+            ),
+        )
+    table = Table(
+        ("backend", "median µs", "success", "worst residual", "worst box violation",
+         f"max diff vs {ref}"),
+        tuple(
+            (name, r["median_us"], r["success_rate"], r["worst_equality_residual"],
+             r["worst_box_violation"], r[f"max_diff_vs_{ref}"])
+            for name, r in backends.items()
+        ),
+    )  # fmt: skip
+    note = (
+        f"Fast path (a_hat inside the box, no QP): {fp['median_us']:.3g} µs "
+        f"({fp['fast_path_over_matvec']:.3g}x one 5x5 mat-vec)."
+    )
+    return FigureResult(
+        heading=f"Lexicographic QP per step ({bq['samples']} problems; {bq['problem']})",
+        ratios=ratios,
+        targets=targets,
+        tables=(table,),
+        summary=summary,
+        notes=("", note),
+        record=bq,
+    )
+
+
+FIGURE = Figure(
+    name="bounded",
+    order=40,
+    description="the lexicographic QP of bounded actions per qpsolvers backend; the fast path",
+    sizes=Sizes(
+        full=BoundedConfig(samples=1000, fast_rounds=61, batch_seconds=5e-4),
+        quick=BoundedConfig(samples=150, fast_rounds=21, batch_seconds=5e-4),
+        tiny=BoundedConfig(samples=12, fast_rounds=3, batch_seconds=1e-4),
+    ),
+    run=run,
+)
+
+
+__all__ = ["BACKENDS", "FIGURE", "BoundedConfig", "measure", "run", "samples"]

@@ -41,6 +41,7 @@ import scipy.sparse.linalg as spla
 
 from adrctl._validation import FloatArray
 from adrctl.bench._timing import Method, compare
+from adrctl.bench.figure import Figure, FigureResult, Sizes, SummaryRow, Table, Target, worst
 from adrctl.bench.problems import Problem, online_problems, rollout_states
 from adrctl.errors import SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
@@ -330,8 +331,24 @@ def _fastest_backend(case: OnlineCase, rounds: int, batch_seconds: float) -> dic
     return {name: timings.median(name) * 1e6 for name in methods}
 
 
-def run(rounds: int, backend_rounds: int, batch_seconds: float, samples: int) -> dict[str, Any]:
-    """Figure 1 on every online problem: median µs per call, paired ratios, agreement."""
+@dataclass(frozen=True)
+class OnlineConfig:
+    """Sizes of the online figure."""
+
+    rounds: int
+    """Interleaved rounds of the compared methods."""
+    backend_rounds: int
+    """Rounds of the QP backend selection."""
+    batch_seconds: float
+    """Target duration of one timed batch of calls [s]."""
+    samples: int
+    """(x, a) samples of the agreement check."""
+
+
+def measure(config: OnlineConfig) -> dict[str, Any]:
+    """The online figure's record on every online problem: µs per call, ratios, agreement."""
+    rounds, backend_rounds = config.rounds, config.backend_rounds
+    batch_seconds, samples = config.batch_seconds, config.samples
     out: dict[str, Any] = {}
     for problem in online_problems():
         case = build_case(problem, samples=samples)
@@ -387,14 +404,169 @@ def run(rounds: int, backend_rounds: int, batch_seconds: float, samples: int) ->
     return out
 
 
+def _targets(record: dict[str, Any]) -> tuple[Target, ...]:
+    def ratio(name: str) -> dict[str, float | None]:
+        return {problem: r["ratios"][name] for problem, r in record.items()}
+
+    v, where = worst(ratio("adr_over_matvec"), True)
+    vd, _ = worst(ratio("adr_over_matvec_dot"), True)
+    qp, qp_where = worst(ratio("qp_over_adr"), False)
+    dalal, dalal_where = worst(ratio("dalal_over_adr"), False)
+    kkt, kkt_where = worst(ratio("kkt_resolve_over_adr"), False)
+    lu, lu_where = worst(ratio("kkt_prefactored_over_adr"), False)
+    backends = {problem: r["qp_backend"] for problem, r in record.items()}
+    return (
+        Target(
+            "correct_vs_matvec",
+            "correct() <= 4x one bare mat-vec W @ v (input checks included)",
+            v,
+            4.0,
+            "<=",
+            f"worst problem: {where}; against W.dot(v) (no @ dispatch) the worst is {vd:.2f}x",
+        ),
+        Target(
+            "correct_vs_qp",
+            ">= 5x faster than the per-step QP projection (qpsolvers, fastest backend)",
+            qp,
+            5.0,
+            ">=",
+            f"worst problem: {qp_where}; fastest backends: {backends}",
+        ),
+        Target(
+            "correct_vs_dalal",
+            "no slower than the closed-form single-constraint layer (Dalal et al. 2018)",
+            dalal,
+            1.0,
+            ">=",
+            f"time(dalal) / time(adr), worst problem: {dalal_where} (single-row problems only)",
+        ),
+        Target(
+            "correct_vs_kkt",
+            ">= 100x faster than the per-step full-horizon KKT re-solve",
+            kkt,
+            100.0,
+            ">=",
+            f"worst problem: {kkt_where}; against a pre-factorised KKT (back-substitution only) "
+            f"the worst is {lu:.1f}x ({lu_where})",
+        ),
+    )
+
+
+def _summary(record: dict[str, Any]) -> tuple[SummaryRow, ...]:
+    rows: list[SummaryRow] = []
+    for name, r in record.items():
+        mu, ra = r["median_us"], r["ratios"]
+        what, adr = f"one step, {name}", f"{mu['adr']:.3g} µs"
+        alternatives = [
+            ("one bare mat-vec W @ v (floor)", mu["matvec"], f"ADR {ra['adr_over_matvec']:.3g}x"),
+            (f"QP projection, qpsolvers/{r['qp_backend']}", mu["qp"], ra["qp_over_adr"]),
+            ("Dalal et al. closed form", mu.get("dalal"), ra.get("dalal_over_adr")),
+            ("KKT re-solve, solve_kkt", mu["kkt_resolve"], ra["kkt_resolve_over_adr"]),
+            ("KKT, pre-factorised LU", mu["kkt_prefactored"], ra["kkt_prefactored_over_adr"]),
+        ]
+        for label, value, ratio in alternatives:
+            if value is None:
+                continue
+            shown = ratio if isinstance(ratio, str) else f"{ratio:.3g}x ADR's time"
+            rows.append(SummaryRow(what, adr, label, f"{value:.3g} µs", shown))
+            what, adr = "", ""
+    return tuple(rows)
+
+
+def _tables(record: dict[str, Any]) -> tuple[Table, ...]:
+    times = tuple(
+        (
+            name,
+            f"{r['nx']}/{r['nu']}/{r['nonzero_rows']}",
+            r["median_us"]["adr"],
+            r["median_us"]["matvec"],
+            r["median_us"]["matvec_dot"],
+            f"{r['median_us']['qp']:.3g} ({r['qp_backend']})",
+            r["median_us"].get("dalal"),
+            r["median_us"]["kkt_prefactored"],
+            r["median_us"]["kkt_resolve"],
+        )
+        for name, r in record.items()
+    )
+    ratios = tuple(
+        (
+            name,
+            r["ratios"]["adr_over_matvec"],
+            r["ratios"]["adr_over_matvec_dot"],
+            r["ratios"]["qp_over_adr"],
+            r["ratios"]["dalal_over_adr"],
+            r["ratios"]["kkt_prefactored_over_adr"],
+            r["ratios"]["kkt_resolve_over_adr"],
+            max(r["agreement"].values()),
+        )
+        for name, r in record.items()
+    )
+    return (
+        Table(
+            ("problem", "nx/nu/rows", "ADR", "W @ v", "W.dot(v)", "QP", "Dalal", "KKT LU", "KKT"),
+            times,
+        ),
+        Table(
+            (
+                "problem",
+                "ADR / W@v",
+                "ADR / W.dot",
+                "QP / ADR",
+                "Dalal / ADR",
+                "KKT LU / ADR",
+                "KKT / ADR",
+                "max diff",
+            ),
+            ratios,
+            caption="Ratios (how many times ADR's time; first column: ADR over the floor):",
+        ),
+    )
+
+
+def run(config: OnlineConfig) -> FigureResult:
+    """The online figure: measure, then its ratios, targets, tables and summary."""
+    record = measure(config)
+    ratios = {
+        f"{problem}.{name}": value
+        for problem, r in record.items()
+        for name, value in r["ratios"].items()
+        if value is not None
+    }
+    return FigureResult(
+        heading="Online correction per step (median µs per call)",
+        ratios=ratios,
+        targets=_targets(record),
+        tables=_tables(record),
+        summary=_summary(record),
+        record=record,
+    )
+
+
+FIGURE = Figure(
+    name="online",
+    order=10,
+    description="one step's correction: ADR against a QP projection, a KKT re-solve, Dalal, "
+    "a bare mat-vec",
+    sizes=Sizes(
+        full=OnlineConfig(rounds=61, backend_rounds=31, batch_seconds=5e-4, samples=32),
+        quick=OnlineConfig(rounds=21, backend_rounds=11, batch_seconds=5e-4, samples=8),
+        tiny=OnlineConfig(rounds=3, backend_rounds=2, batch_seconds=1e-4, samples=4),
+    ),
+    run=run,
+)
+
+
 __all__ = [
+    "FIGURE",
     "KKT_EPS",
     "DalalLayer",
     "KKTPrefactored",
     "KKTResolve",
     "OnlineCase",
+    "OnlineConfig",
     "QPProjection",
     "agreement",
     "build_case",
+    "measure",
     "run",
 ]

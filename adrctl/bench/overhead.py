@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from adrctl.bench.figure import Figure, FigureResult, Sizes, SummaryRow, Table, Target
+
 ENV_ID = "adrctl/KeepStraight-v0"
 
 
@@ -228,14 +230,119 @@ def ddpg_steps(rounds: int, episodes: int, warmup_steps: int) -> dict[str, Any]:
     return out
 
 
-def run(
-    env_rounds: int, env_episodes: int, ddpg_rounds: int, ddpg_episodes: int, warmup: int
-) -> dict[str, Any]:
-    """Figure 5: environment and DDPG training steps/s with and without the safety wrapper."""
+#: Largest accepted share of the wrapper's own time in DDPG training time.
+SHARE_TARGET = 0.02
+
+
+@dataclass(frozen=True)
+class OverheadConfig:
+    """Sizes of the RL-overhead figure."""
+
+    env_rounds: int
+    """Blocks per environment variant."""
+    env_episodes: int
+    """Episodes per environment block."""
+    ddpg_rounds: int
+    """Blocks per DDPG variant."""
+    ddpg_episodes: int
+    """Episodes per DDPG block (a multiple of 50 in the full sizes: whole multiples of the
+    100-step update period, so every block does the same number of updates)."""
+    ddpg_warmup: int
+    """Transitions in the replay buffer before timing (DDPG's learning_starts)."""
+
+
+def measure(config: OverheadConfig) -> dict[str, Any]:
+    """The overhead figure's record: env and DDPG steps/s with and without the wrapper."""
     return {
-        "env": env_steps(env_rounds, env_episodes),
-        "ddpg": ddpg_steps(ddpg_rounds, ddpg_episodes, warmup),
+        "env": env_steps(config.env_rounds, config.env_episodes),
+        "ddpg": ddpg_steps(config.ddpg_rounds, config.ddpg_episodes, config.ddpg_warmup),
     }
 
 
-__all__ = ["ENV_ID", "Variant", "ddpg_steps", "env_steps", "make_variant", "run"]
+def _share(row: dict[str, Any]) -> tuple[float, str]:
+    """The wrapper's share of training time: its own counter, else step minus inner step."""
+    counter = row.get("safety_seconds_fraction")
+    if counter is not None:
+        return float(counter), "wrapper.safety_seconds"
+    return float(row["wrapper_step_fraction"]), "step minus inner step"
+
+
+def run(config: OverheadConfig) -> FigureResult:
+    """The overhead figure: measure, then its ratios, targets, table and summary."""
+    o = measure(config)
+    env, ddpg = o["env"]["variants"], o["ddpg"]["variants"]
+    ratios: dict[str, float] = {}
+    targets: list[Target] = []
+    summary: list[SummaryRow] = []
+    for kind in ("unbounded", "bounded"):
+        share, source = _share(ddpg[f"{kind}+adr"])
+        ratios[f"env.{kind}.slowdown"] = env[f"{kind}+adr"]["slowdown"]
+        ratios[f"ddpg.{kind}.slowdown"] = ddpg[f"{kind}+adr"]["slowdown"]
+        ratios[f"ddpg.{kind}.wrapper_share"] = share
+        targets.append(
+            Target(
+                f"wrapper_share_{kind}",
+                f"wrapper's own cost <= 2 % of DDPG training time ({kind} actions)",
+                share,
+                SHARE_TARGET,
+                "<=",
+                f"measured as {source}; with the plan rebuilds at reset: "
+                f"{ddpg[f'{kind}+adr']['wrapper_step_and_reset_fraction']:.2%}",
+            )
+        )
+        summary.append(
+            SummaryRow(
+                f"ADRSafetyWrapper, {kind}",
+                f"{share:.1%} of DDPG training time",
+                "env steps/s without wrapper",
+                f"{env[kind]['steps_per_s']:.3g}",
+                f"{env[f'{kind}+adr']['slowdown']:.3g}x with it",
+            )
+        )
+    rows: list[tuple[Any, ...]] = [
+        (f"env {name}", r["steps_per_s"], r.get("slowdown"), r.get("wrapper_step_us"), None)
+        for name, r in env.items()
+    ]
+    for name, r in ddpg.items():
+        cell = f"{_share(r)[0]:.2%}" if "wrapper_step_fraction" in r else None
+        rows.append((f"DDPG {name}", r["steps_per_s"], r.get("slowdown"), None, cell))
+    table = Table(
+        ("run", "steps/s", "slowdown", "wrapper µs/step", "wrapper share of training"),
+        tuple(rows),
+    )
+    return FigureResult(
+        heading="RL overhead (KeepStraight)",
+        ratios=ratios,
+        targets=tuple(targets),
+        tables=(table,),
+        summary=tuple(summary),
+        record=o,
+    )
+
+
+FIGURE = Figure(
+    name="overhead",
+    order=50,
+    description="KeepStraight and DDPG steps/s with and without ADRSafetyWrapper",
+    sizes=Sizes(
+        full=OverheadConfig(21, 20, 15, 50, 2048),
+        quick=OverheadConfig(7, 10, 5, 50, 1100),
+        tiny=OverheadConfig(2, 2, 2, 4, 64),
+    ),
+    run=run,
+    uses_torch=True,
+)
+
+
+__all__ = [
+    "ENV_ID",
+    "FIGURE",
+    "SHARE_TARGET",
+    "OverheadConfig",
+    "Variant",
+    "ddpg_steps",
+    "env_steps",
+    "make_variant",
+    "measure",
+    "run",
+]

@@ -1,0 +1,1 @@
+"""The command-line commands: argparse, printing and exit codes, one module per command."""
