@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("adrctl.commands.train", "train DDPG, DDPG+ADR or DDPG+shaping"),
     "plot": ("adrctl.commands.plot", "plot learning curves of runs (Figs. 5, 6)"),
     "reproduce": ("adrctl.commands.reproduce", "rerun the paper's experiments, table of claims"),
-    "bench": ("adrctl.bench", "speed of ADR against the alternatives, as ratios"),
+    "bench": ("adrctl.commands.bench", "speed of ADR against the alternatives, as ratios"),
 }
 
 
