@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 
 class AdrctlError(Exception):
     """Base class of every error raised by adrctl."""
@@ -31,11 +33,62 @@ class SolverError(AdrctlError, ValueError):
     """A numerical backend is unknown, missing or failed."""
 
 
+class WrapperOrderError(ModelError):
+    """An action-transforming wrapper sits between `ADRSafetyWrapper` and the base environment."""
+
+
+class ConstraintMissWarning(UserWarning):
+    """The safety layer cannot meet the constraints (the violation it reports is reachable)."""
+
+
+def _reset_needed_error() -> type[Exception]:
+    """`ResetNeededError`, built on first use so that `import adrctl` stays free of gymnasium.
+
+    It subclasses gymnasium's `ResetNeeded` (so gymnasium code catching it still works) when
+    gymnasium is installed, and `RuntimeError` in any case.
+    """
+    global _RESET_NEEDED
+    if _RESET_NEEDED is None:
+        bases: tuple[type[Exception], ...] = (AdrctlError, RuntimeError)
+        try:
+            from gymnasium.error import ResetNeeded
+        except ImportError:  # pragma: no cover - gymnasium is a dependency
+            pass
+        else:
+            bases = (AdrctlError, RuntimeError, ResetNeeded)
+        _RESET_NEEDED = type(
+            "ResetNeededError",
+            bases,
+            {
+                "__doc__": "`step` was called before `reset` or after the episode's last step.",
+                "__module__": __name__,
+            },
+        )
+    return _RESET_NEEDED
+
+
+_RESET_NEEDED: type[Exception] | None = None
+
+if TYPE_CHECKING:
+
+    class ResetNeededError(AdrctlError, RuntimeError):
+        """`step` was called before `reset` or after the episode's last step."""
+
+
+def __getattr__(name: str) -> Any:
+    if name == "ResetNeededError":
+        return _reset_needed_error()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = [
     "AdrctlError",
     "ConfigError",
+    "ConstraintMissWarning",
     "DimensionError",
     "InfeasibleError",
     "ModelError",
+    "ResetNeededError",
     "SolverError",
+    "WrapperOrderError",
 ]

@@ -7,6 +7,7 @@ from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.particle import particle
 from adrctl.models.symbolic import SymbolicModel
 from adrctl.models.tasks import intermediate_station, keep_straight
+from adrctl.models.timeline import constraints_tail, empty_constraints, place_constraints
 
 __all__ = [
     "ConstraintSchedule",
@@ -14,8 +15,11 @@ __all__ = [
     "LinearDynamics",
     "SymbolicModel",
     "cartpole",
+    "constraints_tail",
     "double_integrator",
+    "empty_constraints",
     "intermediate_station",
     "keep_straight",
     "particle",
+    "place_constraints",
 ]

@@ -1,19 +1,15 @@
-"""`ADRSafetyWrapper`: the model-based ADR safety layer between any policy and the environment.
+"""`ADRSafetyWrapper`: a thin gymnasium adapter of `adrctl.solvers.SafetyLayer`.
 
 The safety layer knows the model and reads the true state: it takes `dynamics`, `constraints`,
-`state` and `t` from `env.unwrapped` (the particle environments of `adrctl.rl.envs` provide
-them), not from the observation. It is a `gym.Wrapper`, not a `gym.ActionWrapper`, because it
-needs that state and reports into `info`.
+`state` and `t` from `env.unwrapped` (any environment providing them, such as the particle
+environments of `adrctl.rl.envs`), not from the observation. It is a `gym.Wrapper`, not a
+`gym.ActionWrapper`, because it needs that state and reports into `info`.
 
-Per step: the policy's action is cast to float64 (a new array, the caller's is never touched),
-corrected by the plan (`ADRPlan.correct`, or with a bounded action space `correct_bounded`, the
-lexicographic projection of paper Section 5.2) and sent as float64 to the environment below.
-The common steps are short cuts of exactly that: at a stage the plan leaves unconstrained
-(rank 0) the action passes unchanged without calling the plan, and with bounds an ADR action
-that already lies in them (within the projector's `tol`, the fast path of `project`) is executed
-without building a QP.
-The plan is built at reset and rebuilt, from the current step on (`t0 = t`), whenever the
-environment posts new constraints (its `constraints_version` changes).
+Per step the policy's action is cast to float64 (a new array, the caller's is never touched),
+corrected by `SafetyLayer.correct` and sent as float64 to the environment below. The layer is
+built at reset from the remaining constraints (`t0 = t`) and rebuilt whenever the environment
+posts new ones (its `constraints_version` changes); a task that only moves its target between
+episodes shares the lookahead matrices of the previous layer.
 
 It must be the last action transform before the base environment: an action wrapper below it
 (`ClipAction`, `RescaleAction`, any `gym.ActionWrapper`) would change the corrected action and
@@ -21,13 +17,14 @@ re-break the equality, so construction raises `WrapperOrderError`. Put such wrap
 
 It works per environment inside vector environments (gymnasium's `SyncVectorEnv` and
 `AsyncVectorEnv`, Stable-Baselines3's `DummyVecEnv` and `SubprocVecEnv`): its `info` values are
-scalars, strings or fixed-shape arrays, and it pickles (the plan and projector are plain data).
+scalars, strings or fixed-shape arrays, reset info carries the same keys, and it pickles.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import warnings
+from collections.abc import Mapping, Sequence
 from time import perf_counter
 from typing import Any, Literal
 
@@ -35,48 +32,66 @@ import gymnasium as gym
 import numpy as np
 
 from adrctl._validation import FloatArray, check_array
-from adrctl.errors import DimensionError, ModelError, SolverError
+from adrctl.errors import (
+    ConfigError,
+    ConstraintMissWarning,
+    DimensionError,
+    ModelError,
+    ResetNeededError,
+    SolverError,
+    WrapperOrderError,
+)
 from adrctl.models.linear import LinearConstraints, LinearDynamics
-from adrctl.rl.envs.particle_world import ResetNeededError
-from adrctl.rl.envs.timeline import constraints_tail
-from adrctl.solvers.adr import ADRPlan
-from adrctl.solvers.lexqp import Box, LexicographicProjector, correct_bounded
+from adrctl.models.timeline import constraints_tail
+from adrctl.solvers.action_sets import Box
+from adrctl.solvers.lexqp import LexicographicProjector
+from adrctl.solvers.safety import Correction, SafetyLayer
 
 _REQUIRED = ("dynamics", "constraints", "state", "t")
 _F64 = np.dtype(np.float64)
-_ndarray = np.ndarray
-_sqrt = math.sqrt
-_isfinite = math.isfinite
+_PROJECTOR_KEYS = frozenset({"fallback", "tol", "metric", "solver_options"})
 
-
-class WrapperOrderError(ModelError):
-    """An action-transforming wrapper sits between `ADRSafetyWrapper` and the base environment."""
+#: Deprecated `qp_status` values per `safety_status` (the QP's outcome, as in 0.1).
+_QP_STATUS = {
+    "pass": "inside",
+    "exact": "unbounded",
+    "inside": "inside",
+    "projected": "optimal",
+    "lookahead": "optimal",
+    "infeasible": "optimal",
+    "failed": "failed",
+    "reset": "inside",
+}
 
 
 class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
-    """Correct every action with ADR so that the environment's linear equality constraints hold.
+    """Correct every action so that the environment's linear equality constraints hold.
 
-    `info` adds, per step:
+    With a bounded action space the default is the lookahead correction (`lookahead=True`):
+    two QPs over the remaining moves, so that a constraint ahead is approached early enough
+    inside the bounds; `lookahead=False` is the paper's one-step correction (Section 5.2).
+    Without bounds it is ADR itself (exact, no QP).
 
-    - `"policy_action"`: the action received, as float64, shape (nu,) (a new array);
+    `info` adds, at every step and at reset:
+
+    - `"policy_action"`: the action received, float64, shape (nu,) (a new array; zeros at reset);
     - `"corrected_action"`: the action executed by the environment below, float64, shape (nu,)
-      (the very array sent to it, new at every step; nothing inside the wrapper refers to it);
-    - `"adr_residual"`: `||Na a + Ns x + n1||` at the executed action `a`, the stacked residual
-      of the current stage's constraints and the constraint-to-go (0 outside the plan and at
-      stages without rows; > 0 when the constraints cannot be met any more, e.g. out of reach
-      with bounded actions). When the executed action is ADR's own (status "unbounded",
-      "inside", or "failed" under `on_failure="unbounded"`), that residual is the
-      least-squares minimum over actions, which the correction attains, and it is reported
-      from the plan as the value of `plan.expected_residual(t, x) = ||H_t x + h_t||` (exactly
-      0.0 where `H_t` has no rows, e.g. when the stage's stacked `Na` has full row rank; else
-      the compressed rows the action cannot remove); it equals the measured value up to
-      round-off and the rank tolerance `rtol`.
-      After a projection ("optimal", "fallback:<solver>", "failed" with the level-1 point) it
-      is measured at the executed action (`BoundedCorrection.residual`). The environment's
-      own `"constraint_violation"` is always measured on the states and actions;
-    - `"qp_status"`: "unbounded" (no action bounds, no QP), "inside" (the ADR action lay in the
-      bounds), "optimal" (lexicographic QP solved by the primary backend), "fallback:<solver>"
-      (solved by a fallback backend) or "failed" (see `on_failure`).
+      (the very array sent to it, new at every step; zeros at reset);
+    - `"constraint_violation"`: the environment's own measured value when it reports one (the
+      particle environments do: the rows completed by this step, measured on the states and
+      actions), kept unchanged; otherwise the layer's `Correction.violation`;
+    - `"violation_to_go"`: `Correction.violation_to_go`, the smallest total violation of the
+      remaining constraints reachable from the state (within the bounds in lookahead mode);
+      at reset the same from the initial state;
+    - `"safety_status"`: `Correction.status` ("pass", "exact", "inside", "projected",
+      "lookahead", "infeasible", "failed"), "reset" in the reset info;
+    - deprecated, kept for 0.1 code: `"adr_residual"` (`Correction.violation`, the plan's
+      stacked residual `||Na a + Ns x + n1||` at the executed action) and `"qp_status"` (the
+      QP's outcome: "unbounded", "inside", "optimal", "fallback:<solver>", "failed").
+
+    When the constraints will be missed (status "infeasible" or "failed") the wrapper warns
+    once per episode (`ConstraintMissWarning`), naming the reachable residual and whether the
+    action bounds force the miss.
 
     `safety_seconds` and `safety_calls` count the wall time [s] and the number of corrections
     made by `step`, so the layer's own cost can be measured inside a training run.
@@ -85,38 +100,54 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         env: the environment; `env.unwrapped` must provide `dynamics` (a `LinearDynamics` or one
             per step), `constraints` (`LinearConstraints` on the episode's time line), `state`,
             `t` and, for sudden constraints, `constraints_version`.
-        bounded: project onto the action space's bounds; default: when the Box has a finite bound.
-        solver: the qpsolvers backend of the lexicographic projector.
+        lookahead: with bounds, plan the remaining moves (default) or correct one step at a time.
+        spread: lookahead only, weight of the future moves' distance to the policy's action.
+        solver: the primary qpsolvers backend.
+        on_failure: when no QP backend can give an action in the bounds, "raise" a
+            `SolverError`, or "unbounded": execute ADR's unbounded action (outside the bounds)
+            with status "failed".
+        bounded: keep actions in the action space's bounds; default: when it has a finite bound.
         rtol: rank tolerance of the ADR plan.
-        projector_options: more keyword arguments of `LexicographicProjector` (metric, fallback,
-            tol, ...).
-        on_failure: when the projection fails on every backend, "raise" a `SolverError`, or
-            "unbounded": execute the unbounded ADR action (outside the bounds) with status
-            "failed". When only level 2 fails, the level-1 point (in the bounds) is executed and
-            the status is "failed" in both modes.
+        tol: feasibility tolerance of the layer (`SafetyLayer`).
+        fallback: backends tried after `solver` (None: the installed defaults; (): none).
+        solver_options: per-backend settings merged over the defaults.
+        projector_options: deprecated spelling of `fallback`, `tol`, `metric`, `solver_options`
+            as one mapping.
 
     Raises:
         WrapperOrderError: an action wrapper below this one.
         ModelError: the environment provides no model data, or its action space is not a Box.
+        ConfigError: a bad option value (each is checked here, not at reset).
+        SolverError: an unknown backend name.
     """
 
     def __init__(
         self,
         env: gym.Env[Any, Any],
         *,
-        bounded: bool | None = None,
+        lookahead: bool = True,
+        spread: float = 0.0,
         solver: str = "daqp",
-        rtol: float = 1e-10,
-        projector_options: dict[str, Any] | None = None,
         on_failure: Literal["raise", "unbounded"] = "raise",
+        bounded: bool | None = None,
+        rtol: float = 1e-10,
+        tol: float = 1e-9,
+        fallback: Sequence[str] | None = None,
+        solver_options: Mapping[str, Mapping[str, Any]] | None = None,
+        projector_options: Mapping[str, Any] | None = None,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self,
-            bounded=bounded,
+            lookahead=lookahead,
+            spread=spread,
             solver=solver,
-            rtol=rtol,
-            projector_options=projector_options,
             on_failure=on_failure,
+            bounded=bounded,
+            rtol=rtol,
+            tol=tol,
+            fallback=fallback,
+            solver_options=solver_options,
+            projector_options=projector_options,
         )
         gym.Wrapper.__init__(self, env)
         _check_no_action_wrapper_below(env)
@@ -133,36 +164,83 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise ModelError(f"env: expected a 1-D Box action space, got {space}")
         if on_failure not in ("raise", "unbounded"):
-            raise ModelError(f"on_failure: expected 'raise' or 'unbounded', got {on_failure!r}")
+            raise ConfigError(f"on_failure: expected 'raise' or 'unbounded', got {on_failure!r}")
+        if bounded is not None and not isinstance(bounded, (bool, np.bool_)):
+            raise ConfigError(f"bounded: expected None, True or False, got {bounded!r}")
         self.on_failure = on_failure
-        self.rtol = float(rtol)
         self.nu = int(space.shape[0])
         self._shape: tuple[int, ...] = (self.nu,)
         low = np.asarray(space.low, dtype=np.float64)
         high = np.asarray(space.high, dtype=np.float64)
         finite = bool(np.isfinite(low).any() or np.isfinite(high).any())
         self.bounded = finite if bounded is None else bool(bounded)
-        self.projector: LexicographicProjector | None = None
-        if self.bounded:
-            if not finite:
-                raise ModelError(f"bounded: True, but the action space {space} has no bound")
-            self.projector = LexicographicProjector(
-                Box(low, high), solver, **(projector_options or {})
+        if self.bounded and not finite:
+            raise ConfigError(f"bounded: True, but the action space {space} has no bound")
+        self.action_set: Box | None = Box(low, high) if self.bounded else None
+        options: dict[str, Any] = {"fallback": fallback, "tol": tol}
+        if solver_options is not None:
+            options["solver_options"] = solver_options
+        if projector_options is not None:
+            if not isinstance(projector_options, Mapping):
+                raise ConfigError(
+                    f"projector_options: expected a mapping, got {type(projector_options).__name__}"
+                )
+            unknown = sorted(set(projector_options) - _PROJECTOR_KEYS)
+            if unknown:
+                raise ConfigError(
+                    f"projector_options: expected keys among {sorted(_PROJECTOR_KEYS)}, "
+                    f"got {unknown}"
+                )
+            if not self.bounded:
+                raise ConfigError("projector_options: given, but the wrapper is not bounded")
+            options.update(projector_options)
+        self._options: dict[str, Any] = {
+            "lookahead": lookahead,
+            "spread": spread,
+            "solver": solver,
+            "rtol": rtol,
+            **options,
+        }
+        # Every option is checked now, by the layer itself, on the model without constraints.
+        dynamics = base.dynamics  # type: ignore[attr-defined]
+        probe = dynamics if isinstance(dynamics, LinearDynamics) else next(iter(dynamics))
+        if not isinstance(probe, LinearDynamics):
+            raise ModelError(
+                f"env: expected env.unwrapped.dynamics to be LinearDynamics, got {type(probe)}"
             )
-        elif projector_options:
-            raise ModelError("projector_options: given, but the wrapper is not bounded")
-        self.plan: ADRPlan | None = None
+        none = LinearConstraints([], [], [], nx=probe.nx, nu=probe.nu)
+        self._make_layer(probe, none, 0)
+        self.layer: SafetyLayer | None = None
         self.safety_seconds = 0.0  # cumulative wall time inside the correction [s]
         self.safety_calls = 0
         self._version: Any = None
         self._planned: tuple[Any, Any, int] | None = None  # (constraints, dynamics, t) planned
-        # Per stage of the plan, what `correct` needs (see `_stage_data`).
-        self._stages: list[_StageData | None] = []
-        self._xshape: tuple[int, ...] = ()
+        self._warned = False
 
-    # -- the plan ------------------------------------------------------------------------------
+    # -- the layer -----------------------------------------------------------------------------
 
-    def _build_plan(self) -> None:
+    def _make_layer(
+        self,
+        dynamics: LinearDynamics | Sequence[LinearDynamics],
+        constraints: LinearConstraints,
+        t0: int,
+        reuse: SafetyLayer | None = None,
+    ) -> SafetyLayer:
+        return SafetyLayer(
+            dynamics, constraints, self.action_set, t0=t0, reuse=reuse, **self._options
+        )
+
+    @property
+    def plan(self) -> Any:
+        """The current layer's `ADRPlan` (None before the first reset)."""
+        return None if self.layer is None else self.layer.plan
+
+    @property
+    def projector(self) -> LexicographicProjector | None:
+        """The current layer's one-step projector (None without bounds or before reset)."""
+        return None if self.layer is None else self.layer.projector
+
+    def _build_layer(self) -> None:
         """Plan the remaining constraints from the current step t (stage 0 = absolute t)."""
         base = self._base
         t = int(base.t)  # type: ignore[attr-defined]
@@ -171,7 +249,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         self._version = getattr(base, "constraints_version", None)
         planned = self._planned
         if (
-            self.plan is not None
+            self.layer is not None
             and planned is not None
             and planned[0] is constraints
             and planned[1] is dynamics
@@ -181,122 +259,108 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         self._planned = (constraints, dynamics, t)
         if not isinstance(dynamics, LinearDynamics):
             dynamics = list(dynamics)[t:]
-        plan = ADRPlan(dynamics, constraints_tail(constraints, t), rtol=self.rtol, t0=t)
-        self.plan = plan
-        self._stages = [_stage_data(plan, k) for k in range(plan.horizon)]
-        self._xshape = (plan.nx,)
+        tail = constraints_tail(constraints, t)
+        self.layer = self._make_layer(dynamics, tail, t, reuse=self.layer)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
-        """Reset the environment and build the plan of the episode's constraints."""
-        out = self.env.reset(seed=seed, options=options)
-        self._build_plan()
-        return out
+        """Reset the environment, build the layer, and report the reachable violation."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._build_layer()
+        self._warned = False
+        layer = self.layer
+        info = dict(info)
+        x = np.asarray(self._base.state, dtype=_F64)  # type: ignore[attr-defined]
+        t = int(self._base.t)  # type: ignore[attr-defined]
+        togo = layer.violation_to_go(t, x) if layer is not None else 0.0
+        zeros = np.zeros(self.nu)
+        info["policy_action"] = zeros
+        info["corrected_action"] = zeros.copy()
+        info.setdefault("constraint_violation", 0.0)
+        info["violation_to_go"] = togo
+        info["safety_status"] = "reset"
+        info["adr_residual"] = 0.0
+        info["qp_status"] = "inside"
+        return obs, info
 
     # -- one step ------------------------------------------------------------------------------
 
-    def correct(self, action: Any) -> tuple[FloatArray, FloatArray, float, str]:
-        """The action that `step` would execute now: (policy, corrected, residual, status)."""
-        plan = self.plan
-        if plan is None:
+    def correct(self, action: Any) -> tuple[FloatArray, Correction]:
+        """What `step` would do now: the policy's action as float64 and the `Correction`."""
+        layer = self.layer
+        if layer is None:
             raise ResetNeededError("ADRSafetyWrapper: call reset() before step()")
         base = self._base
         if getattr(base, "constraints_version", None) != self._version:
-            self._build_plan()
-            plan = self.plan
-            if plan is None:  # pragma: no cover - set by _build_plan
-                raise ResetNeededError("ADRSafetyWrapper: no plan")
+            self._build_layer()
+            layer = self.layer
+            if layer is None:  # pragma: no cover - set by _build_layer
+                raise ResetNeededError("ADRSafetyWrapper: no layer")
         # The policy's action as a new float64 array (never the caller's).
-        if type(action) is _ndarray and action.dtype.kind in "fiu":
+        if type(action) is np.ndarray and action.dtype.kind in "fiu":
             a = action.astype(_F64)  # always a copy
             if a.shape != self._shape:
                 check_array("action", action, self._shape)  # raises the standard message
         else:
             a = check_array("action", action, self._shape, copy=True)
         x = base.state  # type: ignore[attr-defined]
-        if type(x) is not _ndarray or x.dtype is not _F64:
-            x = np.asarray(x, dtype=_F64)
         t = base.t  # type: ignore[attr-defined]
-        if type(t) is not int:
-            t = int(t)
-        k = t - plan.t0
-        stages = self._stages
-        stage = stages[k] if 0 <= k < len(stages) else None
-        if stage is None or stage[0]:
-            # Rank 0 or outside the plan: ADRPlan.correct returns the action unchanged, bit for
-            # bit, as a new array; so does this shortcut, after the same checks of x and a.
-            corrected = a.copy()
-            done = x.shape == self._xshape and _isfinite(sum(a.tolist()) + sum(x.tolist()))
-        else:
-            done = False
-        if not done:  # a constrained stage, or a bad input (or sums that overflowed)
-            try:
-                corrected = plan.correct(t, x, a)
-            except DimensionError:
-                check_array("action", a, self._shape)  # name the action if it is the culprit
-                raise
-        # ||H_k x + h_k||, what ADR's action leaves (see the class docstring).
-        if stage is None or stage[1] is None:
-            residual = 0.0
-        elif stage[3]:  # one row: a dot product
-            residual = abs(float(stage[1].dot(x)) + stage[2])
-        else:
-            r = stage[1].dot(x)
-            r += stage[2]
-            residual = _sqrt(r.dot(r))
-        projector = self.projector
-        if projector is None:
-            return a, corrected, residual, "unbounded"
-        if projector._gap(corrected) <= projector.tol:  # in the bounds: executed as is, no QP
-            return a, corrected, residual, "inside"
         try:
-            bc = correct_bounded(plan, t, x, a, projector)
+            return a, layer.correct(t, x, a)
+        except DimensionError:
+            check_array("action", a, self._shape)  # name the action if it is the culprit
+            raise
         except SolverError:
             if self.on_failure == "raise":
                 raise
-            return a, corrected, residual, "failed"
-        proj = bc.projection
-        if not proj.found:
-            status = "failed"
-        elif proj.inside:
-            status = "inside"
-        elif proj.fell_back:
-            status = f"fallback:{proj.solver}"
-        else:
-            status = "optimal"
-        return a, bc.action, bc.residual, status
+            unbounded = layer.plan.correct(t, x, a)
+            violation = layer.plan.residual_to_go(t, np.asarray(x, dtype=_F64))
+            return a, Correction(unbounded, "failed", violation, violation, None, True)
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Correct `action` (never modified) and step the environment with the float64 result."""
         start = perf_counter()
-        policy, corrected, residual, status = self.correct(action)
+        policy, c = self.correct(action)
         self.safety_seconds += perf_counter() - start
         self.safety_calls += 1
-        obs, reward, terminated, truncated, info = self.env.step(corrected)
+        if c.status in ("infeasible", "failed") and not self._warned:
+            self._warn(c)
+        obs, reward, terminated, truncated, info = self.env.step(c.action)
         info = dict(info)
         info["policy_action"] = policy
-        info["corrected_action"] = corrected
-        info["adr_residual"] = residual
-        info["qp_status"] = status
+        info["corrected_action"] = c.action
+        info.setdefault("constraint_violation", c.violation)
+        info["violation_to_go"] = c.violation_to_go
+        info["safety_status"] = c.status
+        info["adr_residual"] = c.violation
+        qp = _QP_STATUS[c.status]
+        if qp == "optimal" and c.fell_back and c.solver is not None:
+            qp = f"fallback:{c.solver}"
+        info["qp_status"] = qp if self.bounded else "unbounded"
         return obs, reward, terminated, truncated, info
 
-
-# (passes, H_k, h_k, one_row) of stage k: whether it passes actions unchanged (rank 0), and the
-# rows of the residual ||H_k x + h_k|| that ADR's action leaves there (H_k None when that is
-# identically 0; a single row is kept as a vector and a float, the cheapest to evaluate).
-_StageData = tuple[bool, FloatArray | None, Any, bool]
-
-
-def _stage_data(plan: ADRPlan, k: int) -> _StageData | None:
-    """The per-stage data of `correct`; None for a rank-0 stage without residual rows."""
-    passes = plan.rank[k] == 0
-    H, h = plan.H[k], plan.h[k]
-    if H.shape[0] == 0:
-        return None if passes else (False, None, None, False)
-    if H.shape[0] == 1:
-        return (passes, H[0], float(h[0]), True)
-    return (passes, H, h, False)
+    def _warn(self, c: Correction) -> None:
+        """Warn once per episode that the constraints will be missed, and by how much."""
+        self._warned = True
+        layer = self.layer
+        base = self._base
+        t = int(base.t)  # type: ignore[attr-defined]
+        x = np.asarray(base.state, dtype=_F64)  # type: ignore[attr-defined]
+        free = layer.plan.residual_to_go(t, x) if layer is not None else math.nan
+        if c.status == "failed":
+            cause = "a QP failed on every backend (see Correction.attempts)"
+        elif self.bounded and layer is not None and free <= layer.threshold(t, x):
+            cause = "the action bounds force it (reachable without them)"
+        else:
+            cause = "it cannot be met even without action bounds"
+        warnings.warn(
+            f"ADRSafetyWrapper: the constraints will be missed from t={t}: smallest reachable "
+            f"violation {c.violation_to_go:.3g} (without bounds {free:.3g}); {cause}. "
+            "Warned once per episode",
+            ConstraintMissWarning,
+            stacklevel=3,
+        )
 
 
 def _check_no_action_wrapper_below(env: gym.Env[Any, Any]) -> None:

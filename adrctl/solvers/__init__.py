@@ -1,19 +1,34 @@
-"""Solvers on plain arrays: ADR, constrained LQR, KKT, lexicographic QP."""
+"""Solvers on plain arrays: ADR, the safety layer, constrained LQR, KKT, lexicographic QP."""
 
+from adrctl.solvers.action_sets import ActionSet, Box, Intersection, Polytope
 from adrctl.solvers.adr import ADRPlan
 from adrctl.solvers.kkt import solve_kkt
-from adrctl.solvers.lexqp import Box, LexicographicProjector, Polytope, Projection, correct_bounded
+from adrctl.solvers.lexqp import LexicographicProjector, Projection
+from adrctl.solvers.lookahead import Lookahead, LookaheadSolution
 from adrctl.solvers.lqr import ConstrainedLQR, FiniteHorizonLQR, finite_horizon_lqr
+from adrctl.solvers.safety import (
+    BoundedCorrection,
+    Correction,
+    SafetyLayer,
+    correct_bounded,
+)
 from adrctl.solvers.trajectory import Trajectory
 
 __all__ = [
     "ADRPlan",
+    "ActionSet",
+    "BoundedCorrection",
     "Box",
     "ConstrainedLQR",
+    "Correction",
     "FiniteHorizonLQR",
+    "Intersection",
     "LexicographicProjector",
+    "Lookahead",
+    "LookaheadSolution",
     "Polytope",
     "Projection",
+    "SafetyLayer",
     "Trajectory",
     "correct_bounded",
     "finite_horizon_lqr",

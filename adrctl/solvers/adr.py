@@ -469,6 +469,26 @@ class ADRPlan:
         check_array("X", X, (None, self.nx))
         check_array("A", A, (X.shape[0], self.nu))
 
+    # ------------------------------------------------------------------ added for SafetyLayer
+
+    def residual_to_go(self, t: int, x: FloatArray) -> float:
+        """`||H_t x + h_t||` at absolute time `t`, unchecked: `expected_residual` for hot paths.
+
+        `x` must already be a finite float64 array of shape (nx,) (not checked); 0 outside
+        the plan and where `H_t` has no rows.
+        """
+        k = t - self.t0
+        if not 0 <= k <= self.horizon:
+            return 0.0
+        H = self.H[k]
+        if H.shape[0] == 0:
+            return 0.0
+        if H.shape[0] == 1:
+            return abs(float(H[0].dot(x)) + float(self.h[k][0]))
+        r = H.dot(x)
+        r += self.h[k]
+        return math.sqrt(r.dot(r))
+
 
 def _to_array(name: str, value: Any) -> FloatArray:
     try:

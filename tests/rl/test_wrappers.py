@@ -10,7 +10,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 import adrctl.rl
-from adrctl.errors import DimensionError, ModelError, SolverError
+from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
 from adrctl.models import LinearConstraints
 from adrctl.rl.envs import IntermediateStationEnv
 from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
@@ -322,12 +322,42 @@ def test_ddpg_actions_through_the_wrapper_meet_the_constraints():
                 assert all(s["qp_status"] != "failed" for s in steps)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"bounded": True}, ConfigError, "bounded: True, but the action space"),
+        ({"bounded": "yes"}, ConfigError, "bounded: expected None, True or False"),
+        ({"on_failure": "ignore"}, ConfigError, "on_failure: expected 'raise' or 'unbounded'"),
+        ({"rtol": 2}, DimensionError, r"rtol: expected a float in \(0, 1\), got 2"),
+        ({"rtol": "1e-10"}, DimensionError, "rtol: expected a float"),
+        ({"spread": -1.0}, ConfigError, "spread: expected a finite number >= 0, got -1.0"),
+        ({"spread": float("nan")}, ConfigError, "spread: expected a finite number >= 0"),
+        ({"tol": 0.0}, ConfigError, "tol: expected a finite number > 0"),
+        ({"lookahead": "yes"}, ConfigError, "lookahead: expected True or False"),
+        ({"solver": "nope"}, SolverError, "solver: expected a name in qpsolvers"),
+        ({"fallback": "clarabel"}, SolverError, "fallback: expected a sequence of names"),
+        ({"fallback": ("nope",)}, SolverError, "fallback: expected a name in qpsolvers"),
+        ({"solver_options": 3}, SolverError, "solver_options: expected a mapping"),
+        ({"projector_options": {"cache": 1}}, ConfigError, "projector_options: expected keys"),
+        ({"projector_options": 3}, ConfigError, "projector_options: expected a mapping"),
+    ],
+)
+def test_every_wrapper_option_is_checked_at_construction(kwargs, error, message):
+    bounds = None if kwargs.get("bounded") is True else (0.0, 1.0)
+    env = gym.make("adrctl/KeepStraight-v0", action_bounds=bounds)
+    with pytest.raises(error, match=message):
+        ADRSafetyWrapper(env, **kwargs)
+
+
+def test_reset_needed_error_is_an_adrctl_error_and_gymnasiums_reset_needed():
+    from adrctl.errors import AdrctlError, ResetNeededError
+
+    assert issubclass(ResetNeededError, AdrctlError)
+    assert issubclass(ResetNeededError, gym.error.ResetNeeded)
+    assert issubclass(ResetNeededError, RuntimeError)
+
+
 def test_bad_wrapper_arguments_raise():
-    env = gym.make("adrctl/KeepStraight-v0", action_bounds=None)
-    with pytest.raises(ModelError, match="no bound"):
-        ADRSafetyWrapper(env, bounded=True)
-    with pytest.raises(ModelError, match="on_failure"):
-        ADRSafetyWrapper(env, on_failure="ignore")
     unreset = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0").unwrapped)
     with pytest.raises(gym.error.ResetNeeded):
         unreset.step(np.zeros(5))
@@ -372,14 +402,20 @@ def test_a_failed_projection_raises_or_is_reported_never_silent():
     opts = {"fallback": (), "solver_options": {"osqp": {"max_iter": 1}}}
     start = {"agent": [-1.0, -1.0], "goal": [1.0, 1.0]}
     a = np.full(5, 0.5, dtype=np.float32)
-    loud = ADRSafetyWrapper(IntermediateStationEnv(), solver="osqp", projector_options=opts)
+    loud = ADRSafetyWrapper(
+        IntermediateStationEnv(), lookahead=False, solver="osqp", projector_options=opts
+    )
     loud.reset(seed=0, options=start)
     for _ in range(11):
         assert loud.step(a)[4]["qp_status"] == "inside"
     with pytest.raises(SolverError, match="level 1"):
         loud.step(a)
     soft = ADRSafetyWrapper(
-        IntermediateStationEnv(), solver="osqp", projector_options=opts, on_failure="unbounded"
+        IntermediateStationEnv(),
+        lookahead=False,
+        solver="osqp",
+        projector_options=opts,
+        on_failure="unbounded",
     )
     soft.reset(seed=0, options=start)
     for _ in range(12):
@@ -469,9 +505,9 @@ def test_adr_residual_reports_an_infeasible_posted_constraint(variant):
 def test_every_step_executes_exactly_what_the_plan_and_the_projection_give(env_id, variant, bounds):
     # The wrapper's shortcuts (rank-0 stages, actions already in the box) against the
     # definition: plan.correct, then correct_bounded when bounded, computed before the step.
-    from adrctl.solvers.lexqp import correct_bounded
+    from adrctl.solvers.safety import correct_bounded
 
-    env = ADRSafetyWrapper(gym.make(env_id, variant=variant, action_bounds=bounds))
+    env = ADRSafetyWrapper(gym.make(env_id, variant=variant, action_bounds=bounds), lookahead=False)
     base = env.unwrapped
     rng = np.random.default_rng(13)
     statuses, near = set(), 0
@@ -485,7 +521,7 @@ def test_every_step_executes_exactly_what_the_plan_and_the_projection_give(env_i
             else:
                 ref = correct_bounded(env.plan, t, x, a, env.projector)
                 expected = ref.action
-                near += 0.0 < env.projector._gap(ref.unbounded_action) <= env.projector.tol
+                near += 0.0 < env.projector.gap(ref.unbounded_action) <= env.projector.tol
             _, _, _, _, info = env.step(a)
             np.testing.assert_array_equal(info["corrected_action"], expected)
             np.testing.assert_array_equal(info["policy_action"], a.astype(np.float64))
@@ -551,10 +587,10 @@ def test_bad_actions_and_states_raise_naming_the_argument_at_every_stage(bounds,
         with pytest.raises(DimensionError, match=message):
             env.step(action)
     assert env.unwrapped.t == steps  # nothing was executed
-    listed = env.correct([0.5, 0.5, 0.5, 0.5, 0.5])[1]
-    np.testing.assert_array_equal(listed, env.correct(np.full(5, 0.5))[1])
+    listed = env.correct([0.5, 0.5, 0.5, 0.5, 0.5])[1].action
+    np.testing.assert_array_equal(listed, env.correct(np.full(5, 0.5))[1].action)
     np.testing.assert_array_equal(
-        env.correct(np.full(5, 1, dtype=np.int64))[1], env.correct(np.ones(5))[1]
+        env.correct(np.full(5, 1, dtype=np.int64))[1].action, env.correct(np.ones(5))[1].action
     )
     env.unwrapped.state = np.array([0.0, np.nan, 0.0, 0.0])
     with pytest.raises(DimensionError, match="x: expected finite"):
@@ -570,6 +606,6 @@ def test_huge_finite_actions_pass_unchanged_where_nothing_is_constrained():
     for _ in range(7):
         env.step(np.zeros(5))
     huge = np.array([1e300, -1e300, 1e300, 1e300, 0.0])  # its squared sums overflow
-    policy, corrected, residual, status = env.correct(huge)
-    np.testing.assert_array_equal(corrected, huge)
-    assert residual == 0.0 and status == "unbounded" and corrected is not policy
+    policy, c = env.correct(huge)
+    np.testing.assert_array_equal(c.action, huge)
+    assert c.violation == 0.0 and c.status == "pass" and c.action is not policy

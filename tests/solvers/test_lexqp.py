@@ -22,8 +22,11 @@ from adrctl.solvers.lexqp import (
     LexicographicProjector,
     Polytope,
     Projection,
-    correct_bounded,
 )
+from adrctl.solvers.safety import correct_bounded
+
+# correct_bounded is a deprecated alias of SafetyLayer's one-step mode; its behaviour is kept.
+pytestmark = pytest.mark.filterwarnings("ignore:correct_bounded is deprecated:DeprecationWarning")
 
 BACKENDS = ("daqp", "clarabel", "quadprog", "proxqp", "piqp", "osqp")
 INSTALLED = [s for s in BACKENDS if s in qpsolvers.available_solvers]
@@ -181,8 +184,8 @@ def test_fast_membership_gap_equals_the_largest_row_violation_exactly(seed):
             np.clip(rng.normal(0.0, 1.0, nu), D.lower, D.upper) + rng.choice([0, 1e-17], nu),
         ):
             expected = max((C @ a - d).tolist()) if d.size else -np.inf
-            assert proj._gap(a) == expected
-            assert max(proj._gap(a), 0.0) == D.violation(a)
+            assert proj.gap(a) == expected
+            assert max(proj.gap(a), 0.0) == D.violation(a)
 
 
 def test_actions_within_tol_of_the_set_take_the_fast_path_with_their_violation():

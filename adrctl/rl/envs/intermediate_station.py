@@ -10,13 +10,13 @@ from adrctl._validation import FloatArray, check_array
 from adrctl.errors import ModelError
 from adrctl.models.linear import LinearConstraints
 from adrctl.models.tasks import intermediate_station
+from adrctl.models.timeline import constraints_tail
 from adrctl.rl.envs.particle_world import (
     ActionBounds,
     ParticleWorldEnv,
     control_reward,
     goal_reward,
 )
-from adrctl.rl.envs.timeline import constraints_tail
 
 
 class IntermediateStationEnv(ParticleWorldEnv):

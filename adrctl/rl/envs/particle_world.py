@@ -12,24 +12,19 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.error import ResetNeeded
 from numpy.typing import NDArray
 
 from adrctl._validation import FloatArray, check_array, check_time
-from adrctl.errors import AdrctlError, DimensionError, ModelError
+from adrctl.errors import DimensionError, ModelError, ResetNeededError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.particle import VARIANTS, particle
 from adrctl.models.symbolic import SymbolicModel
 from adrctl.models.tasks import EPISODE_LENGTH
-from adrctl.rl.envs.timeline import constraints_tail, empty_constraints, place_constraints
+from adrctl.models.timeline import constraints_tail, empty_constraints, place_constraints
 
 ActionBounds = tuple[Any, Any] | None
 
 NX, NU = 4, 5
-
-
-class ResetNeededError(AdrctlError, ResetNeeded):
-    """`step` was called before `reset` or after the episode's last step."""
 
 
 def _split_rows(Ga: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:

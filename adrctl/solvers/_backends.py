@@ -1,0 +1,180 @@
+"""Shared QP plumbing: the qpsolvers import, backend names, default settings, one solve.
+
+Also the read-only helper. Each of these has this one home; the projector (`lexqp`) and the
+lookahead correction (`lookahead`) import them.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from adrctl._validation import FloatArray
+from adrctl.errors import SolverError
+
+#: Tried in this order after the primary backend when `fallback=None` (installed ones only).
+DEFAULT_FALLBACK: tuple[str, ...] = ("clarabel", "piqp", "proxqp")
+
+#: Backend settings passed to `qpsolvers.solve_problem` (override with `solver_options=`).
+#: Tight tolerances: corrections must be exact to ~1e-9, not to a solver's loose default.
+DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
+    "daqp": {"primal_tol": 1e-12},
+    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+    "piqp": {
+        "eps_abs": 1e-12,
+        "eps_rel": 0.0,
+        "check_duality_gap": True,
+        "eps_duality_gap_abs": 1e-12,
+        "eps_duality_gap_rel": 0.0,
+    },
+    "proxqp": {"eps_abs": 1e-12, "eps_rel": 0.0, "max_iter": 10000},
+    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True, "max_iter": 20000},
+}
+
+#: Backends known to accept a positive semi-definite Hessian (daqp through its proximal-point
+#: iterations, `eps_prox > 0`). Others (quadprog, unknown ones) need a positive definite one.
+PSD_BACKENDS = frozenset(
+    {"daqp", "clarabel", "piqp", "proxqp", "osqp", "scs", "cvxopt", "highs", "gurobi", "mosek"}
+)
+
+_QP: Any = None
+
+
+def readonly(arr: FloatArray) -> FloatArray:
+    """Mark `arr` read-only (in place) and return it: frozen data shared with callers."""
+    arr.setflags(write=False)
+    return arr
+
+
+def qpsolvers() -> Any:
+    """qpsolvers, imported on first use: it loads every installed backend (about 0.2 s)."""
+    global _QP
+    if _QP is None:
+        import qpsolvers as module
+
+        _QP = module
+    return _QP
+
+
+def check_backend(name: Any, argname: str) -> str:
+    """Return `name` if it is an installed qpsolvers backend, else raise `SolverError`."""
+    available = list(qpsolvers().available_solvers)
+    if not isinstance(name, str) or name not in available:
+        raise SolverError(
+            f"{argname}: expected a name in qpsolvers.available_solvers {available}, got {name!r}"
+        )
+    return name
+
+
+def backend_chain(solver: Any, fallback: Sequence[str] | None) -> tuple[str, ...]:
+    """The checked primary backend followed by the checked fallbacks (without repeats).
+
+    `fallback=None` means `DEFAULT_FALLBACK` restricted to the installed backends.
+
+    Raises:
+        SolverError: an unknown name, or a string given for `fallback`.
+    """
+    primary = check_backend(solver, "solver")
+    if fallback is None:
+        chain = [s for s in DEFAULT_FALLBACK if s in qpsolvers().available_solvers]
+    elif isinstance(fallback, str):
+        raise SolverError(f"fallback: expected a sequence of names, got the string {fallback!r}")
+    else:
+        chain = [check_backend(s, "fallback") for s in fallback]
+    return (primary, *dict.fromkeys(s for s in chain if s != primary))
+
+
+def backend_options(
+    chain: Sequence[str], solver_options: Mapping[str, Mapping[str, Any]] | None
+) -> dict[str, dict[str, Any]]:
+    """Per backend of `chain`, `DEFAULT_OPTIONS` updated with the user's `solver_options`.
+
+    Raises:
+        SolverError: `solver_options` is not a mapping of backend names to mappings.
+    """
+    if solver_options is not None and not isinstance(solver_options, Mapping):
+        raise SolverError(
+            "solver_options: expected a mapping {backend: {option: value}}, "
+            f"got {type(solver_options).__name__}"
+        )
+    out: dict[str, dict[str, Any]] = {}
+    for name in chain:
+        opts = dict(DEFAULT_OPTIONS.get(name, {}))
+        extra = (solver_options or {}).get(name, {})
+        if not isinstance(extra, Mapping):
+            raise SolverError(
+                f"solver_options[{name!r}]: expected a mapping of options, "
+                f"got {type(extra).__name__}"
+            )
+        opts.update(extra)
+        out[name] = opts
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class QPOutcome:
+    """One backend's answer: `x` (None on failure) and a short reason ("ok" on success)."""
+
+    x: FloatArray | None
+    why: str
+
+
+def solve_qp(
+    backend: str,
+    P: Any,
+    q: FloatArray,
+    G: Any = None,
+    h: FloatArray | None = None,
+    A: Any = None,
+    b: FloatArray | None = None,
+    lb: FloatArray | None = None,
+    ub: FloatArray | None = None,
+    options: Mapping[str, Any] | None = None,
+) -> QPOutcome:
+    """Solve `min 1/2 x^T P x + q^T x` s.t. `G x <= h`, `A x = b`, `lb <= x <= ub` once.
+
+    Any backend exception, a "not found" status, or a non-finite or misshaped point is
+    returned as a failure with its reason; nothing is raised.
+    """
+    qp = _QP or qpsolvers()
+    opts = options or {}
+    try:
+        problem = qp.Problem(P, q, G, h, A, b, lb, ub)
+        if backend == "daqp":
+            sol = qp.solve_problem(problem, backend, **opts)
+        else:  # clarabel, osqp, ... warn on every non-solved status: we report it instead
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sol = qp.solve_problem(problem, backend, **opts)
+    except Exception as exc:  # any backend error means "try the next backend"
+        return QPOutcome(None, f"{type(exc).__name__}: {exc}")
+    if not sol.found or sol.x is None:
+        status = ""
+        extras = getattr(sol, "extras", None) or {}
+        if "status" in extras:
+            status = f" ({extras['status']})"
+        elif "info" in extras and hasattr(extras["info"], "status"):
+            status = f" ({extras['info'].status})"
+        return QPOutcome(None, f"no solution found{status}")
+    x = np.asarray(sol.x, dtype=np.float64).reshape(-1)
+    if x.shape != q.shape or not np.isfinite(x).all():
+        return QPOutcome(None, "non-finite or misshaped solution")
+    return QPOutcome(x, "ok")
+
+
+__all__ = [
+    "DEFAULT_FALLBACK",
+    "DEFAULT_OPTIONS",
+    "PSD_BACKENDS",
+    "QPOutcome",
+    "backend_chain",
+    "backend_options",
+    "check_backend",
+    "qpsolvers",
+    "readonly",
+    "solve_qp",
+]

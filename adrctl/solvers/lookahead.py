@@ -1,0 +1,438 @@
+"""The lookahead correction: two QPs over the remaining moves on the condensed linear prediction.
+
+With a bounded action set D, a correction that looks at one step only (paper Section 5.2)
+leaves a constraint k steps ahead to the last action that can still reach it, which then
+saturates. The lookahead sees the remaining moves at once. From the state `x` at stage 0,
+with the moves `u = (a_0, ..., a_{m-1})` that still affect a constraint, the prediction
+
+    x_j = Phi_j x + Gamma_j u + phi_j,   j = 0..N,
+
+stacks every constraint row of the stages 0..N-1 and the terminal one into one residual
+`r(u) = A u + B x + e`. Then:
+
+* level 1: `min ||r(u)||^2` s.t. every `a_j in D`: the smallest violation still reachable;
+* level 2: `min ||a_0 - a||^2 + spread sum_{j>0} ||a_j - a||^2` s.t. `a_j in D` and the level-1
+  residual held (`V^T u = V^T u1`, V spanning the row space of A), the action closest to the
+  policy's `a` among the least-violation plans.
+
+`a_0` is executed; at the next step the problem is solved again from the new state (receding
+horizon). Since the rest of the previous plan stays feasible, the reachable violation never
+grows along the way (recursive feasibility). Without active bounds, `spread = 0` gives exactly
+ADR's action, the projection of `a` onto the actions from which the constraints can be met.
+
+All matrices depend only on the stage, so `Lookahead` builds them once; per call only the
+vectors change with `x` and `a`. Level 1 has a semi-definite Hessian `A^T A` (daqp solves it
+with its proximal-point iterations). Level 2 is semi-definite in the future moves when
+`spread = 0`; they get the tiny weight `FUTURE_WEIGHT`, which backends that need a positive
+definite Hessian (daqp, quadprog) require, and which leaves `a_0` unchanged to about 1e-9
+(tested against a direct solve without it).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as spa
+
+from adrctl._validation import FloatArray, check_array
+from adrctl.errors import ConfigError, DimensionError, SolverError
+from adrctl.models.linear import LinearConstraints, LinearDynamics
+from adrctl.solvers._backends import (
+    PSD_BACKENDS,
+    backend_chain,
+    backend_options,
+    qpsolvers,
+    readonly,
+    solve_qp,
+)
+from adrctl.solvers.action_sets import ActionSet
+
+#: Weight of the future moves in level 2 when `spread` is smaller (see the module doc).
+FUTURE_WEIGHT = 1e-10
+# daqp's proximal-point iterations for the semi-definite level 1 (Hessian normalised to 2).
+_DAQP_PSD = {"eps_prox": 1e-3, "eta_prox": 1e-12}
+_RANK_RTOL = 1e-10
+
+
+@dataclass(frozen=True, slots=True)
+class LookaheadSolution:
+    """Result of `Lookahead.solve`.
+
+    Attributes:
+        action: the corrected current action a_0, shape (nu,).
+        actions: the planned moves a_0 .. a_{m-1}, shape (m, nu) (row 0 is `action`).
+        violation_to_go: `||r(u)||` at the plan, the smallest total violation of the remaining
+            constraints reachable within D from `x` (level 1's optimum).
+        solver: the backend of the accepted level-2 point (level 1's if level 2 failed).
+        fell_back: whether a backend other than the primary one was needed.
+        level2_found: False when level 2 failed on every backend; the plan is then level 1's
+            point (least violation, in D, but not the closest to the policy).
+        attempts: (level, backend, outcome) for every backend tried, in order.
+    """
+
+    action: FloatArray
+    actions: FloatArray
+    violation_to_go: float
+    solver: str
+    fell_back: bool
+    level2_found: bool
+    attempts: tuple[tuple[int, str, str], ...]
+
+
+@dataclass(slots=True)
+class _BackendData:
+    """Constant QP matrices in the form one backend takes (writable, dense or sparse)."""
+
+    H1: Any
+    H2: Any
+    G: Any
+    h: FloatArray | None
+    lb: FloatArray | None
+    ub: FloatArray | None
+    E: Any
+
+
+class Lookahead:
+    """The two lookahead QPs of one stage, built once; `solve(x, a)` runs them.
+
+    Args:
+        dynamics: one `LinearDynamics`, or one per stage of `constraints`.
+        constraints: the constraints; stage `start` acts on (x_0, a_0) at the current time,
+            the terminal one on the state after the last stage.
+        action_set: the set D every move must lie in.
+        start: the stage of `constraints` that is the current one (0 for constraints that
+            start now, e.g. linearised along the current prediction).
+        spread: weight of the future moves' distance to the policy's action in level 2
+            (0: change the current action as little as possible).
+        solver: primary qpsolvers backend.
+        fallback: backends tried after it (None: the installed ones of `DEFAULT_FALLBACK`).
+        solver_options: per-backend settings merged over `DEFAULT_OPTIONS`.
+        tol: feasibility tolerance [action units]: a backend's moves are accepted when no row
+            of D is violated by more than `10 tol` times the set's scale.
+
+    Attributes:
+        moves: m, the number of moves that still affect a constraint (0: none does, and
+            `solve` must not be called).
+
+    Raises:
+        DimensionError: mismatched sizes, a bad `spread` or `tol`.
+        SolverError: an unknown backend name.
+    """
+
+    def __init__(
+        self,
+        dynamics: LinearDynamics | Sequence[LinearDynamics],
+        constraints: LinearConstraints,
+        action_set: ActionSet,
+        *,
+        start: int = 0,
+        spread: float = 0.0,
+        solver: str = "daqp",
+        fallback: Sequence[str] | None = None,
+        solver_options: Mapping[str, Mapping[str, Any]] | None = None,
+        tol: float = 1e-9,
+    ) -> None:
+        if not isinstance(constraints, LinearConstraints):
+            raise DimensionError(
+                f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
+            )
+        if not isinstance(action_set, ActionSet):
+            raise DimensionError(
+                f"action_set: expected a Box, Polytope or intersection, "
+                f"got {type(action_set).__name__}"
+            )
+        steps = constraints.check_dynamics(dynamics)
+        nx, nu = constraints.nx, constraints.nu
+        if action_set.nu != nu:
+            raise DimensionError(
+                f"action_set: expected a set in R^{nu} like the constraints, got R^{action_set.nu}"
+            )
+        self.spread = check_weight("spread", spread)
+        self.tol = check_positive("tol", tol)
+        self.chain = backend_chain(solver, fallback)
+        self.options = backend_options(self.chain, solver_options)
+        self.action_set = action_set
+        self.nx, self.nu = nx, nu
+        T = constraints.horizon
+        if (
+            isinstance(start, bool)
+            or not isinstance(start, (int, np.integer))
+            or not (0 <= int(start) <= T)
+        ):
+            raise DimensionError(f"start: expected a stage in 0..{T}, got {start!r}")
+        k0 = self.start = int(start)
+        N = T - k0  # stages left; j below counts from `start`
+        counts = [constraints.count(k0 + j) for j in range(N + 1)]
+        last = max((j for j in range(N + 1) if counts[j]), default=-1)
+        if last < 0:
+            m = 0
+        elif last < N and np.any(constraints.Ga[k0 + last] != 0.0):
+            m = last + 1
+        else:
+            m = last
+        self.moves = m
+        self._rows = constraints
+        if m == 0:
+            return
+        nv = m * nu
+        # Condensed prediction: x_j = Phi x + Gam u + phi, rows of r(u) = A u + B x + e.
+        Phi, Gam, phi = np.eye(nx), np.zeros((nx, nv)), np.zeros(nx)
+        A_rows, B_rows, e_rows = [], [], []
+        for j in range(last + 1):
+            if j < N:
+                Gs, Ga = constraints.Gs[k0 + j], constraints.Ga[k0 + j]
+            else:
+                Gs, Ga = constraints.GsT, np.zeros((counts[N], nu))
+            if Gs.shape[0]:
+                Aj = Gs @ Gam
+                if j < m:
+                    Aj[:, j * nu : (j + 1) * nu] += Ga
+                A_rows.append(Aj)
+                B_rows.append(Gs @ Phi)
+                e_rows.append(Gs @ phi)
+            if j < last:
+                d = steps[k0 + j]
+                Gam = d.Fs @ Gam
+                if j < m:
+                    Gam[:, j * nu : (j + 1) * nu] += d.Fa
+                Phi, phi = d.Fs @ Phi, d.Fs @ phi + d.f1
+        A = np.vstack(A_rows)
+        B = np.vstack(B_rows)
+        self._last = last
+        self._e_dynamics = readonly(np.concatenate(e_rows))  # the part of e due to f1
+        self.A, self.B = readonly(A), readonly(B)
+        # Level 1 in units where its Hessian has norm 2: (1/2) u^T H1 u + (c1 x + d1)^T u.
+        U, s, Vt = np.linalg.svd(A, full_matrices=False)
+        top = float(s[0]) if s.size else 0.0
+        w1 = 1.0 / top**2 if top > 0 else 1.0
+        self._H1 = readonly(2.0 * w1 * (A.T @ A))
+        self._c1 = readonly(2.0 * w1 * (A.T @ B))
+        self._AT1 = readonly(2.0 * w1 * A.T)
+        rank = int(np.count_nonzero(s > _RANK_RTOL * top)) if top > 0 else 0
+        self._V = readonly(np.ascontiguousarray(Vt[:rank]))  # level-2 equality rows
+        # The exact plan's equality V u = -(U^T (B x + e)) / s, as one affine map of x.
+        self._Ur = readonly(U[:, :rank] / s[:rank])
+        self._exact_x = readonly(-(self._Ur.T @ B))
+        weights = np.full(nv, self.spread)
+        weights[:nu] = 1.0
+        self._w = readonly(weights)  # backends that need a PD Hessian get FUTURE_WEIGHT at least
+        self._C, self._d = action_set.rows
+        self._data: dict[str, _BackendData] = {}
+        self._set_offsets(constraints)
+
+    def _set_offsets(self, constraints: LinearConstraints) -> None:
+        """The vectors that depend on `g1`, `g1T`: `e` and what is derived from it."""
+        T, k0 = constraints.horizon, self.start
+        parts = [
+            constraints.g1[k] if k < T else constraints.g1T
+            for k in range(k0, k0 + self._last + 1)
+            if (constraints.Gs[k] if k < T else constraints.GsT).shape[0]
+        ]
+        e = self._e_dynamics + np.concatenate(parts)
+        self.e = readonly(e)
+        self._d1 = readonly(self._AT1 @ e)
+        self._exact_1 = readonly(-(self._Ur.T @ e))
+        self._size = 1.0 + math.sqrt(float(np.sum(self.B * self.B) + e.dot(e)))
+
+    def retarget(self, constraints: LinearConstraints, *, checked: bool = False) -> Lookahead:
+        """The same lookahead for constraints that differ only in `g1`, `g1T`.
+
+        Shares every matrix (and the backends' QP data) with this one; only the vectors
+        derived from the offsets are recomputed. Used when a task moves its target.
+        `checked=True` skips the comparison of the rows (the caller compared them).
+
+        Raises:
+            DimensionError: `constraints` differ in more than `g1`, `g1T`.
+        """
+        if not checked and not same_rows(self._rows, constraints):
+            raise DimensionError(
+                "constraints: expected the same Gs, Ga, GsT as this lookahead (only g1, g1T "
+                "may differ)"
+            )
+        other = copy.copy(self)
+        if self.moves:
+            other._set_offsets(constraints)
+        return other
+
+    # -- per backend --------------------------------------------------------------------------
+
+    def _matrices(self, backend: str) -> _BackendData:
+        got = self._data.get(backend)
+        if got is not None:
+            return got
+        m = self.moves
+        sparse = backend not in qpsolvers().dense_solvers
+        conv: Any = spa.csc_matrix if sparse else np.array
+        D = self.action_set
+        lb = ub = None
+        if backend == "daqp":  # the box as simple bounds, only the general rows as G
+            G0, h0 = D.general_rows
+            if np.isfinite(D.lower).any() or np.isfinite(D.upper).any():
+                lb, ub = np.tile(D.lower, m), np.tile(D.upper, m)
+        else:
+            G0, h0 = D.rows
+        G = np.kron(np.eye(m), G0) if G0.shape[0] else None
+        H1, w = self._H1, self._w
+        if backend not in PSD_BACKENDS:  # quadprog & co.: positive definite Hessians only
+            H1 = H1 + 2.0 * FUTURE_WEIGHT * np.eye(H1.shape[0])
+            w = np.maximum(w, FUTURE_WEIGHT)
+        out = _BackendData(
+            H1=conv(H1),
+            H2=conv(np.diag(2.0 * w)),
+            G=None if G is None else conv(G),
+            h=np.tile(h0, m) if G0.shape[0] else None,
+            lb=lb,
+            ub=ub,
+            E=conv(self._V) if self._V.shape[0] else None,
+        )
+        self._data[backend] = out
+        return out
+
+    def _outside(self, u: FloatArray) -> float:
+        """Largest violation of D over the moves of `u` (a distance)."""
+        if not self._d.size:
+            return 0.0
+        U = u.reshape(self.moves, self.nu)
+        return max(0.0, float(np.max(U @ self._C.T - self._d)))
+
+    # -- the two QPs --------------------------------------------------------------------------
+
+    def residual(self, x: FloatArray, u: FloatArray) -> FloatArray:
+        """The stacked residual `r(u) = A u + B x + e` of moves `u` (shape (m * nu,)) from `x`."""
+        return self.A @ u + self.B @ x + self.e
+
+    def threshold(self, x: FloatArray) -> float:
+        """The violation above which the remaining constraints count as missed from `x`.
+
+        `tol * (1 + ||[B e]||_F) * max(1, ||x||_inf)`: relative to the rows' own size.
+        """
+        return self.tol * self._size * max(1.0, float(np.abs(x).max(initial=0.0)))
+
+    def _level(
+        self, level: int, backends: Sequence[str], H: str, q: FloatArray, E: bool,
+        rhs: FloatArray | None, accept: float, attempts: list[tuple[int, str, str]],
+    ) -> tuple[FloatArray | None, str]:  # fmt: skip
+        """One QP over the moves with the backends in turn; the first point accepted in D."""
+        for backend in backends:
+            data = self._matrices(backend)
+            opts = self.options[backend]
+            if backend == "daqp":
+                opts = {**_DAQP_PSD, **opts}
+            got = solve_qp(
+                backend, getattr(data, H), q.copy(), data.G, data.h,
+                data.E if E else None, None if rhs is None else rhs.copy(),
+                data.lb, data.ub, opts,
+            )  # fmt: skip
+            why = got.why
+            if got.x is not None:
+                v = self._outside(got.x)
+                if v <= accept:
+                    attempts.append((level, backend, why))
+                    return got.x, backend
+                why = f"moves outside D by {v:.3g} > {accept:.3g}"
+            attempts.append((level, backend, why))
+        return None, ""
+
+    def solve(self, x: Any, a: Any) -> LookaheadSolution:
+        """Run the lookahead from state `x` with the policy's action `a`.
+
+        First, one QP: level 2 with the residual's reachable part held at zero (the plan that
+        meets every constraint, when one exists in D, as in the unbounded case), on the
+        primary backend only. If it has no solution in D, level 1 and then level 2 run on the
+        whole backend chain.
+
+        Raises:
+            DimensionError: bad shapes or values of `x` or `a`, or no move to plan.
+            SolverError: level 1 failed on every backend (no move in D could be found).
+        """
+        if self.moves == 0:
+            raise DimensionError("solve: no remaining move affects a constraint (moves = 0)")
+        x = check_array("x", x, (self.nx,))
+        a = check_array("a", a, (self.nu,))
+        a = self.action_set.bring_near(a)
+        accept = 10.0 * self.tol * self.action_set.scale
+        q2 = -(2.0 * self._w) * np.tile(a, self.moves)
+        attempts: list[tuple[int, str, str]] = []
+        primary = self.chain[0]
+        has_rows = self._V.shape[0] > 0
+        # The exact plan: every reachable residual direction at zero.
+        exact = self._exact_x @ x + self._exact_1
+        u, second = self._level(2, (primary,), "H2", q2, has_rows, exact if has_rows else None,
+                                accept, attempts)  # fmt: skip
+        if u is not None:
+            violation = float(np.linalg.norm(self.residual(x, u)))
+            if violation <= self.threshold(x) + self._unavoidable(x):
+                return self._solution(u, violation, second, primary, True, attempts)
+            attempts.append((2, second, f"exact plan off by {violation:.3g}: least squares"))
+        # Level 1: the least violation within D; level 2 with that residual held.
+        q1 = self._c1 @ x + self._d1
+        u1, first = self._level(1, self.chain, "H1", q1, False, None, accept, attempts)
+        if u1 is None:
+            detail = "; ".join(f"{s}: {w}" for _, s, w in attempts)
+            raise SolverError(f"lookahead: level 1 failed on every backend ({detail})")
+        held = self._V @ u1
+        u2, second = self._level(2, self.chain, "H2", q2, has_rows, held if has_rows else None,
+                                 accept, attempts)  # fmt: skip
+        found2 = u2 is not None
+        u = u2 if u2 is not None else u1
+        violation = float(np.linalg.norm(self.residual(x, u)))
+        return self._solution(u, violation, second or first, primary, found2, attempts)
+
+    def _unavoidable(self, x: FloatArray) -> float:
+        """`||r||` that no moves can remove, even unbounded (rows that contradict each other)."""
+        b = self.B @ x + self.e
+        inside = self._V.shape[0]
+        if inside == 0:
+            return float(np.linalg.norm(b))
+        # b minus its part in the range of A: A pinv(A) b = -A V^T (exact), exact = V u*.
+        proj = self.A @ (self._V.T @ (self._exact_x @ x + self._exact_1))
+        return float(np.linalg.norm(b + proj))
+
+    def _solution(
+        self, u: FloatArray, violation: float, solver: str, primary: str, found2: bool,
+        attempts: list[tuple[int, str, str]],
+    ) -> LookaheadSolution:  # fmt: skip
+        actions = u.reshape(self.moves, self.nu).copy()
+        used = {backend for _, backend, why in attempts if why == "ok"}
+        return LookaheadSolution(
+            action=actions[0].copy(),
+            actions=actions,
+            violation_to_go=violation,
+            solver=solver,
+            fell_back=not found2 or bool(used - {primary}),
+            level2_found=found2,
+            attempts=tuple(attempts),
+        )
+
+
+def same_rows(a: LinearConstraints, b: LinearConstraints) -> bool:
+    """Whether `a` and `b` have the same Gs, Ga and GsT (identical objects or equal values)."""
+    if (a.horizon, a.nx, a.nu) != (b.horizon, b.nx, b.nu):
+        return False
+    pairs = [*zip(a.Gs, b.Gs, strict=True), *zip(a.Ga, b.Ga, strict=True), (a.GsT, b.GsT)]
+    return all(p is q or (p.shape == q.shape and np.array_equal(p, q)) for p, q in pairs)
+
+
+def check_weight(name: str, value: Any) -> float:
+    """`value` as a finite float >= 0, else a `ConfigError` naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ConfigError(f"{name}: expected a finite number >= 0, got {value!r}")
+    if not (math.isfinite(float(value)) and float(value) >= 0.0):
+        raise ConfigError(f"{name}: expected a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+def check_positive(name: str, value: Any) -> float:
+    """`value` as a finite float > 0, else a `ConfigError` naming `name`."""
+    out = check_weight(name, value)
+    if out == 0.0:
+        raise ConfigError(f"{name}: expected a finite number > 0, got {value!r}")
+    return out
+
+
+__all__ = ["FUTURE_WEIGHT", "Lookahead", "LookaheadSolution"]

@@ -1,0 +1,452 @@
+"""`SafetyLayer`: the one per-step safety path on plain arrays (exact, one-step or lookahead).
+
+Three modes, one contract (`SafetyLayer.correct(t, x, a) -> Correction`):
+
+* no action set: exactly `ADRPlan.correct`, bit for bit (paper Section 4);
+* an action set and `lookahead=False`: ADR, then the lexicographic projection onto the set
+  (paper Section 5.2, `LexicographicProjector`), one step at a time;
+* an action set and `lookahead=True` (the default): the two QPs of `adrctl.solvers.lookahead`
+  over the remaining moves, so that a bounded constraint ahead is approached early enough.
+
+Every mode reports the same numbers: `violation` is the plan's stacked residual
+`||Na a + Ns x + n1||` at the executed action (the smallest violation of the stages t..T still
+reachable after it, were the later actions unbounded), and `violation_to_go` is the smallest
+total violation reachable from `x` with the actions the mode allows (see `Correction`).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from adrctl._validation import FloatArray, check_array, check_time
+from adrctl.errors import ConfigError, DimensionError, SolverError
+from adrctl.models.linear import LinearConstraints, LinearDynamics
+from adrctl.solvers._backends import readonly
+from adrctl.solvers.action_sets import ActionSet
+from adrctl.solvers.adr import ADRPlan
+from adrctl.solvers.lexqp import _INSIDE, LexicographicProjector, Metric, Projection
+from adrctl.solvers.lookahead import (
+    Lookahead,
+    LookaheadSolution,
+    check_positive,
+    check_weight,
+    same_rows,
+)
+
+Status = Literal["pass", "exact", "inside", "projected", "lookahead", "infeasible", "failed"]
+
+#: Every status a `Correction` can carry.
+STATUSES: tuple[str, ...] = (
+    "pass",
+    "exact",
+    "inside",
+    "projected",
+    "lookahead",
+    "infeasible",
+    "failed",
+)
+
+_F64 = np.dtype(np.float64)
+_NO_ATTEMPTS: tuple[tuple[str, str], ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class Correction:
+    """What `SafetyLayer.correct` did at one step.
+
+    Attributes:
+        action: the action to execute, float64, shape (nu,) (a new array).
+        status: "pass" (nothing acts on this step and the action lies in the set: returned
+            unchanged), "exact" (ADR corrected it, no set), "inside" (one-step mode: the ADR
+            action lies in the set), "projected" (one-step mode: projected onto the set),
+            "lookahead" (lookahead mode: the two QPs over the remaining moves), "infeasible"
+            (`violation_to_go` exceeds the tolerance: the action is still the least-violation
+            one, but the constraints will be missed), "failed" (a QP failed on every backend:
+            the action is the best point found, see `attempts`).
+        violation: the plan's stacked residual `||Na a + Ns x + n1||` at `action` (0 outside
+            the plan): what is left at this stage and ahead if later actions were unbounded.
+        violation_to_go: the smallest total violation of the remaining constraints reachable
+            from `x`: the plan's `||H x + h||` without a set; the lookahead's level-1 optimum
+            within the set; in one-step mode `violation` (the one-step mode plans nothing).
+        solver: the backend whose answer was used (None when no QP ran).
+        fell_back: whether a backend other than the primary one (or a fallback point) was used.
+        attempts: (backend, outcome) of every QP backend tried, in order.
+        planned: lookahead mode only, the planned moves from this step on, shape (m, nu)
+            (row 0 is `action`); None otherwise.
+    """
+
+    action: FloatArray
+    status: str
+    violation: float
+    violation_to_go: float
+    solver: str | None = None
+    fell_back: bool = False
+    attempts: tuple[tuple[str, str], ...] = _NO_ATTEMPTS
+    planned: FloatArray | None = None
+
+    @property
+    def missed(self) -> bool:
+        """Whether the constraints will be missed (status "infeasible" or "failed")."""
+        return self.status in ("infeasible", "failed")
+
+
+class SafetyLayer:
+    """The per-step safety correction of any policy's action, on plain arrays.
+
+    Args:
+        dynamics: one `LinearDynamics`, or one per stage of `constraints`.
+        constraints: the stage and terminal constraints; stage 0 applies at absolute time `t0`.
+        action_set: the set D actions must lie in (`Box`, `Polytope`, ...), or None.
+        lookahead: with a set, plan the remaining moves (two QPs per step) instead of the
+            paper's one-step correction; ignored without a set.
+        spread: lookahead only, weight of the future moves' distance to the policy's action
+            (0: change the current action as little as possible; > 0: spread the correction
+            over the remaining moves).
+        solver: primary qpsolvers backend of the QPs.
+        rtol: rank tolerance of the ADR plan.
+        t0: absolute time of stage 0 (sudden constraints: earlier steps pass unchanged).
+        fallback: backends tried after `solver` (None: the installed defaults; (): none).
+        tol: feasibility tolerance: of the set [action units] and of the constraints (a
+            `violation_to_go` above `tol` times the rows' size, see `threshold`, is
+            "infeasible").
+        metric: one-step mode only, the projector's level-1 metric ("paper" or "residual").
+        solver_options: per-backend settings merged over the defaults.
+        reuse: a layer of the same dynamics, constraint rows (`Gs`, `Ga`, `GsT`), set object
+            and options, whose lookahead matrices are shared when only `g1`, `g1T` differ
+            (checked; otherwise everything is built anew). A task whose target moves at every
+            reset then pays only for the new offsets.
+
+    Raises:
+        DimensionError: mismatched sizes or a bad time.
+        ConfigError: a bad `lookahead`, `spread`, `tol` or `metric`.
+        SolverError: an unknown backend name.
+    """
+
+    def __init__(
+        self,
+        dynamics: LinearDynamics | Sequence[LinearDynamics],
+        constraints: LinearConstraints,
+        action_set: ActionSet | None = None,
+        *,
+        lookahead: bool = True,
+        spread: float = 0.0,
+        solver: str = "daqp",
+        rtol: float = 1e-10,
+        t0: int = 0,
+        fallback: Sequence[str] | None = None,
+        tol: float = 1e-9,
+        metric: Metric = "paper",
+        solver_options: Mapping[str, Mapping[str, Any]] | None = None,
+        reuse: SafetyLayer | None = None,
+    ) -> None:
+        if reuse is not None and not isinstance(reuse, SafetyLayer):
+            raise ConfigError(f"reuse: expected None or a SafetyLayer, got {type(reuse).__name__}")
+        if action_set is not None and not isinstance(action_set, ActionSet):
+            raise DimensionError(
+                "action_set: expected None, a Box, Polytope or intersection, "
+                f"got {type(action_set).__name__}"
+            )
+        if not isinstance(lookahead, (bool, np.bool_)):
+            raise ConfigError(f"lookahead: expected True or False, got {lookahead!r}")
+        self.spread = check_weight("spread", spread)
+        self.tol = check_positive("tol", tol)
+        if metric not in ("paper", "residual"):
+            raise ConfigError(f"metric: expected 'paper' or 'residual', got {metric!r}")
+        self.plan = ADRPlan(dynamics, constraints, rtol=rtol, t0=t0)
+        plan = self.plan
+        if action_set is not None and action_set.nu != plan.nu:
+            raise DimensionError(
+                f"action_set: expected a set in R^{plan.nu} like the constraints, "
+                f"got R^{action_set.nu}"
+            )
+        self.action_set = action_set
+        self.lookahead = bool(lookahead) and action_set is not None
+        self.nx, self.nu, self.t0, self.horizon = plan.nx, plan.nu, plan.t0, plan.horizon
+        self.solver = solver
+        self.projector: LexicographicProjector | None = None
+        if action_set is not None:
+            self.projector = LexicographicProjector(
+                action_set,
+                solver,
+                metric=metric,
+                fallback=fallback,
+                tol=tol,
+                solver_options=solver_options,
+            )
+        self.solver = self.projector.solver if self.projector is not None else solver
+        # Per stage: the rows' size behind the "infeasible" threshold, and the lookahead QPs.
+        self._size = [
+            1.0 + math.sqrt(float(np.sum(plan.Ns[k] ** 2) + plan.n1[k].dot(plan.n1[k])))
+            for k in range(plan.horizon)
+        ]
+        self._looks: list[Lookahead | None] = [None] * plan.horizon
+        self._options = (spread, solver, None if fallback is None else tuple(fallback), tol,
+                         repr(solver_options))  # fmt: skip
+        if self.lookahead and action_set is not None:
+            lc = plan.constraints
+            if reuse is not None and self._can_reuse(reuse):
+                self._looks = [
+                    None if look is None else look.retarget(lc, checked=True)
+                    for look in reuse._looks
+                ]
+            else:
+                for k in range(plan.horizon):
+                    look = Lookahead(
+                        plan.dynamics, lc, action_set, start=k, spread=spread, solver=solver,
+                        fallback=fallback, solver_options=solver_options, tol=tol,
+                    )  # fmt: skip
+                    self._looks[k] = look if look.moves else None
+        self._no_p = readonly(np.zeros((plan.nu, 0)))
+        self._shape = (plan.nu,)
+        self._xshape = (plan.nx,)
+
+    # -- helpers ------------------------------------------------------------------------------
+
+    def _can_reuse(self, other: SafetyLayer) -> bool:
+        """Whether `other`'s lookahead matrices hold for this layer (only g1, g1T differ)."""
+        mine, theirs = self.plan, other.plan
+        return (
+            other.action_set is self.action_set
+            and other._options == self._options
+            and (theirs.t0, theirs.horizon) == (mine.t0, mine.horizon)
+            and len(theirs.dynamics) == len(mine.dynamics)
+            and all(p is q for p, q in zip(theirs.dynamics, mine.dynamics, strict=True))
+            and same_rows(theirs.constraints, mine.constraints)
+        )
+
+    def threshold(self, t: int, x: FloatArray) -> float:
+        """The violation above which stage `t`'s constraints count as missed from `x`.
+
+        `tol * (1 + ||[Ns n1]||_F) * max(1, ||x||_inf)`, relative to the stacked rows' size.
+        """
+        k = t - self.t0
+        size = self._size[k] if 0 <= k < self.horizon else 1.0
+        return self.tol * size * max(1.0, float(np.abs(x).max(initial=0.0)))
+
+    def _stage_violation(self, t: int, x: FloatArray, a: FloatArray) -> float:
+        k = t - self.t0
+        if not 0 <= k < self.horizon or self.plan.Na[k].shape[0] == 0:
+            return 0.0
+        return float(np.linalg.norm(self.plan.stage_residual(t, x, a)))
+
+    def _inputs(self, t: Any, x: Any, a: Any) -> tuple[int, FloatArray, FloatArray]:
+        t = check_time("t", t, -(2**62), 2**62)
+        x = check_array("x", x, self._xshape)
+        if type(a) is np.ndarray and a.dtype.kind not in "fiub":
+            raise DimensionError(f"a: expected a real array, got dtype {a.dtype}")
+        a = check_array("a", a, self._shape)
+        return t, x, a
+
+    # -- the correction -----------------------------------------------------------------------
+
+    def correct(self, t: int, x: Any, a: Any) -> Correction:
+        """The safe action at absolute time `t` from state `x` for the policy's action `a`.
+
+        Args:
+            t: absolute time step.
+            x: state, shape (nx,).
+            a: the policy's action, shape (nu,); never modified.
+
+        Raises:
+            DimensionError: a bad time, shapes, or non-finite, complex or string values.
+            SolverError: no QP backend could give any action in the set (level 1 of the
+                projection or of the lookahead failed on every backend, and the other mode's
+                fallback too).
+        """
+        plan = self.plan
+        if self.action_set is None:
+            out = plan.correct(t, x, a)  # checks t, x and a
+            if type(x) is not np.ndarray or x.dtype is not _F64:
+                x = check_array("x", x, self._xshape)
+            residual = plan.residual_to_go(t, x)
+            k = t - self.t0
+            changed = 0 <= k < self.horizon and plan.rank[k] > 0
+            status = "exact" if changed else "pass"
+            if residual > self.tol and residual > self.threshold(t, x):
+                status = "infeasible"
+            return Correction(out, status, residual, residual)
+        t, x, a = self._inputs(t, x, a)
+        k = t - self.t0
+        look = self._looks[k] if 0 <= k < self.horizon else None
+        if look is not None:
+            return self._lookahead(look, t, x, a)
+        return self._one_step(t, x, a)
+
+    def _one_step(self, t: int, x: FloatArray, a: FloatArray) -> Correction:
+        """Paper Section 5.2: ADR, then the lexicographic projection onto the set."""
+        plan, projector = self.plan, self.projector
+        if projector is None:  # pragma: no cover - guarded by correct
+            raise SolverError("one-step correction without an action set")
+        a_hat = plan.correct(t, x, a)
+        k = t - self.t0
+        inside = 0 <= k < self.horizon
+        ranked = inside and plan.rank[k] > 0
+        gap = projector.gap(a_hat)
+        if gap <= projector.tol:
+            violation = plan.residual_to_go(t, x)
+            status = "inside" if ranked else "pass"
+            solver, fell_back, attempts = None, False, _NO_ATTEMPTS
+            action = a_hat
+        else:
+            P = plan.P[k] if ranked else self._no_p
+            proj = projector.project(a_hat, P, weights=plan.S[k] if ranked else None)
+            action = proj.action
+            violation = self._stage_violation(t, x, action)
+            status = "projected" if proj.found else "failed"
+            solver, fell_back = proj.solver, proj.fell_back
+            attempts = proj.levels[0].attempts + proj.levels[1].attempts
+        if status != "failed" and violation > self.tol and violation > self.threshold(t, x):
+            status = "infeasible"
+        return Correction(action, status, violation, violation, solver, fell_back, attempts)
+
+    def _lookahead(self, look: Lookahead, t: int, x: FloatArray, a: FloatArray) -> Correction:
+        try:
+            sol = look.solve(x, a)
+        except SolverError as exc:
+            # No plan in the set: the one-step correction still gives an action in it.
+            step = self._one_step(t, x, a)
+            attempts = (("lookahead", str(exc)), *step.attempts)
+            return Correction(
+                step.action, "failed", step.violation, step.violation_to_go, step.solver,
+                True, attempts,
+            )  # fmt: skip
+        violation = self._stage_violation(t, x, sol.action)
+        togo = sol.violation_to_go
+        status = "lookahead"
+        if togo > look.threshold(x):
+            status = "infeasible"
+        elif not sol.level2_found:
+            status = "failed"
+        attempts = tuple(
+            (f"{backend} (level {level})", why) for level, backend, why in sol.attempts
+        )
+        return Correction(
+            sol.action, status, violation, togo, sol.solver, sol.fell_back, attempts, sol.actions
+        )
+
+    def correct_batch(self, t: int, X: Any, A: Any) -> FloatArray:
+        """Corrected actions of N states and actions at one time: row i is `correct(t, X[i], A[i])`.
+
+        Without a set this is `ADRPlan.correct_batch` (one matrix product); with a set it
+        corrects row by row.
+
+        Raises:
+            DimensionError: bad shapes or values.
+        """
+        if self.action_set is None:
+            return self.plan.correct_batch(t, X, A)
+        X = check_array("X", X, (None, self.nx))
+        A = check_array("A", A, (X.shape[0], self.nu))
+        out = np.empty_like(A)
+        for i in range(X.shape[0]):
+            out[i] = self.correct(t, X[i], A[i]).action
+        return out
+
+    def violation_to_go(self, t: int, x: Any) -> float:
+        """The smallest total violation of the remaining constraints reachable from `x` at `t`.
+
+        Within the set in lookahead mode (level 1 of the lookahead); otherwise the plan's
+        `||H x + h||`, which ignores the set (the one-step mode plans nothing ahead).
+        """
+        t = check_time("t", t, -(2**62), 2**62)
+        x = check_array("x", x, self._xshape)
+        k = t - self.t0
+        look = self._looks[k] if 0 <= k < self.horizon else None
+        if look is None:
+            return self.plan.residual_to_go(t, x)
+        centre = self.action_set.bounding_box().center if self.action_set is not None else None
+        a = np.zeros(self.nu) if centre is None else centre.copy()
+        return look.solve(x, a).violation_to_go
+
+    def __repr__(self) -> str:
+        mode = "exact" if self.action_set is None else "lookahead" if self.lookahead else "one-step"
+        return (
+            f"SafetyLayer(mode={mode!r}, horizon={self.horizon}, nx={self.nx}, nu={self.nu}, "
+            f"t0={self.t0}, action_set={self.action_set!r}, solver={self.solver!r})"
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Deprecated: the one-step correction's old entry point
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class BoundedCorrection:
+    """Deprecated result of `correct_bounded`; use `SafetyLayer(..., lookahead=False)`.
+
+    Attributes:
+        action: the executed action, in D, shape (nu,).
+        projection: the `Projection` of the ADR action.
+        residual: stacked constraint residual `||Na a + Ns x + n1||` at `action`.
+        unbounded_action: the ADR action `a_hat` before bounding.
+        unbounded_residual: the same residual at `a_hat` (ADR's own, ~0 when reachable).
+    """
+
+    action: FloatArray
+    projection: Projection
+    residual: float
+    unbounded_action: FloatArray
+    unbounded_residual: float
+
+
+def correct_bounded(
+    plan: ADRPlan, t: int, x: Any, a: Any, projector: LexicographicProjector
+) -> BoundedCorrection:
+    """Deprecated: ADR at time `t`, then the lexicographic projection (paper Section 5.2).
+
+    Use `SafetyLayer(dynamics, constraints, action_set, lookahead=False).correct(t, x, a)`,
+    which computes the same action. Kept as a thin alias: `a_hat = plan.correct(t, x, a)`,
+    then `projector.project(a_hat, plan.P[k], weights=plan.S[k])` (P of rank 0 where the
+    stage passes), with the residuals measured by the plan.
+
+    Raises:
+        DimensionError: bad shapes or time.
+        SolverError: see `LexicographicProjector.project`.
+    """
+    warnings.warn(
+        "correct_bounded is deprecated; use SafetyLayer(..., lookahead=False).correct(t, x, a)",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    if not isinstance(projector, LexicographicProjector):
+        raise DimensionError(
+            f"projector: expected a LexicographicProjector, got {type(projector).__name__}"
+        )
+    if projector.nu != plan.nu:
+        raise DimensionError(
+            f"projector: expected an action set in R^{plan.nu} like the plan, got R^{projector.nu}"
+        )
+    a_hat = plan.correct(t, x, a)  # checks t, x and a
+    x = check_array("x", x, (plan.nx,))
+    k = int(t) - plan.t0
+    ranked = 0 <= k < plan.horizon and plan.rank[k] > 0
+    gap = projector.gap(a_hat)
+    if gap <= projector.tol:
+        res = Projection(
+            a_hat.copy(), True, _INSIDE, None, False, "inside", 0.0, 0.0, max(gap, 0.0)
+        )
+    else:
+        P = plan.P[k] if ranked else np.zeros((plan.nu, 0))
+        res = projector.project(a_hat, P, weights=plan.S[k] if ranked else None)
+    if not 0 <= k < plan.horizon or plan.Na[k].shape[0] == 0:
+        return BoundedCorrection(res.action, res, 0.0, a_hat, 0.0)
+    after = float(np.linalg.norm(plan.stage_residual(t, x, res.action)))
+    before = float(np.linalg.norm(plan.stage_residual(t, x, a_hat)))
+    return BoundedCorrection(res.action, res, after, a_hat, before)
+
+
+__all__ = [
+    "STATUSES",
+    "BoundedCorrection",
+    "Correction",
+    "LookaheadSolution",
+    "SafetyLayer",
+    "correct_bounded",
+]

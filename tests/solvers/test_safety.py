@@ -1,0 +1,317 @@
+"""SafetyLayer: the three modes against their definitions and independent oracles."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import qpsolvers
+from scipy.optimize import lsq_linear
+
+from adrctl.errors import ConfigError, DimensionError
+from adrctl.models import particle
+from adrctl.models.linear import LinearConstraints, LinearDynamics
+from adrctl.models.tasks import intermediate_station
+from adrctl.solvers import (
+    ADRPlan,
+    Box,
+    Correction,
+    LexicographicProjector,
+    Lookahead,
+    Polytope,
+    SafetyLayer,
+)
+from adrctl.solvers.lookahead import FUTURE_WEIGHT
+from adrctl.solvers.safety import STATUSES, correct_bounded
+
+# ---------------------------------------------------------------------------------------------
+# Random problems and the whole-horizon oracle
+# ---------------------------------------------------------------------------------------------
+
+
+def random_system(rng, nx=None, nu=None, T=None, rows=None):
+    """A stable random LTI system with random stage/terminal constraints (few rows)."""
+    nx = nx or int(rng.integers(2, 5))
+    nu = nu or int(rng.integers(1, 4))
+    T = T or int(rng.integers(3, 8))
+    Fs = rng.standard_normal((nx, nx))
+    Fs *= 0.9 / max(1.0, float(np.max(np.abs(np.linalg.eigvals(Fs)))))
+    dyn = LinearDynamics(Fs=Fs, Fa=rng.standard_normal((nx, nu)), f1=0.1 * rng.standard_normal(nx))
+    Gs, Ga, g1 = [], [], []
+    for _ in range(T):
+        c = int(rng.integers(0, 2)) if rows is None else rows
+        Gs.append(rng.standard_normal((c, nx)))
+        Ga.append(rng.standard_normal((c, nu)) * (rng.random() < 0.5))
+        g1.append(rng.standard_normal(c))
+    cT = int(rng.integers(0, 3))
+    lc = LinearConstraints(Gs, Ga, g1, rng.standard_normal((cT, nx)), rng.standard_normal(cT))
+    return dyn, lc
+
+
+def stacked(dyn, lc, x0):
+    """Whole-horizon residual r(u) = M u + c over all T moves from x0 (independent build)."""
+    T, nx, nu = lc.horizon, lc.nx, lc.nu
+    M_rows, c_rows = [], []
+    X = np.zeros((nx, T * nu))  # x_t = X u + xc
+    xc = x0.copy()
+    for t in range(T):
+        if lc.Gs[t].shape[0]:
+            Mt = lc.Gs[t] @ X
+            Mt[:, t * nu : (t + 1) * nu] += lc.Ga[t]
+            M_rows.append(Mt)
+            c_rows.append(lc.Gs[t] @ xc + lc.g1[t])
+        X = dyn.Fs @ X
+        X[:, t * nu : (t + 1) * nu] += dyn.Fa
+        xc = dyn.Fs @ xc + dyn.f1
+    if lc.GsT.shape[0]:
+        M_rows.append(lc.GsT @ X)
+        c_rows.append(lc.GsT @ xc + lc.g1T)
+    if not M_rows:
+        return np.zeros((0, T * nu)), np.zeros(0)
+    return np.vstack(M_rows), np.concatenate(c_rows)
+
+
+def bounded_minimum(dyn, lc, x0, lo, hi):
+    """min ||M u + c|| over u in the box (scipy's lsq_linear): the oracle of the lookahead."""
+    M, c = stacked(dyn, lc, x0)
+    if M.shape[0] == 0:
+        return 0.0
+    T = lc.horizon
+    res = lsq_linear(M, -c, bounds=(np.tile(lo, T), np.tile(hi, T)), tol=1e-13, max_iter=5000)
+    return float(np.linalg.norm(M @ res.x + c))
+
+
+def rollout(layer, dyn, x0, policy, T, t0=0):
+    """Run the layer from x0 at t0; return executed actions, corrections and the violation."""
+    x = x0.copy()
+    xs, us, cs = [x.copy()], [], []
+    for t in range(t0, t0 + T):
+        c = layer.correct(t, x, policy(t, x))
+        cs.append(c)
+        us.append(c.action)
+        x = dyn.Fs @ x + dyn.Fa @ c.action + dyn.f1
+        xs.append(x.copy())
+    return np.array(xs), np.array(us), cs
+
+
+def total_violation(lc, xs, us):
+    return float(np.linalg.norm(lc.violation(xs, us)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Mode 1: no set is ADRPlan.correct, bit for bit
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_without_a_set_the_action_is_adr_bit_for_bit_and_the_violation_the_plans(seed):
+    rng = np.random.default_rng(seed)
+    dyn, lc = random_system(rng)
+    layer = SafetyLayer(dyn, lc)
+    plan = ADRPlan(dyn, lc)
+    x = rng.standard_normal(lc.nx)
+    for t in range(lc.horizon + 1):
+        a = rng.standard_normal(lc.nu)
+        c = layer.correct(t, x, a)
+        assert isinstance(c, Correction) and c.status in STATUSES
+        np.testing.assert_array_equal(c.action, plan.correct(t, x, a))
+        expected = plan.expected_residual(t, x)
+        assert c.violation == pytest.approx(expected, abs=1e-12)
+        assert c.violation_to_go == c.violation
+        assert c.status in {"pass", "exact", "infeasible"}
+        assert (c.status == "infeasible") == (expected > layer.threshold(t, x))
+        x = dyn.Fs @ x + dyn.Fa @ c.action + dyn.f1
+    X, A = rng.standard_normal((6, lc.nx)), rng.standard_normal((6, lc.nu))
+    np.testing.assert_array_equal(layer.correct_batch(0, X, A), plan.correct_batch(0, X, A))
+
+
+# ---------------------------------------------------------------------------------------------
+# Mode 2: one step is the paper's Section 5.2 (today's correct_bounded)
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(15))
+def test_one_step_mode_equals_correct_bounded_and_stays_in_the_set(seed):
+    rng = np.random.default_rng(100 + seed)
+    dyn, lc = random_system(rng)
+    D = Box(-0.5, 0.5, (lc.nu,))
+    if seed % 3 == 0:
+        D = D & Polytope(rng.standard_normal((2, lc.nu)), np.full(2, 0.4))
+    layer = SafetyLayer(dyn, lc, D, lookahead=False)
+    plan, proj = ADRPlan(dyn, lc), LexicographicProjector(D)
+    x = rng.standard_normal(lc.nx)
+    seen = set()
+    for t in range(lc.horizon):
+        a = 2.0 * rng.standard_normal(lc.nu)
+        c = layer.correct(t, x, a)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            ref = correct_bounded(plan, t, x, a, proj)
+        np.testing.assert_allclose(c.action, ref.action, atol=1e-12, rtol=0)
+        assert c.violation == pytest.approx(ref.residual, abs=1e-9)
+        assert D.violation(c.action) <= 1e-8
+        assert c.status in {"pass", "inside", "projected", "infeasible"}
+        seen.add(c.status)
+        x = dyn.Fs @ x + dyn.Fa @ c.action + dyn.f1
+    assert seen & {"projected", "infeasible"}
+
+
+def test_correct_bounded_is_deprecated():
+    rng = np.random.default_rng(0)
+    dyn, lc = random_system(rng, rows=1)
+    D = Box(-1.0, 1.0, (lc.nu,))
+    with pytest.warns(DeprecationWarning, match="SafetyLayer"):
+        correct_bounded(
+            ADRPlan(dyn, lc), 0, np.zeros(lc.nx), np.zeros(lc.nu), LexicographicProjector(D)
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Mode 3: lookahead reaches the bounded least-squares minimum
+# ---------------------------------------------------------------------------------------------
+
+
+def _policies(rng, nu, lo, hi):
+    """Random, adversarial (always at the far corner, then flipped) and constant policies."""
+    far = np.where(rng.random(nu) < 0.5, lo, hi)
+    return {
+        "random": lambda t, x: rng.uniform(lo, hi),
+        "adversarial": lambda t, x: far if t % 2 == 0 else lo + hi - far,
+        "outside": lambda t, x: 10.0 * rng.standard_normal(nu),
+    }
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_lookahead_reaches_the_bounded_least_squares_minimum_for_any_policy(seed):
+    rng = np.random.default_rng(200 + seed)
+    dyn, lc = random_system(rng)
+    lo, hi = -np.full(lc.nu, 0.3), np.full(lc.nu, 0.3)
+    layer = SafetyLayer(dyn, lc, Box(lo, hi))
+    x0 = rng.standard_normal(lc.nx)
+    best = bounded_minimum(dyn, lc, x0, lo, hi)
+    for name, policy in _policies(rng, lc.nu, lo, hi).items():
+        xs, us, cs = rollout(layer, dyn, x0, policy, lc.horizon)
+        assert np.all(us >= lo - 1e-9) and np.all(us <= hi + 1e-9), name
+        reached = total_violation(lc, xs, us)
+        assert reached == pytest.approx(best, abs=1e-6), (name, reached, best)
+        if cs[0].status in {"lookahead", "infeasible"}:
+            assert cs[0].violation_to_go == pytest.approx(best, abs=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_lookahead_with_a_polytope_reaches_the_minimum_of_a_direct_clarabel_solve(seed):
+    rng = np.random.default_rng(300 + seed)
+    dyn, lc = random_system(rng)
+    nu, T = lc.nu, lc.horizon
+    A = rng.standard_normal((3, nu))
+    D = Box(-0.5, 0.5, (nu,)) & Polytope(A, np.full(3, 0.3))
+    layer = SafetyLayer(dyn, lc, D)
+    x0 = rng.standard_normal(lc.nx)
+    M, c = stacked(dyn, lc, x0)
+    # The oracle: min ||M u + c||^2 over every move in D, one QP through clarabel.
+    C, d = D.rows
+    sol = qpsolvers.solve_qp(
+        2 * M.T @ M + 1e-12 * np.eye(T * nu), 2 * M.T @ c, np.kron(np.eye(T), C), np.tile(d, T),
+        solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12,
+    )  # fmt: skip
+    best = float(np.linalg.norm(M @ sol + c))
+    xs, us, _ = rollout(layer, dyn, x0, lambda t, x: rng.uniform(-1, 1, nu), T)
+    assert max(D.violation(u) for u in us) <= 1e-8
+    assert total_violation(lc, xs, us) == pytest.approx(best, abs=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_lookahead_equals_adr_when_no_bound_is_active(seed):
+    rng = np.random.default_rng(400 + seed)
+    dyn, lc = random_system(rng)
+    plan = ADRPlan(dyn, lc)
+    x0 = 0.01 * rng.standard_normal(lc.nx)
+    policy = lambda t, x: 0.01 * rng.standard_normal(lc.nu)  # noqa: E731
+    # A box so wide that neither ADR nor the lookahead touch it.
+    layer = SafetyLayer(dyn, lc, Box(-1e3, 1e3, (lc.nu,)))
+    x = x0.copy()
+    for t in range(lc.horizon):
+        a = policy(t, x)
+        c = layer.correct(t, x, a)
+        np.testing.assert_allclose(c.action, plan.correct(t, x, a), atol=1e-6, rtol=0)
+        x = dyn.Fs @ x + dyn.Fa @ c.action + dyn.f1
+
+
+def test_infeasible_within_the_bounds_is_reported_never_as_solved():
+    m = particle("openai")
+    dyn = m.linearize()
+    goal = np.array([1.0, 1.0])
+    lc = intermediate_station(m, goal, offset=(0.3, 0.3), at=12, horizon=26).linearize()
+    for lookahead in (True, False):
+        layer = SafetyLayer(dyn, lc, Box(0.0, 1.0, (5,)), lookahead=lookahead)
+        x0 = np.array([-1.0, -1.0, 0.0, 0.0])  # the station (1.3, 1.3) is out of reach
+        xs, _, cs = rollout(layer, dyn, x0, lambda t, x: np.full(5, 0.5), 12)
+        miss = float(np.linalg.norm(xs[12, :2] - (goal + 0.3)))
+        assert miss > 0.1
+        assert cs[11].status == "infeasible" and cs[11].missed
+        assert cs[11].violation == pytest.approx(miss, rel=1e-9)
+        if lookahead:  # known from the first step on
+            assert all(c.status == "infeasible" for c in cs)
+            best = bounded_minimum(dyn, lc, x0, np.zeros(5), np.ones(5))
+            assert cs[0].violation_to_go == pytest.approx(best, abs=1e-6)
+            assert miss == pytest.approx(best, abs=1e-6)
+
+
+def test_sudden_constraints_leave_every_earlier_step_untouched():
+    rng = np.random.default_rng(7)
+    dyn, lc = random_system(rng, T=5, rows=1)
+    t0 = 4
+    for action_set in (None, Box(-0.2, 0.2, (lc.nu,))):
+        for lookahead in (True, False):
+            layer = SafetyLayer(dyn, lc, action_set, lookahead=lookahead, t0=t0)
+            x = rng.standard_normal(lc.nx)
+            for t in range(t0):
+                a = rng.uniform(-0.2, 0.2, lc.nu)  # inside the box: nothing may change it
+                c = layer.correct(t, x, a)
+                np.testing.assert_array_equal(c.action, a)
+                assert c.status == "pass" and c.violation == 0.0
+            a = 5.0 * np.ones(lc.nu)
+            assert not np.array_equal(layer.correct(t0, x, a).action, a)
+
+
+def test_future_weight_regularisation_does_not_move_the_current_action():
+    # quadprog needs a positive definite Hessian: it gets FUTURE_WEIGHT on the future moves
+    # (and on level 1); daqp and clarabel solve the semi-definite problem as it is.
+    if "quadprog" not in qpsolvers.available_solvers:
+        pytest.skip("quadprog is not installed")
+    m = particle("openai")
+    dyn = m.linearize()
+    lc = intermediate_station(m, np.array([0.4, -0.2]), offset=(0.3, 0.3), at=12, horizon=26)
+    lc = lc.linearize()
+    D = Box(0.0, 1.0, (5,))
+    rng = np.random.default_rng(3)
+    looks = {
+        s: Lookahead(dyn, lc, D, solver=s, fallback=()) for s in ("daqp", "clarabel", "quadprog")
+    }
+    assert FUTURE_WEIGHT <= 1e-9
+    for _ in range(20):
+        x = np.r_[rng.uniform(-1, 1, 2), rng.uniform(-0.3, 0.3, 2)]
+        a = rng.uniform(0, 1, 5)
+        got = {s: look.solve(x, a) for s, look in looks.items()}
+        for s in ("clarabel", "quadprog"):
+            np.testing.assert_allclose(got[s].action, got["daqp"].action, atol=1e-6, rtol=0)
+            assert got[s].violation_to_go == pytest.approx(got["daqp"].violation_to_go, abs=1e-7)
+
+
+def test_bad_layer_arguments_raise_typed_errors():
+    rng = np.random.default_rng(0)
+    dyn, lc = random_system(rng, nu=2)
+    with pytest.raises(ConfigError, match="spread"):
+        SafetyLayer(dyn, lc, Box(0, 1, (2,)), spread=-1)
+    with pytest.raises(DimensionError, match="action_set"):
+        SafetyLayer(dyn, lc, Box(0, 1, (3,)))
+    with pytest.raises(DimensionError, match="action_set"):
+        SafetyLayer(dyn, lc, "box")
+    with pytest.raises(DimensionError, match="rtol"):
+        SafetyLayer(dyn, lc, rtol=2)
+    layer = SafetyLayer(dyn, lc, Box(0, 1, (2,)))
+    with pytest.raises(DimensionError, match="a: expected a real array"):
+        layer.correct(0, np.zeros(lc.nx), np.zeros(2, dtype=complex))
+    with pytest.raises(DimensionError, match="x: expected shape"):
+        layer.correct(0, np.zeros(lc.nx + 1), np.zeros(2))
