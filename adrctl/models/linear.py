@@ -15,6 +15,13 @@ from adrctl._validation import FloatArray, check_array, check_time
 from adrctl.errors import DimensionError
 
 
+ROW_SCALE_RATIO = 1e-3
+"""Rows smaller than this fraction of the largest row are scaled up to it before planning."""
+
+ROUND_OFF_RATIO = 64 * float(np.finfo(np.float64).eps)
+"""Rows at or below this fraction of the largest row are round-off and are left as they are."""
+
+
 def _frozen(arr: FloatArray) -> FloatArray:
     arr.setflags(write=False)
     return arr
@@ -186,6 +193,52 @@ class LinearConstraints:
             )
         return steps
 
+    def row_sizes(self) -> list[FloatArray]:
+        """2-norms of the coefficients of every row: `||[Gs_i Ga_i]||` per stage, `||GsT_i||` last."""
+        sizes = [np.hypot(np.linalg.norm(gs, axis=1), np.linalg.norm(ga, axis=1))
+                 for gs, ga in zip(self.Gs, self.Ga, strict=True)]  # fmt: skip
+        sizes.append(np.linalg.norm(self.GsT, axis=1))
+        return sizes
+
+    def equilibrate(self) -> Equilibration:
+        """Rows rescaled so that none is much smaller than the largest one (for rank decisions).
+
+        A rank rule relative to the largest row would take a row 1e-12 times smaller for zero.
+        Each row of size (coefficient 2-norm) `s_i` is multiplied by
+        `w_i = max(1, ROW_SCALE_RATIO * s_max / s_i)`: rows within `ROW_SCALE_RATIO` of the
+        largest are unchanged (so a well-scaled problem is planned exactly as given), smaller
+        ones are lifted to `ROW_SCALE_RATIO * s_max`. Rows at or below `ROUND_OFF_RATIO * s_max`
+        (round-off, say `cos(pi/2) = 6e-17`) and all-zero rows keep weight 1. Scaling a row
+        does not change the set it defines; for constraints that cannot all be met, the least
+        squares of the planners weighs each row by `w_i`.
+
+        Returns:
+            `Equilibration` with the scaled constraints (this object when every weight is 1)
+            and the weights per stage (t = horizon: terminal).
+        """
+        sizes = self.row_sizes()
+        s_max = max((float(s.max()) for s in sizes if s.size), default=0.0)
+        floor, round_off = ROW_SCALE_RATIO * s_max, ROUND_OFF_RATIO * s_max
+        weights = []
+        for s in sizes:
+            lift = (s > round_off) & (s < floor)
+            w = np.ones(s.shape)
+            w[lift] = floor / s[lift]
+            weights.append(_frozen(w))
+        if not any(np.any(w != 1.0) for w in weights):
+            return Equilibration(self, weights, identity=True)
+        T = self.horizon
+        scaled = LinearConstraints(
+            [weights[t][:, None] * self.Gs[t] for t in range(T)],
+            [weights[t][:, None] * self.Ga[t] for t in range(T)],
+            [weights[t] * self.g1[t] for t in range(T)],
+            weights[T][:, None] * self.GsT,
+            weights[T] * self.g1T,
+            nx=self.nx,
+            nu=self.nu,
+        )
+        return Equilibration(scaled, weights, identity=False)
+
     def __repr__(self) -> str:
         counts = [self.count(t) for t in range(self.horizon + 1)]
         return (
@@ -193,4 +246,16 @@ class LinearConstraints:
         )
 
 
-__all__ = ["LinearConstraints", "LinearDynamics", "expand_dynamics"]
+@dataclass(frozen=True)
+class Equilibration:
+    """Row-scaled constraints: row i of stage t of `constraints` is `weights[t][i]` times the original.
+
+    `identity` is True when every weight is 1 (then `constraints` is the original object).
+    """
+
+    constraints: LinearConstraints
+    weights: list[FloatArray]
+    identity: bool
+
+
+__all__ = ["Equilibration", "LinearConstraints", "LinearDynamics", "expand_dynamics"]

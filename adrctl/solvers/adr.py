@@ -22,9 +22,19 @@ but made of round-off (say `H_{t+1} Fa = 1e-17` because the action cannot
 reach the constrained state in one step) gets rank 0 instead of a huge,
 meaningless `y`, and an all-zero `Na` has rank 0. The default `rtol = 1e-10`
 sits well above accumulated round-off (about 1e-15 relative) and well below
-the coupling of any reasonably scaled constraint; action coefficients smaller
-than `rtol` times the largest ones are treated as zero, so rescale rows whose
-sizes differ by more than about `1 / rtol` before planning.
+the coupling of any reasonably scaled constraint.
+
+Equilibration. A rule relative to the largest row would treat a row 1e-12 times
+smaller as zero, so the stage and terminal rows are first equilibrated
+(`LinearConstraints.equilibrate`): a row smaller than `ROW_SCALE_RATIO = 1e-3`
+times the largest row of the problem is scaled up to that size; rows within that
+ratio, all-zero rows and round-off rows (below `ROUND_OFF_RATIO`, about 1.4e-14,
+of the largest) are left as given. Scaling a row does not change the set it
+defines, so a feasible problem with rows of sizes 1e-6 ... 1e6 is planned
+exactly; `Na, Ns, n1, H, h` below are those of the equilibrated rows (the rows
+as given when no row was rescaled), and for constraints that cannot all be met
+the least squares weighs each rescaled row by its weight. The equilibration
+runs in the backward pass only; `correct` applies the same affine maps.
 
 Compression. `B = U_perp^T [Ns n1]` (the part of the stacked rows the action
 cannot remove) is replaced by at most `nx + 1` rows with the same
@@ -211,9 +221,12 @@ class ADRPlan:
         eye = _frozen(np.eye(nu))
         no_p = _frozen(np.zeros((nu, 0)))
         no_s = _frozen(np.zeros(0))
+        # Rank decisions and compression run on equilibrated rows (see module doc); `rollout`
+        # and `self.constraints` keep the rows as given.
+        lc = constraints.equilibrate().constraints
         # Rows are kept augmented: [H h] acts on [x; 1], a stage block [Ga Gs g1] on [a; x; 1].
-        Hh = np.hstack([constraints.GsT, constraints.g1T[:, None]])
-        scale_x = _fro(constraints.GsT)  # size of the state coefficients before projection
+        Hh = np.hstack([lc.GsT, lc.g1T[:, None]])
+        scale_x = _fro(lc.GsT)  # size of the state coefficients before projection
         Hh = _compress(Hh, scale_x, _fro(Hh), self.rtol)
         rel_next = self.rtol  # relative round-off level of H_{t+1} against scale_x
         self.H[T], self.h[T] = _frozen(Hh[:, :nx]), _frozen(Hh[:, nx])
@@ -231,7 +244,7 @@ class ADRPlan:
                     _fro(d.Fa),
                 )
             Phi, norm_Fs, norm_phi, norm_Fa = dyn[id(d)]
-            Gs, Ga, g1 = constraints.Gs[k], constraints.Ga[k], constraints.g1[k]
+            Gs, Ga, g1 = lc.Gs[k], lc.Ga[k], lc.g1[k]
             c = Gs.shape[0]
             stacked = np.empty((c + Hh.shape[0], nu + nx + 1))
             stacked[:c, :nu], stacked[:c, nu:-1], stacked[:c, -1] = Ga, Gs, g1

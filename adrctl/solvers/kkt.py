@@ -22,6 +22,12 @@ independent rows (|R_ii| > rtol·max(|R_00|, ||G||)); the others are dropped and
 matrix is factorised sparse (SuperLU) and refined once. If a dropped row is not met at the
 solution, the rows are inconsistent: `InfeasibleError` carries the smallest reachable
 violation `min_u ||G_red u - d_red||`.
+
+Equilibration. Row decisions and solves use the rows rescaled by `LinearConstraints.equilibrate`
+(rows below 1e-3 of the largest are lifted to that size), so a row of size 1e-6 next to one of
+1e6 is neither dropped nor made to look dependent; the multipliers and the KKT residual are
+reported for the rows as given, and an infeasible problem's smallest reachable violation is
+that of the rescaled rows.
 """
 
 from __future__ import annotations
@@ -402,7 +408,11 @@ def solve_kkt(
     Qs, Rs, Ns, Qf_arr = _stage_weights(Q, R, N, Qf, T, nx, nu)
     lay = _Layout(T, nx, nu)
     W = _hessian(lay, Qs, Rs, Ns, Qf_arr)
-    A_dyn, b_dyn, G, bG, labels = _rows(lay, steps, constraints, x0)
+    # Rank decisions and solves on equilibrated rows (same feasible set); multipliers and the
+    # KKT residual are reported for the rows as given.
+    eq = constraints.equilibrate()
+    lc = eq.constraints
+    A_dyn, b_dyn, G, bG, labels = _rows(lay, steps, lc, x0)
     A_full = sp.vstack([A_dyn, G], format="csc")  # every row: dynamics, then constraints
     if not _stage_costs_psd(Qs, Rs, Ns, Qf_arr):
         _check_reduced_hessian(W, A_full)
@@ -414,7 +424,7 @@ def solve_kkt(
         keep = np.arange(G.shape[0])
         G_red = d_red = np.zeros(0)
     else:
-        G_red, d_red = _condensed(lay, steps, constraints, x0)
+        G_red, d_red = _condensed(lay, steps, lc, x0)
         keep = _independent_rows(G_red, G_scale, rtol)
     dropped = np.setdiff1d(np.arange(G.shape[0]), keep)
 
@@ -459,6 +469,11 @@ def solve_kkt(
     lam_G = np.zeros(G.shape[0])
     lam_G[keep] = lam_keep[A_dyn.shape[0] : m]
     lam_dyn = lam_keep[: A_dyn.shape[0]]
+    if not eq.identity:  # lambda' (w * (G z - b)) = (w * lambda)' (G z - b)
+        weights = np.concatenate(eq.weights)
+        lam_G *= weights
+        G, bG = G.multiply(1.0 / weights[:, None]).tocsr(), bG / weights
+        A_full = sp.vstack([A_dyn, G], format="csc")
     lam_full = np.concatenate([lam_dyn, lam_G])
     stationarity = 2.0 * (W @ z) + A_full.T @ lam_full
     primal = A_full @ z - np.concatenate([b_dyn, bG])

@@ -64,6 +64,11 @@ residual orthogonal to `D Z`, compressed by QR to at most nx+1 rows. This is the
 minimiser as steps 4-6, but it never squares the conditioning: when near-singular constraints
 make the cost-to-go stiff, the plain form loses digits in `S, s, c` (seen: 2e-9 against 1e-12).
 
+Equilibration. The stage and terminal rows are first rescaled by
+`LinearConstraints.equilibrate` (rows below 1e-3 of the largest one are lifted to that size), so
+the relative rank rule does not take a row of size 1e-6 next to one of 1e6 for round-off; `H, h`
+are those of the rescaled rows (the rows as given when none was rescaled).
+
 The problem is feasible from x_0 exactly when `H_0 x_0 + h_0 = 0`; then the affine law meets
 every constraint and is optimal. `finite_horizon_lqr` is the same recursion without constraints
 (plain Riccati); its gain tends to `-control.dlqr(...)[0]` for long horizons.
@@ -474,7 +479,9 @@ class ConstrainedLQR:
         self.rtol = _check_rtol(rtol)
         T, nx, nu = constraints.horizon, constraints.nx, constraints.nu
         self.Q, self.R, self.N, self.Qf = _stage_weights(Q, R, N, Qf, T, nx, nu)
-        args = (self.dynamics, constraints, self.Q, self.R, self.N, self.Qf, self.rtol)
+        # Rank decisions on equilibrated rows (same feasible set; see LinearConstraints.equilibrate).
+        rows = constraints.equilibrate().constraints
+        args = (self.dynamics, rows, self.Q, self.R, self.N, self.Qf, self.rtol)
         if method == "auto":
             try:
                 result, self.method = _backward(*args, method="sqrt"), "sqrt"
