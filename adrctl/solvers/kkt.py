@@ -296,7 +296,14 @@ def _well_conditioned_solve(
     rhs = np.concatenate([np.zeros(n), b_dyn, bG])
     sol = lu.solve(rhs)
     sol += lu.solve(rhs - KKT @ sol)
-    return np.asarray(sol, dtype=np.float64) if np.isfinite(sol).all() else None
+    if not np.isfinite(sol).all():
+        return None
+    # `onenormest` is randomised and may underestimate; ||KKT|| ||sol|| / ||rhs|| is a lower
+    # bound of the condition number, so a huge solution of a singular matrix is never accepted.
+    size = float(np.abs(rhs).sum())
+    if float(spla.norm(KKT, 1)) * float(np.abs(sol).sum()) > KKT_CONDITION_LIMIT * size:
+        return None
+    return np.asarray(sol, dtype=np.float64)
 
 
 DENSE_CONVEXITY_LIMIT = 3000
