@@ -8,9 +8,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from adrctl.errors import DimensionError
+from adrctl.errors import AdrctlError, DimensionError
 
 FloatArray = NDArray[np.float64]
+
+_REAL_KINDS = "biuf"  # numpy dtype kinds accepted as real numbers: bool, integers, floats
 
 
 def _shape_text(shape: Sequence[int | None]) -> str:
@@ -38,13 +40,26 @@ def check_array(
     Raises:
         DimensionError: naming the argument, the expected and the found shape or value.
     """
-    # Refused before conversion: numpy makes None a NaN, parses strings, drops imaginary parts.
-    dtype = getattr(value, "dtype", None)
+    # Refused before conversion: numpy makes None a NaN, parses strings (also inside lists and
+    # object arrays) and drops imaginary parts.
     if value is None or isinstance(value, (str, bytes)):
         found = "None" if value is None else type(value).__name__
         raise DimensionError(f"{name}: expected a real array, got {found}")
-    if dtype is not None and getattr(dtype, "kind", "f") in "USc":
-        raise DimensionError(f"{name}: expected a real array, got dtype {dtype}")
+    kind = getattr(getattr(value, "dtype", None), "kind", None)
+    if kind is None:  # a list, a scalar or a foreign array: see what numpy makes of it first
+        found = type(value).__name__
+        try:
+            value = np.asarray(value)
+        except (TypeError, ValueError) as exc:
+            raise DimensionError(f"{name}: expected a real array, got {found}") from exc
+        kind = value.dtype.kind
+        if kind not in _REAL_KINDS:
+            raise DimensionError(
+                f"{name}: expected a real array, got {found}"
+                + (f" of dtype {value.dtype}" if found in ("list", "tuple") else "")
+            )
+    if kind not in _REAL_KINDS:
+        raise DimensionError(f"{name}: expected a real array, got dtype {value.dtype}")
     try:
         arr = (
             np.array(value, dtype=np.float64, copy=True)
@@ -74,3 +89,65 @@ def check_time(name: str, t: Any, low: int, high: int) -> int:
     if not low <= int(t) <= high:
         raise DimensionError(f"{name}: expected a time step in {low}..{high}, got {int(t)}")
     return int(t)
+
+
+def check_number(
+    name: str,
+    value: Any,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    error: type[AdrctlError] = DimensionError,
+    expected: str | None = None,
+) -> float:
+    """Return `value` as a float after checking it is a finite real number in the given range.
+
+    Args:
+        name: the argument's name, used in the error message.
+        value: a Python or numpy real number (not a bool, a string or an array).
+        low: the lower bound (None: unbounded).
+        high: the upper bound (None: unbounded).
+        low_open: exclude `low` itself.
+        high_open: exclude `high` itself.
+        error: the `AdrctlError` subclass to raise.
+        expected: the wording of the expectation (default: the range, "a finite number in ...").
+
+    Raises:
+        error: naming the argument, the expected range and the found value.
+    """
+    lo = "-inf" if low is None else f"{low:g}"
+    hi = "inf" if high is None else f"{high:g}"
+    if expected is None:
+        expected = f"a finite number in {'(' if low_open or low is None else '['}{lo}, {hi}"
+        expected += ")" if high_open or high is None else "]"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+        value, (int, float, np.integer, np.floating)
+    ):
+        raise error(f"{name}: expected {expected}, got {value!r} ({type(value).__name__})")
+    number = float(value)
+    ok = np.isfinite(number)
+    if ok and low is not None:
+        ok = number > low if low_open else number >= low
+    if ok and high is not None:
+        ok = number < high if high_open else number <= high
+    if not ok:
+        raise error(f"{name}: expected {expected}, got {value!r}")
+    return number
+
+
+def check_integer(
+    name: str, value: Any, *, low: int | None = None, error: type[AdrctlError] = DimensionError
+) -> int:
+    """Return `value` as an int after checking it is an integer (not a bool) and `>= low`.
+
+    Raises:
+        error: naming the argument, the expected range and the found value.
+    """
+    expected = "an integer" if low is None else f"an integer >= {low}"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise error(f"{name}: expected {expected}, got {value!r} ({type(value).__name__})")
+    if low is not None and int(value) < low:
+        raise error(f"{name}: expected {expected}, got {int(value)}")
+    return int(value)

@@ -6,8 +6,11 @@ from typing import Literal
 
 import casadi as cs
 
+from adrctl._validation import check_number
 from adrctl.errors import ModelError
 from adrctl.models.symbolic import SymbolicModel
+
+POSITIVE = "a positive value"
 
 
 def cartpole_ode(
@@ -42,13 +45,17 @@ def cartpole(
     gravity: float = 9.81,
 ) -> SymbolicModel:
     """Nonlinear cart-pole discretised with `method` over `dt` [s]; see `cartpole_ode`."""
-    for name, value in (
-        ("cart_mass", cart_mass),
-        ("pole_mass", pole_mass),
-        ("pole_length", pole_length),
-    ):
-        if not value > 0:
-            raise ModelError(f"{name}: expected a positive value, got {value!r}")
+    cart_mass = check_number(
+        "cart_mass", cart_mass, low=0.0, low_open=True, error=ModelError, expected=POSITIVE
+    )
+    pole_mass = check_number(
+        "pole_mass", pole_mass, low=0.0, low_open=True, error=ModelError, expected=POSITIVE
+    )
+    pole_length = check_number(
+        "pole_length", pole_length, low=0.0, low_open=True, error=ModelError, expected=POSITIVE
+    )
+    gravity = check_number("gravity", gravity, error=ModelError, expected="a finite value")
+    dt = check_number("dt", dt, low=0.0, low_open=True, error=ModelError, expected=POSITIVE)
     x = cs.SX.sym("x", 4)
     u = cs.SX.sym("u", 1)
     xdot = cartpole_ode(x, u, cart_mass, pole_mass, pole_length, gravity)

@@ -8,6 +8,7 @@ linearised along a nominal trajectory.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -36,6 +37,28 @@ class _Entry:
     rows: int
     linear: bool
     function: Any  # cs.Function (x, u) -> (g, dg/dx, dg/du)
+
+
+def _check_linearisation(
+    name: str, t: int, val: FloatArray, jx: FloatArray, ju: FloatArray, horizon: int
+) -> None:
+    """Refuse a non-finite linearisation; warn about rows whose coefficients are all zero.
+
+    A zero row (say `fabs(v_y)` at its kink, whose derivative CasADi takes as 0) constrains
+    nothing: the constraint vanishes at this stage, or contradicts itself if its value is not 0.
+    """
+    stage = "the terminal stage" if t == horizon else f"t = {t}"
+    if not (np.isfinite(val).all() and np.isfinite(jx).all() and np.isfinite(ju).all()):
+        raise ModelError(f"{name}: its value or Jacobian at {stage} is not finite")
+    zero = ~(jx.any(axis=1) | ju.any(axis=1))
+    if zero.any():
+        rows = ", ".join(str(int(i)) for i in np.flatnonzero(zero))
+        warnings.warn(
+            f"{name}: the linearisation at {stage} has all-zero coefficients in row(s) {rows} "
+            "(the constraint vanishes there; a kink or a stationary point of the expression?)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 class ConstraintSchedule:
@@ -90,6 +113,8 @@ class ConstraintSchedule:
             name: a label used in error messages.
         """
         m = self.model
+        if name is not None and (not isinstance(name, str) or not name):
+            raise ModelError(f"name: expected a non-empty string or None, got {name!r}")
         label = name or f"constraint {len(self._entries)}"
         if callable(expr) and not isinstance(expr, (cs.SX, cs.MX)):
             try:
@@ -163,6 +188,7 @@ class ConstraintSchedule:
                     x, u = xs[t], (us[t] if t < T else zu)
                 val, jx, ju = (np.array(v, dtype=np.float64) for v in e.function(x, u))
                 jx, ju = jx.reshape(e.rows, m.nx), ju.reshape(e.rows, m.nu)
+                _check_linearisation(e.name, t, val, jx, ju, T)
                 Gs[t].append(jx)
                 Ga[t].append(ju)
                 g1[t].append(val.ravel() - jx @ x - ju @ u)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import casadi as cs
 import numpy as np
 
+from adrctl._validation import check_number
 from adrctl.errors import ModelError
 from adrctl.models.symbolic import SymbolicModel
 
@@ -16,8 +17,9 @@ def double_integrator(n: int = 2, dt: float = 0.1) -> SymbolicModel:
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ModelError(f"n: expected a positive integer, got {n!r}")
-    if not (dt > 0 and np.isfinite(dt)):
-        raise ModelError(f"dt: expected a positive time step, got {dt!r}")
+    dt = check_number(
+        "dt", dt, low=0.0, low_open=True, error=ModelError, expected="a positive time step"
+    )
     n = int(n)
     x = cs.SX.sym("x", 2 * n)
     a = cs.SX.sym("a", n)

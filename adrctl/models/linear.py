@@ -11,9 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_time
+from adrctl._validation import FloatArray, check_array, check_integer, check_time
 from adrctl.errors import DimensionError
-
 
 ROW_SCALE_RATIO = 1e-3
 """Rows smaller than this fraction of the largest row are scaled up to it before planning."""
@@ -76,6 +75,11 @@ def expand_dynamics(
     """
     if isinstance(dynamics, LinearDynamics):
         return [dynamics] * horizon
+    if not isinstance(dynamics, (list, tuple)):
+        raise DimensionError(
+            f"dynamics: expected one LinearDynamics or a list of {horizon}, "
+            f"got {type(dynamics).__name__}"
+        )
     steps = list(dynamics)
     if len(steps) != horizon:
         raise DimensionError(
@@ -112,6 +116,14 @@ class LinearConstraints:
         nx: int | None = None,
         nu: int | None = None,
     ) -> None:
+        for label, rows in (("Gs", Gs), ("Ga", Ga), ("g1", g1)):
+            if not isinstance(rows, (list, tuple)):
+                raise DimensionError(
+                    f"{label}: expected a list with one array per stage, got {type(rows).__name__}"
+                )
+        for label, size in (("nx", nx), ("nu", nu)):
+            if size is not None:
+                check_integer(label, size, low=0)
         Gs, Ga, g1 = list(Gs), list(Ga), list(g1)
         horizon = len(Gs)
         if len(Ga) != horizon or len(g1) != horizon:
@@ -194,9 +206,11 @@ class LinearConstraints:
         return steps
 
     def row_sizes(self) -> list[FloatArray]:
-        """2-norms of the coefficients of every row: `||[Gs_i Ga_i]||` per stage, `||GsT_i||` last."""
-        sizes = [np.hypot(np.linalg.norm(gs, axis=1), np.linalg.norm(ga, axis=1))
-                 for gs, ga in zip(self.Gs, self.Ga, strict=True)]  # fmt: skip
+        """Coefficient 2-norm of each row: `||[Gs_i Ga_i]||` per stage, `||GsT_i||` last."""
+        sizes = [
+            np.hypot(np.linalg.norm(gs, axis=1), np.linalg.norm(ga, axis=1))
+            for gs, ga in zip(self.Gs, self.Ga, strict=True)
+        ]
         sizes.append(np.linalg.norm(self.GsT, axis=1))
         return sizes
 
@@ -248,7 +262,7 @@ class LinearConstraints:
 
 @dataclass(frozen=True)
 class Equilibration:
-    """Row-scaled constraints: row i of stage t of `constraints` is `weights[t][i]` times the original.
+    """Row-scaled constraints: row i of stage t is `weights[t][i]` times the original row.
 
     `identity` is True when every weight is 1 (then `constraints` is the original object).
     """

@@ -14,12 +14,13 @@ from __future__ import annotations
 from typing import Literal
 
 import casadi as cs
-import numpy as np
 
+from adrctl._validation import check_number
 from adrctl.errors import ModelError
 from adrctl.models.symbolic import SymbolicModel
 
 VARIANTS = ("openai", "mpe2")
+POSITIVE = "a positive value"
 
 
 def particle(
@@ -38,15 +39,22 @@ def particle(
         mass: agent mass [kg].
         sensitivity: action-to-force gain (MPE's `accel` default).
     """
-    if variant not in VARIANTS:
+    if not isinstance(variant, str) or variant not in VARIANTS:
         raise ModelError(f"variant: expected one of {VARIANTS}, got {variant!r}")
-    for name, value in (("dt", dt), ("mass", mass)):
-        if not (value > 0.0 and np.isfinite(value)):
-            raise ModelError(f"{name}: expected a positive value, got {value!r}")
-    if not 0.0 <= damping < 1.0:
-        raise ModelError(f"damping: expected a value in [0, 1), got {damping!r}")
-    if not np.isfinite(sensitivity):
-        raise ModelError(f"sensitivity: expected a finite value, got {sensitivity!r}")
+    dt = check_number("dt", dt, low=0.0, low_open=True, error=ModelError, expected=POSITIVE)
+    mass = check_number("mass", mass, low=0.0, low_open=True, error=ModelError, expected=POSITIVE)
+    damping = check_number(
+        "damping",
+        damping,
+        low=0.0,
+        high=1.0,
+        high_open=True,
+        error=ModelError,
+        expected="a value in [0, 1)",
+    )
+    sensitivity = check_number(
+        "sensitivity", sensitivity, error=ModelError, expected="a finite value"
+    )
     x = cs.SX.sym("x", 4)
     a = cs.SX.sym("a", 5)
     p, v = x[0:2], x[2:4]

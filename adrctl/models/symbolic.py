@@ -68,8 +68,19 @@ def check_inputs(x: Symbolic, u: Symbolic) -> tuple[int, int]:
     return nx, nu
 
 
+def _holds_casadi(value: Any) -> bool:
+    if isinstance(value, (cs.SX, cs.MX)):
+        return True
+    return isinstance(value, (list, tuple)) and any(_holds_casadi(v) for v in value)
+
+
 def as_expression(name: str, expr: Any, like: Symbolic) -> Symbolic:
-    """Convert numbers to a constant CasADi expression of the symbol type of `like`."""
+    """Convert finite numbers to a constant CasADi expression of the symbol type of `like`.
+
+    Raises:
+        ModelError: `None`, a list of CasADi entries (stack them with `casadi.vertcat`),
+            strings, objects or non-finite numbers.
+    """
     if isinstance(expr, (cs.SX, cs.MX)):
         if type(expr) is not type(like):
             raise ModelError(
@@ -77,12 +88,19 @@ def as_expression(name: str, expr: Any, like: Symbolic) -> Symbolic:
                 f"symbols, got {type(expr).__name__}"
             )
         return expr
-    try:
-        return type(like)(cs.DM(np.asarray(expr, dtype=np.float64)))
-    except (TypeError, ValueError, NotImplementedError) as exc:
+    if _holds_casadi(expr):
         raise ModelError(
-            f"{name}: expected a CasADi expression, got {type(expr).__name__}"
-        ) from exc
+            f"{name}: expected one CasADi expression, got a {type(expr).__name__} of CasADi "
+            "entries; stack them with casadi.vertcat"
+        )
+    if isinstance(expr, cs.DM):
+        expr = np.array(expr, dtype=np.float64)
+    try:
+        values = check_array(name, expr)
+    except DimensionError as exc:
+        found = str(exc).split(", ", 1)[-1]  # "got str", "found nan at index (0,)", ...
+        raise ModelError(f"{name}: expected a CasADi expression, {found}") from exc
+    return type(like)(cs.DM(values))
 
 
 def _positive(value: Any) -> bool:
@@ -121,6 +139,8 @@ class SymbolicModel:
         self, x: Symbolic, u: Symbolic, x_next: Symbolic, *, name: str, dt: float | None = None
     ) -> None:
         self.nx, self.nu = check_inputs(x, u)
+        if not isinstance(name, str) or not name:
+            raise ModelError(f"name: expected a non-empty string, got {name!r}")
         if dt is not None and not _positive(dt):
             raise ModelError(f"dt: expected a positive time step or None, got {dt!r}")
         x_next = _column("x_next", as_expression("x_next", x_next, x), self.nx)
@@ -171,6 +191,8 @@ class SymbolicModel:
         `method="euler"` is explicit Euler; `"rk4"` the classical fourth-order Runge-Kutta step.
         """
         nx, _ = check_inputs(x, u)
+        if not isinstance(name, str) or not name:
+            raise ModelError(f"name: expected a non-empty string, got {name!r}")
         if not _positive(dt):
             raise ModelError(f"dt: expected a positive time step, got {dt!r}")
         xdot = _column("xdot", as_expression("xdot", xdot, x), nx)
@@ -191,17 +213,34 @@ class SymbolicModel:
             raise ModelError(f"method: expected 'euler' or 'rk4', got {method!r}")
         return cls(x, u, x_next, name=name, dt=h)
 
+    def _undefined(self, what: str, x: FloatArray, a: FloatArray, values: FloatArray) -> None:
+        """Raise `ModelError` when `values` (the step or its Jacobians at (x, a)) are not finite."""
+        if not np.isfinite(values).all():
+            raise ModelError(
+                f"x, a: the model {self.name!r} is undefined at x={x.tolist()}, a={a.tolist()} "
+                f"({what} is not finite)"
+            )
+
     def _evaluate(self, x: FloatArray, a: FloatArray) -> LinearDynamics:
         values = [np.array(v, dtype=np.float64) for v in self._linearize(x, a)]
+        for what, v in zip(("the step", "d step / dx", "d step / da"), values, strict=True):
+            self._undefined(what, x, a, v)
         x_next, Fs, Fa = values[0].ravel(), values[1], values[2]
         f1 = x_next - Fs @ x - Fa @ a
         return LinearDynamics(Fs=Fs, Fa=Fa, f1=f1)
 
     def step(self, x: Any, a: Any) -> FloatArray:
-        """Next state `f(x, a)` as a new array of shape (nx,)."""
+        """Next state `f(x, a)` as a new array of shape (nx,).
+
+        Raises:
+            DimensionError: wrong shapes or non-finite `x`, `a`.
+            ModelError: the step is not finite at (x, a) (say `log` of a negative number).
+        """
         x = check_array("x", x, (self.nx,))
         a = check_array("a", a, (self.nu,))
-        return np.array(self._step(x, a), dtype=np.float64).ravel()
+        out = np.array(self._step(x, a), dtype=np.float64).ravel()
+        self._undefined("the step", x, a, out)
+        return out
 
     def linearize(self, x: Any = None, a: Any = None) -> LinearDynamics:
         """Linear data `(Fs, Fa, f1)` at (x, a); exact, and needs no point, for linear models."""
@@ -244,6 +283,7 @@ class SymbolicModel:
         xs = [x]
         for a in us:
             xs.append(np.array(self._step(xs[-1], a), dtype=np.float64).ravel())
+            self._undefined("the step", xs[-2], a, xs[-1])
         return np.vstack(xs)
 
     def function(self) -> Callable[..., Any]:

@@ -19,6 +19,8 @@ EPISODE_LENGTH = 26
 
 
 def _check_particle(model: SymbolicModel) -> None:
+    if not isinstance(model, SymbolicModel):
+        raise ModelError(f"model: expected a particle SymbolicModel, got {type(model).__name__}")
     if model.nx != 4:
         raise ModelError(
             f"model: expected a particle model with state [px, py, vx, vy], got nx={model.nx}"

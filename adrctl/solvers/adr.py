@@ -93,8 +93,8 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_time
-from adrctl.errors import DimensionError
+from adrctl._validation import FloatArray, check_array, check_number, check_time
+from adrctl.errors import ConfigError, DimensionError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.trajectory import Trajectory
 
@@ -103,7 +103,6 @@ _TINY = float(np.finfo(np.float64).tiny)
 _EPS = float(np.finfo(np.float64).eps)
 _TIME_MIN, _TIME_MAX = -sys.maxsize, sys.maxsize
 _ndarray = np.ndarray
-_asarray = np.asarray
 _array = np.array
 _concat = np.concatenate
 _isfinite = math.isfinite
@@ -319,11 +318,17 @@ class ADRPlan:
         k = t - self.t0
         W = self._W[k] if 0 <= k < self.horizon else None
         if W is None:
+            if a.dtype is not _F64 or x.dtype is not _F64:  # complex, strings, objects: refused
+                self._check_inputs(x, a)
             out: FloatArray = _array(a, dtype=_F64)
             if not _isfinite(out.dot(out) + x.dot(x)):
                 self._check_inputs(x, a)
             return out
-        out = W.dot(_concat((a, x, self._one)))
+        try:
+            out = W.dot(_concat((a, x, self._one)))
+        except (TypeError, ValueError):  # string arrays: name the argument
+            self._check_inputs(x, a)
+            raise
         if out.dtype is not _F64 or not _isfinite(out.dot(out)):
             self._check_inputs(x, a)
         return out
@@ -352,6 +357,8 @@ class ADRPlan:
         k = t - self.t0
         MT = self._MT[k] if 0 <= k < self.horizon else None
         if MT is None:
+            if A.dtype is not _F64 or X.dtype is not _F64:  # complex, strings, objects: refused
+                self._check_batch(X, A)
             out: FloatArray = _array(A, dtype=_F64)
             fx = X.ravel()
             fo = out.ravel()
@@ -362,9 +369,13 @@ class ADRPlan:
         W = self._W[k]
         if KT is None or W is None:  # pragma: no cover - set together with MT
             raise RuntimeError("inconsistent plan")
-        out = A.dot(MT)
-        out += X.dot(KT)
-        out += W[:, -1]
+        try:
+            out = A.dot(MT)
+            out += X.dot(KT)
+            out += W[:, -1]
+        except (TypeError, ValueError):  # string or object arrays: name the argument
+            self._check_batch(X, A)
+            raise
         # The inputs are checked too: BLAS GEMM skips zero entries of MT, so a NaN action
         # multiplied only by zeros would not reach the output.
         fo, fa, fx = out.ravel(), A.ravel(), X.ravel()
@@ -431,8 +442,11 @@ class ADRPlan:
         Relative test: `infeasibility(x0) <= tol * (1 + ||H_0||_F ||x0|| + ||h_0||)`.
         """
         x0 = check_array("x0", x0, self._xshape)
+        tol = check_number(
+            "tol", tol, low=0.0, high=1.0, low_open=True, high_open=True, error=ConfigError
+        )
         scale = 1.0 + _fro(self.H[0]) * float(np.linalg.norm(x0)) + float(np.linalg.norm(self.h[0]))
-        return self.infeasibility(x0) <= float(tol) * scale
+        return self.infeasibility(x0) <= tol * scale
 
     def rollout(self, x0: Any, actions: Any) -> Trajectory:
         """Run the plan's dynamics from `x0` at t0, correcting each of the T policy actions.
@@ -484,15 +498,14 @@ class ADRPlan:
 
 
 def _to_array(name: str, value: Any) -> FloatArray:
-    try:
-        return _asarray(value, dtype=_F64)
-    except (TypeError, ValueError) as exc:
-        raise DimensionError(f"{name}: expected a real array, got {type(value).__name__}") from exc
+    # Not the fast path (that takes float64 arrays): lists and scalars go through the one helper,
+    # which refuses strings, None and objects before numpy would parse or NaN them.
+    return check_array(name, value, finite=False)
 
 
 def _check_real(name: str, arr: FloatArray) -> None:
     if np.iscomplexobj(arr):
-        raise DimensionError(f"{name}: expected real values, got dtype {arr.dtype}")
+        raise DimensionError(f"{name}: expected a real array, got dtype {arr.dtype}")
 
 
 __all__ = ["ADRPlan", "AffineMap"]

@@ -41,8 +41,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from adrctl._validation import FloatArray, check_array
-from adrctl.errors import DimensionError, InfeasibleError, ModelError, SolverError
+from adrctl._validation import FloatArray, check_array, check_number
+from adrctl.errors import ConfigError, DimensionError, InfeasibleError, ModelError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.lqr import DEFAULT_RTOL, _check_rtol, _stage_weights, trajectory_cost
 from adrctl.solvers.trajectory import Trajectory
@@ -406,9 +406,17 @@ def solve_kkt(
             f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
         )
     qp = _check_solver(solver) if solver is not None else None
+    if solver_options is not None and not isinstance(solver_options, Mapping):
+        raise ConfigError(
+            f"solver_options: expected a mapping of keyword arguments, "
+            f"got {type(solver_options).__name__}"
+        )
     if solver_options and qp is None:
         raise SolverError("solver_options: given without solver=")
     rtol = _check_rtol(rtol)
+    tol = check_number(
+        "tol", tol, low=0.0, high=1.0, low_open=True, high_open=True, error=ConfigError
+    )
     steps = constraints.check_dynamics(dynamics)
     T, nx, nu = constraints.horizon, constraints.nx, constraints.nu
     x0 = check_array("x0", x0, (nx,), copy=True)

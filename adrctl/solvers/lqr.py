@@ -82,8 +82,8 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_time
-from adrctl.errors import DimensionError, InfeasibleError, ModelError
+from adrctl._validation import FloatArray, check_array, check_number, check_time
+from adrctl.errors import ConfigError, DimensionError, InfeasibleError, ModelError
 from adrctl.models.linear import LinearConstraints, LinearDynamics, expand_dynamics
 from adrctl.solvers.trajectory import Trajectory
 
@@ -479,7 +479,7 @@ class ConstrainedLQR:
         self.rtol = _check_rtol(rtol)
         T, nx, nu = constraints.horizon, constraints.nx, constraints.nu
         self.Q, self.R, self.N, self.Qf = _stage_weights(Q, R, N, Qf, T, nx, nu)
-        # Rank decisions on equilibrated rows (same feasible set; see LinearConstraints.equilibrate).
+        # Rank decisions on equilibrated rows (the same feasible set; see `equilibrate`).
         rows = constraints.equilibrate().constraints
         args = (self.dynamics, rows, self.Q, self.R, self.N, self.Qf, self.rtol)
         if method == "auto":
@@ -552,6 +552,9 @@ class ConstrainedLQR:
             InfeasibleError: x0 cannot meet the constraints (`residual` = ||H[0] x0 + h[0]||).
         """
         x0 = check_array("x0", x0, (self.nx,), copy=True)
+        tol = check_number(
+            "tol", tol, low=0.0, high=1.0, low_open=True, high_open=True, error=ConfigError
+        )
         res = self.residual(0, x0)
         norm = float(np.linalg.norm(res))
         H0 = self.H[0]
@@ -640,6 +643,10 @@ def finite_horizon_lqr(
         raise DimensionError(f"horizon: expected a non-negative integer, got {horizon!r}")
     T = int(horizon)
     steps = expand_dynamics(dynamics, T) if T or not isinstance(dynamics, LinearDynamics) else []
+    if T == 0 and not isinstance(dynamics, (LinearDynamics, list, tuple)):
+        raise DimensionError(
+            f"dynamics: expected one LinearDynamics or a list, got {type(dynamics).__name__}"
+        )
     first = dynamics if isinstance(dynamics, LinearDynamics) else (steps[0] if steps else None)
     if first is None:
         raise DimensionError("dynamics: expected at least one LinearDynamics")

@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray
-from adrctl.errors import AdrctlError, DimensionError
+from adrctl._validation import FloatArray, check_integer, check_number
+from adrctl.errors import AdrctlError, ConfigError, DimensionError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.kkt import solve_kkt
 from adrctl.solvers.lqr import ConstrainedLQR
@@ -81,6 +81,12 @@ class Problem:
     us_ref: FloatArray | None = None
 
 
+def _generator(seed: int | np.random.Generator) -> np.random.Generator:
+    if isinstance(seed, np.random.Generator):
+        return seed
+    return np.random.default_rng(check_integer("seed", seed, low=0, error=ConfigError))
+
+
 def random_problem(
     seed: int | np.random.Generator,
     *,
@@ -115,9 +121,15 @@ def random_problem(
         terminal: include terminal constraints.
         time_varying: per-step dynamics and weights (lists) instead of constant ones.
     """
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    T = int(horizon)
-    max_rows = nu + 1 if max_rows is None else int(max_rows)
+    rng = _generator(seed)
+    nx = check_integer("nx", nx, low=1, error=ConfigError)
+    nu = check_integer("nu", nu, low=1, error=ConfigError)
+    T = check_integer("horizon", horizon, low=0, error=ConfigError)
+    max_rows = (
+        nu + 1
+        if max_rows is None
+        else check_integer("max_rows", max_rows, low=1, error=ConfigError)
+    )
 
     def one_system() -> LinearDynamics:
         A = rng.normal(size=(nx, nx))
@@ -192,7 +204,7 @@ def physical_problem(model: str, task: str, seed: int) -> Problem:
     from adrctl.models import double_integrator, particle
     from adrctl.models.tasks import EPISODE_LENGTH, intermediate_station, keep_straight
 
-    rng = np.random.default_rng(seed)
+    rng = _generator(seed)
     if model == "particle":
         m = particle(variant="openai")
     elif model == "double-integrator":
@@ -417,11 +429,18 @@ def validate(
         )
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise DimensionError(f"seeds: expected a positive integer, got {seeds!r}")
+    check_integer("seed", seed, low=0, error=ConfigError)
+    check_integer("rollouts", rollouts, low=1, error=ConfigError)
+    if tolerances is not None and not isinstance(tolerances, Mapping):
+        raise ConfigError(
+            f"tolerances: expected a mapping of figure names to numbers, "
+            f"got {type(tolerances).__name__}"
+        )
     tol = dict(TOLERANCES)
     for name, value in (tolerances or {}).items():
         if name not in tol:
             raise DimensionError(f"tolerances: expected keys among {sorted(tol)}, got {name!r}")
-        tol[name] = float(value)
+        tol[name] = check_number(f"tolerances[{name!r}]", value, low=0.0, error=ConfigError)
 
     worst = dict.fromkeys(TOLERANCES, 0.0)
     notes: list[str] = []

@@ -231,8 +231,10 @@ def test_corrected_rollouts_attain_the_least_squares_total_from_any_start(data, 
     x0 = problem.x0 + data.draw(st.sampled_from([0.0, 1.0])) * rng.standard_normal(problem.nx)
     actions = 10 * rng.standard_normal((problem.horizon, problem.nu))
     xs, us = corrected_rollout(plan, problem.steps, x0, actions)
-    total = np.linalg.norm(problem.constraints.violation(xs, us))
-    scale = term_sizes(problem.constraints, problem.steps, xs, us).max()
+    # Least squares of the equilibrated rows (the rows as given unless one is tiny).
+    rows = problem.constraints.equilibrate().constraints
+    total = np.linalg.norm(rows.violation(xs, us))
+    scale = term_sizes(rows, problem.steps, xs, us).max()
     assert abs(total - plan.infeasibility(x0)) <= 1e-9 * scale
 
 
@@ -387,7 +389,9 @@ def test_compression_preserves_the_constraint_to_go_norm_and_the_actions(data, l
     )
     rng = np.random.default_rng(data.draw(SEEDS))
     plan = ADRPlan(problem.dynamics, problem.constraints)
-    H_full, h_full, maps = uncompressed_recursion(problem.steps, problem.constraints)
+    # The plan's metric: the rows as equilibrated (the rows as given unless one is tiny).
+    rows = problem.constraints.equilibrate().constraints
+    H_full, h_full, maps = uncompressed_recursion(problem.steps, rows)
     for k in range(problem.horizon + 1):
         assert plan.H[k].shape[0] <= problem.nx + 1
         assert plan.H[k].shape[0] <= max(1, H_full[k].shape[0])
@@ -559,7 +563,10 @@ def test_float32_and_list_inputs_are_computed_in_float64(mixed_plan):
         (lambda p, x: p.correct(9, x, [np.nan, 0.0]), r"a: expected finite"),
         (lambda p, x: p.correct(9, [0, np.nan, 0], [0.0, 0.0]), r"x: expected finite"),
         (lambda p, x: p.correct(0, x, [[1.0], [2.0, 3.0]]), r"a: expected a real array"),
-        (lambda p, x: p.correct(0, x, np.array([1j, 0])), r"a: expected real values"),
+        (
+            lambda p, x: p.correct(0, x, np.array([1j, 0])),
+            r"a: expected a real array, got dtype complex128",
+        ),
         (lambda p, x: p.correct(1.0, x, [0.0, 0.0]), r"t: expected an integer time step, got 1.0"),
         (lambda p, x: p.correct("0", x, [0.0, 0.0]), r"t: expected an integer time step"),
         (lambda p, x: p.correct(True, x, [0.0, 0.0]), r"t: expected an integer time step"),

@@ -197,7 +197,9 @@ def weighted_total(case: Case, xs: np.ndarray, us: np.ndarray) -> float:
     """The weighted 2-norm of every row's residual along (xs, us): the oracle's objective."""
     lc = case.constraints
     weights = lc.equilibrate().weights
-    parts = [weights[t] * (lc.Gs[t] @ xs[t] + lc.Ga[t] @ us[t] + lc.g1[t]) for t in range(lc.horizon)]
+    parts = [
+        weights[t] * (lc.Gs[t] @ xs[t] + lc.Ga[t] @ us[t] + lc.g1[t]) for t in range(lc.horizon)
+    ]
     parts.append(weights[-1] * (lc.GsT @ xs[-1] + lc.g1T))
     return float(np.linalg.norm(np.concatenate(parts)))
 
@@ -206,7 +208,12 @@ def weighted_total(case: Case, xs: np.ndarray, us: np.ndarray) -> float:
 
 
 def check_case(case: Case) -> None:
-    lc, T, nx, nu = case.constraints, case.constraints.horizon, case.constraints.nx, case.constraints.nu
+    lc, T, nx, nu = (
+        case.constraints,
+        case.constraints.horizon,
+        case.constraints.nx,
+        case.constraints.nu,
+    )
     rng = np.random.default_rng(case.seed + 1)
     optimum, scale = oracle_optimum(case)
     feasible = case.feasible_by_construction
