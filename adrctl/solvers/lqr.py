@@ -643,10 +643,6 @@ def finite_horizon_lqr(
         raise DimensionError(f"horizon: expected a non-negative integer, got {horizon!r}")
     T = int(horizon)
     steps = expand_dynamics(dynamics, T) if T or not isinstance(dynamics, LinearDynamics) else []
-    if T == 0 and not isinstance(dynamics, (LinearDynamics, list, tuple)):
-        raise DimensionError(
-            f"dynamics: expected one LinearDynamics or a list, got {type(dynamics).__name__}"
-        )
     first = dynamics if isinstance(dynamics, LinearDynamics) else (steps[0] if steps else None)
     if first is None:
         raise DimensionError("dynamics: expected at least one LinearDynamics")

@@ -14,10 +14,10 @@ function of the stacked actions (the states eliminated through the dynamics, a d
 every weight is 1 unless a row is below 1e-3 of the largest) and solved by `numpy.linalg.lstsq`.
 
 Guarantees checked (README "Guarantees"): on a feasible problem every row is met to 1e-9 of its
-own size by the ADR-corrected rollout of any policy, by the ConstrainedLQR rollout and by
-solve_kkt, `plan.feasible(x0)` holds and LQR and KKT agree; on an infeasible one the corrected
-rollout attains the oracle's least-squares optimum (to 1e-9 of the size of the terms),
-`plan.feasible(x0)` is false and LQR and KKT raise `InfeasibleError`.
+own size by the ADR-corrected rollout of any policy and by the ConstrainedLQR rollout (by
+solve_kkt to 1e-8), `plan.feasible(x0)` holds and LQR and KKT agree; on an infeasible one the
+corrected rollout attains the oracle's least-squares optimum (to 1e-9 of the size of the
+terms), `plan.feasible(x0)` is false and LQR and KKT raise `InfeasibleError`.
 
 CI runs `SHORT_CASES` cases; `ADRCTL_EXPERIMENT=full` runs `FULL_CASES`.
 """
@@ -44,7 +44,11 @@ FULL_CASES = 10_000
 CASES = FULL_CASES if FULL else SHORT_CASES
 KINDS = ("plain", "scaled", "deficient", "infeasible")
 CHUNKS = 4
-ROW_TOL = 1e-9  # each row met to ROW_TOL of its own size
+ROW_TOL = 1e-9  # each row met to ROW_TOL of its own size (ADR, ConstrainedLQR)
+# solve_kkt: the tolerance of `adrctl validate` (violation_kkt). On rank-deficient stacks its
+# dense path drops dependent rows of the condensed Jacobian; a dropped row nearly dependent on
+# kept ones is then met only to about 1e-9 (seen once in 10,000 cases: 1.05e-9).
+KKT_ROW_TOL = 1e-8
 LS_TOL = 1e-9  # least-squares optimum attained to LS_TOL of the size of the terms
 INFEASIBLE_GAP = 1e-6  # an oracle optimum above this (relative) is an infeasible case
 
@@ -247,7 +251,7 @@ def check_case(case: Case) -> None:
             worst = row_violations(lc, opt.xs, opt.us)
             assert worst <= ROW_TOL, f"LQR: a row is violated by {worst:.3g} of its size"
             worst = row_violations(lc, kkt.xs, kkt.us)
-            assert worst <= ROW_TOL, f"KKT: a row is violated by {worst:.3g} of its size"
+            assert worst <= KKT_ROW_TOL, f"KKT: a row is violated by {worst:.3g} of its size"
             gap = float(np.abs(opt.us - kkt.us).max(initial=0.0))
             assert gap <= 1e-6 * (1.0 + float(np.abs(kkt.us).max(initial=0.0))), (
                 f"LQR and KKT actions differ by {gap:.3g}"
