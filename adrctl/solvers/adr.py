@@ -165,7 +165,8 @@ class ADRPlan:
         t0: absolute time at which stage 0 of `constraints` applies; `correct` takes absolute times.
 
     Attributes (lists indexed by the relative stage k = t - t0):
-        Na, Ns, n1: stacked stage data, k = 0..T-1.
+        constraints: the constraints as given (`rollout` measures their violation).
+        Na, Ns, n1: stacked stage data of the equilibrated rows (see module doc), k = 0..T-1.
         P, Z: constrained and free right singular vectors of `Na[k]`, (nu, r) and (nu, nu - r).
         S, U: the r kept singular values and left singular vectors, `Na P = U diag(S)`.
         rank: r per stage.
