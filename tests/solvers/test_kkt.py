@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import qpsolvers
@@ -207,3 +209,38 @@ def test_a_cost_not_convex_on_the_constraints_null_space_is_refused_not_solved()
     lc_fix = ConstraintSchedule(m, 3).add(m.u[1], at=[0, 1, 2]).linearize()
     sol = solve_kkt(m.linearize(), lc_fix, np.eye(4), R, None, x0)
     np.testing.assert_allclose(sol.us[:, 1], 0.0, atol=1e-12)
+
+
+@settings(max_examples=20, deadline=None)
+@given(problems, st.integers(0, 2**32 - 1))
+def test_badly_scaled_rows_give_the_same_solution_and_multipliers_for_the_rows_as_given(p, seed):
+    # Rows rescaled by 1e-6 ... 1e6 define the same problem: same optimum, and the multiplier
+    # of a row multiplied by c is divided by c (the Lagrangian term is unchanged).
+    rng = np.random.default_rng(seed)
+    lc = p.constraints
+    c = [10.0 ** rng.uniform(-6, 6, lc.count(t)) for t in range(lc.horizon + 1)]
+    scaled = LinearConstraints(
+        [w[:, None] * g for w, g in zip(c, lc.Gs, strict=False)],
+        [w[:, None] * g for w, g in zip(c, lc.Ga, strict=False)],
+        [w * g for w, g in zip(c, lc.g1, strict=False)],
+        c[-1][:, None] * lc.GsT,
+        c[-1] * lc.g1T,
+        nx=lc.nx,
+        nu=lc.nu,
+    )
+    base = solve_kkt(p.dynamics, lc, p.Q, p.R, p.Qf, p.x0, N=p.N)
+    sol = solve_kkt(p.dynamics, scaled, p.Q, p.R, p.Qf, p.x0, N=p.N)
+    assert rel(sol.us, base.us) <= 1e-7 and rel(sol.xs, base.xs) <= 1e-7
+    if not base.extras["dropped_rows"] and not sol.extras["dropped_rows"]:  # unique multipliers
+        for t in range(lc.horizon):
+            lam, lam0 = (
+                sol.extras["multipliers"]["stage"][t],
+                base.extras["multipliers"]["stage"][t],
+            )
+            np.testing.assert_allclose(
+                c[t] * lam, lam0, rtol=1e-6, atol=1e-6 * (1 + np.abs(lam0).max(initial=0))
+            )
+    # stationarity with the multipliers reported for the scaled rows, on the scaled rows
+    grad = lagrangian_gradient(dataclasses.replace(p, constraints=scaled), sol)
+    terms = max(1.0, float(np.abs(sol.xs).max()), float(np.abs(sol.us).max(initial=0.0)))
+    assert np.abs(grad).max() <= 1e-8 * terms
