@@ -1,0 +1,189 @@
+"""Figure: `ADRLayer` (adrctl.rl.torch) forward + backward on torch batches, actions/s on the CPU.
+
+Compared side by side at each N (torch on the bench's thread count, float64):
+
+- `layer`: `torch.autograd.grad(layer(t, X, A), A, G)`, one time `t` shared by the rows, input
+  checks included: the forward pass and the gradient in the actions (what training an actor
+  through the layer costs; the states are data, no gradient);
+- `layer_rows`: the same with one time per row (`t` an integer tensor of shape (N,), uniform
+  over the plan's stages and two times outside it), which gathers one map per row;
+- `gemm`: the floor, one bare torch product `Y @ WT` forward and its gradient in `Y`, with
+  `Y = [A X 1]` (N, nu + nx + 1) prepared in advance: the same multiply-adds as the layer's
+  forward, without its checks and its split into two products.
+
+Reported as actions per second (N / time of forward + backward). The target (>= 50 M actions/s
+at 4,096 rows) is checked on the paper's keep-straight task (nu = 5, nx = 4); on the random
+problem with nx = nu = 10 even the bare GEMM is slower than that, so it is reported against its
+GEMM only. Every run also checks the layer against `plan.correct_batch` (shared time) and
+`plan.correct` (time per row).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from adrctl.bench._timing import Method, compare
+from adrctl.bench.figure import Figure, FigureResult, Sizes, SummaryRow, Table, Target
+from adrctl.bench.problems import keep_straight_problem, random_problem
+from adrctl.solvers.adr import ADRPlan
+
+#: Target throughput of forward + backward at the largest N on keep straight [actions/s].
+TARGET_ACTIONS_PER_S = 5e7
+TARGET_PROBLEM = "keep_straight"
+
+
+@dataclass(frozen=True)
+class TorchLayerConfig:
+    """Sizes of the torch-layer figure."""
+
+    rounds: int
+    """Interleaved rounds per number of rows."""
+    batch_seconds: float
+    """Target duration of one timed batch of calls [s]."""
+    sizes: tuple[int, ...] = (64, 1024, 4096)
+    """Numbers of rows N."""
+
+
+def measure(config: TorchLayerConfig) -> dict[str, Any]:
+    """The figure's record: actions/s of forward + backward per problem and N, agreement."""
+    import torch
+
+    from adrctl.rl.torch import ADRLayer
+
+    problems = [
+        keep_straight_problem(),
+        random_problem(
+            "random10", nx=10, nu=10, horizon=20, state_rows=2, mixed_rows=2, terminal_rows=3
+        ),
+    ]
+    out: dict[str, Any] = {}
+    for problem in problems:
+        plan = ADRPlan(problem.dynamics, problem.constraints)
+        layer = ADRLayer(plan)
+        t = next(k for k in range(1, plan.horizon) if plan.rank[k] > 0)
+        amap = plan.affine_map(t)
+        WT = torch.from_numpy(np.ascontiguousarray(np.hstack([amap.M, amap.K, amap.k[:, None]]).T))
+        rng = np.random.default_rng(0)
+        generator = torch.Generator().manual_seed(0)
+        rows: dict[str, Any] = {}
+        for n in config.sizes:
+            X = torch.from_numpy(rng.standard_normal((n, plan.nx)))
+            A = torch.from_numpy(rng.standard_normal((n, plan.nu))).requires_grad_(True)
+            G = torch.from_numpy(rng.standard_normal((n, plan.nu)))
+            ts = torch.randint(-1, plan.horizon + 1, (n,), generator=generator)
+            Y = torch.cat([A.detach(), X, torch.ones(n, 1, dtype=X.dtype)], 1).requires_grad_(True)
+            env = {"torch": torch, "layer": layer, "t": t, "ts": ts, "X": X, "A": A, "G": G}
+            env.update({"Y": Y, "WT": WT})
+            methods = {
+                "layer": Method("torch.autograd.grad(layer(t, X, A), A, G)", env),
+                "layer_rows": Method("torch.autograd.grad(layer(ts, X, A), A, G)", env),
+                "gemm": Method("torch.autograd.grad(Y @ WT, Y, G)", env),
+            }
+            tm = compare(methods, rounds=config.rounds, batch_seconds=config.batch_seconds)
+            m = min(n, 64)
+            with torch.no_grad():
+                got = layer(t, X[:m], A[:m]).numpy()
+                got_rows = layer(ts[:m], X[:m], A[:m]).numpy()
+            Xn, An = X[:m].numpy(), A.detach()[:m].numpy()
+            ref = plan.correct_batch(t, Xn, An)
+            ref_rows = np.vstack(
+                [
+                    plan.correct(int(s), x, a)
+                    for s, x, a in zip(ts[:m].tolist(), Xn, An, strict=True)
+                ]
+            )
+            rows[str(n)] = {
+                "median_us": {name: tm.median(name) * 1e6 for name in methods},
+                "actions_per_s": {name: n / tm.median(name) for name in methods},
+                "ratios": {
+                    "layer_over_gemm": tm.ratio("layer", "gemm"),
+                    "layer_rows_over_gemm": tm.ratio("layer_rows", "gemm"),
+                },
+                "agreement": float(
+                    max(np.max(np.abs(got - ref)), np.max(np.abs(got_rows - ref_rows)))
+                ),
+            }
+        out[problem.name] = {
+            "description": problem.description,
+            "stage": t,
+            "nx": plan.nx,
+            "nu": plan.nu,
+            "rounds": config.rounds,
+            "torch_threads": int(torch.get_num_threads()),
+            "sizes": rows,
+        }
+    return out
+
+
+def run(config: TorchLayerConfig) -> FigureResult:
+    """The torch-layer figure: measure, then its ratios, target, table and summary."""
+    record = measure(config)
+    n = str(max(config.sizes))
+    ratios: dict[str, float] = {}
+    rows: list[tuple[Any, ...]] = []
+    summary: list[SummaryRow] = []
+    for name, r in record.items():
+        for size, row in r["sizes"].items():
+            aps = row["actions_per_s"]
+            ratios.update({f"{name}.N{size}.{key}": v for key, v in row["ratios"].items()})
+            rows.append(
+                (name, size, aps["layer"], aps["layer_rows"], aps["gemm"],
+                 row["ratios"]["layer_over_gemm"], row["ratios"]["layer_rows_over_gemm"],
+                 row["agreement"])
+            )  # fmt: skip
+        top = r["sizes"][n]
+        summary.append(
+            SummaryRow(
+                f"ADRLayer forward + backward, {n} rows, {name}",
+                f"{top['actions_per_s']['layer'] / 1e6:.3g} M actions/s "
+                f"({top['actions_per_s']['layer_rows'] / 1e6:.3g} with a time per row)",
+                "bare torch GEMM forward + backward (floor)",
+                f"{top['actions_per_s']['gemm'] / 1e6:.3g} M actions/s",
+                f"ADR {top['ratios']['layer_over_gemm']:.3g}x",
+            )
+        )
+    top = record[TARGET_PROBLEM]["sizes"][n]
+    target = Target(
+        "torch_layer_throughput",
+        f"ADRLayer forward + backward >= 50 M actions/s at {n} rows on the CPU "
+        f"({TARGET_PROBLEM}, one time for all rows)",
+        top["actions_per_s"]["layer"],
+        TARGET_ACTIONS_PER_S,
+        ">=",
+        f"{top['ratios']['layer_over_gemm']:.2f}x the bare GEMM's time; with a time per row "
+        f"{top['actions_per_s']['layer_rows'] / 1e6:.3g} M actions/s",
+    )
+    table = Table(
+        ("problem", "N", "layer", "layer, t per row", "bare GEMM", "layer / GEMM",
+         "rows / GEMM", "max diff"),
+        tuple(rows),
+        caption="Forward + backward, actions/s (float64, gradient in the actions):",
+    )  # fmt: skip
+    return FigureResult(
+        heading="ADRLayer (torch) forward + backward",
+        ratios=ratios,
+        targets=(target,),
+        tables=(table,),
+        summary=tuple(summary),
+        record=record,
+    )
+
+
+FIGURE = Figure(
+    name="torch_layer",
+    order=60,
+    description="ADRLayer forward + backward on torch batches against a bare torch GEMM",
+    sizes=Sizes(
+        full=TorchLayerConfig(rounds=41, batch_seconds=5e-3),
+        quick=TorchLayerConfig(rounds=15, batch_seconds=5e-3),
+        tiny=TorchLayerConfig(rounds=3, batch_seconds=5e-4),
+    ),
+    run=run,
+    uses_torch=True,
+)
+
+
+__all__ = ["FIGURE", "TARGET_ACTIONS_PER_S", "TorchLayerConfig", "measure", "run"]

@@ -1,0 +1,205 @@
+"""ADRLayer: the plan's correction on torch batches, row by row equal to `plan.correct`,
+differentiable (gradcheck), per-row times, pass-through where the plan passes, any device.
+
+CUDA: `test_layer_on_cuda_matches_the_cpu` runs on a CUDA device when torch sees one; without
+one it is reported as skipped with the reason "no CUDA device" in pytest's summary (`-ra` is on
+in pyproject.toml), never passed silently.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from adrctl.bench.problems import keep_straight_problem, random_problem
+from adrctl.errors import DimensionError, ModelError
+from adrctl.rl.torch import ADRLayer
+from adrctl.solvers.adr import ADRPlan
+
+PROBLEMS = {
+    "keep_straight": keep_straight_problem,
+    "random6": lambda: random_problem(
+        "random6", nx=6, nu=4, horizon=12, state_rows=1, mixed_rows=2, terminal_rows=2, seed=5
+    ),
+}
+
+
+@pytest.fixture(params=sorted(PROBLEMS))
+def plan(request) -> ADRPlan:
+    problem = PROBLEMS[request.param]()
+    return ADRPlan(problem.dynamics, problem.constraints)
+
+
+def _batch(plan, n, seed=0, scale=3.0):
+    rng = np.random.default_rng(seed)
+    X = scale * rng.standard_normal((n, plan.nx))
+    A = scale * rng.standard_normal((n, plan.nu))
+    return X, A
+
+
+def _reference(plan, ts, X, A):
+    return np.vstack([plan.correct(int(t), x, a) for t, x, a in zip(ts, X, A, strict=True)])
+
+
+def test_rows_equal_plan_correct_at_every_stage_with_a_shared_time(plan):
+    X, A = _batch(plan, 17)
+    layer = ADRLayer(plan)
+    for t in range(-1, plan.horizon + 2):
+        got = layer(t, torch.from_numpy(X), torch.from_numpy(A)).numpy()
+        ref = _reference(plan, [t] * len(X), X, A)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12, err_msg=f"t={t}")
+
+
+def test_rows_equal_plan_correct_with_a_time_per_row(plan):
+    X, A = _batch(plan, 64, seed=1)
+    rng = np.random.default_rng(2)
+    ts = rng.integers(-2, plan.horizon + 3, size=len(X))
+    layer = ADRLayer(plan)
+    got = layer(torch.from_numpy(ts), torch.from_numpy(X), torch.from_numpy(A)).numpy()
+    np.testing.assert_allclose(got, _reference(plan, ts, X, A), rtol=0, atol=1e-12)
+
+
+def test_the_corrected_actions_meet_the_stacked_constraint(plan):
+    X, A = _batch(plan, 32, seed=3)
+    layer = ADRLayer(plan)
+    for k in range(plan.horizon):
+        if plan.rank[k] == 0:
+            continue
+        out = layer(k, torch.from_numpy(X), torch.from_numpy(A)).numpy()
+        residual = out @ plan.Na[k].T + X @ plan.Ns[k].T + plan.n1[k]
+        expected = np.array([plan.expected_residual(k, x) for x in X])
+        np.testing.assert_allclose(np.linalg.norm(residual, axis=1), expected, atol=1e-10)
+
+
+def test_pass_through_stages_return_the_action_bit_for_bit(plan):
+    X, A = _batch(plan, 9, seed=4)
+    layer = ADRLayer(plan)
+    a = torch.from_numpy(A)
+    passing = [k for k in range(plan.horizon) if plan.rank[k] == 0] + [plan.horizon, -5]
+    for t in passing:
+        out = layer(t, torch.from_numpy(X), a)
+        assert torch.equal(out, a), t
+        assert out.data_ptr() != a.data_ptr()  # a new tensor, never the caller's
+    ts = torch.tensor([passing[0]] * len(A))
+    assert torch.equal(layer(ts, torch.from_numpy(X), a), a)
+
+
+def test_gradcheck_in_actions_and_states_shared_and_per_row_times(plan):
+    X, A = _batch(plan, 5, seed=5)
+    layer = ADRLayer(plan)
+    x = torch.from_numpy(X).requires_grad_(True)
+    a = torch.from_numpy(A).requires_grad_(True)
+    t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    assert torch.autograd.gradcheck(lambda x, a: layer(t, x, a), (x, a))
+    ts = torch.tensor([t, 0, plan.horizon, t + 1, -1])
+    assert torch.autograd.gradcheck(lambda x, a: layer(ts, x, a), (x, a))
+
+
+def test_the_gradient_in_the_action_is_the_projection_onto_the_free_directions(plan):
+    X, A = _batch(plan, 3, seed=6)
+    layer = ADRLayer(plan)
+    t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    a = torch.from_numpy(A).requires_grad_(True)
+    g = torch.randn(3, plan.nu, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    layer(t, torch.from_numpy(X), a).backward(g)
+    Z = plan.Z[t]
+    np.testing.assert_allclose(a.grad.numpy(), g.numpy() @ (Z @ Z.T), atol=1e-12)
+    # No gradient leaves the constrained directions P.
+    np.testing.assert_allclose(a.grad.numpy() @ plan.P[t], 0.0, atol=1e-12)
+
+
+def test_correct_with_offset_is_forward_with_the_state_part_given(plan):
+    X, A = _batch(plan, 8, seed=7)
+    layer = ADRLayer(plan)
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+    ts = torch.arange(8) % (plan.horizon + 1)
+    offset = torch.from_numpy(_reference(plan, ts.numpy(), X, np.zeros_like(A)))
+    np.testing.assert_allclose(layer.offset(ts, x).numpy(), offset.numpy(), atol=1e-12)
+    np.testing.assert_allclose(
+        layer.correct_with_offset(ts, a, offset).numpy(), layer(ts, x, a).numpy(), atol=1e-12
+    )
+
+
+def test_a_safety_layer_is_accepted_through_its_plan_attribute(plan):
+    class HoldsAPlan:  # what SafetyLayer exposes: the ADRPlan as `.plan`
+        def __init__(self, plan):
+            self.plan = plan
+
+    X, A = _batch(plan, 4, seed=8)
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+    assert torch.equal(ADRLayer(HoldsAPlan(plan))(1, x, a), ADRLayer(plan)(1, x, a))
+    with pytest.raises(ModelError, match="plan_or_layer: expected an ADRPlan"):
+        ADRLayer(object())
+
+
+def test_float32_meets_the_stated_round_off_and_casts_inputs(plan):
+    X, A = _batch(plan, 256, seed=9)
+    layer32 = ADRLayer(plan, dtype=torch.float32)
+    t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    out = layer32(t, torch.from_numpy(X).float(), torch.from_numpy(A).float())
+    assert out.dtype == torch.float32
+    ref = _reference(plan, [t] * len(X), X.astype(np.float32), A.astype(np.float32))
+    amap = plan.affine_map(t)
+    size = np.abs(A @ amap.M.T) + np.abs(X @ amap.K.T) + np.abs(amap.k)
+    assert np.all(np.abs(out.numpy() - ref) <= 1e-6 * (size + 1e-30))
+    # float64 inputs to a float32 layer are cast; `.to(float64)` switches the computation.
+    assert layer32(t, torch.from_numpy(X), torch.from_numpy(A)).dtype == torch.float32
+    layer64 = layer32.to(torch.float64)
+    got = layer64(t, torch.from_numpy(X), torch.from_numpy(A)).numpy()
+    assert np.max(np.abs(got - _reference(plan, [t] * len(X), X, A))) < 1e-6  # float32 plan data
+    np.testing.assert_allclose(
+        ADRLayer(plan)(t, torch.from_numpy(X), torch.from_numpy(A)).numpy(),
+        _reference(plan, [t] * len(X), X, A),
+        atol=1e-12,
+    )
+
+
+@pytest.mark.parametrize(
+    ("call", "error", "message"),
+    [
+        (lambda f, x, a: f(1, x.numpy(), a), DimensionError, "x: expected a torch.Tensor"),
+        (lambda f, x, a: f(1, x[:, :2], a), DimensionError, r"x: expected shape \(7, 4\)"),
+        (lambda f, x, a: f(1, x, a.T), DimensionError, r"a: expected shape \(N, 5\)"),
+        (lambda f, x, a: f(1, x, a.int()), DimensionError, "a: expected a floating tensor"),
+        (lambda f, x, a: f(1.5, x, a), DimensionError, "t: expected an integer time step"),
+        (lambda f, x, a: f(torch.ones(7), x, a), DimensionError, "t: expected an integer tensor"),
+        (lambda f, x, a: f(torch.ones(3, dtype=torch.int64), x, a), DimensionError,
+         r"t: expected shape \(7,\)"),
+        (lambda f, x, a: f(1, x, a.index_fill(0, torch.tensor([2]), float("nan"))),
+         DimensionError, "a: expected finite entries"),
+        (lambda f, x, a: f(1, x.index_fill(0, torch.tensor([0]), float("inf")), a),
+         DimensionError, "x: expected finite entries"),
+    ],
+)  # fmt: skip
+def test_bad_inputs_are_typed_errors_naming_the_argument(call, error, message):
+    problem = keep_straight_problem()
+    layer = ADRLayer(ADRPlan(problem.dynamics, problem.constraints))
+    x = torch.zeros(7, 4, dtype=torch.float64)
+    a = torch.ones(7, 5, dtype=torch.float64)
+    with pytest.raises(error, match=message):
+        call(layer, x, a)
+
+
+def test_layer_on_the_meta_device_refuses_cpu_inputs():
+    problem = keep_straight_problem()
+    layer = ADRLayer(ADRPlan(problem.dynamics, problem.constraints)).to("meta")
+    assert layer.MT.device.type == "meta"
+    with pytest.raises(DimensionError, match="a: expected a tensor on meta"):
+        layer(1, torch.zeros(2, 4, dtype=torch.float64), torch.zeros(2, 5, dtype=torch.float64))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: torch.cuda is absent")
+def test_layer_on_cuda_matches_the_cpu():
+    problem = keep_straight_problem()
+    plan = ADRPlan(problem.dynamics, problem.constraints)
+    X, A = _batch(plan, 50, seed=10)
+    ts = torch.arange(50) % (plan.horizon + 2)
+    cpu = ADRLayer(plan)(ts, torch.from_numpy(X), torch.from_numpy(A))
+    layer = ADRLayer(plan, device="cuda")
+    a = torch.from_numpy(A).cuda().requires_grad_(True)
+    out = layer(ts.cuda(), torch.from_numpy(X).cuda(), a)
+    assert out.device.type == "cuda"
+    np.testing.assert_allclose(out.detach().cpu().numpy(), cpu.numpy(), atol=1e-12)
+    out.sum().backward()
+    assert a.grad is not None and a.grad.device.type == "cuda"
