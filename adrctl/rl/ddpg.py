@@ -41,6 +41,20 @@ value of what was executed, Q(s, a_executed); storing the raw policy action
 (``store="policy"``, Stable-Baselines3's behaviour) teaches it the value of actions that
 never ran. `run_episode` passes ``info["corrected_action"]`` when present.
 
+Training through the safety layer (``safety="in-actor"``): with ``ADRSafetyWrapper`` on the
+environment, the actor's output also passes through `adrctl.rl.torch.ADRLayer` inside the
+update, for the actor loss, ``-Q(s, ADR_t(x, mu(s)))``, and for the critic's target,
+``Q'(s', ADR_{t+1}(x', mu'(s')))``; the buffer stores the executed action. So the critic is
+asked about actions that meet the constraints, and the actor's gradient moves only the free
+directions (``d ADR / d a = Z Z^T``). The time and state of a transition are not in the
+observation, so the buffer also keeps, per transition, the time ``t`` and the state part of the
+correction ``K_t x + k_t`` (``plan.correct(t, x, 0)`` with the wrapper's plan), for ``s`` and
+``s'``; the action part ``M_t = Z_t Z_t^T`` comes from the agent's `ADRLayer`. Plans whose
+offsets change between episodes (a new goal) are fine; a plan with other ``M_t`` (other
+constraint matrices, a constraint posted mid-episode) is refused. Only the exact equality
+correction is differentiated: with action bounds the executed action is the wrapper's QP
+answer (stored), while the loss uses the unbounded correction. See `SafetyInputs`.
+
 Reproducibility: `DDPG` owns a torch generator (network initialisation) and a numpy
 generator (exploration noise, minibatch indices); `state_dict` holds both, the networks,
 targets, optimisers, buffer contents and counters, so a restored agent continues exactly
@@ -63,8 +77,13 @@ from torch import nn
 
 from adrctl._validation import check_array
 from adrctl.errors import ConfigError, DimensionError
+from adrctl.rl.torch import ADRLayer
 
 StoreMode = Literal["executed", "policy"]
+SafetyMode = Literal["wrapper", "in-actor"]
+
+# Largest difference of two plans' action maps M_t that counts as the same map.
+_SAME_MAP_TOL = 1e-12
 
 # Mixed into the seed of the agent's numpy generator so that it never draws the same
 # stream as an environment reset with the same integer seed.
@@ -105,6 +124,10 @@ class DDPGConfig:
     """Unbounded Box only: action = action_scale * z and the noise scale (our choice)."""
     store: StoreMode = "executed"
     """Action written to the buffer: "executed" (corrected, default) or "policy" (raw)."""
+    safety: SafetyMode = "wrapper"
+    """Where the safety layer acts: "wrapper" (only in the environment, ADRSafetyWrapper) or
+    "in-actor" (also inside the update: the actor's output passes through ADRLayer for the
+    actor loss and the critic's target; needs ADRSafetyWrapper and store="executed")."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "buffer_size", "episode_length", "update_every"):
@@ -153,6 +176,15 @@ class DDPGConfig:
         if self.store not in ("executed", "policy"):
             raise ConfigError(
                 f'DDPGConfig.store: expected "executed" or "policy", got {self.store!r}'
+            )
+        if self.safety not in ("wrapper", "in-actor"):
+            raise ConfigError(
+                f'DDPGConfig.safety: expected "wrapper" or "in-actor", got {self.safety!r}'
+            )
+        if self.safety == "in-actor" and self.store != "executed":
+            raise ConfigError(
+                'DDPGConfig.store: safety="in-actor" learns from the executed action, expected '
+                f'store="executed", got {self.store!r}'
             )
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
         if not self.hidden_sizes or min(self.hidden_sizes) < 1:
@@ -259,10 +291,31 @@ class Critic(nn.Module):
 # ---------------------------------------------------------------------- replay buffer
 
 
-class ReplayBuffer:
-    """Preallocated ring buffer of float32 transitions (obs, action, reward, next_obs, done)."""
+@dataclass(frozen=True)
+class SafetyInputs:
+    """What the in-actor safety layer needs of one transition, which the observation lacks."""
 
-    def __init__(self, obs_dim: int, act_dim: int, capacity: int) -> None:
+    t: int
+    """Absolute time step of the state s."""
+    offset: NDArray[np.float64]
+    """State part of the correction at s, `K_t x + k_t` (`plan.correct(t, x, 0)`), (nu,)."""
+    t_next: int
+    """Absolute time step of the next state s'."""
+    offset_next: NDArray[np.float64]
+    """`K_{t+1} x' + k_{t+1}` at s', (nu,)."""
+
+
+_SAFETY_FIELDS = ("t", "t_next", "offset", "offset_next")
+
+
+class ReplayBuffer:
+    """Preallocated ring buffer of float32 transitions (obs, action, reward, next_obs, done).
+
+    With `safety=True` it also keeps each transition's `SafetyInputs` (times as int64, offsets
+    as float64), for training through the safety layer.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, *, safety: bool = False) -> None:
         self.capacity = int(capacity)
         # np.zeros maps lazily: untouched pages of a 1e6-transition buffer cost no memory.
         self.obs = np.zeros((self.capacity, obs_dim), np.float32)
@@ -270,6 +323,12 @@ class ReplayBuffer:
         self.rewards = np.zeros(self.capacity, np.float32)
         self.next_obs = np.zeros((self.capacity, obs_dim), np.float32)
         self.dones = np.zeros(self.capacity, np.float32)
+        self.safety = bool(safety)
+        if self.safety:
+            self.t = np.zeros(self.capacity, np.int64)
+            self.t_next = np.zeros(self.capacity, np.int64)
+            self.offset = np.zeros((self.capacity, act_dim), np.float64)
+            self.offset_next = np.zeros((self.capacity, act_dim), np.float64)
         self.pos = 0
         self.size = 0
 
@@ -283,32 +342,50 @@ class ReplayBuffer:
         reward: float,
         next_obs: NDArray[Any],
         done: bool,
+        safety: SafetyInputs | None = None,
     ) -> None:
-        """Store one transition (copies; overwrites the oldest when full)."""
+        """Store one transition (copies; overwrites the oldest when full).
+
+        Raises:
+            ConfigError: `safety` missing in a buffer that keeps it, or given to one that does not.
+        """
+        if (safety is not None) != self.safety:
+            raise ConfigError(
+                "safety: expected SafetyInputs for a buffer with safety=True and none otherwise, "
+                f"got {type(safety).__name__} for safety={self.safety}"
+            )
         i = self.pos
         self.obs[i] = obs
         self.actions[i] = action
         self.rewards[i] = reward
         self.next_obs[i] = next_obs
         self.dones[i] = float(done)
+        if safety is not None:
+            self.t[i], self.t_next[i] = safety.t, safety.t_next
+            self.offset[i], self.offset_next[i] = safety.offset, safety.offset_next
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, torch.Tensor]:
         """Uniform minibatch with replacement (as MADDPG's `make_index`)."""
         idx = rng.integers(0, self.size, size=batch_size)
-        return {
+        batch = {
             "obs": torch.from_numpy(self.obs[idx]),
             "actions": torch.from_numpy(self.actions[idx]),
             "rewards": torch.from_numpy(self.rewards[idx]),
             "next_obs": torch.from_numpy(self.next_obs[idx]),
             "dones": torch.from_numpy(self.dones[idx]),
         }
+        if self.safety:
+            batch.update(
+                {name: torch.from_numpy(getattr(self, name)[idx]) for name in _SAFETY_FIELDS}
+            )
+        return batch
 
     def state_dict(self) -> dict[str, Any]:
         """The stored transitions (only the filled part) and the write position."""
         n = self.size
-        return {
+        state: dict[str, Any] = {
             "obs": torch.from_numpy(self.obs[:n].copy()),
             "actions": torch.from_numpy(self.actions[:n].copy()),
             "rewards": torch.from_numpy(self.rewards[:n].copy()),
@@ -318,6 +395,11 @@ class ReplayBuffer:
             "size": self.size,
             "capacity": self.capacity,
         }
+        if self.safety:
+            state.update(
+                {name: torch.from_numpy(getattr(self, name)[:n].copy()) for name in _SAFETY_FIELDS}
+            )
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict` returned (same capacity and dimensions)."""
@@ -326,7 +408,13 @@ class ReplayBuffer:
                 f"replay buffer: expected capacity {self.capacity}, got {int(state['capacity'])}"
             )
         n = int(state["size"])
-        for name in ("obs", "actions", "rewards", "next_obs", "dones"):
+        if self.safety and not all(name in state for name in _SAFETY_FIELDS):
+            raise DimensionError(
+                "replay buffer: expected the safety inputs (t, offset, ...) of a buffer with "
+                "safety=True, found none in the state"
+            )
+        names = ("obs", "actions", "rewards", "next_obs", "dones")
+        for name in names + (_SAFETY_FIELDS if self.safety else ()):
             dst = getattr(self, name)
             src = state[name].numpy() if isinstance(state[name], torch.Tensor) else state[name]
             if src.shape[1:] != dst.shape[1:] or src.shape[0] != n:
@@ -413,7 +501,12 @@ class DDPG:
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
 
-        self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, cfg.buffer_size)
+        self.buffer = ReplayBuffer(
+            self.obs_dim, self.act_dim, cfg.buffer_size, safety=cfg.safety == "in-actor"
+        )
+        self.safety_layer: ADRLayer | None = None
+        """In-actor mode: the ADRLayer whose `M_t` the update uses (built from the first plan)."""
+        self._checked_plan: Any = None
         self._actor_params = list(self.actor.parameters())
         self._numpy_weights: list[NDArray[np.float32]] = []
         self._numpy_version: list[int] = []
@@ -472,22 +565,32 @@ class DDPG:
         next_obs: Any,
         terminated: bool,
         truncated: bool,
+        *,
+        safety: SafetyInputs | None = None,
     ) -> dict[str, float] | None:
         """Store a transition; every `update_every` steps after warm-up, do one update.
 
         `action` is the action to learn from: the executed (corrected) one by default, see
         `DDPGConfig.store`. `truncated` does not stop bootstrapping; `terminated` does.
+        `safety` (required with `safety="in-actor"`, see `safety_inputs`): the transition's
+        times and correction offsets.
 
         Returns:
             The losses of the update when one ran, else None.
         """
         del truncated  # a time limit is not a terminal state: the target still bootstraps
+        if (safety is None) == (self.config.safety == "in-actor"):
+            raise ConfigError(
+                f'observe: safety: expected SafetyInputs with safety="in-actor" and none with '
+                f'"wrapper" (DDPGConfig.safety={self.config.safety!r}), got {type(safety).__name__}'
+            )
         self.buffer.add(
             np.asarray(obs, np.float32).reshape(-1),
             np.asarray(action, np.float32).reshape(-1),
             float(reward),
             np.asarray(next_obs, np.float32).reshape(-1),
             bool(terminated),
+            safety,
         )
         self.steps += 1
         if len(self.buffer) >= self.config.warmup and self.steps % self.config.update_every == 0:
@@ -505,9 +608,13 @@ class DDPG:
             raise ConfigError("update: the replay buffer is empty; observe transitions first")
         b = self.buffer.sample(self.rng, cfg.batch_size)
 
-        # Critic: regress Q(s, a) on r + gamma * (1 - terminated) * Q'(s', mu'(s')).
+        # Critic: regress Q(s, a) on r + gamma * (1 - terminated) * Q'(s', mu'(s')); in-actor,
+        # mu'(s') through the safety layer at s'.
         with torch.no_grad():
-            next_q = self.critic_target(b["next_obs"], self.actor_target(b["next_obs"]))
+            next_action = self.actor_target(b["next_obs"])
+            if cfg.safety == "in-actor":
+                next_action = self.corrected(next_action, b["t_next"], b["offset_next"]).float()
+            next_q = self.critic_target(b["next_obs"], next_action)
             target = b["rewards"] + cfg.gamma * (1.0 - b["dones"]) * next_q
         q = self.critic(b["obs"], b["actions"])
         critic_loss = ((q - target) ** 2).mean()
@@ -517,8 +624,12 @@ class DDPG:
         self.critic_optimizer.step()
 
         # Actor: ascend Q(s, mu(s)) with MADDPG's small penalty on the pre-squash output.
+        # In-actor: the critic judges the corrected action, and the gradient flows through it.
         z = self.actor.pre_squash(b["obs"])
-        actor_loss = -self.critic(b["obs"], self.actor.squash(z)).mean()
+        action = self.actor.squash(z)
+        if cfg.safety == "in-actor":
+            action = self.corrected(action, b["t"], b["offset"]).float()
+        actor_loss = -self.critic(b["obs"], action).mean()
         actor_loss = actor_loss + cfg.actor_reg * (z**2).mean()
         self.actor_optimizer.zero_grad()
         actor_loss.backward()
@@ -538,6 +649,85 @@ class DDPG:
             "actor_loss": float(actor_loss.item()),
             "q_mean": float(q.mean().item()),
         }
+
+    # ------------------------------------------------------------ in-actor safety
+
+    def attach_plan(self, plan_or_layer: Any) -> None:
+        """Use this plan's correction in the update (in-actor); the first one builds the layer.
+
+        A later plan (the next episode's) must have the same `M_t` at every stage, only its
+        offsets may differ (they are stored per transition).
+
+        Raises:
+            ConfigError: the agent is not in-actor, or the plan's `M_t` differ from the layer's.
+        """
+        if self.config.safety != "in-actor":
+            raise ConfigError('attach_plan: needs DDPGConfig(safety="in-actor")')
+        if plan_or_layer is self._checked_plan:
+            return
+        layer = ADRLayer(plan_or_layer)
+        known = self.safety_layer
+        if known is None:
+            self.safety_layer = layer
+        elif (layer.t0, layer.horizon, layer.nu) != (known.t0, known.horizon, known.nu) or float(
+            (layer.MT - known.MT).abs().max()
+        ) > _SAME_MAP_TOL:
+            raise ConfigError(
+                "plan: in-actor safety needs the same action map M_t = Z_t Z_t^T in every "
+                "episode (only offsets may change), got a plan with other constraint matrices "
+                f"(t0 {layer.t0}, horizon {layer.horizon}; the layer's: t0 {known.t0}, "
+                f"horizon {known.horizon}); sudden constraints are not supported in-actor"
+            )
+        self._checked_plan = plan_or_layer
+
+    def safety_inputs(self, env: gym.Env[Any, Any], t: int, x: Any) -> SafetyInputs:
+        """The `SafetyInputs` of the step just taken from time `t` and state `x` in `env`.
+
+        Reads the plan of the `ADRSafetyWrapper` in `env` (attaching it, see `attach_plan`) and
+        the new time and state from `env.unwrapped`.
+
+        Raises:
+            ConfigError: no safety wrapper with a plan in `env`.
+        """
+        try:
+            plan = env.get_wrapper_attr("plan")
+        except AttributeError as exc:
+            raise ConfigError(
+                'env: safety="in-actor" needs ADRSafetyWrapper on the environment (its plan), '
+                f"found none in {env}"
+            ) from exc
+        if plan is None:
+            raise ConfigError("env: the safety wrapper has no plan yet; reset the env first")
+        plan = getattr(plan, "plan", plan)  # a SafetyLayer holds its ADRPlan as `.plan`
+        self.attach_plan(plan)
+        zeros = np.zeros(self.act_dim)
+        base = env.unwrapped
+        t_next = int(base.t)  # type: ignore[attr-defined]
+        x_next = base.state  # type: ignore[attr-defined]
+        return SafetyInputs(
+            t=int(t),
+            offset=plan.correct(int(t), x, zeros),
+            t_next=t_next,
+            offset_next=plan.correct(t_next, x_next, zeros),
+        )
+
+    def corrected(
+        self, actions: torch.Tensor, t: torch.Tensor, offset: torch.Tensor
+    ) -> torch.Tensor:
+        """Actions through the safety layer, `M_t a + offset` in float64 (in-actor mode).
+
+        The update casts the result to float32 for the critic (a relative round-off of 6e-8).
+
+        Raises:
+            ConfigError: no plan attached yet (no step taken since construction or loading).
+        """
+        layer = self.safety_layer
+        if layer is None:
+            raise ConfigError(
+                "update: in-actor safety has no plan yet; take a step with run_episode (or "
+                "call attach_plan) first"
+            )
+        return layer.correct_with_offset(t, actions.double(), offset)
 
     def _clip(self, net: nn.Module) -> None:
         if self.config.grad_clip is None:
@@ -621,7 +811,8 @@ def run_episode(
     """Run one episode of `agent` on `env`, storing and learning when `learn`.
 
     The buffer receives ``info["corrected_action"]`` when the environment reports it and
-    ``agent.config.store == "executed"`` (the default), else the policy action.
+    ``agent.config.store == "executed"`` (the default), else the policy action. With
+    ``safety="in-actor"`` it also receives each step's `SafetyInputs` (`DDPG.safety_inputs`).
 
     Args:
         env: a gymnasium environment with the agent's spaces.
@@ -636,8 +827,12 @@ def run_episode(
     length = 0
     losses: dict[str, float] = {}
     store_executed = agent.config.store == "executed"
+    in_actor = agent.config.safety == "in-actor"
+    base = env.unwrapped
     while True:
         action = agent.act(obs, explore=explore)
+        if in_actor and learn:
+            t, x = int(base.t), np.array(base.state, dtype=np.float64)  # type: ignore[attr-defined]
         next_obs, reward, terminated, truncated, info = env.step(action)
         violation = float(info.get("constraint_violation", 0.0))
         episode_return += float(info.get("original_reward", reward))
@@ -647,7 +842,10 @@ def run_episode(
         length += 1
         if learn:
             stored = info.get("corrected_action", action) if store_executed else action
-            out = agent.observe(obs, stored, float(reward), next_obs, terminated, truncated)
+            safety = agent.safety_inputs(env, t, x) if in_actor else None
+            out = agent.observe(
+                obs, stored, float(reward), next_obs, terminated, truncated, safety=safety
+            )
             if out is not None:
                 losses = out
         obs = next_obs
@@ -664,4 +862,13 @@ def run_episode(
     )
 
 
-__all__ = ["DDPG", "Actor", "Critic", "DDPGConfig", "EpisodeStats", "ReplayBuffer", "run_episode"]
+__all__ = [
+    "DDPG",
+    "Actor",
+    "Critic",
+    "DDPGConfig",
+    "EpisodeStats",
+    "ReplayBuffer",
+    "SafetyInputs",
+    "run_episode",
+]
