@@ -6,7 +6,7 @@ Compared side by side at each N (torch on the bench's thread count, float64):
   checks included: the forward pass and the gradient in the actions (what training an actor
   through the layer costs; the states are data, no gradient);
 - `layer_rows`: the same with one time per row (`t` an integer tensor of shape (N,), uniform
-  over the plan's stages and two times outside it), which gathers one map per row;
+  over the plan's stages and two times outside it), which groups the rows by stage;
 - `gemm`: the floor, one bare torch product `Y @ WT` forward and its gradient in `Y`, with
   `Y = [A X 1]` (N, nu + nx + 1) prepared in advance: the same multiply-adds as the layer's
   forward, without its checks and its split into two products.

@@ -3,8 +3,10 @@
 ADR's correction at stage t is one affine map per stage, `a_hat = M_t a + K_t x + k_t`
 (`ADRPlan.affine_map`; `M_t = Z_t Z_t^T` keeps the free directions of the action). The layer
 stacks these maps once, as buffers of shape (T + 1, nu, nu), (T + 1, nu, nx) and (T + 1, nu),
-the extra slot T being the identity that every time outside the plan maps to, and applies them
-with one batched product. Because the map is affine, the layer is differentiable in `a` and `x`
+the extra slot T being the identity that every time outside the plan maps to. A time shared by
+the rows is two matrix products; with a time per row, the rows are grouped by stage and each
+group is two products, rows at stages that pass actions unchanged (rank 0, or outside the plan)
+are copied. Because the map is affine, the layer is differentiable in `a` and `x`
 (`d a_hat / d a = M_t`), so a policy can be trained through it: the gradient then moves only
 the free directions, those that the constraints leave to the policy.
 
@@ -17,7 +19,7 @@ also meets them.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -44,13 +46,144 @@ def _plan_of(plan_or_layer: Any) -> Any:
     return plan
 
 
+class _Group(NamedTuple):
+    """One stage's maps and the rows they correct."""
+
+    MT: torch.Tensor
+    """M_t transposed, (nu, nu)."""
+    KT: torch.Tensor
+    """K_t transposed, (nx, nu)."""
+    bias: torch.Tensor
+    """k_t, (nu,), or repeated on every row, (N, nu), when the stage holds all rows."""
+    rows: slice
+    """The stage's rows in `_Stages.order` (with no order: in the batch)."""
+
+
+class _Stages(NamedTuple):
+    """Where the rows of a batch are corrected: the stages, each with its rows."""
+
+    groups: list[_Group]
+    """The stages that change some row; rows of no group pass (M = I, K = 0, k = 0)."""
+    order: torch.Tensor | None
+    """The rows of the groups, sorted by stage, (n,) int64; None: one group of all rows."""
+
+
+def _state_part(group: _Group, x: torch.Tensor) -> torch.Tensor:
+    """`K x + k` on the rows of one stage: the offset of the correction."""
+    out = x.mm(group.KT)
+    out += group.bias
+    return out
+
+
+def _action_part(group: _Group, a: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """`M a + offset` on the rows of one stage: the correction, its offset given."""
+    out = a.mm(group.MT)
+    out += offset
+    return out
+
+
+def _correct(
+    group: _Group, a: torch.Tensor | None, x: torch.Tensor | None, offset: torch.Tensor | None
+) -> torch.Tensor:
+    """`M a + K x + k` on the rows of one stage, or its parts.
+
+    `offset`, when given, replaces `K x + k`; with `a` None the result is the offset alone.
+    """
+    if offset is None:
+        if x is None:
+            raise DimensionError("the correction needs `x` or an offset")  # internal misuse
+        offset = _state_part(group, x)
+    return offset if a is None else _action_part(group, a, offset)
+
+
+def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
+class _RowStages(torch.autograd.Function):
+    """Each row through its stage's map (`_correct`), rows of no group passed (M = I, K = 0).
+
+    Used with a time per row: the rows of the groups are gathered once, sorted by stage, so
+    that each stage is two products on a slice; one autograd node for all of them. The
+    backward is `grad_a = g M`, `grad_x = g K`, `grad_offset = g` row by row, each computed
+    only when its input needs it (`ctx.needs_input_grad`).
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        stages: _Stages,
+        nu: int,
+        a: torch.Tensor | None,
+        x: torch.Tensor | None,
+        offset: torch.Tensor | None,
+    ) -> torch.Tensor:
+        ctx.stages = stages
+        ctx.nx = None if x is None else x.shape[1]
+        # The rows that pass: a, a + offset, or the zero offset of `layer.offset`.
+        if a is not None:
+            out = a.clone() if offset is None else a + offset
+        elif x is not None:
+            out = x.new_zeros(len(x), nu)
+        else:
+            raise DimensionError("the correction needs `a` or `x`")  # internal misuse
+        order = stages.order
+        if order is None:
+            raise DimensionError("_RowStages needs the rows' order")  # internal misuse
+        a, x, offset = (None if v is None else v.index_select(0, order) for v in (a, x, offset))
+        parts = [
+            _correct(
+                group,
+                None if a is None else a[group.rows],
+                None if x is None else x[group.rows],
+                None if offset is None else offset[group.rows],
+            )
+            for group in stages.groups
+        ]
+        out.index_copy_(0, order, _cat(parts))
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        _, _, need_a, need_x, need_offset = ctx.needs_input_grad
+        groups, order = ctx.stages
+        g = grad.index_select(0, order)
+        grad_a = grad_x = None
+        if need_a:
+            grad_a = grad.clone()
+            grad_a.index_copy_(0, order, _cat([g[gr.rows].mm(gr.MT.T) for gr in groups]))
+        if need_x:
+            grad_x = grad.new_zeros(len(grad), ctx.nx)
+            grad_x.index_copy_(0, order, _cat([g[gr.rows].mm(gr.KT.T) for gr in groups]))
+        return None, None, grad_a, grad_x, (grad if need_offset else None)
+
+
+def _correct_rows(
+    stages: _Stages,
+    nu: int,
+    a: torch.Tensor | None,
+    x: torch.Tensor | None,
+    offset: torch.Tensor | None,
+) -> torch.Tensor:
+    """The correction (or its parts, as `_correct`) of rows at `stages`.
+
+    One stage for all rows (a shared time) is plain torch operations, whose autograd is
+    cheaper than a custom function's; several groups go through `_RowStages`.
+    """
+    if stages.order is None:
+        return _correct(stages.groups[0], a, x, offset)
+    return _RowStages.apply(stages, nu, a, x, offset)
+
+
 class ADRLayer(nn.Module):
     """ADR's correction `layer(t, x, a) = M_t a + K_t x + k_t` on batches, differentiable.
 
     Row i of `layer(t, x, a)` equals `plan.correct(t_i, x[i], a[i])`: in float64 to round-off
     (the tests check 1e-12), and bit for bit the action where the plan passes it unchanged
     (stages of rank 0 and times outside the plan). `t` is an int, shared by the rows, or an
-    integer tensor of shape (N,), one time per row.
+    integer tensor of shape (N,), one time per row. With a time per row the rows are grouped
+    by stage (a sort of the rows' stages and, on a GPU, one synchronisation for the group
+    sizes), then each group costs two small products.
 
     Precision: the buffers are float64 by default; `dtype=torch.float32` (or `.to(torch.float32)`)
     computes in float32, whose correction carries a round-off of about 1e-7 times the size of
@@ -65,8 +198,8 @@ class ADRLayer(nn.Module):
             its equality correction is used (see the module docstring).
         dtype: floating dtype of the buffers and the computation.
         device: where the buffers live (default: the CPU).
-        check_finite: refuse non-finite `x` or `a` with a `DimensionError` (one reduction per
-            input; on a GPU it synchronises). Off, a NaN passes through as NaN.
+        check_finite: refuse non-finite `x` or `a` with a `DimensionError` (one sum per input;
+            on a GPU it synchronises). Off, a NaN passes through as NaN.
 
     Raises:
         ModelError: `plan_or_layer` is neither a plan nor holds one.
@@ -78,6 +211,10 @@ class ADRLayer(nn.Module):
     """K_t transposed per stage, (T + 1, nx, nu); slot T is zero."""
     k: torch.Tensor
     """k_t per stage, (T + 1, nu); slot T is zero."""
+    group_of: torch.Tensor
+    """Per time `t0 - 1 ... t0 + T`: the stage that corrects it, T where the action passes."""
+    stage_ids: torch.Tensor
+    """0 ... T, the stages' numbers (to find their rows in a sorted batch)."""
 
     def __init__(
         self,
@@ -106,6 +243,10 @@ class ADRLayer(nn.Module):
         self.constrained = tuple(bool(plan.rank[j] > 0) for j in range(T))
         for name, value in (("MT", MT), ("KT", KT), ("k", k)):
             self.register_buffer(name, torch.tensor(value, dtype=dtype, device=device))
+        group_of = [T] + [j if self.constrained[j] else T for j in range(T)] + [T]
+        for name, ints in (("group_of", group_of), ("stage_ids", range(T + 1))):
+            table = torch.tensor(list(ints), dtype=torch.int64, device=device)
+            self.register_buffer(name, table, persistent=False)
         self._refresh()
 
     def _refresh(self) -> None:
@@ -113,7 +254,7 @@ class ADRLayer(nn.Module):
         self._stages = [(self.MT[j], self.KT[j], self.k[j]) for j in range(self.horizon + 1)]
         self._device = self.k.device
         self._dtype = self.k.dtype
-        self._bias: dict[tuple[int, int], torch.Tensor] = {}
+        self._bias: dict[tuple[int, int], _Stages] = {}
 
     def _apply(self, fn: Any, recurse: bool = True) -> ADRLayer:
         """`nn.Module._apply` (behind `.to`, `.cuda`, `.double`), then the caches refreshed."""
@@ -128,7 +269,21 @@ class ADRLayer(nn.Module):
     # -- inputs ----------------------------------------------------------------------------------
 
     def _tensor(self, name: str, value: Any, width: int, rows: int | None) -> torch.Tensor:
-        """`value` as a (rows, width) tensor of the layer's dtype, after the checks."""
+        """`value` as a (rows, width) tensor of the layer's dtype, after the checks.
+
+        Fast then precise: a plain tensor of the layer's dtype, device and shape returns at
+        once; anything else goes through the checks that name what is wrong (or cast it).
+        Finiteness is checked apart, by `_check_finite`.
+        """
+        if (
+            type(value) is torch.Tensor
+            and value.dtype is self._dtype
+            and value.ndim == 2
+            and value.shape[1] == width
+            and (rows is None or value.shape[0] == rows)
+            and value.device == self._device
+        ):
+            return value
         if not isinstance(value, torch.Tensor):
             raise DimensionError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
         if not value.is_floating_point():
@@ -143,62 +298,90 @@ class ADRLayer(nn.Module):
             raise DimensionError(
                 f"{name}: expected shape ({expected[0]}, {width}), got {tuple(value.shape)}"
             )
-        # One sum is finite when every entry is (it may overflow: then the precise check).
-        if (
-            self.check_finite
-            and not math.isfinite(float(value.detach().sum()))
-            and not bool(torch.isfinite(value).all())
-        ):
-            raise DimensionError(f"{name}: expected finite entries, found NaN or infinity")
         return value if value.dtype == self._dtype else value.to(self._dtype)
 
-    def _stage(self, t: Any, rows: int) -> int | torch.Tensor:
-        """Slot index per row: t - t0 inside the plan, T (the identity) outside."""
+    def _check_finite(self, *named: tuple[str, torch.Tensor]) -> None:
+        """Refuse NaN or infinite entries: one sum of all inputs, per input only on a miss.
+
+        A finite total means every entry is finite; an infinite one may also be an overflow of
+        finite entries, hence the precise check of each input then.
+        """
+        if not self.check_finite:
+            return
+        total = named[0][1].detach().sum()
+        for _, value in named[1:]:
+            total += value.detach().sum()
+        if math.isfinite(float(total)):
+            return
+        for name, value in named:
+            if not bool(torch.isfinite(value).all()):
+                raise DimensionError(f"{name}: expected finite entries, found NaN or infinity")
+
+    def _stages_at(self, t: Any, rows: int) -> _Stages | None:
+        """The stages that correct the rows at times `t`, each with its rows; None: all pass."""
         T = self.horizon
         if isinstance(t, torch.Tensor):
             if t.dtype.is_floating_point or t.dtype.is_complex or t.dtype == torch.bool:
                 raise DimensionError(f"t: expected an integer tensor, got dtype {t.dtype}")
             if t.ndim == 0:
-                return self._stage(int(t), rows)
+                return self._stages_at(int(t), rows)
             if t.shape != (rows,):
                 raise DimensionError(f"t: expected shape ({rows},) or an int, got {tuple(t.shape)}")
-            rel = t.to(device=self._device, dtype=torch.int64) - self.t0
-            inside = (rel >= 0) & (rel < T)
-            return torch.where(inside, rel, torch.full_like(rel, T))
+            return self._sorted_stages(t)
         if isinstance(t, bool) or not isinstance(t, (int, np.integer)):
             raise DimensionError(f"t: expected an integer time step or tensor, got {t!r}")
         j = int(t) - self.t0
-        return j if 0 <= j < T else T
+        if 0 <= j < T and self.constrained[j]:
+            return self._all_rows(j, rows)
+        return None
+
+    def _sorted_stages(self, t: torch.Tensor) -> _Stages | None:
+        """Rows grouped by the stage that corrects them (`t` one time per row), sorted once."""
+        T = self.horizon
+        # Time -> slot: `group_of` covers t0 - 1 ... t0 + T; clamping sends the rest to its ends.
+        shifted = t.to(device=self._device, dtype=torch.int64) - (self.t0 - 1)
+        stage = self.group_of[shifted.clamp_(0, T + 1)]
+        corrected = (stage < T).nonzero().squeeze(1)
+        if not len(corrected):
+            return None
+        stage, order = torch.sort(stage.index_select(0, corrected))
+        if len(corrected) == len(t) and bool(stage[0] == stage[-1]):
+            return self._all_rows(int(stage[0]), len(t))
+        bounds = torch.searchsorted(stage, self.stage_ids).tolist()
+        groups = []
+        for j in range(T):
+            if bounds[j] < bounds[j + 1]:
+                MT, KT, k = self._stages[j]
+                groups.append(_Group(MT, KT, k, slice(bounds[j], bounds[j + 1])))
+        return _Stages(groups, corrected.index_select(0, order))
+
+    def _all_rows(self, j: int, rows: int) -> _Stages:
+        """Stage `j` on all `rows` rows, its bias `k_j` repeated on them.
+
+        A same-shape add of the repeated bias is about 4x faster on the CPU than broadcasting
+        `k_j`, and torch's `addmm` with a bias is slower still; the repeats are cached (a few
+        sizes per stage).
+        """
+        key = (j, rows)
+        stages = self._bias.get(key)
+        if stages is None:
+            if len(self._bias) >= _BIAS_CACHE:
+                self._bias.clear()
+            MT, KT, k = self._stages[j]
+            bias = k.expand(rows, self.nu).contiguous()
+            stages = self._bias[key] = _Stages([_Group(MT, KT, bias, slice(None))], None)
+        return stages
 
     # -- the correction --------------------------------------------------------------------------
 
     def offset(self, t: int | torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """The state part of the correction, `K_t x + k_t`, shape (N, nu)."""
         x = self._tensor("x", x, self.nx, None)
-        return self._offset(self._stage(t, len(x)), x)
-
-    def _bias_rows(self, j: int, rows: int) -> torch.Tensor:
-        """`k_j` repeated on `rows` rows, contiguous, cached (a few sizes per stage).
-
-        Adding it is a same-shape add, about 4x faster on the CPU than broadcasting `k_j`, and
-        torch's `addmm` with a bias is slower still.
-        """
-        key = (j, rows)
-        bias = self._bias.get(key)
-        if bias is None:
-            if len(self._bias) >= _BIAS_CACHE:
-                self._bias.clear()
-            bias = self._bias[key] = self._stages[j][2].expand(rows, self.nu).contiguous()
-        return bias
-
-    def _offset(self, j: int | torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        if isinstance(j, int):
-            out = x @ self._stages[j][1]
-            out += self._bias_rows(j, len(x))
-        else:
-            out = torch.bmm(x.unsqueeze(1), self.KT[j]).squeeze(1)
-            out += self.k[j]
-        return out
+        self._check_finite(("x", x))
+        stages = self._stages_at(t, len(x))
+        if stages is None:
+            return x.new_zeros(len(x), self.nu)
+        return _correct_rows(stages, self.nu, None, x, None)
 
     def correct_with_offset(
         self, t: int | torch.Tensor, a: torch.Tensor, offset: torch.Tensor
@@ -210,19 +393,11 @@ class ADRLayer(nn.Module):
         """
         a = self._tensor("a", a, self.nu, None)
         offset = self._tensor("offset", offset, self.nu, len(a))
-        return self._correct(self._stage(t, len(a)), a, offset)
-
-    def _correct(
-        self, j: int | torch.Tensor, a: torch.Tensor, offset: torch.Tensor
-    ) -> torch.Tensor:
-        if isinstance(j, int):
-            if j == self.horizon or not self.constrained[j]:
-                return a + offset  # M_t = I here
-            out = a @ self._stages[j][0]
-        else:
-            out = torch.bmm(a.unsqueeze(1), self.MT[j]).squeeze(1)
-        out += offset
-        return out
+        self._check_finite(("a", a), ("offset", offset))
+        stages = self._stages_at(t, len(a))
+        if stages is None:
+            return a + offset
+        return _correct_rows(stages, self.nu, a, None, offset)
 
     def forward(self, t: int | torch.Tensor, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """The corrected actions, shape (N, nu): row i is `plan.correct(t_i, x[i], a[i])`.
@@ -238,10 +413,11 @@ class ADRLayer(nn.Module):
         """
         a = self._tensor("a", a, self.nu, None)
         x = self._tensor("x", x, self.nx, len(a))
-        j = self._stage(t, len(a))
-        if isinstance(j, int) and (j == self.horizon or not self.constrained[j]):
+        self._check_finite(("a", a), ("x", x))
+        stages = self._stages_at(t, len(a))
+        if stages is None:
             return a.clone()  # the plan passes actions unchanged here: bit for bit
-        return self._correct(j, a, self._offset(j, x))
+        return _correct_rows(stages, self.nu, a, x, None)
 
 
 __all__ = ["ADRLayer"]

@@ -96,6 +96,35 @@ def test_gradcheck_in_actions_and_states_shared_and_per_row_times(plan):
     assert torch.autograd.gradcheck(lambda x, a: layer(ts, x, a), (x, a))
 
 
+def test_gradcheck_of_offset_and_correct_with_offset_in_every_input(plan):
+    # Per-row times go through the layer's custom autograd function (rows grouped by stage):
+    # gradcheck its backward in the states, the actions and the offset, against finite
+    # differences; a shared time checks the plain-torch path the same way.
+    X, A = _batch(plan, 6, seed=11)
+    layer = ADRLayer(plan)
+    x = torch.from_numpy(X).requires_grad_(True)
+    a = torch.from_numpy(A).requires_grad_(True)
+    offset = torch.from_numpy(_batch(plan, 6, seed=12)[1]).requires_grad_(True)
+    t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    ts = torch.tensor([t, 0, plan.horizon, t, -1, 1])
+    for times in (t, ts):
+        assert torch.autograd.gradcheck(lambda x, s=times: layer.offset(s, x), (x,))
+        assert torch.autograd.gradcheck(
+            lambda a, o, s=times: layer.correct_with_offset(s, a, o), (a, offset)
+        )
+    assert torch.autograd.gradgradcheck(lambda x, a: layer(ts, x, a), (x, a))
+
+
+def test_a_time_tensor_with_one_stage_equals_the_shared_time(plan):
+    X, A = _batch(plan, 11, seed=13)
+    layer = ADRLayer(plan)
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+    for t in (0, 1, plan.horizon - 1, plan.horizon + 4):
+        ts = torch.full((len(X),), t)
+        np.testing.assert_array_equal(layer(ts, x, a).numpy(), layer(t, x, a).numpy())
+        np.testing.assert_array_equal(layer.offset(ts, x).numpy(), layer.offset(t, x).numpy())
+
+
 def test_the_gradient_in_the_action_is_the_projection_onto_the_free_directions(plan):
     X, A = _batch(plan, 3, seed=6)
     layer = ADRLayer(plan)
