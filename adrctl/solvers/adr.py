@@ -102,10 +102,6 @@ _F64 = np.dtype(np.float64)
 _TINY = float(np.finfo(np.float64).tiny)
 _EPS = float(np.finfo(np.float64).eps)
 _TIME_MIN, _TIME_MAX = -sys.maxsize, sys.maxsize
-_ndarray = np.ndarray
-_array = np.array
-_concat = np.concatenate
-_isfinite = math.isfinite
 
 
 def _frozen(arr: FloatArray) -> FloatArray:
@@ -310,9 +306,9 @@ class ADRPlan:
         """
         if type(t) is not int:
             t = check_time("t", t, _TIME_MIN, _TIME_MAX)
-        if type(x) is not _ndarray:
+        if type(x) is not np.ndarray:
             x = _to_array("x", x)
-        if type(a) is not _ndarray:
+        if type(a) is not np.ndarray:
             a = _to_array("a", a)
         if x.shape != self._xshape or a.shape != self._ashape:
             self._check_inputs(x, a)
@@ -321,16 +317,16 @@ class ADRPlan:
         if W is None:
             if a.dtype is not _F64 or x.dtype is not _F64:  # complex, strings, objects: refused
                 self._check_inputs(x, a)
-            out: FloatArray = _array(a, dtype=_F64)
-            if not _isfinite(out.dot(out) + x.dot(x)):
+            out: FloatArray = np.array(a, dtype=_F64)
+            if not math.isfinite(out.dot(out) + x.dot(x)):
                 self._check_inputs(x, a)
             return out
         try:
-            out = W.dot(_concat((a, x, self._one)))
+            out = W.dot(np.concatenate((a, x, self._one)))
         except (TypeError, ValueError):  # string arrays: name the argument
             self._check_inputs(x, a)
             raise
-        if out.dtype is not _F64 or not _isfinite(out.dot(out)):
+        if out.dtype is not _F64 or not math.isfinite(out.dot(out)):
             self._check_inputs(x, a)
         return out
 
@@ -347,9 +343,9 @@ class ADRPlan:
         """
         if type(t) is not int:
             t = check_time("t", t, _TIME_MIN, _TIME_MAX)
-        if type(X) is not _ndarray:
+        if type(X) is not np.ndarray:
             X = _to_array("X", X)
-        if type(A) is not _ndarray:
+        if type(A) is not np.ndarray:
             A = _to_array("A", A)
         if X.ndim != 2 or X.shape[1] != self.nx:
             check_array("X", X, (None, self.nx))
@@ -360,10 +356,10 @@ class ADRPlan:
         if MT is None:
             if A.dtype is not _F64 or X.dtype is not _F64:  # complex, strings, objects: refused
                 self._check_batch(X, A)
-            out: FloatArray = _array(A, dtype=_F64)
+            out: FloatArray = np.array(A, dtype=_F64)
             fx = X.ravel()
             fo = out.ravel()
-            if not _isfinite(fo.dot(fo) + fx.dot(fx)):
+            if not math.isfinite(fo.dot(fo) + fx.dot(fx)):
                 self._check_batch(X, A)
             return out
         KT = self._KT[k]
@@ -380,7 +376,7 @@ class ADRPlan:
         # The inputs are checked too: BLAS GEMM skips zero entries of MT, so a NaN action
         # multiplied only by zeros would not reach the output.
         fo, fa, fx = out.ravel(), A.ravel(), X.ravel()
-        if out.dtype is not _F64 or not _isfinite(fo.dot(fo) + fa.dot(fa) + fx.dot(fx)):
+        if out.dtype is not _F64 or not math.isfinite(fo.dot(fo) + fa.dot(fa) + fx.dot(fx)):
             self._check_batch(X, A)
         return out
 
