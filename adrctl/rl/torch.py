@@ -301,17 +301,18 @@ class ADRLayer(nn.Module):
         return value if value.dtype == self._dtype else value.to(self._dtype)
 
     def _check_finite(self, *named: tuple[str, torch.Tensor]) -> None:
-        """Refuse NaN or infinite entries: one sum of all inputs, per input only on a miss.
+        """Refuse NaN or infinite entries: one sum per input, the precise check only on a miss.
 
-        A finite total means every entry is finite; an infinite one may also be an overflow of
-        finite entries, hence the precise check of each input then.
+        Finite sums mean every entry is finite; an infinite one may also be an overflow of
+        finite entries, hence the precise check of each input then. (One sum per input and
+        Python's addition of the results: on the CPU cheaper than one more torch addition.)
         """
         if not self.check_finite:
             return
-        total = named[0][1].detach().sum()
-        for _, value in named[1:]:
-            total += value.detach().sum()
-        if math.isfinite(float(total)):
+        total = 0.0
+        for _, value in named:
+            total += float(value.detach().sum())
+        if math.isfinite(total):
             return
         for name, value in named:
             if not bool(torch.isfinite(value).all()):
