@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -11,6 +12,8 @@ from numpy.typing import NDArray
 from adrctl.errors import AdrctlError, DimensionError
 
 FloatArray = NDArray[np.float64]
+
+_FLOAT64 = np.dtype(np.float64)
 
 _REAL_KINDS = "biuf"  # numpy dtype kinds accepted as real numbers: bool, integers, floats
 
@@ -80,6 +83,24 @@ def check_array(
         bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         raise DimensionError(f"{name}: expected finite values, found {arr[bad]} at index {bad}")
     return arr
+
+
+def check_array_fast(name: str, value: Any, shape: tuple[int, ...]) -> FloatArray:
+    """`check_array(name, value, shape)` for hot paths: fast then precise.
+
+    A float64 `numpy.ndarray` of exactly `shape` whose squares sum to a finite number (so every
+    entry is finite) comes back as it is, without a copy, after a type, dtype and shape test and
+    one dot product. Anything else (lists, other dtypes or shapes, NaN, infinity, or squares
+    that overflow) goes through `check_array`, which converts it or names what is wrong.
+
+    Raises:
+        DimensionError: as `check_array`.
+    """
+    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == shape:
+        flat = value if value.ndim == 1 else value.ravel()
+        if math.isfinite(flat.dot(flat)):
+            return value
+    return check_array(name, value, shape)
 
 
 def check_time(name: str, t: Any, low: int, high: int) -> int:

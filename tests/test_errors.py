@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import adrctl
-from adrctl._validation import check_array, check_time
+from adrctl._validation import check_array, check_array_fast, check_time
 from adrctl.errors import AdrctlError, DimensionError, InfeasibleError, ModelError, SolverError
 
 ERRORS = [DimensionError, ModelError, InfeasibleError, SolverError]
@@ -107,6 +107,38 @@ def test_check_array_leaves_the_caller_array_unchanged() -> None:
 
 
 # --- check_time ------------------------------------------------------------------------------
+
+
+def test_check_array_fast_returns_finite_float64_arrays_as_they_are() -> None:
+    x = np.array([1.0, -2.0, 3.0])
+    assert check_array_fast("x", x, (3,)) is x
+    X = np.ones((2, 3))
+    assert check_array_fast("X", X, (2, 3)) is X
+
+
+@pytest.mark.parametrize(
+    ("value", "match"),
+    [
+        (np.array([1.0, np.nan, 3.0]), "x: expected finite values"),
+        (np.array([1.0, np.inf, 3.0]), "x: expected finite values"),
+        (np.zeros(4), r"x: expected shape \(3,\), got \(4,\)"),
+        (np.zeros(3, dtype=complex), "x: expected a real array, got dtype complex128"),
+        ("abc", "x: expected a real array, got str"),
+    ],
+)
+def test_check_array_fast_misses_go_through_the_precise_messages(value, match) -> None:
+    with pytest.raises(DimensionError, match=match):
+        check_array_fast("x", value, (3,))
+
+
+def test_check_array_fast_converts_what_is_not_a_float64_array() -> None:
+    for value in ([1, 2, 3], np.array([1, 2, 3], dtype=np.float32), np.arange(1, 4)):
+        out = check_array_fast("x", value, (3,))
+        assert out.dtype == np.float64
+        np.testing.assert_array_equal(out, [1.0, 2.0, 3.0])
+    # Squares that overflow are finite entries: the precise check accepts them.
+    big = np.array([1e200, -1e200, 0.0])
+    np.testing.assert_array_equal(check_array_fast("x", big, (3,)), big)
 
 
 def test_check_time_accepts_python_and_numpy_integers_in_range() -> None:

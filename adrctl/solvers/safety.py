@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_time
+from adrctl._validation import FloatArray, check_array, check_array_fast, check_time
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import readonly
@@ -237,10 +237,10 @@ class SafetyLayer:
 
     def _inputs(self, t: Any, x: Any, a: Any) -> tuple[int, FloatArray, FloatArray]:
         t = check_time("t", t, -(2**62), 2**62)
-        x = check_array("x", x, self._xshape)
+        x = check_array_fast("x", x, self._xshape)
         if type(a) is np.ndarray and a.dtype.kind not in "fiub":
             raise DimensionError(f"a: expected a real array, got dtype {a.dtype}")
-        a = check_array("a", a, self._shape)
+        a = check_array_fast("a", a, self._shape)
         return t, x, a
 
     # -- the correction -----------------------------------------------------------------------
