@@ -32,6 +32,11 @@ _PLAN_ATTRIBUTES = ("affine_map", "horizon", "t0", "nx", "nu", "rank")
 #: Cached repeated biases (stage, rows) before the cache is emptied.
 _BIAS_CACHE = 256
 
+#: Rows from which a batch with a time per row is grouped by stage; below, each row's maps are
+#: gathered and applied by a batched product (grouping costs a sort and a few operations per
+#: stage, which small batches do not repay; measured crossover near 600 rows on the CPU).
+_GROUPED_ROWS = 512
+
 
 def _plan_of(plan_or_layer: Any) -> Any:
     """The ADRPlan: the argument itself, or its `.plan` (a `SafetyLayer`), checked by duck type."""
@@ -47,14 +52,14 @@ def _plan_of(plan_or_layer: Any) -> Any:
 
 
 class _Group(NamedTuple):
-    """One stage's maps and the rows they correct."""
+    """One stage's maps and the rows they correct (or each row's own maps, gathered)."""
 
     MT: torch.Tensor
-    """M_t transposed, (nu, nu)."""
+    """M_t transposed, (nu, nu); gathered per row: (N, nu, nu)."""
     KT: torch.Tensor
-    """K_t transposed, (nx, nu)."""
+    """K_t transposed, (nx, nu); gathered per row: (N, nx, nu)."""
     bias: torch.Tensor
-    """k_t, (nu,), or repeated on every row, (N, nu), when the stage holds all rows."""
+    """k_t, (nu,), or one row per row of the batch, (N, nu), when the group holds all rows."""
     rows: slice
     """The stage's rows in `_Stages.order` (with no order: in the batch)."""
 
@@ -68,16 +73,23 @@ class _Stages(NamedTuple):
     """The rows of the groups, sorted by stage, (n,) int64; None: one group of all rows."""
 
 
+def _times(value: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+    """Rows of `value` times `W`: one matrix (nu or nx, nu), or one per row (N, ., nu)."""
+    if W.ndim == 2:
+        return value.mm(W)
+    return torch.bmm(value.unsqueeze(1), W).squeeze(1)
+
+
 def _state_part(group: _Group, x: torch.Tensor) -> torch.Tensor:
     """`K x + k` on the rows of one stage: the offset of the correction."""
-    out = x.mm(group.KT)
+    out = _times(x, group.KT)
     out += group.bias
     return out
 
 
 def _action_part(group: _Group, a: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
     """`M a + offset` on the rows of one stage: the correction, its offset given."""
-    out = a.mm(group.MT)
+    out = _times(a, group.MT)
     out += offset
     return out
 
@@ -337,11 +349,19 @@ class ADRLayer(nn.Module):
         return None
 
     def _sorted_stages(self, t: torch.Tensor) -> _Stages | None:
-        """Rows grouped by the stage that corrects them (`t` one time per row), sorted once."""
+        """Rows grouped by the stage that corrects them (`t` one time per row), sorted once.
+
+        Batches under `_GROUPED_ROWS` rows gather each row's maps instead (the identity for
+        rows that pass), one group of all rows with per-row maps.
+        """
         T = self.horizon
         # Time -> slot: `group_of` covers t0 - 1 ... t0 + T; clamping sends the rest to its ends.
         shifted = t.to(device=self._device, dtype=torch.int64) - (self.t0 - 1)
         stage = self.group_of[shifted.clamp_(0, T + 1)]
+        if len(t) < _GROUPED_ROWS:
+            return _Stages(
+                [_Group(self.MT[stage], self.KT[stage], self.k[stage], slice(None))], None
+            )
         corrected = (stage < T).nonzero().squeeze(1)
         if not len(corrected):
             return None

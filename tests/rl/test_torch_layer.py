@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+import adrctl.rl.torch
 from adrctl.bench.problems import keep_straight_problem, random_problem
 from adrctl.errors import DimensionError, ModelError
 from adrctl.rl.torch import ADRLayer
@@ -23,6 +24,15 @@ PROBLEMS = {
         "random6", nx=6, nu=4, horizon=12, state_rows=1, mixed_rows=2, terminal_rows=2, seed=5
     ),
 }
+
+
+@pytest.fixture(params=["gathered", "grouped"])
+def per_row(request, monkeypatch) -> str:
+    """Both ways of a time per row: maps gathered per row (small batches) or rows grouped by
+    stage (from `_GROUPED_ROWS` rows; set to 1 here so that small test batches take it)."""
+    if request.param == "grouped":
+        monkeypatch.setattr(adrctl.rl.torch, "_GROUPED_ROWS", 1)
+    return request.param
 
 
 @pytest.fixture(params=sorted(PROBLEMS))
@@ -51,7 +61,7 @@ def test_rows_equal_plan_correct_at_every_stage_with_a_shared_time(plan):
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12, err_msg=f"t={t}")
 
 
-def test_rows_equal_plan_correct_with_a_time_per_row(plan):
+def test_rows_equal_plan_correct_with_a_time_per_row(plan, per_row):
     X, A = _batch(plan, 64, seed=1)
     rng = np.random.default_rng(2)
     ts = rng.integers(-2, plan.horizon + 3, size=len(X))
@@ -72,7 +82,7 @@ def test_the_corrected_actions_meet_the_stacked_constraint(plan):
         np.testing.assert_allclose(np.linalg.norm(residual, axis=1), expected, atol=1e-10)
 
 
-def test_pass_through_stages_return_the_action_bit_for_bit(plan):
+def test_pass_through_stages_return_the_action_bit_for_bit(plan, per_row):
     X, A = _batch(plan, 9, seed=4)
     layer = ADRLayer(plan)
     a = torch.from_numpy(A)
@@ -85,7 +95,7 @@ def test_pass_through_stages_return_the_action_bit_for_bit(plan):
     assert torch.equal(layer(ts, torch.from_numpy(X), a), a)
 
 
-def test_gradcheck_in_actions_and_states_shared_and_per_row_times(plan):
+def test_gradcheck_in_actions_and_states_shared_and_per_row_times(plan, per_row):
     X, A = _batch(plan, 5, seed=5)
     layer = ADRLayer(plan)
     x = torch.from_numpy(X).requires_grad_(True)
@@ -96,10 +106,10 @@ def test_gradcheck_in_actions_and_states_shared_and_per_row_times(plan):
     assert torch.autograd.gradcheck(lambda x, a: layer(ts, x, a), (x, a))
 
 
-def test_gradcheck_of_offset_and_correct_with_offset_in_every_input(plan):
-    # Per-row times go through the layer's custom autograd function (rows grouped by stage):
-    # gradcheck its backward in the states, the actions and the offset, against finite
-    # differences; a shared time checks the plain-torch path the same way.
+def test_gradcheck_of_offset_and_correct_with_offset_in_every_input(plan, per_row):
+    # Grouped per-row times go through the layer's custom autograd function: gradcheck its
+    # backward in the states, the actions and the offset, against finite differences; a
+    # shared time and gathered per-row maps check the plain-torch paths the same way.
     X, A = _batch(plan, 6, seed=11)
     layer = ADRLayer(plan)
     x = torch.from_numpy(X).requires_grad_(True)
@@ -115,14 +125,16 @@ def test_gradcheck_of_offset_and_correct_with_offset_in_every_input(plan):
     assert torch.autograd.gradgradcheck(lambda x, a: layer(ts, x, a), (x, a))
 
 
-def test_a_time_tensor_with_one_stage_equals_the_shared_time(plan):
+def test_a_time_tensor_with_one_stage_equals_the_shared_time(plan, per_row):
     X, A = _batch(plan, 11, seed=13)
     layer = ADRLayer(plan)
     x, a = torch.from_numpy(X), torch.from_numpy(A)
     for t in (0, 1, plan.horizon - 1, plan.horizon + 4):
         ts = torch.full((len(X),), t)
-        np.testing.assert_array_equal(layer(ts, x, a).numpy(), layer(t, x, a).numpy())
-        np.testing.assert_array_equal(layer.offset(ts, x).numpy(), layer.offset(t, x).numpy())
+        got, ref = layer(ts, x, a).numpy(), layer(t, x, a).numpy()
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+        got, ref = layer.offset(ts, x).numpy(), layer.offset(t, x).numpy()
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
 def test_the_gradient_in_the_action_is_the_projection_onto_the_free_directions(plan):
@@ -138,7 +150,7 @@ def test_the_gradient_in_the_action_is_the_projection_onto_the_free_directions(p
     np.testing.assert_allclose(a.grad.numpy() @ plan.P[t], 0.0, atol=1e-12)
 
 
-def test_correct_with_offset_is_forward_with_the_state_part_given(plan):
+def test_correct_with_offset_is_forward_with_the_state_part_given(plan, per_row):
     X, A = _batch(plan, 8, seed=7)
     layer = ADRLayer(plan)
     x, a = torch.from_numpy(X), torch.from_numpy(A)
