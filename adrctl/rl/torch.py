@@ -4,11 +4,14 @@ ADR's correction at stage t is one affine map per stage, `a_hat = M_t a + K_t x 
 (`ADRPlan.affine_map`; `M_t = Z_t Z_t^T` keeps the free directions of the action). The layer
 stacks these maps once, as buffers of shape (T + 1, nu, nu), (T + 1, nu, nx) and (T + 1, nu),
 the extra slot T being the identity that every time outside the plan maps to. A time shared by
-the rows is two matrix products; with a time per row, the rows are grouped by stage and each
-group is two products, rows at stages that pass actions unchanged (rank 0, or outside the plan)
-are copied. Because the map is affine, the layer is differentiable in `a` and `x`
-(`d a_hat / d a = M_t`), so a policy can be trained through it: the gradient then moves only
-the free directions, those that the constraints leave to the policy.
+the rows is two matrix products. With a time per row, a large batch (from `_GROUPED_ROWS`
+rows) is grouped by stage and each group is two products, rows at stages that pass actions
+unchanged (rank 0, or outside the plan) are copied; a small one gathers each row's maps and
+applies them with batched products (the identity for rows that pass).
+
+Because the map is affine, the layer is differentiable in `a` and `x` (`d a_hat / d a = M_t`),
+so a policy can be trained through it: the gradient then moves only the free directions,
+those that the constraints leave to the policy.
 
 It applies the exact equality correction of the plan only. Action bounds (the lexicographic QP)
 and a `SafetyLayer`'s lookahead are not part of it: they are not one affine map. In training,
@@ -193,9 +196,10 @@ class ADRLayer(nn.Module):
     Row i of `layer(t, x, a)` equals `plan.correct(t_i, x[i], a[i])`: in float64 to round-off
     (the tests check 1e-12), and bit for bit the action where the plan passes it unchanged
     (stages of rank 0 and times outside the plan). `t` is an int, shared by the rows, or an
-    integer tensor of shape (N,), one time per row. With a time per row the rows are grouped
-    by stage (a sort of the rows' stages and, on a GPU, one synchronisation for the group
-    sizes), then each group costs two small products.
+    integer tensor of shape (N,), one time per row. With a time per row, batches from 512 rows
+    are grouped by stage (a sort of the rows' stages and, on a GPU, one synchronisation for
+    the group sizes), then each group costs two small products; smaller batches gather each
+    row's maps (no synchronisation).
 
     Precision: the buffers are float64 by default; `dtype=torch.float32` (or `.to(torch.float32)`)
     computes in float32, whose correction carries a round-off of about 1e-7 times the size of
