@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -10,7 +11,13 @@ import pytest
 from scipy.optimize import lsq_linear
 
 import adrctl.rl
-from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
+from adrctl.errors import (
+    ConfigError,
+    ConstraintMissWarning,
+    DimensionError,
+    ModelError,
+    SolverError,
+)
 from adrctl.models import LinearConstraints
 from adrctl.rl.envs import IntermediateStationEnv
 from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
@@ -609,3 +616,76 @@ def test_huge_finite_actions_pass_unchanged_where_nothing_is_constrained():
     policy, c = env.correct(huge)
     np.testing.assert_array_equal(c.action, huge)
     assert c.violation == 0.0 and c.status == "pass" and c.action is not policy
+
+
+# ---------------------------------------------------------------------------------------------
+# The lookahead on the intermediate station (issue 10): oracle = bounded least squares
+# ---------------------------------------------------------------------------------------------
+
+
+def _station_minimum(base, x, t):
+    """Smallest station error reachable from x at step t with actions in [0, 1]^5 (lsq_linear)."""
+    d = base.dynamics
+    moves = base.at - t
+    X = np.zeros((4, moves * 5))
+    xc = x.copy()
+    for j in range(moves):
+        X = d.Fs @ X
+        X[:, j * 5 : (j + 1) * 5] += d.Fa
+        xc = d.Fs @ xc + d.f1
+    target = base.goal + base.offset
+    M, c = X[:2], xc[:2] - target
+    res = lsq_linear(M, -c, bounds=(0.0, 1.0), tol=1e-13, max_iter=5000)
+    return float(np.linalg.norm(M @ res.x + c))
+
+
+def station_errors(episodes=60, seed=0, announce_at=0):
+    """Station error |p(x_12) - station| per episode: no wrapper, one step, lookahead, minimum."""
+    out = {"none": [], "one-step": [], "lookahead": [], "minimum": []}
+    envs = {
+        "none": IntermediateStationEnv(announce_at=announce_at),
+        "one-step": ADRSafetyWrapper(
+            IntermediateStationEnv(announce_at=announce_at), lookahead=False
+        ),
+        "lookahead": ADRSafetyWrapper(IntermediateStationEnv(announce_at=announce_at)),
+    }
+    for ep in range(episodes):
+        for name, env in envs.items():
+            rng = np.random.default_rng(seed + ep)  # the same random policy for every mode
+            env.reset(seed=seed + ep)
+            base = env.unwrapped
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConstraintMissWarning)
+                for t in range(base.at):
+                    if name == "lookahead" and t == announce_at:
+                        out["minimum"].append(_station_minimum(base, base.state, t))
+                    _, _, _, _, info = env.step(rng.uniform(0, 1, 5).astype(np.float32))
+            out[name].append(info["constraint_violation"])
+    return {k: np.array(v) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("announce_at", [0, 5])
+def test_lookahead_reaches_the_bounded_minimum_at_the_station_in_every_episode(announce_at):
+    errors = station_errors(60, seed=1000, announce_at=announce_at)
+    # Every episode: the lookahead reaches the smallest station error reachable in the box
+    # from the state at which the station became known; the other two do not.
+    np.testing.assert_allclose(errors["lookahead"], errors["minimum"], atol=1e-6, rtol=0)
+    assert np.all(errors["one-step"] >= errors["minimum"] - 1e-9)
+    assert np.mean(errors["one-step"] - errors["lookahead"]) > 0.1
+    assert np.mean(errors["none"] - errors["lookahead"]) > 0.1
+
+
+def test_lookahead_wrapper_reports_the_reachable_violation_and_warns_once_on_a_miss():
+    env = ADRSafetyWrapper(IntermediateStationEnv())
+    start = {"agent": [-1.0, -1.0], "goal": [1.0, 1.0]}  # station (1.3, 1.3): out of reach
+    _, info = env.reset(seed=0, options=start)
+    assert info["safety_status"] == "reset" and info["violation_to_go"] > 0.1
+    best = _station_minimum(env.unwrapped, env.unwrapped.state, 0)
+    assert info["violation_to_go"] == pytest.approx(best, abs=1e-6)
+    with pytest.warns(ConstraintMissWarning, match="action bounds force it") as caught:
+        for _ in range(12):
+            _, _, _, _, info = env.step(np.full(5, 0.5, dtype=np.float32))
+            assert info["safety_status"] == "infeasible"
+            assert info["violation_to_go"] == pytest.approx(best, abs=1e-6)
+    assert len([w for w in caught if issubclass(w.category, ConstraintMissWarning)]) == 1
+    assert info["constraint_violation"] == pytest.approx(best, abs=1e-6)
