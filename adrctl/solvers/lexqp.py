@@ -48,6 +48,7 @@ _PROX_ITERATIONS = 100
 _DAQP_LEVEL1 = {"eps_prox": 1e-3, "eta_prox": 1e-12}
 _P_ORTHONORMAL_TOL = 1e-8
 _ZERO_ROW = 1e-12  # a unit row of D whose free part C_i Z is smaller is a y-only row
+_EPS = float(np.finfo(np.float64).eps)
 _UNIT_CAP = 100.0  # QP units never exceed this many half-diagonals of a bounded set
 
 
@@ -233,19 +234,20 @@ class LexicographicProjector:
     beyond the set's own size. Coordinates of `a_hat` farther than `1e6` set sizes beyond the
     bounding box are first moved to that distance (this keeps every QP's data finite and well
     scaled up to the float64 maximum; for the Euclidean projection onto a box, r = 0, the
-    result is exactly unchanged since the projection is separable and 1-Lipschitz, and in
+    result is unchanged (to round-off) since the projection is separable and 1-Lipschitz; in
     general it changes only for inputs whose clipped coordinates cancel in `P^T a_hat`). For an
     unbounded D the units are not capped (the answer may be as large as the input).
 
     Acceptance. A backend's point is accepted only if it violates no row of D by more than
-    `10 tol s`, where `s` is the set's own scale (`ActionSet.scale`, at least 1) and, along
-    the unbounded coordinates of an unbounded D only, the size of the point itself (its
-    float64 resolution). A level whose backend fails (no solution, an exception, a non-finite
-    point, or a point outside that tolerance) goes to the next backend of the chain. If level 1
-    fails on every backend, `project` raises `SolverError` (there is no point to return); if
-    only level 2 fails, it returns the level-1 point (in D, optimal for the constraint part)
-    with `found=False` and `status="level 2 failed"`. The raw action is never returned when it
-    lies outside D, and a solution is never clipped.
+    `10 tol s`, where `s` is the set's own scale (`ActionSet.scale`, at least 1), beyond the
+    round-off of evaluating the row at the point (which matters only along the unbounded
+    coordinates of an unbounded D, where the answer may be huge). A level whose backend fails
+    (no solution, an exception, a non-finite point, or a point outside that tolerance) goes to
+    the next backend of the chain. If level 1 fails on every backend, `project` raises
+    `SolverError` (there is no point to return); if only level 2 fails, it returns the level-1
+    point (in D, optimal for the constraint part) with `found=False` and
+    `status="level 2 failed"`. The raw action is never returned when it lies outside D, and a
+    solution is never clipped.
 
     Args:
         action_set: the set D (`Box`, `Polytope` or an intersection).
@@ -317,7 +319,6 @@ class LexicographicProjector:
         # The point of the bounding box nearest to 0: 0 itself for sets around the origin.
         self._origin = np.clip(0.0, bbox.lower, bbox.upper)
         self._unit = bbox.radius if bbox.bounded and bbox.radius > 0 else 1.0
-        self._unbounded_axes = ~(np.isfinite(bbox.lower) & np.isfinite(bbox.upper))
         self._accept = 10.0 * self.tol * action_set.scale
         # Membership test of `gap` for a pure box (no general rows): the bounds as floats,
         # one pair when they are the same for every coordinate (Box(0, 1) of the MPE actions).
@@ -451,19 +452,20 @@ class LexicographicProjector:
             return 0.0
         return max(0.0, *(self._C @ a - self._d).tolist())
 
-    def _accepts(self, x: FloatArray) -> float:
-        """The largest violation of D accepted at the backend point `x` (see the class doc)."""
-        if self._bounded:
-            return self._accept
-        free = x[self._unbounded_axes]
-        size = float(np.abs(free).max()) if free.size else 0.0
-        return 10.0 * self.tol * max(self.action_set.scale, size)
-
     def _check(self, x: FloatArray, why: str) -> _Try:
+        """Accept the backend point `x` if no row of D is violated beyond the tolerance.
+
+        The tolerance is absolute, `10 tol s` with `s` the set's own scale, plus the round-off
+        of evaluating a row at `x` (`16 eps |C_i| |x|`, which only an unbounded coordinate of
+        an unbounded D can make large); it never grows with the input.
+        """
         v = self._violation(x)
-        accept = self._accepts(x)
-        if v > accept:
-            return _Try(None, f"point outside D by {v:.3g} > {accept:.3g}", v)
+        if v <= self._accept:
+            return _Try(x, why, v)
+        C, d = self._C, self._d
+        worst = float(np.max(C @ x - d - 16.0 * _EPS * (np.abs(C) @ np.abs(x))))
+        if worst > self._accept:
+            return _Try(None, f"point outside D by {v:.3g} > {self._accept:.3g}", v)
         return _Try(x, why, v)
 
     def _level1(self, backend: str, stage: _Stage, a: FloatArray, sigma: float) -> _Try:

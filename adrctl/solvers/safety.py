@@ -253,6 +253,10 @@ class SafetyLayer:
             x: state, shape (nx,).
             a: the policy's action, shape (nu,); never modified.
 
+        With a set, coordinates of `a` beyond `FAR` (1e6) set sizes outside the set's bounding
+        box are first moved to that distance (`ActionSet.bring_near`), so that huge actions
+        (up to the float64 maximum) still give the exact constraint part.
+
         Raises:
             DimensionError: a bad time, shapes, or non-finite, complex or string values.
             SolverError: no QP backend could give any action in the set (level 1 of the
@@ -272,6 +276,9 @@ class SafetyLayer:
                 status = "infeasible"
             return Correction(out, status, residual, residual)
         t, x, a = self._inputs(t, x, a)
+        # Huge actions first come near the set: ADR's own output would lose the constraint
+        # part to round-off (a_hat = P y + Z Z^T a with |a| ~ 1e300).
+        a = self.action_set.bring_near(a)
         k = t - self.t0
         look = self._looks[k] if 0 <= k < self.horizon else None
         if look is not None:

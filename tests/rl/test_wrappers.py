@@ -689,3 +689,32 @@ def test_lookahead_wrapper_reports_the_reachable_violation_and_warns_once_on_a_m
             assert info["violation_to_go"] == pytest.approx(best, abs=1e-6)
     assert len([w for w in caught if issubclass(w.category, ConstraintMissWarning)]) == 1
     assert info["constraint_violation"] == pytest.approx(best, abs=1e-6)
+
+
+F32_MAX = float(np.finfo(np.float32).max)
+
+
+@pytest.mark.parametrize("lookahead", [True, False])
+@pytest.mark.parametrize("env_id", list(adrctl.rl.ENV_IDS))
+def test_float32_max_and_1e300_actions_are_executed_inside_the_box_never_outside(env_id, lookahead):
+    env = ADRSafetyWrapper(gym.make(env_id), lookahead=lookahead)
+    rng = np.random.default_rng(21)
+    huge = [
+        np.full(5, F32_MAX, dtype=np.float32),
+        np.array([F32_MAX, -F32_MAX, F32_MAX, -F32_MAX, 0.5], dtype=np.float32),
+        np.array([1e300, -1e300, 1e300, 1e300, -1e300]),
+        np.array([1e300, 0.3, -1e300, 0.7, 1e16]),
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConstraintMissWarning)
+        for ep in range(2):
+            env.reset(seed=ep)
+            for t in range(26):
+                a = huge[int(rng.integers(len(huge)))]
+                _, _, _, _, info = env.step(a)
+                executed = info["corrected_action"]
+                assert np.isfinite(executed).all()
+                assert executed.min() >= -1e-8 and executed.max() <= 1 + 1e-8, (t, executed)
+                assert info["safety_status"] in {"pass", "projected", "lookahead", "infeasible"}
+                if "Straight" in env_id and info["constrained"]:
+                    assert info["constraint_violation"] <= 1e-9  # v_y = 0 stays reachable

@@ -613,3 +613,113 @@ def test_bad_projection_inputs_raise_typed_errors():
         residual.project(np.full(3, 2.0), P, weights=[1.0])
     with pytest.raises(DimensionError, match="weights: expected positive"):
         residual.project(np.full(3, 2.0), P, weights=[1.0, 0.0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 13: huge inputs never come back outside the set as solved; typed errors for bad input
+# ---------------------------------------------------------------------------------------------
+
+F32_MAX = float(np.finfo(np.float32).max)
+HUGE = [1e6, 1e16, 1e100, F32_MAX, 1e300, float(np.finfo(np.float64).max)]
+
+
+@pytest.mark.parametrize("v", HUGE)
+def test_huge_inputs_onto_a_box_are_the_clip_to_round_off(v):
+    proj = LexicographicProjector(Box(0.0, 1.0, (2,)))
+    for a in ([v, -v], [-v, v], [v, 0.7], [0.3, -v]):
+        res = proj.project(a, np.zeros((2, 0)))
+        assert res.found and res.status == "solved"
+        np.testing.assert_allclose(res.action, np.clip(a, 0.0, 1.0), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("v", HUGE)
+@pytest.mark.parametrize("seed", range(6))
+def test_huge_inputs_give_a_point_in_the_set_to_an_absolute_tolerance_or_an_error(v, seed):
+    rng = np.random.default_rng(seed)
+    nu = int(rng.integers(2, 6))
+    sets = [
+        Box(-rng.uniform(0.1, 2, nu), rng.uniform(0.1, 2, nu)),
+        Box(-1.0, 1.0, (nu,)) & Polytope(rng.standard_normal((3, nu)), rng.uniform(0.1, 1, 3)),
+    ]
+    for D in sets:
+        proj = LexicographicProjector(D)
+        for r in range(nu + 1):
+            P = random_P(rng, nu, r)
+            a = v * rng.choice([-1.0, 1.0], nu) * rng.uniform(0.5, 1.0, nu)
+            try:
+                res = proj.project(a, P)
+            except SolverError:
+                continue  # said so: never a point outside D as solved
+            assert np.isfinite(res.action).all()
+            # Absolute: 10 tol times the set's own scale, whatever the input's size.
+            assert D.violation(res.action) <= 10 * proj.tol * D.scale, (r, res)
+            assert res.found
+
+
+def test_huge_inputs_in_an_unbounded_direction_keep_their_size():
+    proj = LexicographicProjector(Box([0.0, -np.inf], [1.0, np.inf]))
+    res = proj.project([1e16, -3e15], np.zeros((2, 0)))
+    assert res.found and abs(res.action[0] - 1.0) <= 10 * proj.tol
+    assert res.action[1] == pytest.approx(-3e15, rel=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        (np.array([0.5, 0.5j]), "a_hat: expected a real array, got dtype complex128"),
+        (np.array([0.5, "x"], dtype=object), "a_hat: expected a real array, got dtype object"),
+        (np.array(["0.5", "0.5"]), "a_hat: expected a real array, got dtype <U3"),
+        ("ab", "a_hat: expected a real array, got str"),
+        ([0.5, None], "a_hat: expected"),
+        ([np.nan, 0.5], "a_hat: expected finite values"),
+        ([np.inf, 0.5], "a_hat: expected finite values"),
+        (np.zeros(3), r"a_hat: expected shape \(2,\), got \(3,\)"),
+    ],
+)
+def test_bad_actions_are_typed_errors_on_the_fast_and_the_qp_path(value, message):
+    proj = LexicographicProjector(Box(0.0, 1.0, (2,)))
+    for P in (np.zeros((2, 0)), np.eye(2)[:, :1]):
+        with pytest.raises(DimensionError, match=message):
+            proj.project(value, P)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: Box(0, 1, shape=2), r"shape: expected a tuple \(nu,\), got 2"),
+        (lambda: Box(0, 1, shape=(2, 2)), r"shape: expected a 1-D shape \(nu,\)"),
+        (lambda: Box(0, 1, shape=(0,)), "shape: expected"),
+        (lambda: Box(0, 1, shape=(2.5,)), "shape: expected"),
+        (lambda: Box(0, 1, shape="2"), "shape: expected a tuple"),
+        (lambda: Box("a", 1, shape=(2,)), "lower: expected a real array"),
+        (lambda: Box(None, 1, shape=(2,)), "lower: expected a real array, got None"),
+        (lambda: Box(0, [1, 2j]), "upper: expected a real array"),
+        (lambda: Box(0, np.nan, shape=(2,)), "upper: expected numbers or"),
+        (lambda: Box(1, 0, shape=(2,)), "expected lower <= upper"),
+        (lambda: Polytope(None, [1.0]), "A: expected a real array"),
+        (lambda: Polytope([[1.0, 0.0]], "1"), "b: expected a real array"),
+        (lambda: Polytope([[1.0, np.inf]], [1.0]), "A: expected finite values"),
+        (lambda: Box(0, 1, (2,)) & 3, "other: expected an ActionSet"),
+        (lambda: Intersection(Box(0, 1, (2,)), "x"), r"sets\[1\]: expected an ActionSet"),
+        (lambda: LexicographicProjector("box"), "action_set: expected a Box"),
+        (lambda: LexicographicProjector(Box(0, 1, (2,)), tol=-1), "tol: expected a positive"),
+        (lambda: LexicographicProjector(Box(0, 1, (2,)), tol=True), "tol: expected a positive"),
+        (lambda: LexicographicProjector(Box(0, 1, (2,)), cache_size=0), "cache_size"),
+        (lambda: LexicographicProjector(Box(0, 1, (2,)), solver="none"), "solver: expected"),
+        (lambda: Box(0, 1, (2,)).contains([0.5, 0.5], tol=-1.0), "tol: expected a number >= 0"),
+    ],
+)
+def test_bad_set_and_projector_arguments_are_typed_errors_naming_the_argument(make, message):
+    with pytest.raises((DimensionError, SolverError), match=message):
+        make()
+
+
+def test_a_polytope_row_of_huge_entries_keeps_its_direction():
+    P = Polytope([[1e200, 1e200]], [1e200])
+    C, d = P.rows
+    np.testing.assert_allclose(C, [[2**-0.5, 2**-0.5]], rtol=1e-15)
+    np.testing.assert_allclose(d, [2**-0.5], rtol=1e-15)
+    assert P.contains([0.5, 0.5]) and not P.contains([1.0, 1.0])
+    assert P.violation([1.0, 1.0]) == pytest.approx(2**-0.5, rel=1e-12)
+    tiny = Polytope([[1e-300, -1e-300]], [0.0])  # a row of subnormal-scale entries
+    assert tiny.contains([0.0, 1.0]) and not tiny.contains([1.0, 0.0])
