@@ -22,9 +22,19 @@ but made of round-off (say `H_{t+1} Fa = 1e-17` because the action cannot
 reach the constrained state in one step) gets rank 0 instead of a huge,
 meaningless `y`, and an all-zero `Na` has rank 0. The default `rtol = 1e-10`
 sits well above accumulated round-off (about 1e-15 relative) and well below
-the coupling of any reasonably scaled constraint; action coefficients smaller
-than `rtol` times the largest ones are treated as zero, so rescale rows whose
-sizes differ by more than about `1 / rtol` before planning.
+the coupling of any reasonably scaled constraint.
+
+Equilibration. A rule relative to the largest row would treat a row 1e-12 times
+smaller as zero, so the stage and terminal rows are first equilibrated
+(`LinearConstraints.equilibrate`): a row smaller than `ROW_SCALE_RATIO = 1e-3`
+times the largest row of the problem is scaled up to that size; rows within that
+ratio, all-zero rows and round-off rows (below `ROUND_OFF_RATIO`, about 1.4e-14,
+of the largest) are left as given. Scaling a row does not change the set it
+defines, so a feasible problem with rows of sizes 1e-6 ... 1e6 is planned
+exactly; `Na, Ns, n1, H, h` below are those of the equilibrated rows (the rows
+as given when no row was rescaled), and for constraints that cannot all be met
+the least squares weighs each rescaled row by its weight. The equilibration
+runs in the backward pass only; `correct` applies the same affine maps.
 
 Compression. `B = U_perp^T [Ns n1]` (the part of the stacked rows the action
 cannot remove) is replaced by at most `nx + 1` rows with the same
@@ -83,8 +93,8 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_time
-from adrctl.errors import DimensionError
+from adrctl._validation import FloatArray, check_array, check_number, check_time
+from adrctl.errors import ConfigError, DimensionError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.trajectory import Trajectory
 
@@ -93,7 +103,6 @@ _TINY = float(np.finfo(np.float64).tiny)
 _EPS = float(np.finfo(np.float64).eps)
 _TIME_MIN, _TIME_MAX = -sys.maxsize, sys.maxsize
 _ndarray = np.ndarray
-_asarray = np.asarray
 _array = np.array
 _concat = np.concatenate
 _isfinite = math.isfinite
@@ -156,7 +165,8 @@ class ADRPlan:
         t0: absolute time at which stage 0 of `constraints` applies; `correct` takes absolute times.
 
     Attributes (lists indexed by the relative stage k = t - t0):
-        Na, Ns, n1: stacked stage data, k = 0..T-1.
+        constraints: the constraints as given (`rollout` measures their violation).
+        Na, Ns, n1: stacked stage data of the equilibrated rows (see module doc), k = 0..T-1.
         P, Z: constrained and free right singular vectors of `Na[k]`, (nu, r) and (nu, nu - r).
         S, U: the r kept singular values and left singular vectors, `Na P = U diag(S)`.
         rank: r per stage.
@@ -211,9 +221,12 @@ class ADRPlan:
         eye = _frozen(np.eye(nu))
         no_p = _frozen(np.zeros((nu, 0)))
         no_s = _frozen(np.zeros(0))
+        # Rank decisions and compression run on equilibrated rows (see module doc); `rollout`
+        # and `self.constraints` keep the rows as given.
+        lc = constraints.equilibrate().constraints
         # Rows are kept augmented: [H h] acts on [x; 1], a stage block [Ga Gs g1] on [a; x; 1].
-        Hh = np.hstack([constraints.GsT, constraints.g1T[:, None]])
-        scale_x = _fro(constraints.GsT)  # size of the state coefficients before projection
+        Hh = np.hstack([lc.GsT, lc.g1T[:, None]])
+        scale_x = _fro(lc.GsT)  # size of the state coefficients before projection
         Hh = _compress(Hh, scale_x, _fro(Hh), self.rtol)
         rel_next = self.rtol  # relative round-off level of H_{t+1} against scale_x
         self.H[T], self.h[T] = _frozen(Hh[:, :nx]), _frozen(Hh[:, nx])
@@ -231,7 +244,7 @@ class ADRPlan:
                     _fro(d.Fa),
                 )
             Phi, norm_Fs, norm_phi, norm_Fa = dyn[id(d)]
-            Gs, Ga, g1 = constraints.Gs[k], constraints.Ga[k], constraints.g1[k]
+            Gs, Ga, g1 = lc.Gs[k], lc.Ga[k], lc.g1[k]
             c = Gs.shape[0]
             stacked = np.empty((c + Hh.shape[0], nu + nx + 1))
             stacked[:c, :nu], stacked[:c, nu:-1], stacked[:c, -1] = Ga, Gs, g1
@@ -306,11 +319,17 @@ class ADRPlan:
         k = t - self.t0
         W = self._W[k] if 0 <= k < self.horizon else None
         if W is None:
+            if a.dtype is not _F64 or x.dtype is not _F64:  # complex, strings, objects: refused
+                self._check_inputs(x, a)
             out: FloatArray = _array(a, dtype=_F64)
             if not _isfinite(out.dot(out) + x.dot(x)):
                 self._check_inputs(x, a)
             return out
-        out = W.dot(_concat((a, x, self._one)))
+        try:
+            out = W.dot(_concat((a, x, self._one)))
+        except (TypeError, ValueError):  # string arrays: name the argument
+            self._check_inputs(x, a)
+            raise
         if out.dtype is not _F64 or not _isfinite(out.dot(out)):
             self._check_inputs(x, a)
         return out
@@ -339,6 +358,8 @@ class ADRPlan:
         k = t - self.t0
         MT = self._MT[k] if 0 <= k < self.horizon else None
         if MT is None:
+            if A.dtype is not _F64 or X.dtype is not _F64:  # complex, strings, objects: refused
+                self._check_batch(X, A)
             out: FloatArray = _array(A, dtype=_F64)
             fx = X.ravel()
             fo = out.ravel()
@@ -349,9 +370,13 @@ class ADRPlan:
         W = self._W[k]
         if KT is None or W is None:  # pragma: no cover - set together with MT
             raise RuntimeError("inconsistent plan")
-        out = A.dot(MT)
-        out += X.dot(KT)
-        out += W[:, -1]
+        try:
+            out = A.dot(MT)
+            out += X.dot(KT)
+            out += W[:, -1]
+        except (TypeError, ValueError):  # string or object arrays: name the argument
+            self._check_batch(X, A)
+            raise
         # The inputs are checked too: BLAS GEMM skips zero entries of MT, so a NaN action
         # multiplied only by zeros would not reach the output.
         fo, fa, fx = out.ravel(), A.ravel(), X.ravel()
@@ -418,8 +443,11 @@ class ADRPlan:
         Relative test: `infeasibility(x0) <= tol * (1 + ||H_0||_F ||x0|| + ||h_0||)`.
         """
         x0 = check_array("x0", x0, self._xshape)
+        tol = check_number(
+            "tol", tol, low=0.0, high=1.0, low_open=True, high_open=True, error=ConfigError
+        )
         scale = 1.0 + _fro(self.H[0]) * float(np.linalg.norm(x0)) + float(np.linalg.norm(self.h[0]))
-        return self.infeasibility(x0) <= float(tol) * scale
+        return self.infeasibility(x0) <= tol * scale
 
     def rollout(self, x0: Any, actions: Any) -> Trajectory:
         """Run the plan's dynamics from `x0` at t0, correcting each of the T policy actions.
@@ -491,15 +519,14 @@ class ADRPlan:
 
 
 def _to_array(name: str, value: Any) -> FloatArray:
-    try:
-        return _asarray(value, dtype=_F64)
-    except (TypeError, ValueError) as exc:
-        raise DimensionError(f"{name}: expected a real array, got {type(value).__name__}") from exc
+    # Not the fast path (that takes float64 arrays): lists and scalars go through the one helper,
+    # which refuses strings, None and objects before numpy would parse or NaN them.
+    return check_array(name, value, finite=False)
 
 
 def _check_real(name: str, arr: FloatArray) -> None:
     if np.iscomplexobj(arr):
-        raise DimensionError(f"{name}: expected real values, got dtype {arr.dtype}")
+        raise DimensionError(f"{name}: expected a real array, got dtype {arr.dtype}")
 
 
 __all__ = ["ADRPlan", "AffineMap"]

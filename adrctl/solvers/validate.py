@@ -22,18 +22,15 @@ true dynamics). Either must make figures fail.
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray
-from adrctl.errors import AdrctlError, DimensionError
+from adrctl._validation import FloatArray, check_integer, check_number
+from adrctl.errors import AdrctlError, ConfigError, DimensionError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.kkt import solve_kkt
 from adrctl.solvers.lqr import ConstrainedLQR
@@ -81,6 +78,12 @@ class Problem:
     us_ref: FloatArray | None = None
 
 
+def _generator(seed: int | np.random.Generator) -> np.random.Generator:
+    if isinstance(seed, np.random.Generator):
+        return seed
+    return np.random.default_rng(check_integer("seed", seed, low=0, error=ConfigError))
+
+
 def random_problem(
     seed: int | np.random.Generator,
     *,
@@ -115,9 +118,15 @@ def random_problem(
         terminal: include terminal constraints.
         time_varying: per-step dynamics and weights (lists) instead of constant ones.
     """
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    T = int(horizon)
-    max_rows = nu + 1 if max_rows is None else int(max_rows)
+    rng = _generator(seed)
+    nx = check_integer("nx", nx, low=1, error=ConfigError)
+    nu = check_integer("nu", nu, low=1, error=ConfigError)
+    T = check_integer("horizon", horizon, low=0, error=ConfigError)
+    max_rows = (
+        nu + 1
+        if max_rows is None
+        else check_integer("max_rows", max_rows, low=1, error=ConfigError)
+    )
 
     def one_system() -> LinearDynamics:
         A = rng.normal(size=(nx, nx))
@@ -192,7 +201,7 @@ def physical_problem(model: str, task: str, seed: int) -> Problem:
     from adrctl.models import double_integrator, particle
     from adrctl.models.tasks import EPISODE_LENGTH, intermediate_station, keep_straight
 
-    rng = np.random.default_rng(seed)
+    rng = _generator(seed)
     if model == "particle":
         m = particle(variant="openai")
     elif model == "double-integrator":
@@ -417,11 +426,18 @@ def validate(
         )
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise DimensionError(f"seeds: expected a positive integer, got {seeds!r}")
+    check_integer("seed", seed, low=0, error=ConfigError)
+    check_integer("rollouts", rollouts, low=1, error=ConfigError)
+    if tolerances is not None and not isinstance(tolerances, Mapping):
+        raise ConfigError(
+            f"tolerances: expected a mapping of figure names to numbers, "
+            f"got {type(tolerances).__name__}"
+        )
     tol = dict(TOLERANCES)
     for name, value in (tolerances or {}).items():
         if name not in tol:
             raise DimensionError(f"tolerances: expected keys among {sorted(tol)}, got {name!r}")
-        tol[name] = float(value)
+        tol[name] = check_number(f"tolerances[{name!r}]", value, low=0.0, error=ConfigError)
 
     worst = dict.fromkeys(TOLERANCES, 0.0)
     notes: list[str] = []
@@ -445,50 +461,11 @@ def validate(
     )
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the `adrctl validate` options to `parser`."""
-    parser.add_argument("--model", choices=MODELS, default="particle", help="system to validate on")
-    parser.add_argument(
-        "--task", choices=TASKS, default="keep-straight", help="constraint task (not for 'random')"
-    )
-    parser.add_argument("--seeds", type=int, default=3, help="number of seeds")
-    parser.add_argument("--seed", type=int, default=0, help="first seed")
-    parser.add_argument(
-        "--inject-error",
-        choices=INJECTIONS,
-        default=None,
-        help="feed KKT and ADR deliberately inconsistent data; validation must then fail",
-    )
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-def command(args: argparse.Namespace) -> int:
-    """Run `adrctl validate`: exit status 0 when all figures pass, 1 otherwise, 2 on bad input."""
-    try:
-        report = validate(
-            model=args.model,
-            task=args.task,
-            seeds=args.seeds,
-            seed=args.seed,
-            inject_error=args.inject_error,
-        )
-    except DimensionError as exc:
-        print(f"adrctl validate: {exc}", file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(report.to_dict()))
-    else:
-        print(report.table())
-    return 0 if report.passed else 1
-
-
 __all__ = [
     "TOLERANCES",
     "Figure",
     "Problem",
     "ValidationReport",
-    "add_arguments",
-    "command",
     "physical_problem",
     "random_problem",
     "validate",
