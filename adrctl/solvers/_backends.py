@@ -134,10 +134,12 @@ def solve_qp(
     lb: FloatArray | None = None,
     ub: FloatArray | None = None,
     options: Mapping[str, Any] | None = None,
+    initvals: FloatArray | None = None,
 ) -> QPOutcome:
     """Solve `min 1/2 x^T P x + q^T x` s.t. `G x <= h`, `A x = b`, `lb <= x <= ub` once.
 
-    Any backend exception, a "not found" status, or a non-finite or misshaped point is
+    `initvals` is an optional warm start (used by the backends that take one). Any backend
+    exception, a "not found" status, or a non-finite or misshaped point is
     returned as a failure with its reason; nothing is raised.
     """
     qp = _QP or qpsolvers()
@@ -145,11 +147,11 @@ def solve_qp(
     try:
         problem = qp.Problem(P, q, G, h, A, b, lb, ub)
         if backend == "daqp":
-            sol = qp.solve_problem(problem, backend, **opts)
+            sol = qp.solve_problem(problem, backend, initvals=initvals, **opts)
         else:  # clarabel, osqp, ... warn on every non-solved status: we report it instead
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                sol = qp.solve_problem(problem, backend, **opts)
+                sol = qp.solve_problem(problem, backend, initvals=initvals, **opts)
     except Exception as exc:  # any backend error means "try the next backend"
         return QPOutcome(None, f"{type(exc).__name__}: {exc}")
     if not sol.found or sol.x is None:
@@ -166,10 +168,77 @@ def solve_qp(
     return QPOutcome(x, "ok")
 
 
+class DaqpQP:
+    """A daqp problem with fixed matrices, solved through daqp's own API (no qpsolvers layer).
+
+    `min 1/2 x^T H x + q^T x` s.t. `G x <= h`, `A x = b`, `lb <= x <= ub`, where only `q` and
+    `b` change between solves. qpsolvers' per-call work (checks, stacking the constraint rows
+    and bounds) is done once here; a solve then costs daqp's own time. It uses the same daqp
+    arrays and settings as `qpsolvers.solve_problem(..., "daqp")` would, and is meant for hot
+    paths whose matrices depend only on the stage (the lookahead's QPs).
+    """
+
+    def __init__(
+        self,
+        H: FloatArray,
+        G: FloatArray | None,
+        h: FloatArray | None,
+        A: FloatArray | None,
+        lb: FloatArray | None,
+        ub: FloatArray | None,
+        options: Mapping[str, Any],
+    ) -> None:
+        from ctypes import c_int
+
+        n = H.shape[0]
+        ms = n if (lb is not None or ub is not None) else 0
+        mineq = 0 if G is None else G.shape[0]
+        meq = 0 if A is None else A.shape[0]
+        rows = [np.asarray(M, dtype=np.float64) for M in (G, A) if M is not None]
+        self.H = np.array(H, dtype=np.float64)  # private writable copies
+        self.A = np.vstack(rows) if rows else np.zeros((0, n))
+        self.bupper = np.full(ms + mineq + meq, 1e30)
+        self.blower = np.full(ms + mineq + meq, -1e30)
+        if ub is not None:
+            self.bupper[:ms] = np.where(np.isfinite(ub), ub, 1e30)
+        if lb is not None:
+            self.blower[:ms] = np.where(np.isfinite(lb), lb, -1e30)
+        if h is not None:
+            self.bupper[ms : ms + mineq] = h
+        self.sense = np.zeros(ms + mineq + meq, dtype=c_int)
+        self.sense[ms + mineq :] = 5
+        self._eq = slice(ms + mineq, ms + mineq + meq)
+        self.options = dict(options)
+
+    def solve(
+        self, q: FloatArray, b: FloatArray | None = None, start: FloatArray | None = None
+    ) -> QPOutcome:
+        """Solve with the linear term `q` (and equality right-hand side `b`); never raises."""
+        import daqp
+
+        bupper, blower = self.bupper, self.blower
+        if b is not None:  # private arrays: daqp reads them during the call only
+            bupper[self._eq] = b
+            blower[self._eq] = b
+        try:
+            x, _, flag, _ = daqp.solve(
+                self.H, q, self.A, bupper, blower, self.sense, primal_start=start, **self.options
+            )
+        except Exception as exc:  # any backend error means "try the next backend"
+            return QPOutcome(None, f"{type(exc).__name__}: {exc}")
+        if flag <= 0:
+            return QPOutcome(None, f"no solution found (daqp exitflag {flag})")
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        if x.shape != q.shape or not np.isfinite(x).all():
+            return QPOutcome(None, "non-finite or misshaped solution")
+        return QPOutcome(x, "ok")
+
+
 __all__ = [
     "DEFAULT_FALLBACK",
     "DEFAULT_OPTIONS",
     "PSD_BACKENDS",
+    "DaqpQP",
     "QPOutcome",
     "backend_chain",
     "backend_options",

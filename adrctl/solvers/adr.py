@@ -517,6 +517,20 @@ class ADRPlan:
         r += self.h[k]
         return math.sqrt(r.dot(r))
 
+    def stage_violation(self, t: int, x: FloatArray, a: FloatArray) -> float:
+        """`||Na a + Ns x + n1||` at absolute time `t`, unchecked: `stage_residual`'s norm.
+
+        `x` and `a` must already be finite float64 arrays of shapes (nx,) and (nu,); 0 outside
+        the plan and at stages without rows.
+        """
+        k = t - self.t0
+        if not 0 <= k < self.horizon or self.Na[k].shape[0] == 0:
+            return 0.0
+        r = self.Na[k].dot(a)
+        r += self.Ns[k].dot(x)
+        r += self.n1[k]
+        return math.sqrt(r.dot(r))
+
 
 def _to_array(name: str, value: Any) -> FloatArray:
     # Not the fast path (that takes float64 arrays): lists and scalars go through the one helper,

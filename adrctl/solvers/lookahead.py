@@ -44,6 +44,7 @@ from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import (
     PSD_BACKENDS,
+    DaqpQP,
     backend_chain,
     backend_options,
     qpsolvers,
@@ -68,6 +69,8 @@ class LookaheadSolution:
         actions: the planned moves a_0 .. a_{m-1}, shape (m, nu) (row 0 is `action`).
         violation_to_go: `||r(u)||` at the plan, the smallest total violation of the remaining
             constraints reachable within D from `x` (level 1's optimum).
+        missed: whether `violation_to_go` exceeds `Lookahead.threshold(x)` (the constraints
+            cannot all be met within D).
         solver: the backend of the accepted level-2 point (level 1's if level 2 failed).
         fell_back: whether a backend other than the primary one was needed.
         level2_found: False when level 2 failed on every backend; the plan is then level 1's
@@ -78,6 +81,7 @@ class LookaheadSolution:
     action: FloatArray
     actions: FloatArray
     violation_to_go: float
+    missed: bool
     solver: str
     fell_back: bool
     level2_found: bool
@@ -95,6 +99,7 @@ class _BackendData:
     lb: FloatArray | None
     ub: FloatArray | None
     E: Any
+    daqp: dict[tuple[str, bool], DaqpQP] | None = None  # daqp's own problems, by (H, E)
 
 
 class Lookahead:
@@ -222,6 +227,11 @@ class Lookahead:
         weights[:nu] = 1.0
         self._w = readonly(weights)  # backends that need a PD Hessian get FUTURE_WEIGHT at least
         self._C, self._d = action_set.rows
+        self._box: tuple[FloatArray, FloatArray] | None = None
+        if action_set.is_box:
+            self._box = (np.tile(action_set.lower, m), np.tile(action_set.upper, m))
+        self._w2 = readonly(-2.0 * weights.reshape(m, nu))  # q2 = (w2 * a).ravel()
+        self._accept = 10.0 * self.tol * action_set.scale
         self._data: dict[str, _BackendData] = {}
         self._set_offsets(constraints)
 
@@ -289,12 +299,16 @@ class Lookahead:
             lb=lb,
             ub=ub,
             E=conv(self._V) if self._V.shape[0] else None,
+            daqp={} if backend == "daqp" else None,
         )
         self._data[backend] = out
         return out
 
     def _outside(self, u: FloatArray) -> float:
         """Largest violation of D over the moves of `u` (a distance)."""
+        if self._box is not None:  # a box: compare with the tiled bounds directly
+            lo, hi = self._box
+            return max(0.0, float(np.maximum(u - hi, lo - u).max()))
         if not self._d.size:
             return 0.0
         U = u.reshape(self.moves, self.nu)
@@ -315,19 +329,30 @@ class Lookahead:
 
     def _level(
         self, level: int, backends: Sequence[str], H: str, q: FloatArray, E: bool,
-        rhs: FloatArray | None, accept: float, attempts: list[tuple[int, str, str]],
+        rhs: FloatArray | None, attempts: list[tuple[int, str, str]],
+        start: FloatArray | None = None,
     ) -> tuple[FloatArray | None, str]:  # fmt: skip
-        """One QP over the moves with the backends in turn; the first point accepted in D."""
+        """One QP over the moves with the backends in turn; the first point accepted in D.
+
+        `q` and `rhs` must be new arrays (daqp writes into nothing, but needs them writable).
+        """
+        accept = self._accept
         for backend in backends:
             data = self._matrices(backend)
-            opts = self.options[backend]
-            if backend == "daqp":
-                opts = {**_DAQP_PSD, **opts}
-            got = solve_qp(
-                backend, getattr(data, H), q.copy(), data.G, data.h,
-                data.E if E else None, None if rhs is None else rhs.copy(),
-                data.lb, data.ub, opts,
-            )  # fmt: skip
+            if data.daqp is not None:  # daqp directly: its matrices are built once per stage
+                qp = data.daqp.get((H, E))
+                if qp is None:
+                    opts = {**_DAQP_PSD, **self.options[backend]}
+                    qp = data.daqp[(H, E)] = DaqpQP(
+                        getattr(data, H), data.G, data.h, data.E if E else None, data.lb,
+                        data.ub, opts,
+                    )  # fmt: skip
+                got = qp.solve(q, rhs, start)
+            else:
+                got = solve_qp(
+                    backend, getattr(data, H), q, data.G, data.h, data.E if E else None, rhs,
+                    data.lb, data.ub, self.options[backend], start,
+                )  # fmt: skip
             why = got.why
             if got.x is not None:
                 v = self._outside(got.x)
@@ -338,50 +363,67 @@ class Lookahead:
             attempts.append((level, backend, why))
         return None, ""
 
-    def solve(self, x: Any, a: Any) -> LookaheadSolution:
+    def solve(self, x: Any, a: Any, *, start: Any = None) -> LookaheadSolution:
         """Run the lookahead from state `x` with the policy's action `a`.
 
         First, one QP: level 2 with the residual's reachable part held at zero (the plan that
         meets every constraint, when one exists in D, as in the unbounded case), on the
         primary backend only. If it has no solution in D, level 1 and then level 2 run on the
-        whole backend chain.
+        whole backend chain. Coordinates of `a` far outside D are first brought near it
+        (`ActionSet.bring_near`).
+
+        Args:
+            x: the current state, shape (nx,).
+            a: the policy's action, shape (nu,).
+            start: optional warm start of the moves, shape (m, nu) (e.g. the previous step's
+                plan without its first move); it changes the work, not the answer.
 
         Raises:
-            DimensionError: bad shapes or values of `x` or `a`, or no move to plan.
+            DimensionError: bad shapes or values, or no move to plan.
             SolverError: level 1 failed on every backend (no move in D could be found).
         """
         if self.moves == 0:
             raise DimensionError("solve: no remaining move affects a constraint (moves = 0)")
         x = check_array("x", x, (self.nx,))
-        a = check_array("a", a, (self.nu,))
-        a = self.action_set.bring_near(a)
-        accept = 10.0 * self.tol * self.action_set.scale
-        q2 = -(2.0 * self._w) * np.tile(a, self.moves)
+        a = self.action_set.bring_near(check_array("a", a, (self.nu,)))
+        if start is not None:
+            start = check_array("start", start, (self.moves, self.nu)).ravel()
+        return self.solve_unchecked(x, a, start)
+
+    def solve_unchecked(
+        self, x: FloatArray, a: FloatArray, start: FloatArray | None = None
+    ) -> LookaheadSolution:
+        """`solve` without the input checks, for hot paths.
+
+        `x` and `a` must be finite float64 arrays of shapes (nx,) and (nu,), `a` already
+        brought near the set; `start` None or a flat float64 array of m * nu moves.
+        """
+        q2 = (self._w2 * a).ravel()
         attempts: list[tuple[int, str, str]] = []
         primary = self.chain[0]
         has_rows = self._V.shape[0] > 0
         # The exact plan: every reachable residual direction at zero.
-        exact = self._exact_x @ x + self._exact_1
-        u, second = self._level(2, (primary,), "H2", q2, has_rows, exact if has_rows else None,
-                                accept, attempts)  # fmt: skip
+        exact = self._exact_x @ x + self._exact_1 if has_rows else None
+        u, second = self._level(2, (primary,), "H2", q2, has_rows, exact, attempts, start)
+        threshold = self.threshold(x)
         if u is not None:
-            violation = float(np.linalg.norm(self.residual(x, u)))
-            if violation <= self.threshold(x) + self._unavoidable(x):
-                return self._solution(u, violation, second, primary, True, attempts)
+            r = self.residual(x, u)
+            violation = math.sqrt(r.dot(r))
+            if violation <= threshold or violation <= threshold + self._unavoidable(x):
+                return self._solution(u, violation, threshold, second, primary, True, attempts)
             attempts.append((2, second, f"exact plan off by {violation:.3g}: least squares"))
         # Level 1: the least violation within D; level 2 with that residual held.
         q1 = self._c1 @ x + self._d1
-        u1, first = self._level(1, self.chain, "H1", q1, False, None, accept, attempts)
+        u1, first = self._level(1, self.chain, "H1", q1, False, None, attempts, start)
         if u1 is None:
             detail = "; ".join(f"{s}: {w}" for _, s, w in attempts)
             raise SolverError(f"lookahead: level 1 failed on every backend ({detail})")
-        held = self._V @ u1
-        u2, second = self._level(2, self.chain, "H2", q2, has_rows, held if has_rows else None,
-                                 accept, attempts)  # fmt: skip
+        held = self._V @ u1 if has_rows else None
+        u2, second = self._level(2, self.chain, "H2", q2.copy(), has_rows, held, attempts, u1)
         found2 = u2 is not None
         u = u2 if u2 is not None else u1
         violation = float(np.linalg.norm(self.residual(x, u)))
-        return self._solution(u, violation, second or first, primary, found2, attempts)
+        return self._solution(u, violation, threshold, second or first, primary, found2, attempts)
 
     def _unavoidable(self, x: FloatArray) -> float:
         """`||r||` that no moves can remove, even unbounded (rows that contradict each other)."""
@@ -394,15 +436,16 @@ class Lookahead:
         return float(np.linalg.norm(b + proj))
 
     def _solution(
-        self, u: FloatArray, violation: float, solver: str, primary: str, found2: bool,
-        attempts: list[tuple[int, str, str]],
+        self, u: FloatArray, violation: float, threshold: float, solver: str, primary: str,
+        found2: bool, attempts: list[tuple[int, str, str]],
     ) -> LookaheadSolution:  # fmt: skip
-        actions = u.reshape(self.moves, self.nu).copy()
+        actions = u.reshape(self.moves, self.nu)
         used = {backend for _, backend, why in attempts if why == "ok"}
         return LookaheadSolution(
             action=actions[0].copy(),
             actions=actions,
             violation_to_go=violation,
+            missed=violation > threshold,
             solver=solver,
             fell_back=not found2 or bool(used - {primary}),
             level2_found=found2,

@@ -188,8 +188,10 @@ class SafetyLayer:
         self._looks: list[Lookahead | None] = [None] * plan.horizon
         self._options = (spread, solver, None if fallback is None else tuple(fallback), tol,
                          repr(solver_options))  # fmt: skip
-        if self.lookahead and action_set is not None:
-            lc = plan.constraints
+        # The lookahead weighs the rows as the plan does (equilibrated, see `ADRPlan`).
+        self._rows = plan.constraints.equilibrate().constraints if self.lookahead else None
+        if self.lookahead and action_set is not None and self._rows is not None:
+            lc = self._rows
             if reuse is not None and self._can_reuse(reuse):
                 self._looks = [
                     None if look is None else look.retarget(lc, checked=True)
@@ -202,6 +204,7 @@ class SafetyLayer:
                         fallback=fallback, solver_options=solver_options, tol=tol,
                     )  # fmt: skip
                     self._looks[k] = look if look.moves else None
+        self._warm: tuple[int, FloatArray] | None = None  # (t, plan) of the last lookahead
         self._no_p = readonly(np.zeros((plan.nu, 0)))
         self._shape = (plan.nu,)
         self._xshape = (plan.nx,)
@@ -217,7 +220,9 @@ class SafetyLayer:
             and (theirs.t0, theirs.horizon) == (mine.t0, mine.horizon)
             and len(theirs.dynamics) == len(mine.dynamics)
             and all(p is q for p, q in zip(theirs.dynamics, mine.dynamics, strict=True))
-            and same_rows(theirs.constraints, mine.constraints)
+            and self._rows is not None
+            and other._rows is not None
+            and same_rows(other._rows, self._rows)
         )
 
     def threshold(self, t: int, x: FloatArray) -> float:
@@ -229,18 +234,19 @@ class SafetyLayer:
         size = self._size[k] if 0 <= k < self.horizon else 1.0
         return self.tol * size * max(1.0, float(np.abs(x).max(initial=0.0)))
 
-    def _stage_violation(self, t: int, x: FloatArray, a: FloatArray) -> float:
-        k = t - self.t0
-        if not 0 <= k < self.horizon or self.plan.Na[k].shape[0] == 0:
-            return 0.0
-        return float(np.linalg.norm(self.plan.stage_residual(t, x, a)))
-
     def _inputs(self, t: Any, x: Any, a: Any) -> tuple[int, FloatArray, FloatArray]:
-        t = check_time("t", t, -(2**62), 2**62)
-        x = check_array("x", x, self._xshape)
+        """`t`, `x`, `a` checked; float64 arrays of the right shape and finite take no copy."""
+        if type(t) is not int:
+            t = check_time("t", t, -(2**62), 2**62)
+        if not (type(x) is np.ndarray and x.dtype is _F64 and x.shape == self._xshape):
+            x = check_array("x", x, self._xshape)
         if type(a) is np.ndarray and a.dtype.kind not in "fiub":
             raise DimensionError(f"a: expected a real array, got dtype {a.dtype}")
-        a = check_array("a", a, self._shape)
+        if not (type(a) is np.ndarray and a.dtype is _F64 and a.shape == self._shape):
+            a = check_array("a", a, self._shape)
+        if not math.isfinite(float(x.dot(x)) + float(a.dot(a))):
+            x = check_array("x", x, self._xshape)
+            a = check_array("a", a, self._shape)  # raises unless the squares overflowed
         return t, x, a
 
     # -- the correction -----------------------------------------------------------------------
@@ -304,7 +310,7 @@ class SafetyLayer:
             P = plan.P[k] if ranked else self._no_p
             proj = projector.project(a_hat, P, weights=plan.S[k] if ranked else None)
             action = proj.action
-            violation = self._stage_violation(t, x, action)
+            violation = plan.stage_violation(t, x, action)
             status = "projected" if proj.found else "failed"
             solver, fell_back = proj.solver, proj.fell_back
             attempts = proj.levels[0].attempts + proj.levels[1].attempts
@@ -313,8 +319,12 @@ class SafetyLayer:
         return Correction(action, status, violation, violation, solver, fell_back, attempts)
 
     def _lookahead(self, look: Lookahead, t: int, x: FloatArray, a: FloatArray) -> Correction:
+        warm = self._warm
+        start = None
+        if warm is not None and warm[0] == t - 1 and warm[1].shape[0] == look.moves + 1:
+            start = warm[1][1:].ravel()  # the previous plan without its executed move
         try:
-            sol = look.solve(x, a)
+            sol = look.solve_unchecked(x, a, start)
         except SolverError as exc:
             # No plan in the set: the one-step correction still gives an action in it.
             step = self._one_step(t, x, a)
@@ -323,10 +333,10 @@ class SafetyLayer:
                 step.action, "failed", step.violation, step.violation_to_go, step.solver,
                 True, attempts,
             )  # fmt: skip
-        violation = self._stage_violation(t, x, sol.action)
+        violation = self.plan.stage_violation(t, x, sol.action)
         togo = sol.violation_to_go
         status = "lookahead"
-        if togo > look.threshold(x):
+        if sol.missed:
             status = "infeasible"
         elif not sol.level2_found:
             status = "failed"
