@@ -28,7 +28,7 @@ from adrctl._validation import FloatArray, check_array, check_time
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import readonly
-from adrctl.solvers.action_sets import ActionSet
+from adrctl.solvers.action_sets import FAR, ActionSet
 from adrctl.solvers.adr import ADRPlan
 from adrctl.solvers.lexqp import _INSIDE, LexicographicProjector, Metric, Projection
 from adrctl.solvers.lookahead import (
@@ -204,6 +204,14 @@ class SafetyLayer:
                         fallback=fallback, solver_options=solver_options, tol=tol,
                     )  # fmt: skip
                     self._looks[k] = look if look.moves else None
+        self._exact_status = [
+            "exact" if k < plan.horizon and plan.rank[k] > 0 else "pass"
+            for k in range(plan.horizon + 1)
+        ]
+        # Boxes: actions within FAR set sizes of the box need no `bring_near` (`correct`).
+        self._far: float | None = None
+        if action_set is not None and action_set.is_box:
+            self._far = FAR * max(action_set.scale, action_set.bounding_box().radius)
         self._warm: tuple[int, FloatArray] | None = None  # (t, plan) of the last lookahead
         self._no_p = readonly(np.zeros((plan.nu, 0)))
         self._shape = (plan.nu,)
@@ -274,17 +282,20 @@ class SafetyLayer:
             out = plan.correct(t, x, a)  # checks t, x and a
             if type(x) is not np.ndarray or x.dtype is not _F64:
                 x = check_array("x", x, self._xshape)
-            residual = plan.residual_to_go(t, x)
             k = t - self.t0
-            changed = 0 <= k < self.horizon and plan.rank[k] > 0
-            status = "exact" if changed else "pass"
+            if not 0 <= k <= self.horizon:
+                return Correction(out, "pass", 0.0, 0.0)
+            residual = plan.residual_to_go(t, x)
+            status = self._exact_status[k]
             if residual > self.tol and residual > self.threshold(t, x):
                 status = "infeasible"
             return Correction(out, status, residual, residual)
         t, x, a = self._inputs(t, x, a)
         # Huge actions first come near the set: ADR's own output would lose the constraint
         # part to round-off (a_hat = P y + Z Z^T a with |a| ~ 1e300).
-        a = self.action_set.bring_near(a)
+        projector = self.projector
+        if self._far is None or projector is None or projector.gap(a) > self._far:
+            a = self.action_set.bring_near(a)
         k = t - self.t0
         look = self._looks[k] if 0 <= k < self.horizon else None
         if look is not None:
