@@ -9,8 +9,8 @@ checks them against the smallest station error reachable inside the box from the
 bounded least-squares solve over the 12 moves, `scipy.optimize.lsq_linear`). It also draws
 one episode's three trajectories into a PNG.
 
-    python examples/station_lookahead.py                    # 60 episodes, docs/station-lookahead.png
-    python examples/station_lookahead.py --quick            # 12 episodes, picture in a temp folder
+    python examples/station_lookahead.py             # 60 episodes, docs/station-lookahead.png
+    python examples/station_lookahead.py --quick     # 12 episodes, picture in a temp folder
     python examples/station_lookahead.py --out fig.png --episodes 100
 """
 
@@ -100,11 +100,13 @@ def draw(paths: dict[str, np.ndarray], env: IntermediateStationEnv, out: Path) -
 
 
 def check(what: str, expected: str, found: str, ok: bool) -> bool:
+    """Print one check line (`<what>: expected ..., found ... [ok]`) and return `ok`."""
     print(f"{what}: expected {expected}, found {found} [{'ok' if ok else 'FAILED'}]")
     return ok
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the episodes, print the checks, draw the picture; 0 when every check holds."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="12 episodes, temp picture")
     parser.add_argument("--episodes", type=int, default=None, help="episodes (default 60)")
