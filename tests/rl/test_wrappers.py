@@ -718,3 +718,32 @@ def test_float32_max_and_1e300_actions_are_executed_inside_the_box_never_outside
                 assert info["safety_status"] in {"pass", "projected", "lookahead", "infeasible"}
                 if "Straight" in env_id and info["constrained"]:
                     assert info["constraint_violation"] <= 1e-9  # v_y = 0 stays reachable
+
+
+@pytest.mark.parametrize("env_id", list(adrctl.rl.ENV_IDS))
+def test_lookahead_wrapper_executes_the_safety_layers_action(env_id):
+    # The wrapper adds nothing to the layer: a layer built by hand from the same remaining
+    # constraints gives the executed action (to the solver's round-off: warm starts differ).
+    from adrctl.models.timeline import constraints_tail
+    from adrctl.solvers import Box, SafetyLayer
+
+    env = ADRSafetyWrapper(gym.make(env_id))
+    base = env.unwrapped
+    rng = np.random.default_rng(17)
+    statuses = set()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConstraintMissWarning)
+        for ep in range(3):
+            env.reset(seed=ep)
+            mine = SafetyLayer(
+                base.dynamics, constraints_tail(base.constraints, 0), Box(0.0, 1.0, (5,))
+            )
+            for _ in range(26):
+                a = rng.uniform(0, 1, 5).astype(np.float32)
+                expected = mine.correct(base.t, base.state.copy(), a.astype(np.float64))
+                _, _, _, _, info = env.step(a)
+                np.testing.assert_allclose(info["corrected_action"], expected.action, atol=1e-9)
+                assert info["safety_status"] == expected.status
+                assert info["violation_to_go"] == pytest.approx(expected.violation_to_go, abs=1e-9)
+                statuses.add(info["safety_status"])
+    assert "lookahead" in statuses
