@@ -747,3 +747,18 @@ def test_lookahead_wrapper_executes_the_safety_layers_action(env_id):
                 assert info["violation_to_go"] == pytest.approx(expected.violation_to_go, abs=1e-9)
                 statuses.add(info["safety_status"])
     assert "lookahead" in statuses
+
+
+def test_reset_info_carries_the_step_keys_in_vector_envs():
+    vec = gym.vector.SyncVectorEnv([_make("openai", "adrctl/IntermediateStation-v0")] * 2)
+    try:
+        _, info = vec.reset(seed=0)
+        keys = ("policy_action", "corrected_action", "constraint_violation", "violation_to_go")
+        for key in (*keys, "safety_status"):
+            assert key in info and info[f"_{key}"].all(), key
+        assert info["corrected_action"].shape == (2, 5)
+        assert list(info["safety_status"]) == ["reset", "reset"]
+        _, _, _, _, step = vec.step(np.full((2, 5), 0.5, dtype=np.float32))
+        assert {*keys, "safety_status"} <= set(step)
+    finally:
+        vec.close()

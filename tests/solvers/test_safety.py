@@ -315,3 +315,61 @@ def test_bad_layer_arguments_raise_typed_errors():
         layer.correct(0, np.zeros(lc.nx), np.zeros(2, dtype=complex))
     with pytest.raises(DimensionError, match="x: expected shape"):
         layer.correct(0, np.zeros(lc.nx + 1), np.zeros(2))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lookahead_with_time_varying_dynamics_and_t0_reaches_the_bounded_minimum(seed):
+    rng = np.random.default_rng(500 + seed)
+    _, lc = random_system(rng, nx=3, nu=2, T=6)
+    steps = [random_system(rng, nx=3, nu=2, T=1)[0] for _ in range(lc.horizon)]
+    t0 = 3
+    lo, hi = np.full(2, -0.4), np.full(2, 0.4)
+    layer = SafetyLayer(steps, lc, Box(lo, hi), t0=t0)
+    x0 = rng.standard_normal(3)
+    # Oracle: the whole-horizon residual with stage k's own dynamics, by direct stacking.
+    T, nu = lc.horizon, 2
+    X, xc, rows, offs = np.zeros((3, T * nu)), x0.copy(), [], []
+    for k in range(T):
+        if lc.Gs[k].shape[0]:
+            Mk = lc.Gs[k] @ X
+            Mk[:, k * nu : (k + 1) * nu] += lc.Ga[k]
+            rows.append(Mk)
+            offs.append(lc.Gs[k] @ xc + lc.g1[k])
+        d = steps[k]
+        X = d.Fs @ X
+        X[:, k * nu : (k + 1) * nu] += d.Fa
+        xc = d.Fs @ xc + d.f1
+    if lc.GsT.shape[0]:
+        rows.append(lc.GsT @ X)
+        offs.append(lc.GsT @ xc + lc.g1T)
+    if not rows:
+        pytest.skip("no constraint drawn")
+    M, c = np.vstack(rows), np.concatenate(offs)
+    best_u = lsq_linear(M, -c, bounds=(np.tile(lo, T), np.tile(hi, T)), tol=1e-13).x
+    best = float(np.linalg.norm(M @ best_u + c))
+    x, xs, us = x0.copy(), [x0.copy()], []
+    for k in range(T):
+        a = rng.uniform(-1, 1, nu)
+        act = layer.correct(t0 + k, x, a).action
+        us.append(act)
+        x = steps[k].Fs @ x + steps[k].Fa @ act + steps[k].f1
+        xs.append(x.copy())
+    reached = float(np.linalg.norm(lc.violation(np.array(xs), np.array(us))))
+    assert reached == pytest.approx(best, abs=1e-6)
+    assert layer.correct(t0 - 1, x0, np.full(2, 0.1)).status == "pass"
+
+
+def test_lookahead_accepts_per_step_linear_data_from_the_current_time():
+    # What a nonlinear layer does: the remaining constraints and dynamics from t, start=0.
+    rng = np.random.default_rng(9)
+    dyn, lc = random_system(rng, nx=3, nu=2, T=6, rows=1)
+    D = Box(-0.5, 0.5, (2,))
+    full = Lookahead(dyn, lc, D, start=2)
+    tail = LinearConstraints(lc.Gs[2:], lc.Ga[2:], lc.g1[2:], lc.GsT, lc.g1T)
+    fresh = Lookahead([dyn] * tail.horizon, tail, D)
+    x, a = rng.standard_normal(3), rng.uniform(-1, 1, 2)
+    one, two = full.solve(x, a), fresh.solve(x, a)
+    np.testing.assert_allclose(one.actions, two.actions, atol=1e-9)
+    assert one.violation_to_go == pytest.approx(two.violation_to_go, abs=1e-12)
+    with pytest.raises(DimensionError, match="start"):
+        Lookahead(dyn, lc, D, start=99)
