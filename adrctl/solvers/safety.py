@@ -53,6 +53,16 @@ STATUSES: tuple[str, ...] = (
 )
 
 _F64 = np.dtype(np.float64)
+
+
+class _Unbuilt:
+    """Marks a stage whose lookahead is not built yet; one instance, kept by pickling."""
+
+    def __reduce__(self) -> str:
+        return "_UNBUILT"
+
+
+_UNBUILT: Any = _Unbuilt()
 _NO_ATTEMPTS: tuple[tuple[str, str], ...] = ()
 
 
@@ -185,25 +195,25 @@ class SafetyLayer:
             1.0 + math.sqrt(float(np.sum(plan.Ns[k] ** 2) + plan.n1[k].dot(plan.n1[k])))
             for k in range(plan.horizon)
         ]
-        self._looks: list[Lookahead | None] = [None] * plan.horizon
+        # Lookahead QPs per stage, built on first use (`_look`): a stage never reached costs
+        # nothing. `_templates` are those of a compatible earlier layer (`reuse`), retargeted.
+        self._looks: list[Any] = [_UNBUILT] * plan.horizon
+        self._templates: list[Any] | None = None
+        self._lookahead_args: dict[str, Any] = {
+            "spread": spread, "solver": solver, "fallback": fallback,
+            "solver_options": solver_options, "tol": tol,
+        }  # fmt: skip
         self._options = (spread, solver, None if fallback is None else tuple(fallback), tol,
                          repr(solver_options))  # fmt: skip
         # The lookahead weighs the rows as the plan does (equilibrated, see `ADRPlan`).
         self._rows = plan.constraints.equilibrate().constraints if self.lookahead else None
-        if self.lookahead and action_set is not None and self._rows is not None:
-            lc = self._rows
-            if reuse is not None and self._can_reuse(reuse):
-                self._looks = [
-                    None if look is None else look.retarget(lc, checked=True)
-                    for look in reuse._looks
-                ]
-            else:
-                for k in range(plan.horizon):
-                    look = Lookahead(
-                        plan.dynamics, lc, action_set, start=k, spread=spread, solver=solver,
-                        fallback=fallback, solver_options=solver_options, tol=tol,
-                    )  # fmt: skip
-                    self._looks[k] = look if look.moves else None
+        if self.lookahead and reuse is not None and self._can_reuse(reuse):
+            self._templates = [
+                look if look is not _UNBUILT else template
+                for look, template in zip(
+                    reuse._looks, reuse._templates or [_UNBUILT] * plan.horizon, strict=True
+                )
+            ]
         self._exact_status = [
             "exact" if k < plan.horizon and plan.rank[k] > 0 else "pass"
             for k in range(plan.horizon + 1)
@@ -232,6 +242,25 @@ class SafetyLayer:
             and other._rows is not None
             and same_rows(other._rows, self._rows)
         )
+
+    def _look(self, k: int) -> Lookahead | None:
+        """The lookahead QPs of stage k (None when no remaining move affects a constraint)."""
+        look = self._looks[k]
+        if look is not _UNBUILT:
+            return look
+        rows, action_set = self._rows, self.action_set
+        if rows is None or action_set is None:  # pragma: no cover - guarded by callers
+            return None
+        template = self._templates[k] if self._templates is not None else _UNBUILT
+        if template is None:
+            built: Lookahead | None = None
+        elif template is not _UNBUILT:
+            built = template.retarget(rows, checked=True)
+        else:
+            fresh = Lookahead(self.plan.dynamics, rows, action_set, start=k, **self._lookahead_args)
+            built = fresh if fresh.moves else None
+        self._looks[k] = built
+        return built
 
     def threshold(self, t: int, x: FloatArray) -> float:
         """The violation above which stage `t`'s constraints count as missed from `x`.
@@ -297,7 +326,7 @@ class SafetyLayer:
         if self._far is None or projector is None or projector.gap(a) > self._far:
             a = self.action_set.bring_near(a)
         k = t - self.t0
-        look = self._looks[k] if 0 <= k < self.horizon else None
+        look = self._look(k) if self.lookahead and 0 <= k < self.horizon else None
         if look is not None:
             return self._lookahead(look, t, x, a)
         return self._one_step(t, x, a)
@@ -385,7 +414,7 @@ class SafetyLayer:
         t = check_time("t", t, -(2**62), 2**62)
         x = check_array("x", x, self._xshape)
         k = t - self.t0
-        look = self._looks[k] if 0 <= k < self.horizon else None
+        look = self._look(k) if self.lookahead and 0 <= k < self.horizon else None
         if look is None:
             return self.plan.residual_to_go(t, x)
         centre = self.action_set.bounding_box().center if self.action_set is not None else None
