@@ -113,6 +113,8 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         solver_options: per-backend settings merged over the defaults.
         projector_options: deprecated spelling of `fallback`, `tol`, `metric`, `solver_options`
             as one mapping.
+        warn_on_miss: warn (once per episode) when the constraints will be missed; training
+            loops that log `safety_status` may turn it off.
 
     Raises:
         WrapperOrderError: an action wrapper below this one.
@@ -135,6 +137,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         fallback: Sequence[str] | None = None,
         solver_options: Mapping[str, Mapping[str, Any]] | None = None,
         projector_options: Mapping[str, Any] | None = None,
+        warn_on_miss: bool = True,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self,
@@ -148,6 +151,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             fallback=fallback,
             solver_options=solver_options,
             projector_options=projector_options,
+            warn_on_miss=warn_on_miss,
         )
         gym.Wrapper.__init__(self, env)
         _check_no_action_wrapper_below(env)
@@ -167,6 +171,9 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             raise ConfigError(f"on_failure: expected 'raise' or 'unbounded', got {on_failure!r}")
         if bounded is not None and not isinstance(bounded, (bool, np.bool_)):
             raise ConfigError(f"bounded: expected None, True or False, got {bounded!r}")
+        if not isinstance(warn_on_miss, (bool, np.bool_)):
+            raise ConfigError(f"warn_on_miss: expected True or False, got {warn_on_miss!r}")
+        self.warn_on_miss = bool(warn_on_miss)
         self.on_failure = on_failure
         self.nu = int(space.shape[0])
         self._shape: tuple[int, ...] = (self.nu,)
@@ -324,7 +331,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         policy, c = self.correct(action)
         self.safety_seconds += perf_counter() - start
         self.safety_calls += 1
-        if c.status in ("infeasible", "failed") and not self._warned:
+        if c.status in ("infeasible", "failed") and not self._warned and self.warn_on_miss:
             self._warn(c)
         obs, reward, terminated, truncated, info = self.env.step(c.action)
         info = dict(info)

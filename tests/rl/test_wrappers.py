@@ -341,6 +341,7 @@ def test_ddpg_actions_through_the_wrapper_meet_the_constraints():
         ({"spread": float("nan")}, ConfigError, "spread: expected a finite number >= 0"),
         ({"tol": 0.0}, ConfigError, "tol: expected a finite number > 0"),
         ({"lookahead": "yes"}, ConfigError, "lookahead: expected True or False"),
+        ({"warn_on_miss": 1}, ConfigError, "warn_on_miss: expected True or False"),
         ({"solver": "nope"}, SolverError, "solver: expected a name in qpsolvers"),
         ({"fallback": "clarabel"}, SolverError, "fallback: expected a sequence of names"),
         ({"fallback": ("nope",)}, SolverError, "fallback: expected a name in qpsolvers"),
@@ -689,6 +690,12 @@ def test_lookahead_wrapper_reports_the_reachable_violation_and_warns_once_on_a_m
             assert info["violation_to_go"] == pytest.approx(best, abs=1e-6)
     assert len([w for w in caught if issubclass(w.category, ConstraintMissWarning)]) == 1
     assert info["constraint_violation"] == pytest.approx(best, abs=1e-6)
+    quiet = ADRSafetyWrapper(IntermediateStationEnv(), warn_on_miss=False)
+    quiet.reset(seed=0, options=start)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConstraintMissWarning)
+        for _ in range(12):
+            assert quiet.step(np.full(5, 0.5, dtype=np.float32))[4]["safety_status"] == "infeasible"
 
 
 F32_MAX = float(np.finfo(np.float32).max)
