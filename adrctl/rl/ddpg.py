@@ -90,9 +90,10 @@ class DDPGConfig:
     episode_length: int = 26
     """Episode length [steps]; only used for the default warm-up (paper: 26)."""
     update_every: int = 100
-    """Environment steps between gradient steps (MADDPG: 100)."""
+    """Transitions (environment steps) between gradient steps (MADDPG: 100)."""
     learning_starts: int | None = None
-    """Transitions stored before the first update; None: batch_size * episode_length (MADDPG)."""
+    """Transitions stored before the first update [transitions]; None: batch_size *
+    episode_length, 26 624 with the defaults (MADDPG's rule)."""
     tau: float = 0.01
     """Polyak rate of the target networks, applied after every update (MADDPG: 0.01)."""
     exploration_noise: float = 0.1
@@ -167,6 +168,17 @@ class DDPGConfig:
         if self.learning_starts is not None:
             return self.learning_starts
         return self.batch_size * self.episode_length
+
+    def expected_updates(self, transitions: int) -> int:
+        """Gradient updates `DDPG` makes over a run of `transitions` environment steps.
+
+        An update follows step t (t = 1, 2, ...) when t is a multiple of `update_every`
+        and the buffer holds at least `warmup` transitions (min(t, buffer_size)).
+        """
+        first = max(1, self.warmup)
+        if first > min(int(transitions), self.buffer_size):
+            return 0
+        return int(transitions) // self.update_every - (first - 1) // self.update_every
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-compatible dict of the fields."""

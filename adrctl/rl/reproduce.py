@@ -13,10 +13,9 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from adrctl.rl.ddpg import DDPGConfig
-from adrctl.rl.experiment import DEFAULT_CHECKPOINT_EVERY, run_jobs
+from adrctl.rl.experiment import DEFAULT_CHECKPOINT_EVERY, RunSpec, run_jobs, spec_jobs
 from adrctl.rl.runs import ADR_TOLERANCE, RunSummary, find_runs, summarize, summary_table
 
 
@@ -204,25 +203,22 @@ def reproduce(
     started = time.perf_counter()
     chosen = setup if setup is not None else (QUICK_SETUP if quick else FULL_SETUP)
     out = Path(out_dir)
-    jobs: list[dict[str, Any]] = [
-        {
-            "task": task,
-            "method": method,
-            "seed": seed,
-            "episodes": s.episodes,
-            "out_dir": str(out),
-            "resume": resume,
-            "checkpoint_every": max(1, min(DEFAULT_CHECKPOINT_EVERY, s.episodes)),
-            "variant": variant,
-            "config": s.config,
-        }
+    specs = [
+        RunSpec(
+            env=task,
+            method=method,
+            seeds=s.seeds,
+            episodes=s.episodes,
+            variant=variant,
+            ddpg=s.config,
+            checkpoint_every=max(1, min(DEFAULT_CHECKPOINT_EVERY, s.episodes)),
+        )
         for task, s in chosen.items()
         for method in s.methods
-        for seed in s.seeds
     ]
     # Longest runs first, so that the pool does not end on one long run alone.
-    order = sorted(range(len(jobs)), key=lambda i: -int(jobs[i]["episodes"]))
-    run_jobs([jobs[i] for i in order], workers=workers, progress=progress)
+    jobs = sorted(spec_jobs(specs, out, resume=resume), key=lambda j: -j.spec.episodes)
+    run_jobs(jobs, workers=workers, progress=progress)
     summaries = [
         summarize(log)
         for log in find_runs(out)

@@ -46,8 +46,8 @@ CSV_COLUMNS: tuple[str, ...] = (
 
 
 def run_dir(out_dir: str | os.PathLike[str], task: str, method: str, seed: int) -> Path:
-    """Directory of one run: ``out_dir/<task>/<method>/seed<seed>`` ('/' in ids becomes '_')."""
-    return Path(out_dir) / task.replace("/", "_") / method / f"seed{int(seed)}"
+    """Directory of one run: ``out_dir/<task>/<method>/seed<seed>`` ('/', ':' become '_')."""
+    return Path(out_dir) / task.replace("/", "_").replace(":", "_") / method / f"seed{int(seed)}"
 
 
 def truncate_progress(path: Path, rows: int) -> None:

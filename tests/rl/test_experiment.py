@@ -45,7 +45,7 @@ def _results(directory: Path) -> list[tuple[str, ...]]:
 
 
 def _checkpoint_tensors(directory: Path) -> dict[str, torch.Tensor]:
-    agent = torch.load(directory / "checkpoint.pt", weights_only=True)["agent"]
+    agent = torch.load(directory / "checkpoint.pt", weights_only=True)["learner"]["agent"]
     out = {}
     for net in ("actor", "critic", "actor_target", "critic_target"):
         for name, value in agent[net].items():
@@ -336,7 +336,7 @@ def test_parallel_runs_match_sequential_ones_and_failures_are_reported(tmp_path:
 
 def test_shaping_without_a_station_is_rejected_before_anything_runs(tmp_path: Path) -> None:
     # Reward shaping is defined by the station's potential (Section 6.2.2): keep straight has none.
-    with pytest.raises(ValueError, match="station_reward"):
+    with pytest.raises(ValueError, match="shaping_potential"):
         run_many("keep-straight", ["ddpg", "ddpg+shaping"], [0], 2, tmp_path, progress=False)
     assert not any(tmp_path.iterdir())
 
@@ -361,7 +361,7 @@ def test_run_many_returns_the_run_directories_in_order(tmp_path: Path) -> None:
 
 
 def test_unknown_names_are_rejected_before_anything_runs(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="task"):
+    with pytest.raises(ValueError, match="env"):
         run_many("keep-curvy", "ddpg", [0], 1, tmp_path)
     with pytest.raises(ValueError, match="method"):
         run_experiment("keep-straight", "td3", 0, 1, tmp_path)

@@ -100,7 +100,36 @@ def test_custom_potential_and_term_on_keep_straight():
 def test_shaping_needs_a_potential_and_the_reward_term():
     with pytest.raises(ModelError, match="potential"):
         RewardShapingWrapper(KeepStraightEnv())
-    env = RewardShapingWrapper(KeepStraightEnv(), potential=lambda x: 0.0, until=3)
+    env = RewardShapingWrapper(KeepStraightEnv(), potential=lambda x: 0.0, until=3, term="pass")
     env.reset(seed=0)
     with pytest.raises(ModelError, match="'pass'"):
         env.step(np.zeros(5))
+
+
+def test_without_a_term_the_shaping_is_added_to_the_reward_on_every_step():
+    """Ng et al.'s form: r + φ(s_t) − φ(s_{t−1}); the shaping sums to φ(s_T)."""
+
+    def phi(x):
+        return -float(x[0] ** 2 + x[1] ** 2)
+
+    plain, shaped = KeepStraightEnv(), RewardShapingWrapper(KeepStraightEnv(), potential=phi)
+    plain.reset(seed=3)
+    shaped.reset(seed=3)
+    rng = np.random.default_rng(3)
+    total = 0.0
+    for _ in range(26):
+        a = rng.uniform(0, 1, 5)
+        _, r, _, _, _ = plain.step(a)
+        _, rs, _, _, info = shaped.step(a)
+        assert rs == pytest.approx(r + info["shaping_reward"], rel=1e-12, abs=1e-12)
+        assert info["original_reward"] == r
+        total += info["shaping_reward"]
+    assert total == pytest.approx(phi(shaped.unwrapped.state), rel=1e-12)
+
+
+def test_the_station_declares_its_potential_step_and_term():
+    env = IntermediateStationEnv()
+    env.reset(seed=0)
+    x = env.state.copy()
+    assert env.shaping_potential(x) == env.station_reward(x)
+    assert (env.shaping_until, env.shaping_term) == (env.at, "pass")

@@ -68,7 +68,8 @@ class IntermediateStationEnv(ParticleWorldEnv):
 
     - r_goal = −‖p − p_goal‖² at every step;
     - r_pass = −1e4·‖(0.3, 0.3) − (p − p_goal)‖² on the step that reaches x_12 only, else 0
-      (`station_reward(x)` evaluates it on any state, for reward shaping);
+      (`station_reward(x)` evaluates it on any state; the env declares it as its
+      `shaping_potential`, shaped until `at`, replacing the term "pass");
     - r_control = −0.01·‖a‖² at every step.
 
     `info["reward_terms"]` holds `{"goal", "pass", "control"}`; the reward is their sum.
@@ -132,6 +133,18 @@ class IntermediateStationEnv(ParticleWorldEnv):
         self._task0 = intermediate_station(
             self.model, np.zeros(2), offset=self.offset, at=self.at, horizon=self.horizon
         ).linearize()
+
+    shaping_term = "pass"
+    """The reward term `RewardShapingWrapper` replaces (its declared-shaping contract)."""
+
+    @property
+    def shaping_until(self) -> int:
+        """The last shaped step: the station step `at` (shaping contract)."""
+        return self.at
+
+    def shaping_potential(self, x: Any) -> float:
+        """φ(x) = `station_reward(x)`, for `RewardShapingWrapper` (shaping contract)."""
+        return self.station_reward(x)
 
     def station_reward(self, x: Any) -> float:
         """r_pass(x) = −pass_weight·‖offset − (p − p_goal)‖² of any state `x` of this episode."""

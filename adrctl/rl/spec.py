@@ -1,0 +1,295 @@
+"""`RunSpec`: one experiment as a frozen value, read from a TOML (or JSON) file or built in code.
+
+A spec names the environment, the method, the seeds and episodes, and every setting of
+the method: the `DDPGConfig`, Stable-Baselines3 keyword arguments, the safety wrapper's
+options and the reward shaping. `adrctl train --config run.toml` reads one, `adrctl sweep`
+varies its fields, and every run folder keeps the resolved spec in ``config.json``.
+
+Example ``run.toml``::
+
+    env = "keep-straight"            # or a gymnasium id, or "my_pkg.tasks:Waypoint-v0"
+    method = "ddpg+adr"
+    seeds = "0-2"                    # or [0, 1, 2]
+    episodes = 300
+    imports = ["my_pkg.tasks"]       # imported in every worker (registers envs, methods)
+
+    [ddpg]
+    batch_size = 64
+    learning_starts = 1000           # [transitions]
+
+    [safety]                         # keyword arguments of ADRSafetyWrapper
+    solver = "daqp"
+
+Unknown keys, at the top level or inside a table, raise `ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import tomllib
+
+from adrctl.errors import ConfigError
+from adrctl.rl.ddpg import DDPGConfig
+
+TASKS: dict[str, str] = {
+    "keep-straight": "adrctl/KeepStraight-v0",
+    "intermediate-station": "adrctl/IntermediateStation-v0",
+}
+"""Task names of the paper and their gymnasium ids."""
+
+VARIANTS: tuple[str, ...] = ("openai", "mpe2")
+"""Particle physics variants of `adrctl.models.particle` (built-in tasks only)."""
+
+DEFAULT_CHECKPOINT_EVERY = 1000
+"""Episodes between checkpoints unless told otherwise."""
+
+
+def parse_seeds(text: str) -> list[int]:
+    """Parse "0-4", "0,2,5-7" or "3" into a sorted list of distinct non-negative seeds."""
+    seeds: set[int] = set()
+    parts = [p.strip() for p in str(text).split(",")]
+    if not any(parts):
+        raise ConfigError(f"seeds: expected e.g. '0-4' or '0,2,5-7', got {text!r}")
+    for part in parts:
+        if not part:
+            raise ConfigError(f"seeds: empty item in {text!r}")
+        lo_text, sep, hi_text = part.partition("-")
+        try:
+            lo = int(lo_text)
+            hi = int(hi_text) if sep else lo
+        except ValueError as exc:
+            raise ConfigError(
+                f"seeds: expected integers or ranges like '0-4', got {part!r} in {text!r}"
+            ) from exc
+        if lo < 0 or hi < lo:
+            raise ConfigError(f"seeds: expected a range 'a-b' with 0 <= a <= b, got {part!r}")
+        seeds.update(range(lo, hi + 1))
+    return sorted(seeds)
+
+
+def _seeds(value: Any) -> tuple[int, ...]:
+    if isinstance(value, str):
+        return tuple(parse_seeds(value))
+    if isinstance(value, bool):
+        raise ConfigError(f"seeds: expected an integer, a list or a text like '0-4', got {value!r}")
+    if isinstance(value, int):
+        value = [value]
+    try:
+        seeds = [int(s) for s in value]
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"seeds: expected a list of integers, got {value!r}") from exc
+    if not seeds or min(seeds) < 0 or any(isinstance(s, bool) for s in value):
+        raise ConfigError(f"seeds: expected one or more integers >= 0, got {value!r}")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds: expected distinct seeds, got {value!r}")
+    return tuple(seeds)
+
+
+def _positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{name}: expected an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _table(name: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{name}: expected a table of options, got {value!r}")
+    return {str(k): v for k, v in value.items()}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One experiment: environment, method, seeds, episodes and all the method's settings.
+
+    The dict fields are copied at construction; treat them as read-only.
+    """
+
+    env: str = "keep-straight"
+    """A task name ("keep-straight", "intermediate-station"), a registered gymnasium id,
+    or "module:EnvId" (the module is imported first, in every worker)."""
+    method: str = "ddpg"
+    """A registered method (`adrctl.rl.methods.METHODS`), e.g. "ddpg+adr" or "sb3-sac+adr"."""
+    seeds: tuple[int, ...] = (0,)
+    """Seeds; one run per seed."""
+    episodes: int = 100
+    """Episodes per run."""
+    variant: str = "openai"
+    """Particle physics variant of the built-in tasks ("openai" or "mpe2"); ignored otherwise."""
+    env_options: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of `gymnasium.make` (for the built-in tasks, besides `variant`)."""
+    imports: tuple[str, ...] = ()
+    """Modules imported before the env is made, in every process (registering envs, methods)."""
+    ddpg: DDPGConfig = field(default_factory=DDPGConfig)
+    """DDPG hyperparameters (methods "ddpg*")."""
+    sb3: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of the Stable-Baselines3 algorithm (methods "sb3-*")."""
+    safety: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of `ADRSafetyWrapper`, over the method's own (methods "*+adr*")."""
+    shaping: dict[str, Any] = field(default_factory=dict)
+    """Options of `RewardShapingWrapper` ("potential" as "module:function", "until", "term")."""
+    checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY
+    """Episodes between checkpoints (one is also written at the end)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.env, str) or not self.env:
+            raise ConfigError(f"env: expected a task name or gymnasium id, got {self.env!r}")
+        if not isinstance(self.method, str) or not self.method:
+            raise ConfigError(f"method: expected a method name, got {self.method!r}")
+        object.__setattr__(self, "seeds", _seeds(self.seeds))
+        object.__setattr__(self, "episodes", _positive_int("episodes", self.episodes))
+        object.__setattr__(
+            self, "checkpoint_every", _positive_int("checkpoint_every", self.checkpoint_every)
+        )
+        if self.variant not in VARIANTS:
+            raise ConfigError(
+                f"variant: expected one of {', '.join(VARIANTS)}, got {self.variant!r}"
+            )
+        imports = (self.imports,) if isinstance(self.imports, str) else self.imports
+        if not all(isinstance(m, str) and m for m in imports):
+            raise ConfigError(f"imports: expected a list of module names, got {self.imports!r}")
+        object.__setattr__(self, "imports", tuple(imports))
+        if not isinstance(self.ddpg, DDPGConfig):
+            raise ConfigError(f"ddpg: expected a DDPGConfig, got {self.ddpg!r}")
+        for name in ("env_options", "sb3", "safety", "shaping"):
+            object.__setattr__(self, name, _table(name, getattr(self, name)))
+
+    @property
+    def task(self) -> str:
+        """The env as written (a task name or gymnasium id): the first level of the run layout."""
+        return self.env
+
+    def replace(self, **changes: Any) -> RunSpec:
+        """A copy with `changes`; dotted names set one field of a table ("ddpg.tau", "safety.x")."""
+        return RunSpec.from_dict(_set_dotted(self.to_dict(), changes))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON- and TOML-compatible dict of every field (the resolved spec)."""
+        return {
+            "env": self.env,
+            "method": self.method,
+            "seeds": list(self.seeds),
+            "episodes": self.episodes,
+            "variant": self.variant,
+            "env_options": dict(self.env_options),
+            "imports": list(self.imports),
+            "ddpg": self.ddpg.to_dict(),
+            "sb3": dict(self.sb3),
+            "safety": dict(self.safety),
+            "shaping": dict(self.shaping),
+            "checkpoint_every": self.checkpoint_every,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, where: str = "spec") -> RunSpec:
+        """Build a spec from a dict such as a parsed TOML file; unknown keys raise `ConfigError`.
+
+        Args:
+            data: the fields; "task" is accepted for "env", and "ddpg" is a table of
+                `DDPGConfig` fields.
+            where: named in error messages (e.g. the file).
+        """
+        d = dict(data)
+        if "task" in d:
+            if "env" in d:
+                raise ConfigError(f"{where}: give 'env' or 'task', not both")
+            d["env"] = d.pop("task")
+        known = {f.name for f in dataclasses.fields(cls)}
+        for key in d:
+            if key not in known:
+                raise ConfigError(
+                    f"{where}: unknown key {key!r}; expected one of {', '.join(sorted(known))}"
+                )
+        if "ddpg" in d and not isinstance(d["ddpg"], DDPGConfig):
+            table = _table("ddpg", d["ddpg"])
+            fields = {f.name for f in dataclasses.fields(DDPGConfig)}
+            for key in table:
+                if key not in fields:
+                    raise ConfigError(
+                        f"{where}: unknown key 'ddpg.{key}'; expected one of "
+                        f"{', '.join(sorted(fields))}"
+                    )
+            d["ddpg"] = DDPGConfig.from_dict(table)
+        if "imports" in d and isinstance(d["imports"], list):
+            d["imports"] = tuple(d["imports"])
+        return cls(**d)
+
+
+def _set_dotted(base: dict[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
+    """`base` with `changes` applied; "a.b" sets key b of table a."""
+    out = json.loads(json.dumps(base))
+    for key, value in changes.items():
+        head, dot, tail = key.partition(".")
+        if not dot:
+            out[key] = value
+            continue
+        if head not in out or not isinstance(out[head], dict):
+            raise ConfigError(f"{key}: {head!r} is not a table of the spec")
+        out[head][tail] = value
+    return out
+
+
+def load_spec(path: str | os.PathLike[str], **overrides: Any) -> RunSpec:
+    """Read a `RunSpec` from a TOML file (or a JSON file such as a run's config.json spec).
+
+    Args:
+        path: the file.
+        overrides: fields that replace the file's (dotted names for table fields).
+    """
+    p = Path(path)
+    try:
+        if p.suffix.lower() == ".json":
+            data = json.loads(p.read_text())
+            data = data.get("spec", data)
+        else:
+            data = tomllib.loads(p.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{p}: cannot read a run spec: {exc}") from exc
+    return RunSpec.from_dict(_set_dotted(data, overrides), where=str(p))
+
+
+def import_modules(modules: Iterable[str]) -> None:
+    """Import each module (they register envs or methods); a missing one is a `ConfigError`."""
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except ImportError as exc:
+            raise ConfigError(f"imports: cannot import {name!r}: {exc}") from exc
+
+
+def env_id(env: str, imports: Iterable[str] = ()) -> str:
+    """The gymnasium id of a task name, a registered id or "module:EnvId" (module imported)."""
+    import_modules(imports)
+    if env in TASKS:
+        return TASKS[env]
+    module, colon, name = env.rpartition(":")
+    if colon:
+        import_modules([module])
+        env = name
+    if env in gym.registry:
+        return env
+    raise ConfigError(
+        f"env: expected one of {', '.join(TASKS)}, a registered gymnasium id or "
+        f"'module:EnvId', got {env!r}; if a module registers it, pass --import MODULE "
+        "(imports = [...] in a config file) or write it as 'module:EnvId'"
+    )
+
+
+__all__ = [
+    "DEFAULT_CHECKPOINT_EVERY",
+    "TASKS",
+    "VARIANTS",
+    "RunSpec",
+    "env_id",
+    "import_modules",
+    "load_spec",
+    "parse_seeds",
+]
