@@ -16,9 +16,10 @@ from collections.abc import Sequence
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("adrctl.commands.demo", "end-to-end run: model, plan, validation, training, plot"),
     "validate": ("adrctl.commands.validate", "compare ADR with constrained LQR and KKT"),
-    "train": ("adrctl.commands.train", "train DDPG, DDPG+ADR or DDPG+shaping"),
+    "train": ("adrctl.commands.train", "train a method on a task or your own env"),
     "plot": ("adrctl.commands.plot", "plot learning curves of runs (Figs. 5, 6)"),
     "reproduce": ("adrctl.commands.reproduce", "rerun the paper's experiments, table of claims"),
+    "sweep": ("adrctl.commands.sweep", "grid or sampled search of run specs on Ray Tune"),
     "bench": ("adrctl.bench", "speed of ADR against the alternatives, as ratios"),
 }
 

@@ -1,35 +1,40 @@
-"""`adrctl train`: run every (task, method, seed) and print one summary row per run."""
+"""`adrctl train`: run every (env, method, seed) of a spec and print one summary row per run.
+
+Options given on the command line override the `--config` file; without a file, `--env`
+and `--method` are needed. Several envs or methods (repeated, or comma lists) give one
+spec per pair.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 from adrctl.commands import report_error
-from adrctl.rl.experiment import (
+from adrctl.rl.experiment import RunSpec, run_specs
+from adrctl.rl.methods import METHODS
+from adrctl.rl.runs import find_runs, run_dir, summarize, summary_table
+from adrctl.rl.spec import (
     DEFAULT_CHECKPOINT_EVERY,
-    METHODS,
     TASKS,
     VARIANTS,
-    check_method,
-    env_id,
+    load_spec,
     parse_seeds,
-    run_many,
+    toml_value,
 )
-from adrctl.rl.runs import find_runs, run_dir, summarize, summary_table
 
 
-def _split_list(values: Sequence[str] | None, check: Callable[[str], object]) -> list[str]:
-    """Items of repeatable, comma-separated options, each passed to `check`, in order."""
+def _split(values: Sequence[str] | None) -> list[str]:
+    """Items of repeatable, comma-separated options, in order, without repeats."""
     out: list[str] = []
     for value in values or []:
         for item in value.split(","):
             item = item.strip()
             if item and item not in out:
-                check(item)
                 out.append(item)
     return out
 
@@ -41,61 +46,131 @@ def _seeds_type(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
+def parse_option(text: str) -> tuple[str, Any]:
+    """Parse "key=value"; the value is read as TOML (true, 1e-3, "text", [1, 2]), else text."""
+    key, eq, value = text.partition("=")
+    if not eq or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected key=value, got {text!r}")
+    return key.strip(), toml_value(value)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `adrctl train`."""
     parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="run spec file (TOML, or JSON); the options below override it (default: none)",
+    )
+    parser.add_argument(
+        "--env",
         "--task",
+        dest="env",
         action="append",
-        required=True,
-        help=f"task ({' | '.join(TASKS)}); repeatable or a comma list",
+        default=None,
+        help=f"env: {' | '.join(TASKS)}, a gymnasium id or module:EnvId; repeatable or a "
+        "comma list (required without --config)",
     )
     parser.add_argument(
         "--method",
         action="append",
-        required=True,
-        help=f"method ({' | '.join(METHODS)}); repeatable or a comma list",
+        default=None,
+        help=f"method: {' | '.join(METHODS)}; repeatable or a comma list "
+        "(required without --config)",
     )
     parser.add_argument(
-        "--seeds", type=_seeds_type, default=[0], help="seeds, e.g. 0-4 or 0,2,5-7 (default 0)"
+        "--import",
+        dest="imports",
+        action="append",
+        default=None,
+        metavar="MODULE",
+        help="module to import in every worker first (registers envs or methods); repeatable",
     )
-    parser.add_argument("--episodes", type=int, required=True, help="episodes per run")
-    parser.add_argument("--out", default="runs", help="output directory (default %(default)s)")
+    parser.add_argument(
+        "--seeds",
+        type=_seeds_type,
+        default=None,
+        help="seeds, e.g. 0-4 or 0,2,5-7 (default: the config's, else 0)",
+    )
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="episodes per run (required without --config)",
+    )
+    parser.add_argument(
+        "--safety-option",
+        type=parse_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="ADRSafetyWrapper option, e.g. lookahead=false; repeatable (default: none)",
+    )
+    parser.add_argument(
+        "--set",
+        type=parse_option,
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="any RunSpec field, dotted for tables: ddpg.batch_size=64, sb3.learning_rate=1e-3",
+    )
+    parser.add_argument("--out", default="runs", help="output directory (default: %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue from the checkpoints")
     parser.add_argument(
-        "--workers", type=int, default=2, help="parallel processes (default %(default)s)"
+        "--workers", type=int, default=2, help="parallel processes (default: %(default)s)"
     )
     parser.add_argument(
         "--variant",
         choices=VARIANTS,
-        default="openai",
-        help="particle physics (default %(default)s)",
+        default=None,
+        help="particle physics of the built-in tasks (default: the config's, else openai)",
     )
     parser.add_argument(
         "--checkpoint-every",
         type=int,
-        default=DEFAULT_CHECKPOINT_EVERY,
-        help="episodes between checkpoints (default %(default)s)",
+        default=None,
+        help=f"episodes between checkpoints (default: the config's, else "
+        f"{DEFAULT_CHECKPOINT_EVERY})",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
+def specs_from_args(args: argparse.Namespace) -> list[RunSpec]:
+    """The run specs an `adrctl train` command line asks for."""
+    overrides: dict[str, Any] = dict(args.set)
+    for name in ("seeds", "episodes", "variant", "checkpoint_every"):
+        value = getattr(args, name)
+        if value is not None:
+            overrides[name] = value
+    if args.imports:
+        overrides["imports"] = _split(args.imports)
+    for key, value in args.safety_option:
+        overrides[f"safety.{key}"] = value
+    envs, methods = _split(args.env), _split(args.method)
+    if args.config is not None:
+        base = load_spec(args.config)
+    else:
+        missing = [f"--{n}" for n, v in (("env", envs), ("method", methods)) if not v] + (
+            ["--episodes"] if args.episodes is None else []
+        )
+        if missing:
+            raise ValueError(f"expected {', '.join(missing)} (or --config FILE)")
+        base = RunSpec(env=envs[0], method=methods[0])
+    base = base.replace(**overrides) if overrides else base
+    return [
+        base.replace(env=e, method=m)
+        for e in (envs or [base.env])
+        for m in (methods or [base.method])
+    ]
+
+
 def command(args: argparse.Namespace) -> int:
     """Run `adrctl train`; print one summary row per run. Returns the exit code."""
     try:
-        tasks = _split_list(args.task, env_id)
-        methods = _split_list(args.method, check_method)
-        dirs = run_many(
-            tasks,
-            methods,
-            args.seeds,
-            args.episodes,
-            args.out,
-            workers=args.workers,
-            resume=args.resume,
-            checkpoint_every=args.checkpoint_every,
-            variant=args.variant,
-            progress=not args.no_progress,
+        specs = specs_from_args(args)
+        dirs = run_specs(
+            specs, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress
         )
     except (ValueError, OSError) as exc:  # bad input (values, --out): nothing ran
         report_error("train", exc)

@@ -382,8 +382,12 @@ class SB3Learner:
 
     def restore(self, directory: Path, payload: dict[str, Any]) -> None:
         """Load model and buffer, restore the RNGs, and redo the reset that followed."""
+        from stable_baselines3.common.vec_env import DummyVecEnv
+
         self.model = self.cls.load(directory / payload["model_file"], env=None, device="cpu")
         self.model.load_replay_buffer(directory / payload["buffer_file"])
+        # A fresh vector env: the first one holds the seed for its first reset.
+        self.venv = DummyVecEnv([lambda: self.recorder])
         self.model.set_env(self.venv, force_reset=True)
         torch.set_rng_state(payload["torch_rng"])
         state = payload["numpy_rng"]

@@ -29,12 +29,18 @@ import dataclasses
 import importlib
 import json
 import os
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
 import tomllib
 
 from adrctl.errors import ConfigError
@@ -237,6 +243,22 @@ def _set_dotted(base: dict[str, Any], changes: Mapping[str, Any]) -> dict[str, A
     return out
 
 
+def read_toml(path: Path) -> dict[str, Any]:
+    """The parsed TOML file (`tomllib`); an unreadable or malformed file is a `ConfigError`."""
+    try:
+        return tomllib.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read the file: {exc}") from exc
+
+
+def toml_value(text: str) -> Any:
+    """`text` read as a TOML value (true, 1e-3, "a", [1, 2]); text that is none is kept as is."""
+    try:
+        return tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text.strip()
+
+
 def load_spec(path: str | os.PathLike[str], **overrides: Any) -> RunSpec:
     """Read a `RunSpec` from a TOML file (or a JSON file such as a run's config.json spec).
 
@@ -245,14 +267,14 @@ def load_spec(path: str | os.PathLike[str], **overrides: Any) -> RunSpec:
         overrides: fields that replace the file's (dotted names for table fields).
     """
     p = Path(path)
-    try:
-        if p.suffix.lower() == ".json":
+    if p.suffix.lower() == ".json":
+        try:
             data = json.loads(p.read_text())
-            data = data.get("spec", data)
-        else:
-            data = tomllib.loads(p.read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{p}: cannot read a run spec: {exc}") from exc
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{p}: cannot read the file: {exc}") from exc
+        data = data.get("spec", data)
+    else:
+        data = read_toml(p)
     return RunSpec.from_dict(_set_dotted(data, overrides), where=str(p))
 
 
@@ -292,4 +314,6 @@ __all__ = [
     "import_modules",
     "load_spec",
     "parse_seeds",
+    "read_toml",
+    "toml_value",
 ]

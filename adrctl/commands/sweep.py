@@ -1,0 +1,66 @@
+"""`adrctl sweep`: a grid or sampled search over RunSpec fields on Ray Tune, then a summary."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+from adrctl.commands import report_error
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `adrctl sweep`."""
+    parser.add_argument("file", type=Path, help="sweep file (TOML: [base], [grid], [sample])")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="sweep folder (default: sweeps/<file name>)"
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster to join: auto or ray://host:port (default: start a local Ray)",
+    )
+    parser.add_argument(
+        "--num-cpus", type=int, default=2, help="CPUs of the local Ray (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="restore the interrupted sweep in --out"
+    )
+    parser.add_argument("--no-plot", action="store_true", help="skip sweep.png")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def command(args: argparse.Namespace) -> int:
+    """Run `adrctl sweep`; print the per-config table. Exit 0 done, 1 incomplete, 2 bad input."""
+    try:
+        from adrctl.rl.sweep import load_sweep, run_sweep
+
+        sweep = load_sweep(args.file)
+        out = args.out or Path("sweeps") / args.file.stem
+        result = run_sweep(
+            sweep,
+            out,
+            address=args.address,
+            resume=args.resume,
+            num_cpus=args.num_cpus,
+            plot=not args.no_plot,
+        )
+    except ImportError as exc:  # Ray is an optional extra
+        report_error("sweep", exc)
+        return 2
+    except (ValueError, OSError) as exc:
+        report_error("sweep", exc)
+        return 2
+    if args.json:
+        print(json.dumps([dataclasses.asdict(c) for c in result.configs], indent=2))
+    else:
+        print(result.summary_path.read_text(), end="")
+        extra = f"; figure: {result.figure}" if result.figure else ""
+        print(f"\nsweep in {result.out_dir}; table: {result.summary_path}{extra}")
+    if not result.complete:
+        report_error(
+            "sweep", RuntimeError(f"incomplete; continue with: adrctl sweep {args.file} --resume")
+        )
+        return 1
+    return 0

@@ -1,0 +1,421 @@
+"""Sweeps on Ray Tune: a grid or sampled search over any `RunSpec` field, seeds included.
+
+A sweep file (TOML)::
+
+    name = "lr-sweep"                 # optional; the Tune experiment name
+    num_samples = 1                   # repeats of the grid, for sampled fields
+    max_concurrent = 2                # optional; trials at a time
+    cpus_per_trial = 1
+
+    [base]                            # a RunSpec (see adrctl.rl.spec); its seeds are a grid axis
+    env = "keep-straight"
+    method = "ddpg+adr"
+    seeds = [0, 1]
+    episodes = 200
+
+    [grid]                            # every combination is a config
+    method = ["ddpg", "ddpg+adr"]
+    "ddpg.actor_lr" = [1e-2, 1e-3]
+
+    [sample]                          # drawn once per sample (num_samples)
+    "ddpg.tau" = { loguniform = [0.001, 0.05] }   # or uniform, randint, choice
+
+One Tune trial is one (config, seed). It writes the usual run folder under
+``out_dir/runs/<config tag>/`` (`adrctl.rl.runs`) and reports every episode to Tune
+(``episode``, ``return``, ``violation_sum``, ``max_violation``). A trial always resumes
+its run folder, so a sweep interrupted and restored with Tune's restore finishes with the
+runs an uninterrupted sweep gives. At the end, `summarize_sweep` gives the median and
+quartiles across seeds per config, written to ``summary.md`` and ``summary.json``, and
+``sweep.png`` plots the learning curves grouped by config.
+
+Ray is an optional extra (``pip install "adrctl[sweep]"``): this module imports it only
+when a sweep runs. Environments must be importable in Ray's workers: give them as
+"module:EnvId" or list their modules in ``base.imports`` (on a cluster, installed on
+every node).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import statistics
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from adrctl.errors import ConfigError
+from adrctl.rl.runs import RunSummary, find_runs, summarize
+from adrctl.rl.spec import RunSpec, read_toml
+
+INSTALL_HINT = 'Ray Tune is not installed; pip install "adrctl[sweep]"'
+"""The one line shown when a sweep is asked for without Ray."""
+
+SAMPLERS: tuple[str, ...] = ("uniform", "loguniform", "randint", "choice")
+"""Distributions of the ``[sample]`` table."""
+
+_TOP_KEYS = ("name", "num_samples", "max_concurrent", "cpus_per_trial", "base", "grid", "sample")
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A sweep: a base `RunSpec`, grid axes, sampled fields, and Tune settings."""
+
+    base: RunSpec
+    """The spec every trial starts from; its `seeds` are one more grid axis."""
+    grid: dict[str, list[Any]] = field(default_factory=dict)
+    """Field (dotted for table fields, e.g. "ddpg.tau") -> the values of the grid."""
+    sample: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Field -> one distribution, e.g. ``{"loguniform": [1e-4, 1e-2]}``."""
+    name: str = "sweep"
+    """Tune experiment name (a folder under ``out_dir/tune``)."""
+    num_samples: int = 1
+    """Repeats of the grid (each draws the sampled fields anew)."""
+    max_concurrent: int | None = None
+    """Trials at a time; None: as many as the CPUs allow."""
+    cpus_per_trial: float = 1.0
+    """CPUs Tune reserves per trial."""
+
+    def __post_init__(self) -> None:
+        for key, values in self.grid.items():
+            if not isinstance(values, list) or not values:
+                raise ConfigError(
+                    f"grid.{key}: expected a non-empty list of values, got {values!r}"
+                )
+            if key in ("seeds", "seed"):
+                raise ConfigError(f"grid.{key}: seeds come from base.seeds")
+        for key, dist in self.sample.items():
+            if not isinstance(dist, Mapping) or len(dist) != 1 or next(iter(dist)) not in SAMPLERS:
+                raise ConfigError(
+                    f"sample.{key}: expected one of {{{', '.join(SAMPLERS)} = [...]}}, got {dist!r}"
+                )
+        both = set(self.grid) & set(self.sample)
+        if both:
+            raise ConfigError(f"grid and sample: {', '.join(sorted(both))} given in both")
+        for key in [*self.grid, *self.sample]:  # every field must exist in a RunSpec
+            example = self.grid[key][0] if key in self.grid else _example(self.sample[key])
+            self.base.replace(**{key: example})
+        if isinstance(self.num_samples, bool) or int(self.num_samples) < 1:
+            raise ConfigError(f"num_samples: expected an integer >= 1, got {self.num_samples!r}")
+        if self.max_concurrent is not None and int(self.max_concurrent) < 1:
+            raise ConfigError(
+                f"max_concurrent: expected an integer >= 1, got {self.max_concurrent!r}"
+            )
+        if not float(self.cpus_per_trial) > 0:
+            raise ConfigError(f"cpus_per_trial: expected > 0, got {self.cpus_per_trial!r}")
+
+
+def _example(dist: Mapping[str, Any]) -> Any:
+    kind, args = next(iter(dist.items()))
+    if not isinstance(args, list) or not args:
+        raise ConfigError(f"sample: {kind} expects a list, got {args!r}")
+    return args[0]
+
+
+def load_sweep(path: str | os.PathLike[str]) -> SweepSpec:
+    """Read a `SweepSpec` from a TOML file; unknown keys raise `ConfigError` naming them."""
+    p = Path(path)
+    data = read_toml(p)
+    for key in data:
+        if key not in _TOP_KEYS:
+            raise ConfigError(f"{p}: unknown key {key!r}; expected one of {', '.join(_TOP_KEYS)}")
+    if "base" not in data:
+        raise ConfigError(f"{p}: expected a [base] table (a run spec)")
+    base = RunSpec.from_dict(data["base"], where=f"{p} [base]")
+    return SweepSpec(
+        base=base,
+        grid=dict(data.get("grid", {})),
+        sample=dict(data.get("sample", {})),
+        name=str(data.get("name", p.stem)),
+        num_samples=int(data.get("num_samples", 1)),
+        max_concurrent=data.get("max_concurrent"),
+        cpus_per_trial=float(data.get("cpus_per_trial", 1.0)),
+    )
+
+
+def config_tag(overrides: Mapping[str, Any]) -> str:
+    """A folder name for one config: "key=value,..." (sorted), or a hash when too long."""
+    if not overrides:
+        return "base"
+    text = ",".join(f"{k}={_short(v)}" for k, v in sorted(overrides.items()))
+    text = text.replace("/", "_").replace(":", "_").replace(" ", "")
+    if len(text) > 100:
+        digest = hashlib.sha1(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:10]
+        return f"config-{digest}"
+    return text
+
+
+def _short(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+        from ray import tune  # noqa: F401
+    except ImportError as exc:
+        raise ImportError(INSTALL_HINT) from exc
+    return ray
+
+
+def _param_space(sweep: SweepSpec) -> dict[str, Any]:
+    from ray import tune
+
+    overrides: dict[str, Any] = {k: tune.grid_search(v) for k, v in sweep.grid.items()}
+    for key, dist in sweep.sample.items():
+        kind, args = next(iter(dist.items()))
+        overrides[key] = (
+            getattr(tune, kind)(args) if kind == "choice" else getattr(tune, kind)(*args)
+        )
+    return {"overrides": overrides, "seed": tune.grid_search(list(sweep.base.seeds))}
+
+
+def _trial(config: dict[str, Any]) -> None:
+    """One Tune trial: one run folder of (config, seed), every episode reported to Tune."""
+    from ray import tune
+
+    from adrctl.rl.experiment import run_spec
+
+    base = RunSpec.from_dict(config["base"])
+    overrides = dict(config["overrides"])
+    seed = int(config["seed"])
+    spec = base.replace(**overrides, seeds=[seed])
+    out = Path(config["out_dir"]) / "runs" / config_tag(overrides)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / f"overrides.json.{seed}.tmp"  # one writer per seed; same content for all
+    tmp.write_text(json.dumps(overrides, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, out / "overrides.json")
+
+    def report(episode: int, stats: Any) -> None:
+        tune.report(
+            {
+                "episode": episode,
+                "return": stats.episode_return,
+                "violation_sum": stats.violation_sum,
+                "max_violation": stats.max_violation,
+            }
+        )
+
+    run_spec(spec, seed, out, resume=True, progress=False, on_episode=report)
+
+
+@dataclass(frozen=True)
+class ConfigSummary:
+    """One config of a sweep across its seeds: median and quartiles of the run summaries."""
+
+    tag: str
+    """The config's folder under ``runs/``."""
+    overrides: dict[str, Any]
+    """The fields this config sets over the base spec."""
+    seeds: tuple[int, ...]
+    """Seeds found."""
+    final_return: tuple[float, float, float]
+    """(25 %, median, 75 %) across seeds of the mean return over the last 10 % of episodes."""
+    mean_return: tuple[float, float, float]
+    """(25 %, median, 75 %) across seeds of the mean return over all episodes."""
+    mean_violation: tuple[float, float, float]
+    """(25 %, median, 75 %) across seeds of the mean per-episode violation sum."""
+    max_violation: float
+    """Largest per-episode violation sum over all seeds."""
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """What `run_sweep` leaves: per-config summaries and the files written."""
+
+    configs: list[ConfigSummary]
+    complete: bool
+    """False when Tune stopped before every trial finished (resume with ``resume=True``)."""
+    out_dir: Path
+    summary_path: Path
+    figure: Path | None
+
+
+def _quartiles(values: Sequence[float]) -> tuple[float, float, float]:
+    v = sorted(values)
+    if len(v) == 1:
+        return (v[0], v[0], v[0])
+    q = statistics.quantiles(v, n=4, method="inclusive")
+    return (q[0], statistics.median(v), q[2])
+
+
+def summarize_sweep(out_dir: str | os.PathLike[str]) -> list[ConfigSummary]:
+    """Median and quartiles across seeds per config, from the run folders under ``runs/``."""
+    root = Path(out_dir) / "runs"
+    if not root.is_dir():
+        raise FileNotFoundError(f"out_dir: expected a sweep folder with runs/, got {out_dir}")
+    configs = []
+    for tag_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+        logs = find_runs(tag_dir)
+        if not logs:
+            continue
+        by_seed: dict[int, RunSummary] = {}
+        for log in logs:
+            if log.seed in by_seed:
+                raise ConfigError(f"{tag_dir}: seed {log.seed} appears twice")
+            by_seed[log.seed] = summarize(log)
+        overrides_path = tag_dir / "overrides.json"
+        overrides = json.loads(overrides_path.read_text()) if overrides_path.exists() else {}
+        sums = [by_seed[s] for s in sorted(by_seed)]
+        configs.append(
+            ConfigSummary(
+                tag=tag_dir.name,
+                overrides=overrides,
+                seeds=tuple(sorted(by_seed)),
+                final_return=_quartiles([s.final_return for s in sums]),
+                mean_return=_quartiles([s.mean_return for s in sums]),
+                mean_violation=_quartiles([s.mean_violation for s in sums]),
+                max_violation=max(s.max_violation for s in sums),
+            )
+        )
+    return configs
+
+
+def sweep_markdown(configs: Sequence[ConfigSummary]) -> str:
+    """The per-config summary as a markdown table."""
+    lines = [
+        "| config | seeds | return, last 10 % (median [25 %, 75 %]) | return, all | "
+        "violation per episode, mean | max violation |",
+        "|---|---:|---|---|---|---:|",
+    ]
+
+    def fmt(q: tuple[float, float, float], spec: str) -> str:
+        return f"{q[1]:{spec}} [{q[0]:{spec}}, {q[2]:{spec}}]"
+
+    for c in configs:
+        lines.append(
+            f"| {c.tag} | {len(c.seeds)} | {fmt(c.final_return, '.4g')} | "
+            f"{fmt(c.mean_return, '.4g')} | {fmt(c.mean_violation, '.3g')} | "
+            f"{c.max_violation:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run_sweep(
+    sweep: SweepSpec,
+    out_dir: str | os.PathLike[str],
+    *,
+    address: str | None = None,
+    resume: bool = False,
+    num_cpus: int | None = 2,
+    object_store_memory: int = 80 * 1024**2,
+    plot: bool = True,
+) -> SweepResult:
+    """Run the sweep on Ray Tune, then summarize it across seeds and plot it.
+
+    Args:
+        sweep: the sweep.
+        out_dir: sweep folder: ``runs/`` (run folders), ``tune/`` (Tune's state),
+            ``summary.md``, ``summary.json``, ``sweep.png``.
+        address: None starts a local Ray instance; "auto" or "ray://host:port" joins a
+            running cluster (then `num_cpus` and `object_store_memory` are the cluster's).
+        resume: restore the interrupted Tune experiment in `out_dir` (finished trials are
+            kept, unfinished and errored ones continue from their run folders).
+        num_cpus: CPUs of the local instance.
+        object_store_memory: object store of the local instance [bytes].
+        plot: write ``sweep.png``.
+
+    Raises:
+        ImportError: Ray Tune is not installed (the message says how to install it).
+    """
+    ray = _import_ray()
+    from ray import tune
+
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    storage = out / "tune"
+    experiment = storage / sweep.name
+    started_here = False
+    if not ray.is_initialized():
+        if address is None:
+            ray.init(
+                num_cpus=num_cpus,
+                include_dashboard=False,
+                object_store_memory=object_store_memory,
+                configure_logging=False,
+                log_to_driver=False,
+            )
+        else:
+            ray.init(address=address, configure_logging=False, log_to_driver=False)
+        started_here = True
+    try:
+        trainable = tune.with_resources(_trial, {"cpu": float(sweep.cpus_per_trial)})
+        if resume and tune.Tuner.can_restore(str(experiment)):
+            tuner = tune.Tuner.restore(
+                str(experiment), trainable, resume_unfinished=True, resume_errored=True
+            )
+        else:
+            if experiment.exists() and not resume:
+                raise FileExistsError(
+                    f"{experiment} already holds a sweep; pass resume=True (--resume) to "
+                    "continue it or choose another out_dir"
+                )
+            space = _param_space(sweep)
+            space["base"] = sweep.base.to_dict()
+            space["out_dir"] = str(out)
+            tuner = tune.Tuner(
+                trainable,
+                param_space=space,
+                tune_config=tune.TuneConfig(
+                    num_samples=sweep.num_samples,
+                    max_concurrent_trials=sweep.max_concurrent,
+                    trial_dirname_creator=lambda trial: f"trial-{trial.trial_id}",
+                    reuse_actors=True,
+                ),
+                run_config=tune.RunConfig(name=sweep.name, storage_path=str(storage), verbose=0),
+            )
+        grid = tuner.fit()
+        errors = [grid[i].error for i in range(len(grid)) if grid[i].error is not None]
+    finally:
+        if started_here:
+            ray.shutdown()
+    complete = not errors and _finished_runs(out) == _trial_count(sweep)
+    configs = summarize_sweep(out) if (out / "runs").is_dir() else []
+    markdown = sweep_markdown(configs)
+    summary_path = out / "summary.md"
+    summary_path.write_text(markdown)
+    (out / "summary.json").write_text(
+        json.dumps([dataclasses.asdict(c) for c in configs], indent=2) + "\n"
+    )
+    figure = None
+    if plot and configs:
+        from adrctl.rl.plots import plot_runs
+
+        figure = plot_runs(out / "runs", out / "sweep.png")
+    return SweepResult(configs, complete, out, summary_path, figure)
+
+
+def _trial_count(sweep: SweepSpec) -> int:
+    return (
+        sweep.num_samples * len(sweep.base.seeds) * math.prod(len(v) for v in sweep.grid.values())
+    )
+
+
+def _finished_runs(out: Path) -> int:
+    """Run folders under ``out/runs`` that logged all the episodes of their spec."""
+    count = 0
+    for config_path in (out / "runs").glob("**/seed*/config.json"):
+        episodes = int(json.loads(config_path.read_text())["spec"]["episodes"])
+        with open(config_path.parent / "progress.csv", "rb") as f:
+            rows = f.read().count(b"\n") - 1
+        count += rows >= episodes
+    return count
+
+
+__all__ = [
+    "INSTALL_HINT",
+    "SAMPLERS",
+    "ConfigSummary",
+    "SweepResult",
+    "SweepSpec",
+    "config_tag",
+    "load_sweep",
+    "run_sweep",
+    "summarize_sweep",
+    "sweep_markdown",
+]
