@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plot": ("adrctl.commands.plot", "plot learning curves of runs (Figs. 5, 6)"),
     "reproduce": ("adrctl.commands.reproduce", "rerun the paper's experiments, table of claims"),
     "sweep": ("adrctl.commands.sweep", "grid or sampled search of run specs on Ray Tune"),
-    "bench": ("adrctl.bench", "speed of ADR against the alternatives, as ratios"),
+    "bench": ("adrctl.commands.bench", "speed of ADR against the alternatives, as ratios"),
 }
 
 
