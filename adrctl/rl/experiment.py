@@ -45,7 +45,7 @@ from adrctl.rl.methods import (
     warn_if_no_updates,
 )
 from adrctl.rl.methods import make_env as make_spec_env
-from adrctl.rl.runs import CSV_COLUMNS, run_dir, truncate_progress
+from adrctl.rl.runs import CSV_COLUMNS, run_dir, setup_of, truncate_progress
 from adrctl.rl.spec import (
     DEFAULT_CHECKPOINT_EVERY,
     TASKS,
@@ -89,11 +89,8 @@ def run_config(spec: RunSpec, seed: int) -> dict[str, Any]:
 
 
 def same_setup(config: dict[str, Any]) -> dict[str, Any]:
-    """A run config without what may change on resume (episodes, checkpoint interval)."""
-    spec = {
-        k: v for k, v in config.get("spec", {}).items() if k not in ("episodes", "checkpoint_every")
-    }
-    return {**config, "spec": spec}
+    """A run config without what may change on resume (`adrctl.rl.runs.setup_of`, and the seed)."""
+    return {"seed": config.get("seed"), **setup_of(config)}
 
 
 def _write_config(directory: Path, meta: dict[str, Any]) -> None:

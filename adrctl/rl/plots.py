@@ -1,19 +1,30 @@
 """Learning curves like Figs. 5 and 6 of the paper: reward and constraint violation.
 
-For each task: a reward panel and a violation panel (log scale), one line per method:
-the median over seeds with a 25-75 % band. Each seed's curve is first smoothed with a
-trailing moving average of `smooth` episodes (the paper plots "the mean of accumulated
-return in a certain number of episodes"). A log axis cannot show 0, so violations below
-`VIOLATION_FLOOR` (exact zeros, e.g. episodes without a constrained step) are drawn at
-the floor, marked by a dotted line: the paper's "0 violated constraint" line.
-Figures are drawn on the Agg canvas without pyplot (no window, no backend switch).
+For each task: a reward panel and a violation panel (log scale), one line per *setup*:
+runs whose resolved configs (config.json, `adrctl.rl.runs.setup_of`) agree but for the
+seed are pooled; two learning rates of one method are two lines, labelled by what differs.
+A setup that holds the same seed twice is refused (`ConfigError` naming the folders). The
+line is the median over seeds, and the 25-75 % band is drawn only with 2 seeds or more;
+the legend says "n seeds", the title says what is drawn. Each seed's curve is first
+smoothed with a trailing moving average of `smooth` episodes (the paper plots "the mean of
+accumulated return in a certain number of episodes"). A log axis cannot show 0, so
+violations below `VIOLATION_FLOOR` (exact zeros) are drawn at the floor, marked by a dotted
+line: the paper's "0 violated constraint" line.
+
+The reward axis is linear, or symlog (linear near 0, logarithmic beyond) when one setup's
+curve would be flattened by another's: by default ("auto") when the ranges of the median
+curves differ by more than `SYMLOG_RATIO`. Figures are drawn on the Agg canvas without
+pyplot, with a constrained layout (no clipped titles), to PNG, PDF or SVG.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -25,8 +36,26 @@ from adrctl.rl.runs import RunLog, find_runs
 VIOLATION_FLOOR = 1e-18
 """Violations below this (exact zeros included) are drawn at it on the log axis."""
 
-METHOD_COLORS = {"ddpg": "tab:blue", "ddpg+adr": "tab:red", "ddpg+shaping": "tab:green"}
-METHOD_LABELS = {"ddpg": "DDPG", "ddpg+adr": "DDPG+ADR", "ddpg+shaping": "DDPG+shaping"}
+METHOD_COLORS = {
+    "ddpg": "tab:blue",
+    "ddpg+adr": "tab:red",
+    "ddpg+adr-onestep": "tab:orange",
+    "ddpg+shaping": "tab:green",
+    "sb3-td3": "tab:purple",
+    "sb3-td3+adr": "tab:pink",
+    "sb3-sac": "tab:brown",
+    "sb3-sac+adr": "tab:olive",
+}
+METHOD_LABELS = {
+    "ddpg": "DDPG",
+    "ddpg+adr": "DDPG+ADR",
+    "ddpg+adr-onestep": "DDPG+ADR one-step",
+    "ddpg+shaping": "DDPG+shaping",
+    "sb3-td3": "TD3",
+    "sb3-td3+adr": "TD3+ADR",
+    "sb3-sac": "SAC",
+    "sb3-sac+adr": "SAC+ADR",
+}
 
 
 def smooth_curve(values: np.ndarray, window: int) -> np.ndarray:
@@ -54,9 +83,89 @@ def seed_quantiles(curves: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray
     return q50, q25, q75
 
 
+FORMATS: tuple[str, ...] = (".png", ".pdf", ".svg")
+"""Output formats of `plot_runs`, by file suffix."""
+
+SYMLOG_RATIO = 50.0
+"""``reward_scale="auto"`` uses symlog when the largest range of a median reward curve
+exceeds the smallest by this factor (the smaller curve would span < 2 % of the axis)."""
+
+RewardScale = Literal["auto", "linear", "symlog"]
+
+
 def _auto_window(logs: Sequence[RunLog]) -> int:
     n = max(len(log.returns) for log in logs)
     return max(1, n // 50)
+
+
+@dataclass(frozen=True)
+class SetupGroup:
+    """Runs of one task whose setups agree but for the seed."""
+
+    task: str
+    method: str
+    runs: tuple[RunLog, ...]
+    label: str
+    """Legend text: method, what sets this setup apart from others of the method, seeds."""
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, str]:
+    out: dict[str, str] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = json.dumps(v, default=str)
+    return out
+
+
+def group_runs(logs: Sequence[RunLog]) -> list[SetupGroup]:
+    """Group runs by (task, setup); label each; refuse a seed that appears twice in a group.
+
+    Raises:
+        ConfigError: two runs of one setup share a seed (the message names both folders).
+    """
+    by_key: dict[str, list[RunLog]] = {}
+    for log in logs:
+        by_key.setdefault(log.setup_key, []).append(log)
+    groups: list[tuple[str, str, list[RunLog], dict[str, str]]] = []
+    for runs in by_key.values():
+        runs.sort(key=lambda r: r.seed)
+        seen: dict[int, RunLog] = {}
+        for r in runs:
+            if r.seed in seen:
+                raise ConfigError(
+                    f"runs: seed {r.seed} appears twice in one setup of {r.task}/{r.method}: "
+                    f"{seen[r.seed].directory} and {r.directory}; move one away or plot the "
+                    "folders separately"
+                )
+            seen[r.seed] = r
+        groups.append((runs[0].task, runs[0].method, runs, _flat(runs[0].setup)))
+    out = []
+    for task, method, runs, flat in groups:
+        others = [g[3] for g in groups if g[0] == task and g[1] == method and g[3] is not flat]
+        differ = sorted(
+            k for k in set(flat).union(*others) if any(o.get(k) != flat.get(k) for o in others)
+        )
+        detail = ", ".join(f"{k.removeprefix('spec.')}={flat.get(k, '-')}" for k in differ)
+        n = len(runs)
+        name = METHOD_LABELS.get(method, method) + (f" [{detail}]" if detail else "")
+        label = f"{name} ({n} seed{'s' if n != 1 else ''})"
+        out.append(SetupGroup(task, method, tuple(runs), label))
+    out.sort(key=lambda g: (g.task, _method_order(g.method), g.label))
+    return out
+
+
+def _use_symlog(curves: Sequence[np.ndarray]) -> bool:
+    ranges = [float(np.nanmax(c) - np.nanmin(c)) for c in curves if c.size]
+    ranges = [r for r in ranges if r > 0]
+    return len(ranges) >= 2 and max(ranges) > SYMLOG_RATIO * min(ranges)
+
+
+def _linthresh(curves: Sequence[np.ndarray]) -> float:
+    typical = [float(np.nanmedian(np.abs(c))) for c in curves if c.size]
+    smallest = min([t for t in typical if t > 0], default=1.0)
+    return float(10.0 ** np.floor(np.log10(smallest)))
 
 
 def make_figure(
@@ -64,13 +173,17 @@ def make_figure(
     *,
     task: str | None = None,
     smooth: int | None = None,
+    reward_scale: RewardScale = "auto",
 ) -> Figure:
     """Build the figure of `plot_runs` and return it (for inspection or further edits).
 
     Args:
-        runs_dir: a run layout ``<task>/<method>/seed<k>/progress.csv`` or one task of it.
+        runs_dir: a run layout ``<task>/<method>/seed<k>/progress.csv`` (any depth) or one
+            task of it.
         task: the task to plot; None plots every task found, one row of panels each.
         smooth: moving-average window [episodes]; None: 1/50 of the longest run.
+        reward_scale: "linear", "symlog", or "auto" (symlog when one curve would hide
+            another, see `SYMLOG_RATIO`).
 
     Returns:
         A figure with two axes per task, (reward, violation), in row order.
@@ -83,45 +196,64 @@ def make_figure(
         raise FileNotFoundError(f"runs_dir: no progress.csv found under {runs_dir}{where}")
     if smooth is not None and (int(smooth) != smooth or smooth < 1):
         raise ConfigError(f"smooth: expected an integer >= 1 or None, got {smooth!r}")
-    tasks = sorted({log.task for log in logs})
+    if reward_scale not in ("auto", "linear", "symlog"):
+        raise ConfigError(
+            f"reward_scale: expected 'auto', 'linear' or 'symlog', got {reward_scale!r}"
+        )
+    groups = group_runs(logs)
+    tasks = sorted({g.task for g in groups})
     window = _auto_window(logs) if smooth is None else int(smooth)
 
     # A bare Figure on the Agg canvas: no pyplot, no global backend switch, no window.
-    fig = Figure(figsize=(11, 3.6 * len(tasks)))
+    fig = Figure(figsize=(11, 3.8 * len(tasks) + 0.4), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(tasks), 2, squeeze=False)
+    counts = sorted({len(g.runs) for g in groups})
     for row, t in enumerate(tasks):
         ax_r, ax_v = axes[row]
-        task_logs = [log for log in logs if log.task == t]
-        methods = sorted({log.method for log in task_logs}, key=_method_order)
-        for method in methods:
-            runs = sorted((log for log in task_logs if log.method == method), key=lambda x: x.seed)
-            color = METHOD_COLORS.get(method)
-            label = f"{METHOD_LABELS.get(method, method)} ({len(runs)} seeds)"
-            rewards = [smooth_curve(r.returns, window) for r in runs]
+        medians = []
+        for g in (g for g in groups if g.task == t):
+            color = METHOD_COLORS.get(g.method) if _one_per_method(groups, g) else None
+            rewards = [smooth_curve(r.returns, window) for r in g.runs]
             med, lo, hi = seed_quantiles(rewards)
+            medians.append(med)
             x = np.arange(1, len(med) + 1)
-            (line,) = ax_r.plot(x, med, color=color, label=label, lw=1.2)
-            ax_r.fill_between(x, lo, hi, color=line.get_color(), alpha=0.25, lw=0)
+            (line,) = ax_r.plot(x, med, color=color, label=g.label, lw=1.2)
             viols = [
-                np.maximum(smooth_curve(r.violation_sum, window), VIOLATION_FLOOR) for r in runs
+                np.maximum(smooth_curve(r.violation_sum, window), VIOLATION_FLOOR) for r in g.runs
             ]
-            med, lo, hi = seed_quantiles(viols)
-            ax_v.plot(x, med, color=line.get_color(), label=label, lw=1.2)
-            ax_v.fill_between(x, lo, hi, color=line.get_color(), alpha=0.25, lw=0)
+            vmed, vlo, vhi = seed_quantiles(viols)
+            ax_v.plot(x, vmed, color=line.get_color(), label=g.label, lw=1.2)
+            if len(g.runs) >= 2:
+                ax_r.fill_between(x, lo, hi, color=line.get_color(), alpha=0.25, lw=0)
+                ax_v.fill_between(x, vlo, vhi, color=line.get_color(), alpha=0.25, lw=0)
+        symlog = reward_scale == "symlog" or (reward_scale == "auto" and _use_symlog(medians))
+        if symlog:
+            ax_r.set_yscale("symlog", linthresh=_linthresh(medians))
         ax_v.axhline(VIOLATION_FLOOR, color="tab:green", ls=":", lw=1.0, label="_floor")
         ax_v.set_yscale("log")
-        ax_r.set_title(f"{t}: reward")
+        ax_r.set_title(f"{t}: reward" + (" (symlog axis)" if symlog else ""))
         ax_v.set_title(f"{t}: violated constraint (0 at {VIOLATION_FLOOR:g})")
         ax_r.set_ylabel(f"episode return (mean of {window})")
         ax_v.set_ylabel("violation per episode")
         for ax in (ax_r, ax_v):
             ax.set_xlabel("episode")
             ax.grid(True, alpha=0.3)
-        ax_r.legend(loc="lower right", fontsize="small")
-    fig.suptitle("median and 25-75 % across seeds")
-    fig.tight_layout()
+        ax_r.legend(loc="best", fontsize="small")
+    fig.suptitle(_title(counts))
     return fig
+
+
+def _one_per_method(groups: Sequence[SetupGroup], g: SetupGroup) -> bool:
+    return sum(1 for o in groups if o.task == g.task and o.method == g.method) == 1
+
+
+def _title(counts: Sequence[int]) -> str:
+    if max(counts) == 1:
+        return "one seed per line: the curve of that seed (no band)"
+    if min(counts) >= 2:
+        return "median across seeds, band 25-75 %"
+    return "median across seeds; band 25-75 % for lines of 2 seeds or more"
 
 
 def _method_order(method: str) -> tuple[int, str]:
@@ -131,31 +263,39 @@ def _method_order(method: str) -> tuple[int, str]:
 
 def plot_runs(
     runs_dir: str | os.PathLike[str],
-    out_png: str | os.PathLike[str],
+    out: str | os.PathLike[str],
     *,
     task: str | None = None,
     smooth: int | None = None,
+    reward_scale: RewardScale = "auto",
 ) -> Path:
-    """Plot reward and violation learning curves of the runs under `runs_dir` to a PNG.
+    """Plot reward and violation learning curves of the runs under `runs_dir` to a file.
 
     Args:
         runs_dir: a run layout ``<task>/<method>/seed<k>/progress.csv`` or one task of it.
-        out_png: output file (its directory is created).
+        out: output file, .png, .pdf or .svg (its directory is created).
         task: the task to plot; None plots every task found.
         smooth: moving-average window [episodes]; None: 1/50 of the longest run.
+        reward_scale: "auto", "linear" or "symlog" (see `make_figure`).
 
     Returns:
         The path written.
     """
-    fig = make_figure(runs_dir, task=task, smooth=smooth)
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    return out
+    path = Path(out)
+    if path.suffix.lower() not in FORMATS:
+        raise ConfigError(f"out: expected a file ending in {', '.join(FORMATS)}, got {path.name!r}")
+    fig = make_figure(runs_dir, task=task, smooth=smooth, reward_scale=reward_scale)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    return path
 
 
 __all__ = [
+    "FORMATS",
+    "SYMLOG_RATIO",
     "VIOLATION_FLOOR",
+    "SetupGroup",
+    "group_runs",
     "make_figure",
     "plot_runs",
     "seed_quantiles",

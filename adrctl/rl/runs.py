@@ -26,7 +26,7 @@ import csv
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -65,9 +65,25 @@ def truncate_progress(path: Path, rows: int) -> None:
     os.replace(tmp, path)
 
 
+VOLATILE_FIELDS: tuple[str, ...] = ("seeds", "episodes", "checkpoint_every")
+"""Spec fields that do not make a different setup (a run may be resumed to more episodes)."""
+
+
+def setup_of(config: dict[str, Any]) -> dict[str, Any]:
+    """The setup a run config.json records, without its seed and the `VOLATILE_FIELDS`.
+
+    Runs with the same setup differ only by seed: plots and summaries pool them. A
+    config.json written before specs existed (no "spec") gives its keys but "seed".
+    """
+    if "spec" in config:
+        spec = {k: v for k, v in config["spec"].items() if k not in VOLATILE_FIELDS}
+        return {"env_id": config.get("env_id"), **spec}
+    return {k: v for k, v in config.items() if k != "seed"}
+
+
 @dataclass(frozen=True)
 class RunLog:
-    """The per-episode columns of one run's progress.csv."""
+    """The per-episode columns of one run's progress.csv, and its setup."""
 
     task: str
     method: str
@@ -77,6 +93,17 @@ class RunLog:
     violation_sum: np.ndarray
     max_violation: np.ndarray
     wall_time: np.ndarray
+    setup: dict[str, Any] = field(default_factory=dict)
+    """`setup_of` the run's config.json (empty without one)."""
+    directory: Path | None = None
+    """The run directory."""
+
+    @property
+    def setup_key(self) -> str:
+        """A text that is equal for runs of the same setup (task and method included)."""
+        return json.dumps(
+            {"task": self.task, "method": self.method, **self.setup}, sort_keys=True, default=str
+        )
 
 
 def read_progress(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
@@ -122,6 +149,8 @@ def find_runs(runs_dir: str | os.PathLike[str]) -> list[RunLog]:
                 violation_sum=cols["violation_sum"],
                 max_violation=cols["max_violation"],
                 wall_time=cols["wall_time"],
+                setup=setup_of(meta) if meta else {},
+                directory=d,
             )
         )
     return logs
@@ -198,11 +227,13 @@ def summary_table(summaries: Sequence[RunSummary]) -> str:
 __all__ = [
     "ADR_TOLERANCE",
     "CSV_COLUMNS",
+    "VOLATILE_FIELDS",
     "RunLog",
     "RunSummary",
     "find_runs",
     "read_progress",
     "run_dir",
+    "setup_of",
     "summarize",
     "summary_table",
     "truncate_progress",

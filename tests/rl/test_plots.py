@@ -99,7 +99,7 @@ def test_several_tasks_get_a_row_each_and_task_selects_one(tmp_path: Path, runs)
     assert len(make_figure(tmp_path).axes) == 4
     fig = make_figure(tmp_path, task="intermediate-station")
     assert len(fig.axes) == 2
-    assert list(_method_lines(fig.axes[0])) == ["DDPG+shaping (1 seeds)"]
+    assert list(_method_lines(fig.axes[0])) == ["DDPG+shaping (1 seed)"]
     one_task = make_figure(tmp_path / "keep-straight")  # a task's own directory works too
     assert len(one_task.axes) == 2
 
@@ -140,4 +140,88 @@ def test_plot_command_reports_bad_input_in_one_line_with_exit_2(tmp_path, capsys
         runs=str(tmp_path), output=str(tmp_path / "f.txt"), task=None, smooth=None
     )
     assert plot_cmd.command(wrong_suffix) == 2
-    assert "expected a .png file" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "f.txt" in err and ".pdf" in err and len(err.strip().splitlines()) == 1
+
+
+def _write_spec_run(root: Path, method: str, seed: int, actor_lr: float, returns) -> Path:
+    """A run with a config.json like run_spec writes, so that its setup is known."""
+    import json
+
+    from adrctl.rl.experiment import RunSpec
+    from adrctl.rl.runs import run_dir as rd
+
+    spec = RunSpec(env="keep-straight", method=method, seeds=[seed], episodes=len(returns))
+    spec = spec.replace(**{"ddpg.actor_lr": actor_lr})
+    _write_run(root, "keep-straight", method, seed, returns, np.zeros(len(returns)))
+    d = rd(root, "keep-straight", method, seed)
+    meta = {"task": "keep-straight", "method": method, "seed": seed, "spec": spec.to_dict()}
+    (d / "config.json").write_text(json.dumps(meta))
+    return d
+
+
+def test_two_configs_of_one_method_are_two_lines_named_by_what_differs(tmp_path: Path) -> None:
+    """The bug of issue 12: two learning rates pooled into one line of "6 seeds"."""
+    for seed in range(3):
+        _write_spec_run(tmp_path / "lr1", "ddpg", seed, 1e-2, np.full(10, -1.0 - seed))
+        _write_spec_run(tmp_path / "lr2", "ddpg", seed, 1e-3, np.full(10, -5.0 - seed))
+    reward_ax = make_figure(tmp_path, smooth=1).axes[0]
+    lines = _method_lines(reward_ax)
+    assert sorted(lines) == [
+        "DDPG [ddpg.actor_lr=0.001] (3 seeds)",
+        "DDPG [ddpg.actor_lr=0.01] (3 seeds)",
+    ]
+    np.testing.assert_array_equal(lines["DDPG [ddpg.actor_lr=0.01] (3 seeds)"].get_ydata(), -2.0)
+    np.testing.assert_array_equal(lines["DDPG [ddpg.actor_lr=0.001] (3 seeds)"].get_ydata(), -6.0)
+
+
+def test_a_seed_twice_in_one_setup_is_refused_naming_both_folders(tmp_path: Path) -> None:
+    a = _write_spec_run(tmp_path / "first", "ddpg", 0, 1e-2, np.ones(5))
+    b = _write_spec_run(tmp_path / "again", "ddpg", 0, 1e-2, np.ones(5))
+    with pytest.raises(ValueError, match="seed 0 appears twice") as info:
+        make_figure(tmp_path)
+    assert str(a) in str(info.value) and str(b) in str(info.value)
+
+
+def test_one_seed_gets_no_band_and_a_title_that_says_so(tmp_path: Path) -> None:
+    _write_run(tmp_path, "keep-straight", "ddpg", 0, np.arange(10.0), np.ones(10))
+    _write_run(tmp_path, "keep-straight", "ddpg+adr", 0, np.arange(10.0), np.zeros(10))
+    fig = make_figure(tmp_path, smooth=1)
+    assert all(len(ax.collections) == 0 for ax in fig.axes)
+    assert "no band" in fig.get_suptitle() and "25-75" not in fig.get_suptitle()
+    assert sorted(_method_lines(fig.axes[0])) == ["DDPG (1 seed)", "DDPG+ADR (1 seed)"]
+
+
+def test_mixed_seed_counts_band_only_the_lines_with_two_or_more(tmp_path: Path) -> None:
+    for seed in range(2):
+        _write_run(tmp_path, "keep-straight", "ddpg", seed, np.arange(10.0) + seed, np.ones(10))
+    _write_run(tmp_path, "keep-straight", "ddpg+adr", 0, np.arange(10.0), np.zeros(10))
+    fig = make_figure(tmp_path, smooth=1)
+    assert [len(ax.collections) for ax in fig.axes] == [1, 1]
+    assert "2 seeds or more" in fig.get_suptitle()
+
+
+@pytest.mark.parametrize(("suffix", "magic"), [(".pdf", b"%PDF"), (".svg", b"<?xml")])
+def test_pdf_and_svg_are_written(tmp_path: Path, runs, suffix: str, magic: bytes) -> None:
+    out = plot_runs(tmp_path, tmp_path / f"fig{suffix}")
+    assert out.read_bytes()[: len(magic)] == magic
+
+
+def test_symlog_reward_axis_when_one_scale_would_hide_the_other(tmp_path: Path) -> None:
+    ep = np.arange(30.0)
+    _write_run(tmp_path, "keep-straight", "ddpg", 0, -1e5 + 3e3 * ep, np.ones(30))
+    _write_run(tmp_path, "keep-straight", "ddpg+adr", 0, -60 + ep, np.zeros(30))
+    assert make_figure(tmp_path, smooth=1).axes[0].get_yscale() == "symlog"
+    assert make_figure(tmp_path, smooth=1, reward_scale="linear").axes[0].get_yscale() == "linear"
+
+
+def test_titles_fit_inside_the_figure(tmp_path: Path, runs) -> None:
+    fig = make_figure(tmp_path)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    box = fig.bbox
+    texts = [*fig.texts, *(ax.title for ax in fig.axes)]
+    assert any(t.get_text() == fig.get_suptitle() for t in fig.texts)
+    for text in texts:
+        extent = text.get_window_extent(renderer)
+        assert box.x0 <= extent.x0 and extent.x1 <= box.x1 and extent.y1 <= box.y1, text
