@@ -46,6 +46,7 @@ class LineEnv(gym.Env):
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,))
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,))
+        self.t, self.state = 0, np.zeros(2)
 
     def _obs(self) -> np.ndarray:
         return np.append(self.state, self.t / HORIZON).astype(np.float32)

@@ -1,0 +1,207 @@
+"""Sweeps on a local Ray: a tiny grid x seeds, and a sweep killed and resumed to the same runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from adrctl.errors import ConfigError
+from adrctl.rl.experiment import RunSpec, run_spec
+from adrctl.rl.runs import CSV_COLUMNS, find_runs, summarize
+from adrctl.rl.sweep import INSTALL_HINT, SweepSpec, config_tag, load_sweep, run_sweep
+
+ray = pytest.importorskip("ray", reason='the sweep extra: pip install "adrctl[sweep]"')
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+SWEEP = """\
+name = "tiny"
+
+[base]
+env = "keep-straight"
+method = "ddpg"
+seeds = [0, 1]
+episodes = {episodes}
+
+[base.ddpg]
+batch_size = 32
+learning_starts = 104
+update_every = 5
+buffer_size = 5000
+
+[grid]
+"ddpg.actor_lr" = [1e-2, 1e-3]
+"""
+
+
+@pytest.fixture(scope="module")
+def ray_address():
+    """One small local Ray for the module (2 CPUs, no dashboard, an 80 MB object store)."""
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        object_store_memory=80 * 1024**2,
+        configure_logging=False,
+        log_to_driver=False,
+    )
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+
+
+def _rows(path: Path) -> list[tuple[str, ...]]:
+    keep = [c for c in CSV_COLUMNS if c != "wall_time"]
+    with open(path, newline="") as f:
+        return [tuple(r[c] for c in keep) for r in csv.DictReader(f)]
+
+
+def _direct(sweep: SweepSpec, tmp: Path) -> dict[tuple[str, int], list[tuple[str, ...]]]:
+    """The oracle: every (config, seed) of the sweep run in this process, without Ray."""
+    out = {}
+    for lr in sweep.grid["ddpg.actor_lr"]:
+        overrides = {"ddpg.actor_lr": lr}
+        for seed in sweep.base.seeds:
+            spec = sweep.base.replace(**overrides, seeds=[seed])
+            d = run_spec(spec, seed, tmp / config_tag(overrides), progress=False)
+            out[(config_tag(overrides), seed)] = _rows(d / "progress.csv")
+    return out
+
+
+def _sweep_rows(out: Path) -> dict[tuple[str, int], list[tuple[str, ...]]]:
+    rows = {}
+    for tag_dir in (out / "runs").iterdir():
+        for log in find_runs(tag_dir):
+            rows[(tag_dir.name, log.seed)] = _rows(log.directory / "progress.csv")
+    return rows
+
+
+def test_tiny_sweep_writes_run_folders_reports_to_tune_and_summarizes_seeds(
+    tmp_path: Path, ray_address: str
+) -> None:
+    (tmp_path / "sweep.toml").write_text(SWEEP.format(episodes=6))
+    sweep = load_sweep(tmp_path / "sweep.toml")
+    result = run_sweep(sweep, tmp_path / "out")
+    assert result.complete
+    # Every trial's run folder is the run a plain run_spec gives.
+    assert _sweep_rows(tmp_path / "out") == _direct(sweep, tmp_path / "direct")
+    # Tune got one report per episode of every trial.
+    reports = sorted((tmp_path / "out" / "tune" / "tiny").glob("trial-*/result.json"))
+    assert len(reports) == 4
+    assert all(len(p.read_text().splitlines()) == 6 for p in reports)
+    # Median and quartiles per config across the two seeds, from the run summaries.
+    assert [c.overrides for c in result.configs] == [
+        {"ddpg.actor_lr": 0.001},
+        {"ddpg.actor_lr": 0.01},
+    ]
+    for c in result.configs:
+        finals = [summarize(log).final_return for log in find_runs(tmp_path / "out/runs" / c.tag)]
+        assert c.seeds == (0, 1)
+        assert c.final_return[1] == pytest.approx(statistics.median(finals), rel=1e-12)
+        assert c.final_return[0] <= c.final_return[1] <= c.final_return[2]
+    table = result.summary_path.read_text()
+    assert "ddpg.actor_lr=0.001 | 2 |" in table and "ddpg.actor_lr=0.01 | 2 |" in table
+    assert result.figure is not None and result.figure.stat().st_size > 10_000
+    with pytest.raises(FileExistsError, match="resume"):
+        run_sweep(sweep, tmp_path / "out")
+
+
+def _wait_until_quiet(out: Path, seconds: float = 2.0) -> None:
+    """Wait until no run folder under `out` changes for `seconds`."""
+
+    def snapshot() -> dict[Path, int]:
+        return {p: p.stat().st_size for p in out.glob("runs/*/*/*/seed*/progress.csv")}
+
+    before = snapshot()
+    for _ in range(60):
+        time.sleep(seconds)
+        now = snapshot()
+        if now == before:
+            return
+        before = now
+
+
+def test_a_killed_sweep_resumes_with_tune_restore_to_the_same_runs(
+    tmp_path: Path, ray_address: str
+) -> None:
+    """Kill the driver mid-sweep (SIGKILL), restore: same run folders as the plain runs."""
+    episodes = 30
+    (tmp_path / "sweep.toml").write_text(SWEEP.format(episodes=episodes))
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable, "-m", "adrctl.cli", "sweep", str(tmp_path / "sweep.toml"),
+        "--out", str(out), "--address", ray_address, "--no-plot",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            logged = [len(_rows(p)) for p in out.glob("runs/*/*/*/seed*/progress.csv")]
+            if any(n >= 5 for n in logged):
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the sweep ended before it could be interrupted"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+        if proc.stderr is not None:
+            proc.stderr.close()
+    _wait_until_quiet(out)  # the killed driver's trials stop with it
+    unfinished = [p for p in out.glob("runs/*/*/*/seed*/progress.csv") if len(_rows(p)) < episodes]
+    assert unfinished, "every run had finished before the kill"
+    sweep = load_sweep(tmp_path / "sweep.toml")
+    result = run_sweep(sweep, out, resume=True, plot=False)
+    assert result.complete
+    assert _sweep_rows(out) == _direct(sweep, tmp_path / "direct")
+
+
+def test_sweep_files_name_unknown_keys_and_fields() -> None:
+    base = RunSpec(episodes=3)
+    with pytest.raises(ConfigError, match=r"ddpg\.nope"):
+        SweepSpec(base=base, grid={"ddpg.nope": [1, 2]})
+    with pytest.raises(ConfigError, match="unknown key 'learning_rate'"):
+        SweepSpec(base=base, grid={"learning_rate": [1, 2]})
+    with pytest.raises(ConfigError, match=r"sample\.ddpg\.tau"):
+        SweepSpec(base=base, sample={"ddpg.tau": {"gaussian": [0, 1]}})
+
+
+def test_without_ray_the_command_says_how_to_install_it_in_one_line(tmp_path: Path) -> None:
+    (tmp_path / "sweep.toml").write_text(SWEEP.format(episodes=2))
+    code = textwrap.dedent(
+        f"""
+        import sys
+        sys.modules["ray"] = None  # as if the extra were not installed
+        from adrctl.cli import main
+        sys.exit(main(["sweep", {str(tmp_path / "sweep.toml")!r}, "--out", {str(tmp_path)!r}]))
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"adrctl sweep: {INSTALL_HINT}"
+    assert 'pip install "adrctl[sweep]"' in proc.stderr
+
+
+def test_summary_json_lists_each_config_with_its_seeds(tmp_path: Path) -> None:
+    """summary.json is what examples and scripts read; it mirrors the table."""
+    out = tmp_path / "out"
+    spec = RunSpec(episodes=3, seeds=[0], ddpg=RunSpec().ddpg)
+    for seed in (0, 1):
+        run_spec(spec, seed, out / "runs" / "base", progress=False)
+    from adrctl.rl.sweep import summarize_sweep
+
+    (config,) = summarize_sweep(out)
+    assert (config.tag, config.seeds, config.overrides) == ("base", (0, 1), {})
+    assert json.loads(json.dumps(config.final_return)) == list(config.final_return)
