@@ -102,7 +102,7 @@ def test_train_arguments_accept_repeats_comma_lists_and_ranges() -> None:
     )
     assert args.seeds == [0, 1, 2, 5]
     assert args.method == ["ddpg,ddpg+adr", "ddpg"]
-    assert (args.out, args.workers, args.variant, args.resume) == ("runs", 2, "openai", False)
+    assert (args.out, args.workers, args.variant, args.resume) == ("runs", 2, None, False)
     with pytest.raises(SystemExit):
         parser.parse_args(["--task", "keep-straight", "--method", "ddpg", "--seeds", "3-1"])
 
