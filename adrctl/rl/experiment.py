@@ -324,6 +324,8 @@ def _report_episode(episode: int, stats: EpisodeStats) -> None:
 
 def _worker(job: RunJob) -> str:
     import_modules(job.spec.imports)
+    if job.gym_spec is not None and job.gym_spec.id not in gym.registry:
+        gym.registry[job.gym_spec.id] = job.gym_spec  # registered at run time in the parent
     return str(
         run_spec(
             job.spec,

@@ -1,0 +1,216 @@
+"""Run specs and the method registry: config files, your own env in every worker, SB3 methods."""
+
+from __future__ import annotations
+
+import csv
+import json
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import adrctl.rl  # noqa: F401  (registers the environments)
+from adrctl.cli import main
+from adrctl.errors import ConfigError
+from adrctl.rl.ddpg import DDPGConfig
+from adrctl.rl.experiment import RunSpec, run_spec, run_specs
+from adrctl.rl.methods import METHODS, NoUpdatesWarning, make_env, safety_options
+from adrctl.rl.runs import CSV_COLUMNS, find_runs, run_dir
+from adrctl.rl.spec import load_spec
+
+ROOT = Path(__file__).resolve().parents[2]
+FAST = {"batch_size": 32, "learning_starts": 52, "update_every": 5, "buffer_size": 5000}
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture
+def own_task(monkeypatch: pytest.MonkeyPatch):
+    """The README's own env (examples/own_task.py) importable here and in spawned workers."""
+    monkeypatch.syspath_prepend(str(ROOT / "examples"))
+    import own_task
+
+    return own_task
+
+
+def _rows(directory: Path) -> list[tuple[str, ...]]:
+    keep = [c for c in CSV_COLUMNS if c != "wall_time"]
+    with open(directory / "progress.csv", newline="") as f:
+        return [tuple(r[c] for c in keep) for r in csv.DictReader(f)]
+
+
+# ----------------------------------------------------------------------- config files
+
+
+def test_train_config_file_runs_and_config_json_is_the_resolved_spec(tmp_path: Path) -> None:
+    (tmp_path / "run.toml").write_text(
+        'env = "keep-straight"\nmethod = "ddpg+adr"\nseeds = "0-1"\nepisodes = 3\n'
+        "[ddpg]\nbatch_size = 32\nlearning_starts = 52\n"
+    )
+    out = tmp_path / "runs"
+    argv = ["train", "--config", str(tmp_path / "run.toml"), "--out", str(out), "--workers", "1"]
+    assert main([*argv, "--no-progress", "--episodes", "4"]) == 0  # the command line wins
+    spec = load_spec(tmp_path / "run.toml", episodes=4)
+    for seed in (0, 1):
+        meta = json.loads(
+            (run_dir(out, "keep-straight", "ddpg+adr", seed) / "config.json").read_text()
+        )
+        assert meta["spec"] == spec.replace(seeds=[seed]).to_dict()
+        assert RunSpec.from_dict(meta["spec"]) == spec.replace(seeds=[seed])
+        assert meta["spec"]["ddpg"]["batch_size"] == 32 and meta["spec"]["episodes"] == 4
+    assert sorted((log.seed, len(log.returns)) for log in find_runs(out)) == [(0, 4), (1, 4)]
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("epsiodes = 3", "'epsiodes'"),
+        ("[ddpg]\nlr = 0.1", "'ddpg.lr'"),
+        ('method = "ddpg"\n[safetyy]\nlookahead = false', "'safetyy'"),
+    ],
+)
+def test_unknown_keys_raise_config_error_naming_the_key(tmp_path: Path, text, key) -> None:
+    (tmp_path / "run.toml").write_text(text + "\n")
+    with pytest.raises(ConfigError, match=key):
+        load_spec(tmp_path / "run.toml")
+
+
+def test_unknown_wrapper_option_is_refused_before_anything_runs(tmp_path: Path, capsys) -> None:
+    spec = RunSpec(method="ddpg+adr", episodes=2, safety={"lookahed": False})
+    with pytest.raises(ConfigError, match="lookahed"):
+        run_specs(spec, tmp_path, workers=1, progress=False)
+    argv = ["train", "--env", "keep-straight", "--method", "ddpg+adr", "--episodes", "2"]
+    assert main([*argv, "--safety-option", "lookahed=false", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "lookahed" in err and len(err.strip().splitlines()) == 1
+    assert not any(tmp_path.iterdir())
+
+
+def test_adr_onestep_is_the_wrapper_without_lookahead_and_options_override_it() -> None:
+    onestep = RunSpec(env="intermediate-station", method="ddpg+adr-onestep")
+    assert safety_options(onestep) == {"lookahead": False}
+    assert safety_options(onestep.replace(**{"safety.lookahead": True})) == {"lookahead": True}
+    for spec, expected in ((onestep, False), (onestep.replace(method="ddpg+adr"), True)):
+        env = make_env(spec)
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        assert env.layer.lookahead is expected
+        env.close()
+
+
+# ------------------------------------------------------------------ warm-up, updates
+
+
+@pytest.mark.parametrize(
+    ("warmup", "every", "buffer", "transitions"),
+    [(52, 5, 5000, 260), (1, 1, 10, 7), (100, 7, 50, 500), (26624, 100, 10**6, 7800), (5, 5, 5, 5)],
+)
+def test_expected_updates_counts_what_the_update_rule_does(warmup, every, buffer, transitions):
+    config = DDPGConfig(learning_starts=warmup, update_every=every, buffer_size=buffer)
+    brute = sum(1 for t in range(1, transitions + 1) if min(t, buffer) >= warmup and t % every == 0)
+    assert config.expected_updates(transitions) == brute
+
+
+def test_expected_updates_match_the_agent_after_a_run(tmp_path: Path) -> None:
+    spec = RunSpec(episodes=6, ddpg=DDPGConfig(**FAST))
+    d = run_spec(spec, 0, tmp_path, progress=False)
+    agent = torch.load(d / "checkpoint.pt", weights_only=True)["learner"]["agent"]
+    assert agent["updates"] == spec.ddpg.expected_updates(6 * 26) > 0
+
+
+def test_a_run_without_updates_warns_before_its_first_episode(tmp_path: Path) -> None:
+    """The paper's warm-up (26 624 transitions) outlasts a 300-episode run: say so first."""
+    spec = RunSpec(episodes=300)
+    assert spec.ddpg.expected_updates(300 * 26) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NoUpdatesWarning)
+        with pytest.raises(NoUpdatesWarning, match="zero gradient updates"):
+            run_spec(spec, 0, tmp_path, progress=False)
+    assert _rows(run_dir(tmp_path, "keep-straight", "ddpg", 0)) == []  # nothing ran
+
+
+# ------------------------------------------------------------- your own env, workers
+
+
+def test_module_env_ids_and_run_time_registrations_work_in_every_worker(
+    tmp_path: Path, own_task
+) -> None:
+    """Issue 12: spawned workers lost run-time registrations and said "not registered"."""
+    gym.register("AdHocLine-v0", entry_point=own_task.LineEnv, max_episode_steps=20)
+    try:
+        specs = [
+            RunSpec(env="own_task:Line-v0", method="ddpg+adr", seeds=[0, 1], episodes=3),
+            RunSpec(env="AdHocLine-v0", method="ddpg+adr", seeds=[0], episodes=3),
+        ]
+        assert len(run_specs(specs, tmp_path, workers=2, progress=False)) == 3
+    finally:
+        gym.registry.pop("AdHocLine-v0")
+    logs = find_runs(tmp_path)
+    assert sorted(log.task for log in logs) == ["AdHocLine-v0", *["own_task:Line-v0"] * 2]
+    for log in logs:
+        assert len(log.returns) == 3 and log.max_violation.max() <= 1e-12
+
+
+def test_import_option_registers_a_plain_id_in_every_worker(tmp_path: Path, own_task) -> None:
+    argv = ["train", "--import", "own_task", "--env", "Line-v0", "--method", "ddpg,ddpg+adr"]
+    argv += ["--seeds", "0-1", "--episodes", "2", "--out", str(tmp_path), "--no-progress"]
+    assert main(argv) == 0
+    assert len(find_runs(tmp_path)) == 4
+
+
+def test_an_unknown_env_names_the_fixes(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="--import MODULE"):
+        run_specs(RunSpec(env="NoSuchEnv-v3"), tmp_path, progress=False)
+    with pytest.raises(ConfigError, match="no_such_module"):
+        run_specs(RunSpec(env="no_such_module:Env-v0"), tmp_path, progress=False)
+
+
+# ---------------------------------------------------------------- Stable-Baselines3
+
+
+@pytest.mark.parametrize("method", ["sb3-sac+adr", "sb3-td3"])
+def test_sb3_methods_write_the_run_layout_and_resume_exactly(tmp_path: Path, method) -> None:
+    sb3 = {"learning_starts": 52, "batch_size": 32, "policy_kwargs": {"net_arch": [32, 32]}}
+    spec = RunSpec(method=method, episodes=6, checkpoint_every=2, sb3=sb3)
+    whole = run_spec(spec, 0, tmp_path / "whole", progress=False)
+    run_spec(spec.replace(episodes=3), 0, tmp_path / "part", progress=False)
+    resumed = run_spec(spec, 0, tmp_path / "part", resume=True, progress=False)
+    assert len(_rows(resumed)) == 6 and _rows(resumed) == _rows(whole)
+    files = sorted(p.name for p in resumed.iterdir())
+    assert files == [
+        "checkpoint.pt",
+        "config.json",
+        "progress.csv",
+        "sb3-buffer-6.pkl",
+        "sb3-model-6.zip",
+    ]
+    violations = np.array([float(r[2]) for r in _rows(resumed)])
+    if method.endswith("+adr"):
+        assert violations.max() <= 1e-12
+
+
+def test_sb3_options_the_runner_sets_are_refused() -> None:
+    env = make_env(RunSpec(method="sb3-sac"))
+    from adrctl.rl.methods import SB3Learner
+
+    with pytest.raises(ConfigError, match="train_freq"):
+        SB3Learner(RunSpec(method="sb3-sac", sb3={"train_freq": 4}), env, 0, "sb3-sac")
+    with pytest.raises(ConfigError, match="learning_rat"):
+        SB3Learner(RunSpec(method="sb3-sac", sb3={"learning_rat": 1e-3}), env, 0, "sb3-sac")
+    env.close()
+
+
+def test_the_registry_holds_the_methods_of_issue_12() -> None:
+    assert set(METHODS) >= {
+        "ddpg",
+        "ddpg+adr",
+        "ddpg+adr-onestep",
+        "ddpg+shaping",
+        "sb3-td3",
+        "sb3-td3+adr",
+        "sb3-sac",
+        "sb3-sac+adr",
+    }
