@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+import tomllib
 
 from adrctl import __version__
 from adrctl.cli import COMMANDS, main
@@ -75,3 +79,52 @@ def test_demo_runs_end_to_end_and_reports_exact_constraints(tmp_path):
 def test_demo_without_training_stops_after_validation(tmp_path):
     assert main(["demo", "--no-train", "--episodes", "200", "--out", str(tmp_path)]) == 0
     assert not (tmp_path / "runs").exists()
+
+
+DOCUMENTED = ("demo", "validate", "train", "plot", "reproduce", "sweep")
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "commands"
+
+
+def _parser(name: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=f"adrctl {name}")
+    importlib.import_module(COMMANDS[name][0]).add_arguments(parser)
+    return parser
+
+
+@pytest.mark.parametrize("name", DOCUMENTED)
+def test_each_command_has_a_docs_page_with_every_option_and_its_default(name: str) -> None:
+    page = (DOCS / f"{name}.md").read_text()
+    for action in _parser(name)._actions:
+        if isinstance(action, argparse._HelpAction):
+            continue
+        for option in action.option_strings or [action.dest]:
+            assert f"`{option}`" in page, option
+        if action.option_strings and action.default not in (None, False, [], argparse.SUPPRESS):
+            first = f"| `{action.option_strings[0]}`"
+            row = next(ln for ln in page.splitlines() if ln.startswith(first))
+            assert str(action.default) in row.rsplit("|", 2)[1], row
+
+
+@pytest.mark.parametrize("name", ["demo", "train"])
+def test_help_shows_the_defaults(name: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main([name, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for action in _parser(name)._actions:
+        if action.option_strings and action.default not in (None, False, [], argparse.SUPPRESS):
+            assert f"(default: {action.default})" in text, action.option_strings
+
+
+def test_the_config_examples_of_the_docs_are_valid_files(tmp_path: Path) -> None:
+    from adrctl.rl.spec import RunSpec
+    from adrctl.rl.sweep import load_sweep
+
+    def toml_block(page: str) -> str:
+        return page.split("```toml\n", 1)[1].split("```", 1)[0]
+
+    run = tomllib.loads(toml_block((DOCS / "train.md").read_text()))
+    spec = RunSpec.from_dict(run)
+    assert spec.method == "ddpg+adr" and spec.seeds == (0, 1, 2)
+    (tmp_path / "lr.toml").write_text(toml_block((DOCS / "sweep.md").read_text()))
+    sweep = load_sweep(tmp_path / "lr.toml")
+    assert set(sweep.grid) == {"method", "ddpg.actor_lr"} and set(sweep.sample) == {"ddpg.tau"}

@@ -36,26 +36,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--episodes",
         type=_positive_int,
         default=1000,
-        help="random-action rollouts (default %(default)s)",
+        help="random-action rollouts (default: %(default)s)",
     )
     parser.add_argument(
         "--train-episodes",
         type=_positive_int,
         default=5000,
-        help="DDPG training episodes per method (default %(default)s)",
+        help="DDPG training episodes per method (default: %(default)s)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
     parser.add_argument(
         "--variant",
         choices=["openai", "mpe2"],
         default="openai",
-        help="particle physics (default %(default)s)",
+        help="particle physics (default: %(default)s)",
     )
     parser.add_argument(
         "--out",
         type=Path,
         default=Path("demo-output"),
-        help="runs and plot [directory] (default %(default)s)",
+        help="runs and plot [directory] (default: %(default)s)",
     )
     parser.add_argument("--no-train", action="store_true", help="stop after the validation")
 

@@ -18,14 +18,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", default=None, help="output directory (default runs/reproduce[-quick])"
     )
     parser.add_argument(
-        "--workers", type=int, default=2, help="parallel processes (default %(default)s)"
+        "--workers", type=int, default=2, help="parallel processes (default: %(default)s)"
     )
     parser.add_argument("--resume", action="store_true", help="continue or reuse runs in --out")
     parser.add_argument(
         "--variant",
         choices=VARIANTS,
         default="openai",
-        help="particle physics (default %(default)s)",
+        help="particle physics (default: %(default)s)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--json", action="store_true", help="print the claims as JSON")

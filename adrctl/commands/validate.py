@@ -16,18 +16,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--model",
         choices=MODELS,
         default="particle",
-        help="system to validate on (default %(default)s)",
+        help="system to validate on (default: %(default)s)",
     )
     parser.add_argument(
         "--task",
         choices=TASKS,
         default="keep-straight",
-        help="constraint task, not for 'random' (default %(default)s)",
+        help="constraint task, not for 'random' (default: %(default)s)",
     )
     parser.add_argument(
-        "--seeds", type=int, default=3, help="number of seeds (default %(default)s)"
+        "--seeds", type=int, default=3, help="number of seeds (default: %(default)s)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="first seed (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="first seed (default: %(default)s)")
     parser.add_argument(
         "--inject-error",
         choices=INJECTIONS,

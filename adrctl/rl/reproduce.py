@@ -55,9 +55,10 @@ class ReproduceSetup:
 
 
 # Reward shaping is defined on the station (Section 6.2.2) and the paper runs it there
-# only; `RewardShapingWrapper` needs the station's potential.
+# only; `RewardShapingWrapper` needs the station's potential. The station's bounded
+# actions run ADR both ways: with the lookahead (ddpg+adr) and one-step (ddpg+adr-onestep).
 _KS_METHODS = ("ddpg", "ddpg+adr")
-_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+shaping")
+_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+adr-onestep", "ddpg+shaping")
 
 FULL_SETUP: dict[str, ReproduceSetup] = {
     "keep-straight": ReproduceSetup(_KS_METHODS, tuple(range(5)), 10_000),
@@ -135,19 +136,17 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
             ks, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "higher throughout", key="return"
         )
     )
-    claims.append(
-        compare(ist, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "much higher", key="return")
-    )
-    claims.append(
-        compare(
-            ist,
-            "ddpg+adr",
-            "ddpg",
-            "DDPG+ADR violation below DDPG",
-            "much smaller",
-            key="violation",
+    # The station claims hold for ADR as the paper states it; we check both safety layers
+    # for bounded actions: the lookahead (default) and the one-step projection (Sec. 5.2).
+    for method, name in (("ddpg+adr", "DDPG+ADR"), ("ddpg+adr-onestep", "DDPG+ADR one-step")):
+        claims.append(
+            compare(ist, method, "ddpg", f"{name} return above DDPG", "much higher", key="return")
         )
-    )
+        claims.append(
+            compare(
+                ist, method, "ddpg", f"{name} violation below DDPG", "much smaller", key="violation"
+            )
+        )
     claims.append(
         compare(
             ist,

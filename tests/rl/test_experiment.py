@@ -389,7 +389,7 @@ def test_reproduce_writes_the_claims_table_and_keeps_adr_exact(
         summaries = [summarize(log) for log in find_runs(tmp_path)]
         claims = check_claims(summaries)
     else:
-        methods = ("ddpg", "ddpg+adr", "ddpg+shaping")
+        methods = ("ddpg", "ddpg+adr", "ddpg+adr-onestep", "ddpg+shaping")
         setup = {
             "keep-straight": ReproduceSetup(methods[:2], (0, 1), 30, FAST),
             "intermediate-station": ReproduceSetup(methods, (0,), 20, FAST),
@@ -399,7 +399,10 @@ def test_reproduce_writes_the_claims_table_and_keeps_adr_exact(
         assert all(p.exists() and p.stat().st_size > 0 for p in report.figures)
         summaries, claims = report.summaries, report.claims
     verdicts = {(c.task, c.claim): c.reproduced for c in claims}
-    assert len(verdicts) == 6 and None not in verdicts.values()
+    assert len(verdicts) == 8 and None not in verdicts.values()
+    station = [c for (task, c) in verdicts if task == "intermediate-station"]
+    for name in ("DDPG+ADR", "DDPG+ADR one-step"):
+        assert f"{name} return above DDPG" in station and f"{name} violation below DDPG" in station
     # By construction, whatever the training does: ADR keeps keep-straight exact.
     exact = [v for (_, c), v in verdicts.items() if "round-off level in every" in c]
     assert exact == [True]
