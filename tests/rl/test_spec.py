@@ -214,3 +214,14 @@ def test_the_registry_holds_the_methods_of_issue_12() -> None:
         "sb3-sac",
         "sb3-sac+adr",
     }
+
+
+def test_the_readme_shows_the_example_env_and_sweep_file() -> None:
+    """README "Your own task" is examples/own_task.py: the env code and the sweep file."""
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## Your own task", 1)[1].split("\n## ", 1)[0]
+    example = (ROOT / "examples" / "own_task.py").read_text()
+    env_code = example[example.index("HORIZON, GOAL =") : example.index('SWEEP = """')].strip()
+    assert env_code in section
+    sweep = example.split('SWEEP = """\\\n', 1)[1].split('"""', 1)[0]
+    assert sweep.replace("{episodes}", "300") in section
