@@ -52,11 +52,13 @@ class LineEnv(gym.Env):
         return np.append(self.state, self.t / HORIZON).astype(np.float32)
 
     def reset(self, *, seed=None, options=None):
+        """Start near the origin, not quite on the line."""
         super().reset(seed=seed)
         self.t, self.state = 0, self.np_random.uniform(-0.2, 0.2, 2)
         return self._obs(), {}
 
     def step(self, action):
+        """Move by the action; reward -|p - goal|²; report the violation of y = x."""
         self.state = self.state + np.asarray(action, dtype=np.float64)
         self.t += 1
         violation = abs(self.state[1] - self.state[0]) if 1 <= self.t <= 5 else 0.0

@@ -10,9 +10,10 @@ import gymnasium as gym
 
 from adrctl.rl.ddpg import DDPG, DDPGConfig, EpisodeStats, run_episode
 from adrctl.rl.envs import IntermediateStationEnv, KeepStraightEnv, ParticleWorldEnv
-from adrctl.rl.experiment import run_experiment, run_many
+from adrctl.rl.experiment import run_experiment, run_many, run_spec, run_specs
 from adrctl.rl.reproduce import reproduce
 from adrctl.rl.shaping import RewardShapingWrapper
+from adrctl.rl.spec import RunSpec, load_spec
 from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
 
 ENV_IDS = {
@@ -34,9 +35,13 @@ __all__ = [
     "KeepStraightEnv",
     "ParticleWorldEnv",
     "RewardShapingWrapper",
+    "RunSpec",
     "WrapperOrderError",
+    "load_spec",
     "reproduce",
     "run_episode",
     "run_experiment",
     "run_many",
+    "run_spec",
+    "run_specs",
 ]

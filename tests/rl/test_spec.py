@@ -225,3 +225,22 @@ def test_the_readme_shows_the_example_env_and_sweep_file() -> None:
     assert env_code in section
     sweep = example.split('SWEEP = """\\\n', 1)[1].split('"""', 1)[0]
     assert sweep.replace("{episodes}", "300") in section
+
+
+def test_shaping_potential_from_the_spec_is_loaded_by_name(tmp_path: Path, monkeypatch) -> None:
+    (tmp_path / "my_potential.py").write_text(
+        "def phi(x):\n    return -float(x[0] ** 2 + x[1] ** 2)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = RunSpec(method="ddpg+shaping", shaping={"potential": "my_potential:phi"})
+    env = make_env(spec)
+    env.reset(seed=0)
+    total = 0.0
+    for _ in range(26):
+        _, _, _, _, info = env.step(env.action_space.sample())
+        total += info["shaping_reward"]
+    x = env.unwrapped.state
+    assert total == pytest.approx(-(x[0] ** 2 + x[1] ** 2), rel=1e-12)  # telescopes to φ(s_T)
+    env.close()
+    with pytest.raises(ConfigError, match="my_potential:nope"):
+        make_env(spec.replace(**{"shaping.potential": "my_potential:nope"}))
