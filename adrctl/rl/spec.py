@@ -168,11 +168,6 @@ class RunSpec:
         for name in ("env_options", "sb3", "safety", "shaping"):
             object.__setattr__(self, name, _table(name, getattr(self, name)))
 
-    @property
-    def task(self) -> str:
-        """The env as written (a task name or gymnasium id): the first level of the run layout."""
-        return self.env
-
     def replace(self, **changes: Any) -> RunSpec:
         """A copy with `changes`; dotted names set one field of a table ("ddpg.tau", "safety.x")."""
         return RunSpec.from_dict(_set_dotted(self.to_dict(), changes))

@@ -313,7 +313,8 @@ def run_sweep(
         out_dir: sweep folder: ``runs/`` (run folders), ``tune/`` (Tune's state),
             ``summary.md``, ``summary.json``, ``sweep.png``.
         address: None starts a local Ray instance; "auto" or "ray://host:port" joins a
-            running cluster (then `num_cpus` and `object_store_memory` are the cluster's).
+            running cluster (then `num_cpus` and `object_store_memory` are the cluster's,
+            and `out_dir` must be on storage that every node sees).
         resume: restore the interrupted Tune experiment in `out_dir` (finished trials are
             kept, unfinished and errored ones continue from their run folders).
         num_cpus: CPUs of the local instance.
