@@ -59,8 +59,12 @@ def command(args: argparse.Namespace) -> int:
         extra = f"; figure: {result.figure}" if result.figure else ""
         print(f"\nsweep in {result.out_dir}; table: {result.summary_path}{extra}")
     if not result.complete:
+        failed = (
+            f"{len(result.errors)} trials failed ({result.errors[0]}); " if result.errors else ""
+        )
         report_error(
-            "sweep", RuntimeError(f"incomplete; continue with: adrctl sweep {args.file} --resume")
+            "sweep",
+            RuntimeError(f"incomplete: {failed}continue with: adrctl sweep {args.file} --resume"),
         )
         return 1
     return 0

@@ -136,6 +136,18 @@ def load_sweep(path: str | os.PathLike[str]) -> SweepSpec:
     )
 
 
+def check_grid(sweep: SweepSpec) -> None:
+    """Build every grid config's env once (names, options, wrappers), before any trial runs."""
+    import itertools
+
+    from adrctl.rl.methods import make_env
+
+    keys = list(sweep.grid)
+    for values in itertools.product(*(sweep.grid[k] for k in keys)):
+        spec = sweep.base.replace(**dict(zip(keys, values, strict=True)))
+        make_env(spec).close()
+
+
 def config_tag(overrides: Mapping[str, Any]) -> str:
     """A folder name for one config: "key=value,..." (sorted), or a hash when too long."""
     if not overrides:
@@ -155,6 +167,8 @@ def _short(value: Any) -> str:
 
 
 def _import_ray() -> Any:
+    # Tune's newer console output prints tables even at verbose=0; the library prints nothing.
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
     try:
         import ray
         from ray import tune  # noqa: F401
@@ -231,6 +245,8 @@ class SweepResult:
     configs: list[ConfigSummary]
     complete: bool
     """False when Tune stopped before every trial finished (resume with ``resume=True``)."""
+    errors: list[str]
+    """One line per failed trial (resume with ``resume=True`` retries them)."""
     out_dir: Path
     summary_path: Path
     figure: Path | None
@@ -327,6 +343,7 @@ def run_sweep(
     ray = _import_ray()
     from ray import tune
 
+    check_grid(sweep)
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     storage = out / "tune"
@@ -371,7 +388,7 @@ def run_sweep(
                 run_config=tune.RunConfig(name=sweep.name, storage_path=str(storage), verbose=0),
             )
         grid = tuner.fit()
-        errors = [grid[i].error for i in range(len(grid)) if grid[i].error is not None]
+        errors = [_error_line(grid[i]) for i in range(len(grid)) if grid[i].error is not None]
     finally:
         if started_here:
             ray.shutdown()
@@ -388,7 +405,14 @@ def run_sweep(
         from adrctl.rl.plots import plot_runs
 
         figure = plot_runs(out / "runs", out / "sweep.png")
-    return SweepResult(configs, complete, out, summary_path, figure)
+    return SweepResult(configs, complete, errors, out, summary_path, figure)
+
+
+def _error_line(result: Any) -> str:
+    """One line naming a failed trial's config and seed, and its error."""
+    config = result.config or {}
+    text = (str(result.error).strip().splitlines() or ["error"])[0][:300]
+    return f"{config.get('overrides')} seed {config.get('seed')}: {text}"
 
 
 def _trial_count(sweep: SweepSpec) -> int:
@@ -414,6 +438,7 @@ __all__ = [
     "ConfigSummary",
     "SweepResult",
     "SweepSpec",
+    "check_grid",
     "config_tag",
     "load_sweep",
     "run_sweep",

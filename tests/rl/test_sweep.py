@@ -18,7 +18,14 @@ import pytest
 from adrctl.errors import ConfigError
 from adrctl.rl.experiment import RunSpec, run_spec
 from adrctl.rl.runs import CSV_COLUMNS, find_runs, summarize
-from adrctl.rl.sweep import INSTALL_HINT, SweepSpec, config_tag, load_sweep, run_sweep
+from adrctl.rl.sweep import (
+    INSTALL_HINT,
+    SweepSpec,
+    check_grid,
+    config_tag,
+    load_sweep,
+    run_sweep,
+)
 
 ray = pytest.importorskip("ray", reason='the sweep extra: pip install "adrctl[sweep]"')
 
@@ -176,6 +183,15 @@ def test_sweep_files_name_unknown_keys_and_fields() -> None:
         SweepSpec(base=base, grid={"learning_rate": [1, 2]})
     with pytest.raises(ConfigError, match=r"sample\.ddpg\.tau"):
         SweepSpec(base=base, sample={"ddpg.tau": {"gaussian": [0, 1]}})
+
+
+def test_a_bad_grid_value_is_refused_before_ray_starts(tmp_path: Path) -> None:
+    sweep = SweepSpec(base=RunSpec(episodes=2), grid={"method": ["ddpg", "ddpg+nope"]})
+    with pytest.raises(ConfigError, match="ddpg\\+nope"):
+        check_grid(sweep)
+    sweep = SweepSpec(base=RunSpec(method="ddpg+adr"), grid={"safety.lookahed": [True]})
+    with pytest.raises(ConfigError, match="lookahed"):
+        check_grid(sweep)
 
 
 def test_without_ray_the_command_says_how_to_install_it_in_one_line(tmp_path: Path) -> None:
