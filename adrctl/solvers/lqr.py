@@ -64,6 +64,11 @@ residual orthogonal to `D Z`, compressed by QR to at most nx+1 rows. This is the
 minimiser as steps 4-6, but it never squares the conditioning: when near-singular constraints
 make the cost-to-go stiff, the plain form loses digits in `S, s, c` (seen: 2e-9 against 1e-12).
 
+Equilibration. The stage and terminal rows are first rescaled by
+`LinearConstraints.equilibrate` (rows below 1e-3 of the largest one are lifted to that size), so
+the relative rank rule does not take a row of size 1e-6 next to one of 1e6 for round-off; `H, h`
+are those of the rescaled rows (the rows as given when none was rescaled).
+
 The problem is feasible from x_0 exactly when `H_0 x_0 + h_0 = 0`; then the affine law meets
 every constraint and is optimal. `finite_horizon_lqr` is the same recursion without constraints
 (plain Riccati); its gain tends to `-control.dlqr(...)[0]` for long horizons.
@@ -77,8 +82,8 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_time
-from adrctl.errors import DimensionError, InfeasibleError, ModelError
+from adrctl._validation import FloatArray, check_array, check_number, check_time
+from adrctl.errors import ConfigError, DimensionError, InfeasibleError, ModelError
 from adrctl.models.linear import LinearConstraints, LinearDynamics, expand_dynamics
 from adrctl.solvers.trajectory import Trajectory
 
@@ -474,7 +479,9 @@ class ConstrainedLQR:
         self.rtol = _check_rtol(rtol)
         T, nx, nu = constraints.horizon, constraints.nx, constraints.nu
         self.Q, self.R, self.N, self.Qf = _stage_weights(Q, R, N, Qf, T, nx, nu)
-        args = (self.dynamics, constraints, self.Q, self.R, self.N, self.Qf, self.rtol)
+        # Rank decisions on equilibrated rows (the same feasible set; see `equilibrate`).
+        rows = constraints.equilibrate().constraints
+        args = (self.dynamics, rows, self.Q, self.R, self.N, self.Qf, self.rtol)
         if method == "auto":
             try:
                 result, self.method = _backward(*args, method="sqrt"), "sqrt"
@@ -545,6 +552,9 @@ class ConstrainedLQR:
             InfeasibleError: x0 cannot meet the constraints (`residual` = ||H[0] x0 + h[0]||).
         """
         x0 = check_array("x0", x0, (self.nx,), copy=True)
+        tol = check_number(
+            "tol", tol, low=0.0, high=1.0, low_open=True, high_open=True, error=ConfigError
+        )
         res = self.residual(0, x0)
         norm = float(np.linalg.norm(res))
         H0 = self.H[0]
