@@ -13,9 +13,11 @@ from adrctl.rl.reproduce import reproduce
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `adrctl reproduce`."""
-    parser.add_argument("--quick", action="store_true", help="short runs (<= 10 min on 2 cores)")
     parser.add_argument(
-        "--out", default=None, help="output directory (default runs/reproduce[-quick])"
+        "--quick", action="store_true", help="short runs: 3 seeds x 3000 episodes per run"
+    )
+    parser.add_argument(
+        "--out", default=None, help="output directory (default: runs/reproduce[-quick])"
     )
     parser.add_argument(
         "--workers", type=int, default=2, help="parallel processes (default: %(default)s)"
