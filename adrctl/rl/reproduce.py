@@ -13,10 +13,9 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from adrctl.rl.ddpg import DDPGConfig
-from adrctl.rl.experiment import DEFAULT_CHECKPOINT_EVERY, run_jobs
+from adrctl.rl.experiment import DEFAULT_CHECKPOINT_EVERY, RunSpec, run_jobs, spec_jobs
 from adrctl.rl.runs import ADR_TOLERANCE, RunSummary, find_runs, summarize, summary_table
 
 
@@ -56,9 +55,10 @@ class ReproduceSetup:
 
 
 # Reward shaping is defined on the station (Section 6.2.2) and the paper runs it there
-# only; `RewardShapingWrapper` needs the station's potential.
+# only; `RewardShapingWrapper` needs the station's potential. The station's bounded
+# actions run ADR both ways: with the lookahead (ddpg+adr) and one-step (ddpg+adr-onestep).
 _KS_METHODS = ("ddpg", "ddpg+adr")
-_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+shaping")
+_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+adr-onestep", "ddpg+shaping")
 
 FULL_SETUP: dict[str, ReproduceSetup] = {
     "keep-straight": ReproduceSetup(_KS_METHODS, tuple(range(5)), 10_000),
@@ -136,19 +136,17 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
             ks, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "higher throughout", key="return"
         )
     )
-    claims.append(
-        compare(ist, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "much higher", key="return")
-    )
-    claims.append(
-        compare(
-            ist,
-            "ddpg+adr",
-            "ddpg",
-            "DDPG+ADR violation below DDPG",
-            "much smaller",
-            key="violation",
+    # The station claims hold for ADR as the paper states it; we check both safety layers
+    # for bounded actions: the lookahead (default) and the one-step projection (Sec. 5.2).
+    for method, name in (("ddpg+adr", "DDPG+ADR"), ("ddpg+adr-onestep", "DDPG+ADR one-step")):
+        claims.append(
+            compare(ist, method, "ddpg", f"{name} return above DDPG", "much higher", key="return")
         )
-    )
+        claims.append(
+            compare(
+                ist, method, "ddpg", f"{name} violation below DDPG", "much smaller", key="violation"
+            )
+        )
     claims.append(
         compare(
             ist,
@@ -204,25 +202,22 @@ def reproduce(
     started = time.perf_counter()
     chosen = setup if setup is not None else (QUICK_SETUP if quick else FULL_SETUP)
     out = Path(out_dir)
-    jobs: list[dict[str, Any]] = [
-        {
-            "task": task,
-            "method": method,
-            "seed": seed,
-            "episodes": s.episodes,
-            "out_dir": str(out),
-            "resume": resume,
-            "checkpoint_every": max(1, min(DEFAULT_CHECKPOINT_EVERY, s.episodes)),
-            "variant": variant,
-            "config": s.config,
-        }
+    specs = [
+        RunSpec(
+            env=task,
+            method=method,
+            seeds=s.seeds,
+            episodes=s.episodes,
+            variant=variant,
+            ddpg=s.config,
+            checkpoint_every=max(1, min(DEFAULT_CHECKPOINT_EVERY, s.episodes)),
+        )
         for task, s in chosen.items()
         for method in s.methods
-        for seed in s.seeds
     ]
     # Longest runs first, so that the pool does not end on one long run alone.
-    order = sorted(range(len(jobs)), key=lambda i: -int(jobs[i]["episodes"]))
-    run_jobs([jobs[i] for i in order], workers=workers, progress=progress)
+    jobs = sorted(spec_jobs(specs, out, resume=resume), key=lambda j: -j.spec.episodes)
+    run_jobs(jobs, workers=workers, progress=progress)
     summaries = [
         summarize(log)
         for log in find_runs(out)
