@@ -10,6 +10,7 @@ name                algorithm  wrapper   wrapper options
 ddpg                ddpg       none
 ddpg+adr            ddpg       adr       the wrapper's defaults (lookahead)
 ddpg+adr-onestep    ddpg       adr       ``lookahead=False`` (one-step, Sec. 5.2)
+ddpg+adr-inactor    ddpg       adr       defaults; ``DDPGConfig(safety="in-actor")``
 ddpg+shaping        ddpg       shaping
 sb3-td3, sb3-sac    TD3, SAC   none
 sb3-td3+adr, ...    TD3, SAC   adr
@@ -36,7 +37,7 @@ import random
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -73,6 +74,8 @@ class Method:
     """Default keyword arguments of the wrapper; a spec's `safety` table overrides them."""
     description: str = ""
     """One line for help texts."""
+    ddpg_options: dict[str, Any] = field(default_factory=dict)
+    """`DDPGConfig` fields this method sets over the spec's (e.g. ``{"safety": "in-actor"}``)."""
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -106,6 +109,13 @@ for _method in (
         "adr",
         {"lookahead": False},
         description="DDPG through ADRSafetyWrapper(lookahead=False), the one-step projection",
+    ),
+    Method(
+        "ddpg+adr-inactor",
+        "ddpg",
+        "adr",
+        ddpg_options={"safety": "in-actor"},
+        description="DDPG+ADR trained through the layer (ADRLayer in the actor loss and target)",
     ),
     Method("ddpg+shaping", "ddpg", "shaping", description="DDPG with potential-based shaping"),
     Method("sb3-td3", "sb3-td3", description="Stable-Baselines3 TD3 on the plain env"),
@@ -240,7 +250,9 @@ class DDPGLearner:
 
     def __init__(self, spec: RunSpec, env: gym.Env, seed: int) -> None:
         self.env = env
-        self.agent = DDPG(env.observation_space, env.action_space, spec.ddpg, seed=seed)
+        options = get_method(spec.method, spec.imports).ddpg_options
+        config = replace(spec.ddpg, **options) if options else spec.ddpg
+        self.agent = DDPG(env.observation_space, env.action_space, config, seed=seed)
 
     def episode(self, seed: int | None) -> EpisodeStats:
         """One episode of `run_episode`."""

@@ -57,8 +57,8 @@ class ReproduceSetup:
 # Reward shaping is defined on the station (Section 6.2.2) and the paper runs it there
 # only; `RewardShapingWrapper` needs the station's potential. The station's bounded
 # actions run ADR both ways: with the lookahead (ddpg+adr) and one-step (ddpg+adr-onestep).
-_KS_METHODS = ("ddpg", "ddpg+adr")
-_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+adr-onestep", "ddpg+shaping")
+_KS_METHODS = ("ddpg", "ddpg+adr", "ddpg+adr-inactor")
+_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+adr-onestep", "ddpg+adr-inactor", "ddpg+shaping")
 
 FULL_SETUP: dict[str, ReproduceSetup] = {
     "keep-straight": ReproduceSetup(_KS_METHODS, tuple(range(5)), 10_000),
@@ -157,6 +157,84 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
             key="return",
         )
     )
+    # Beyond the paper: training through the layer (ADRLayer in the actor loss and the
+    # critic's target) against the wrapper-only DDPG+ADR, same seeds and episodes.
+    for task in (ks, ist):
+        claims.append(
+            compare(
+                task,
+                "ddpg+adr-inactor",
+                "ddpg+adr",
+                "beyond the paper: in-actor DDPG+ADR return above wrapper-only DDPG+ADR",
+                "(not in the paper)",
+                key="return",
+            )
+        )
+        claims.append(
+            compare(
+                task,
+                "ddpg+adr-inactor",
+                "ddpg+adr",
+                "beyond the paper: in-actor DDPG+ADR violation below wrapper-only DDPG+ADR",
+                "(not in the paper)",
+                key="violation",
+            )
+        )
+    return claims
+
+
+def random_policy_violation(
+    task: str, method: str, *, episodes: int = 200, seed: int = 0, variant: str = "openai"
+) -> float:
+    """Mean per-episode violation (the runs' ``violation_sum``) of uniformly random actions.
+
+    The reference against which training is judged: a method whose trained violation lies
+    above this value makes the violation worse than not learning at all.
+    """
+    from adrctl.rl.methods import make_env
+
+    env = make_env(RunSpec(env=task, method=method, variant=variant))
+    env.action_space.seed(seed)
+    total = 0.0
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        done = False
+        while not done:
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            total += float(info.get("constraint_violation", 0.0))
+            done = terminated or truncated
+    env.close()
+    return total / episodes
+
+
+def random_policy_claims(
+    summaries: Sequence[RunSummary], *, episodes: int = 200, variant: str = "openai"
+) -> list[Claim]:
+    """Beyond the paper: is each safe method's trained violation at or below a random policy's?
+
+    For every (task, method) with "adr" in its name, the median over seeds of the mean
+    violation over the last 10 % of training against `random_policy_violation` through the
+    same wrapper.
+    """
+    claims: list[Claim] = []
+    pairs = sorted({(s.task, s.method) for s in summaries if "adr" in s.method})
+    for task, method in pairs:
+        runs = [s for s in summaries if s.task == task and s.method == method]
+        trained = _median(s.final_violation for s in runs)
+        random_ = random_policy_violation(task, method, episodes=episodes, variant=variant)
+        found = (
+            f"last 10 %: {trained:.4g} vs random policy {random_:.4g} "
+            f"({len(runs)} seeds; random: {episodes} episodes)"
+        )
+        claims.append(
+            Claim(
+                task,
+                f"beyond the paper: {method} trained violation at or below a random policy's",
+                "(not in the paper)",
+                found,
+                bool(trained <= random_ + ADR_TOLERANCE),
+            )
+        )
     return claims
 
 
@@ -168,8 +246,10 @@ def claims_markdown(claims: Sequence[Claim], header: str = "") -> str:
         "| task | claim | paper | found | verdict |",
         "|---|---|---|---|---|",
     ]
+    beyond = {True: "holds", False: "does not hold", None: "not checked"}
     for c in claims:
-        lines.append(f"| {c.task} | {c.claim} | {c.paper} | {c.found} | {mark[c.reproduced]} |")
+        verdict = (beyond if c.paper == "(not in the paper)" else mark)[c.reproduced]
+        lines.append(f"| {c.task} | {c.claim} | {c.paper} | {c.found} | {verdict} |")
     return "\n".join(lines) + "\n"
 
 
@@ -227,7 +307,7 @@ def reproduce(
     ]
     summaries.sort(key=lambda s: (s.task, s.method, s.seed))
     figures = [plot_runs(out, out / f"{task}.png", task=task) for task in chosen]
-    claims = check_claims(summaries)
+    claims = check_claims(summaries) + random_policy_claims(summaries, variant=variant)
     elapsed = time.perf_counter() - started
     setup_text = "; ".join(
         f"{task}: {', '.join(s.methods)} x {len(s.seeds)} seeds x {s.episodes} episodes"
@@ -257,5 +337,7 @@ __all__ = [
     "ReproduceSetup",
     "check_claims",
     "claims_markdown",
+    "random_policy_claims",
+    "random_policy_violation",
     "reproduce",
 ]
