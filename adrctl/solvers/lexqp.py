@@ -634,18 +634,6 @@ class LexicographicProjector:
         )
 
 
-_LAZY = {"BoundedCorrection", "correct_bounded"}
-
-
-def __getattr__(name: str) -> Any:
-    """`BoundedCorrection` and `correct_bounded` moved to `adrctl.solvers.safety` (deprecated)."""
-    if name in _LAZY:
-        from adrctl.solvers import safety
-
-        return getattr(safety, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 __all__ = [
     "DEFAULT_FALLBACK",
     "DEFAULT_OPTIONS",
