@@ -5,8 +5,14 @@ from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.double_integrator import double_integrator
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.particle import particle
+from adrctl.models.quadrotor import hover_thrust, planar_quadrotor
 from adrctl.models.symbolic import SymbolicModel
-from adrctl.models.tasks import intermediate_station, keep_straight
+from adrctl.models.tasks import (
+    cartpole_upright,
+    intermediate_station,
+    keep_straight,
+    quadrotor_altitude,
+)
 
 __all__ = [
     "ConstraintSchedule",
@@ -14,8 +20,12 @@ __all__ = [
     "LinearDynamics",
     "SymbolicModel",
     "cartpole",
+    "cartpole_upright",
     "double_integrator",
+    "hover_thrust",
     "intermediate_station",
     "keep_straight",
     "particle",
+    "planar_quadrotor",
+    "quadrotor_altitude",
 ]

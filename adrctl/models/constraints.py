@@ -133,6 +133,19 @@ class ConstraintSchedule:
         """Number of constraint rows at step `t` (t = horizon: terminal)."""
         return sum(e.rows for e in self._entries if t in e.steps)
 
+    def expression(self, t: int) -> Symbolic:
+        """The stacked constraint rows at step `t` as one CasADi column in `model.x`, `model.u`.
+
+        Rows come in the order they were added; a step without constraint gives a (0, 1) column.
+        """
+        if isinstance(t, bool) or not isinstance(t, (int, np.integer)):
+            raise ModelError(f"t: expected an integer time step, got {t!r}")
+        if not 0 <= int(t) <= self.horizon:
+            raise ModelError(f"t: expected a time step in 0..{self.horizon} (horizon), got {t}")
+        m = self.model
+        rows = [e.function(m.x, m.u)[0] for e in self._entries if int(t) in e.steps]
+        return cs.vertcat(*rows) if rows else type(m.x)(0, 1)
+
     def linearize(self, xs: Any = None, us: Any = None) -> LinearConstraints:
         """Per-stage linear data `Gs x + Ga u + g1` of every constraint.
 

@@ -1,6 +1,8 @@
-"""The paper's constraint tasks (Appendix B) as `ConstraintSchedule`s of a particle model.
+"""Constraint tasks as `ConstraintSchedule`s.
 
-Both expect the particle state `[px, py, vx, vy]` of `adrctl.models.particle`.
+The paper's tasks (Appendix B), `keep_straight` and `intermediate_station`, expect the particle
+state `[px, py, vx, vy]` of `adrctl.models.particle`; `quadrotor_altitude` the planar quadrotor of
+`adrctl.models.quadrotor` and `cartpole_upright` the cart-pole of `adrctl.models.cartpole`.
 """
 
 from __future__ import annotations
@@ -48,3 +50,42 @@ def intermediate_station(
     return ConstraintSchedule(model, horizon).add(
         model.x[0:2] - target, at=at, name="intermediate_station"
     )
+
+
+QUADROTOR_HORIZON = 20
+CARTPOLE_HORIZON = 50
+
+
+def quadrotor_altitude(
+    model: SymbolicModel,
+    altitude: float = 1.0,
+    level: Iterable[int] = range(5, 11),
+    horizon: int = QUADROTOR_HORIZON,
+) -> ConstraintSchedule:
+    """Planar quadrotor task: `pz = altitude` at the terminal step, `theta = 0` at steps `level`.
+
+    Defaults: reach 1 m at t = 20 (1 s with dt = 0.05 s) and fly level at t = 5…10.
+    """
+    if model.nx != 6 or model.nu != 2:
+        raise ModelError(
+            "model: expected a planar quadrotor with state [px, pz, theta, vx, vz, omega] and "
+            f"two thrusts, got nx={model.nx}, nu={model.nu}"
+        )
+    if isinstance(altitude, bool) or not isinstance(altitude, (int, float, np.floating)):
+        raise ModelError(f"altitude: expected a real number [m], got {altitude!r}")
+    schedule = ConstraintSchedule(model, horizon)
+    schedule.add(model.x[2], at=level, name="level")
+    return schedule.add(model.x[1] - float(altitude), at="terminal", name="altitude")
+
+
+def cartpole_upright(model: SymbolicModel, horizon: int = CARTPOLE_HORIZON) -> ConstraintSchedule:
+    """Cart-pole task: the cart at 0 with the pole upright (`x = 0`, `theta = 0`) at step T.
+
+    Meant for starts near upright; the default T = 50 is 1 s with dt = 0.02 s.
+    """
+    if model.nx != 4 or model.nu != 1:
+        raise ModelError(
+            "model: expected a cart-pole with state [x, theta, xdot, thetadot] and one force, "
+            f"got nx={model.nx}, nu={model.nu}"
+        )
+    return ConstraintSchedule(model, horizon).add(model.x[0:2], at="terminal", name="upright")

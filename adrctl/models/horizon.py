@@ -1,0 +1,97 @@
+"""`HorizonFunctions`: the remaining horizon of a model and its constraints as CasADi functions.
+
+For a start stage k and the n = T - k remaining actions stacked in `U = [u_k; ...; u_{T-1}]`,
+`residual(k)` is a named `casadi.Function` `(x, U) -> (c, J, X)`:
+
+- `c`: every constraint row of the stages k..T, stacked stage after stage, evaluated along the
+  model's rollout `x_k = x`, `x_{j+1} = f(x_j, u_j)` (the terminal rows on `x_T`);
+- `J = dc/dU`, the condensed Jacobian (the sensitivities of the rows to every remaining action);
+- `X`: the predicted states `x_k..x_T`, shape (nx, n + 1).
+
+One call evaluates the rollout, the constraints and their Jacobians along the whole remaining
+horizon, so the per-step cost of a Gauss-Newton iteration is one CasADi call however long the
+horizon (about 10-40 us from Python). The functions are built once per start stage, on first
+use, and cached; nothing is built on the hot path afterwards.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as cs
+
+from adrctl.errors import ModelError
+from adrctl.models.constraints import ConstraintSchedule
+from adrctl.models.symbolic import SymbolicModel, function_name
+
+
+class HorizonFunctions:
+    """Rollout, constraint residuals and condensed Jacobians of a schedule, per start stage.
+
+    Args:
+        model: the (nonlinear) dynamics.
+        schedule: equality constraints of `model` over the horizon T.
+
+    Attributes:
+        horizon: T.
+        rows: number of constraint rows at each step 0..T.
+    """
+
+    def __init__(self, model: SymbolicModel, schedule: ConstraintSchedule) -> None:
+        if not isinstance(model, SymbolicModel):
+            raise ModelError(f"model: expected a SymbolicModel, got {type(model).__name__}")
+        if not isinstance(schedule, ConstraintSchedule):
+            raise ModelError(
+                f"schedule: expected a ConstraintSchedule, got {type(schedule).__name__}"
+            )
+        if schedule.model is not model:
+            raise ModelError(
+                f"schedule: built on the model {schedule.model.name!r}, not on {model.name!r}"
+            )
+        self.model, self.schedule = model, schedule
+        self.horizon = T = schedule.horizon
+        self.rows = [schedule.rows(t) for t in range(T + 1)]
+        x, u = model.x, model.u
+        self._stage = [
+            cs.Function(function_name(model.name, f"rows_{t}"), [x, u], [schedule.expression(t)])
+            for t in range(T + 1)
+        ]
+        self._step = model.function()
+        self._cache: dict[int, Any] = {}
+
+    def remaining_rows(self, k: int) -> int:
+        """Number of constraint rows of the stages k..T."""
+        return sum(self.rows[k:])
+
+    def residual(self, k: int) -> Any:
+        """The function `(x, U) -> (c, J, X)` for start stage `k` (0 <= k < T); see module doc."""
+        if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < self.horizon:
+            raise ModelError(f"k: expected a start stage in 0..{self.horizon - 1}, got {k!r}")
+        fun = self._cache.get(k)
+        if fun is None:
+            fun = self._cache[k] = self._build(k)
+        return fun
+
+    def _build(self, k: int) -> Any:
+        m, T = self.model, self.horizon
+        n = T - k
+        x = cs.SX.sym("x", m.nx)
+        U = cs.SX.sym("U", m.nu * n)
+        states = [x]
+        rows = []
+        for j in range(n):
+            u = U[j * m.nu : (j + 1) * m.nu]
+            rows.append(self._stage[k + j](states[-1], u))
+            states.append(self._step(states[-1], u))
+        rows.append(self._stage[T](states[-1], cs.SX.zeros(m.nu)))
+        c = cs.vertcat(*rows)
+        return cs.Function(
+            function_name(m.name, f"horizon_{k}"),
+            [x, U],
+            [c, cs.jacobian(c, U), cs.horzcat(*states)],
+            ["x", "U"],
+            ["c", "J", "X"],
+        )
+
+
+__all__ = ["HorizonFunctions"]

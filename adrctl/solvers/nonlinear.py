@@ -1,0 +1,458 @@
+"""The nonlinear safety layer: re-linearise along the prediction, re-plan, refine by Gauss-Newton.
+
+At absolute time t (stage k = t - t0 of a horizon T) with state x and policy action a, the layer
+looks for the n = T - k remaining actions `U = [a_k; ...; a_{T-1}]` that solve
+
+    min ||a_k - a||^2 + spread * sum_{j>k} ||a_j - a||^2
+    s.t. c(x, U) = 0   (every constraint row of the stages k..T along the model's rollout)
+         a_j in the action set (when one is given),
+
+and returns a_k. `c` is evaluated on the CasADi model itself (`HorizonFunctions`), so the
+constraints hold on the true plant, not on a linearisation.
+
+Each step, real-time-iteration style:
+
+1. Re-linearise: the rollout, the residual `c` and the condensed Jacobian `J = dc/dU` along the
+   predicted trajectory from the current state, the shifted previous prediction (or the policy
+   action repeated, at the first step), in one CasADi call.
+2. Re-plan on the linear prediction `c + J dU` (`plan_step`): level 1, the smallest
+   `||c + J dU||` (the set's bounds included); level 2, the objective above subject to level 1's
+   residual vector. Without a set this is closed form (SVD); with a set two QPs through
+   qpsolvers. With `spread = 0` the future actions are free and a_k is the projection of `a` on
+   the actions after which the linearised constraints can still be met: ADR's correction on the
+   time-varying linearisation (the tests check it equals `ADRPlan.correct` on linear models).
+3. Refine: repeat 1-2 from the new actions (Gauss-Newton steps on the true constraints) until the
+   predicted nonlinear residual `||c(x, U)||` is <= `tol` and the last step is below `step_tol`,
+   or `iterations` steps were taken. The fixed point is a KKT point of the problem above.
+
+Statuses: "pass" (no constraint the remaining actions affect, action unchanged), "exact"
+(residual <= tol), "infeasible" (the steps converged to a least-squares point whose residual
+exceeds tol: nothing reachable does better on the linearisation), "not converged" (stopped by
+`iterations` with a residual above tol), "failed" (a QP backend failed; the last prediction is
+kept, never clipped).
+
+Spreading (`spread > 0`, the default here) distributes a correction over the remaining moves, so
+each move stays small and the linearisation valid; `spread = 0` leaves the whole correction to the
+last action that can make it, which on a quadrotor means hundreds of newtons. The layer also
+compares the linear prediction of the first step with the model (`linearization_error`) and
+warns with `NonlinearityWarning` when they differ by more than `trust` times the residual it
+had to remove: the corrected action then lies outside the region where the linearisation held.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from adrctl._validation import FloatArray, check_array, check_time
+from adrctl.errors import ConfigError, DimensionError, ModelError
+from adrctl.models.constraints import ConstraintSchedule
+from adrctl.models.horizon import HorizonFunctions
+from adrctl.models.symbolic import SymbolicModel
+from adrctl.solvers.lexqp import ActionSet, _check_backend, _qpsolvers
+
+DEFAULT_SPREAD = 1.0
+DEFAULT_ITERATIONS = 20
+FALLBACK = "clarabel"
+
+
+class NonlinearityWarning(UserWarning):
+    """A corrected action lies where the linear prediction no longer matches the model."""
+
+
+@dataclass(frozen=True)
+class NonlinearCorrection:
+    """The result of one nonlinear correction.
+
+    Attributes:
+        action: the corrected action a_t, shape (nu,), a new float64 array.
+        status: "pass", "exact", "infeasible", "not converged" or "failed" (see module doc).
+        violation: the predicted nonlinear residual of the remaining horizon after this action
+            (the rest of the prediction applied), as `nonlinear_residual`.
+        violation_to_go: the smallest residual reachable on the last linearisation (level 1).
+        solver: the QP backend of the last step, or None (closed form / pass).
+        fell_back: whether a step needed the fallback backend.
+        attempts: (backend, status) of every failed QP attempt.
+        nonlinear_residual: `||c(x, U)||` on the CasADi model for the final prediction U.
+        iterations: Gauss-Newton steps taken (the first one is the re-plan).
+        linearization_error: `| ||c(U_1)|| - ||c_0 + J_0 dU_0|| |`, the gap between the first
+            step's linear prediction and the model.
+        outside_linear_region: whether that gap exceeded `trust` times the residual removed.
+        prediction: the predicted remaining actions, shape (T - k, nu).
+    """
+
+    action: FloatArray
+    status: str
+    violation: float
+    violation_to_go: float
+    solver: str | None
+    fell_back: bool
+    attempts: tuple[tuple[str, str], ...]
+    nonlinear_residual: float
+    iterations: int
+    linearization_error: float
+    outside_linear_region: bool
+    prediction: FloatArray
+
+
+@dataclass(frozen=True)
+class Step:
+    """One re-plan on a linear prediction `c + J dU`.
+
+    Attributes:
+        dU: the step of the stacked actions.
+        residual: `||c + J dU||`, the linearised residual after the step (level 1's optimum).
+        found: whether the QPs (if any) were solved.
+        solver: the backend that solved them, or None for the closed form.
+        fell_back: whether the fallback backend was needed.
+        attempts: (backend, status) of every failed attempt.
+    """
+
+    dU: FloatArray
+    residual: float
+    found: bool
+    solver: str | None = None
+    fell_back: bool = False
+    attempts: tuple[tuple[str, str], ...] = ()
+
+
+def _range_basis(J: FloatArray, rtol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Left and right singular vectors and values of the numerical range of `J`."""
+    Uj, s, Vt = np.linalg.svd(J, full_matrices=True)
+    r = int(np.count_nonzero(s > max(rtol * (float(s[0]) if s.size else 0.0), 1e-300)))
+    return Uj[:, :r], s[:r], Vt.T
+
+
+def plan_step(
+    c: FloatArray,
+    J: FloatArray,
+    U: FloatArray,
+    target: FloatArray,
+    weights: FloatArray,
+    *,
+    lower: FloatArray | None = None,
+    upper: FloatArray | None = None,
+    C: FloatArray | None = None,
+    d: FloatArray | None = None,
+    solver: str = "daqp",
+    rtol: float = 1e-10,
+) -> Step:
+    """Lexicographic re-plan on the linear prediction `c + J dU` of the stacked actions `U`.
+
+    Level 1: the smallest `||c + J dU||`; level 2: the smallest `sum_i weights_i (U + dU -
+    target)_i^2` among level 1's minimisers (the residual vector `J dU` held), with the optional
+    bounds `lower <= U + dU <= upper` and rows `C (U + dU) <= d` in both levels. Zero weights
+    leave variables free; among the level-2 minimisers the smallest step is returned.
+    """
+    bounded = lower is not None or upper is not None or C is not None
+    if bounded and np.all(weights > 0):
+        # Fast path: when the unbounded re-plan stays inside the set it solves the bounded one.
+        free = plan_step(c, J, U, target, weights, rtol=rtol)
+        V = U + free.dU
+        inside = (lower is None or bool(np.all(V >= lower))) and (
+            upper is None or bool(np.all(V <= upper))
+        )
+        if inside and (C is None or d is None or bool(np.all(C @ V <= d))):
+            return free
+    if not bounded and np.all(weights > 0):
+        # Closed form: dU = -e + W^-1 J^T mu with (J W^-1 J^T) mu = J e - c in least squares,
+        # so J dU is the projection of -c on the range of J (level 1) at the least weighted cost.
+        e = U - target
+        JW = J / weights
+        M = JW @ J.T
+        mu = np.linalg.lstsq(M, J @ e - c, rcond=rtol)[0]
+        dU = JW.T @ mu - e
+        return Step(dU, float(np.linalg.norm(c + J @ dU)), True)
+    Ur, s, V = _range_basis(J, rtol)
+    r = s.size
+    if not bounded:
+        dp = -(V[:, :r] @ ((Ur.T @ c) / s))
+        Vn = V[:, r:]
+        sw = np.sqrt(weights)
+        if Vn.shape[1]:
+            e = sw * (U + dp - target)
+            z = np.linalg.lstsq(sw[:, None] * Vn, -e, rcond=None)[0]
+            dp = dp + Vn @ z
+        res = math.sqrt(max(float(c @ c) - float(np.sum((Ur.T @ c) ** 2)), 0.0))
+        return Step(dp, res, True)
+    return _bounded_step(c, J, U, target, weights, V[:, :r], lower, upper, C, d, solver)
+
+
+def _solve_qp(P: FloatArray, q: FloatArray, bounds: dict[str, Any], solver: str) -> Any:
+    qp = _qpsolvers()
+    problem = qp.Problem(P, q, **bounds)
+    attempts: list[tuple[str, str]] = []
+    for name in dict.fromkeys((solver, FALLBACK)):
+        try:
+            sol = qp.solve_problem(problem, solver=name)
+        except Exception as exc:  # a backend error is reported, not raised on the hot path
+            attempts.append((name, f"error: {exc}"))
+            continue
+        if sol.found and sol.x is not None and np.all(np.isfinite(sol.x)):
+            return sol.x, name, tuple(attempts)
+        attempts.append((name, "not found"))
+    return None, None, tuple(attempts)
+
+
+def _bounded_step(
+    c: FloatArray,
+    J: FloatArray,
+    U: FloatArray,
+    target: FloatArray,
+    weights: FloatArray,
+    Vr: FloatArray,
+    lower: FloatArray | None,
+    upper: FloatArray | None,
+    C: FloatArray | None,
+    d: FloatArray | None,
+    solver: str,
+) -> Step:
+    N = U.shape[0]
+    bounds: dict[str, Any] = {}
+    if lower is not None:
+        bounds["lb"] = np.array(lower - U)
+    if upper is not None:
+        bounds["ub"] = np.array(upper - U)
+    if C is not None and d is not None and C.shape[0]:
+        bounds["G"], bounds["h"] = np.array(C), np.array(d - C @ U)
+    scale = max(float(np.linalg.norm(J, 2)) ** 2, 1.0)
+    reg = 1e-12 * scale  # daqp needs a positive-definite Hessian; far below the tolerances
+    P1 = J.T @ J + reg * np.eye(N)
+    d1, name1, att1 = _solve_qp(P1, J.T @ c, bounds, solver)
+    if d1 is None:
+        return Step(np.zeros(N), float(np.linalg.norm(c)), False, None, False, att1)
+    held = dict(bounds)
+    held["A"], held["b"] = np.array(Vr.T), np.array(Vr.T @ d1)
+    w = weights + 1e-9 * (weights.max() if weights.size else 1.0)  # tiny weight on free moves
+    d2, name2, att2 = _solve_qp(np.diag(w), w * (U - target), held, solver)
+    attempts = att1 + att2
+    if d2 is None:  # level 2 failed: level 1's step still removes the most residual
+        d2, name2 = d1, name1
+    fell_back = any(n != solver for n in (name1, name2) if n is not None)
+    return Step(d2, float(np.linalg.norm(c + J @ d2)), True, name2, fell_back, attempts)
+
+
+class NonlinearSafetyLayer:
+    """Per-step safety correction on a nonlinear `SymbolicModel` and `ConstraintSchedule`.
+
+    Args:
+        model: the dynamics (CasADi).
+        schedule: its equality constraints over the horizon T (linear or not).
+        action_set: optional convex action set (`Box`, `Polytope`, intersections), every move.
+        spread: weight of the future moves' distance to the policy action (see module doc).
+        iterations: the most Gauss-Newton steps per call (the first one is the re-plan).
+        tol: residual `||c||` at which the correction counts as exact.
+        step_tol: relative step size `||dU|| <= step_tol (1 + ||U||)` at which steps stop.
+        solver: qpsolvers backend for the bounded re-plans (FALLBACK after a failure).
+        rtol: relative rank tolerance of the condensed Jacobian.
+        t0: absolute time of stage 0 (sudden constraints): earlier and later steps pass.
+        trust: ratio of linearisation error to removed residual above which the layer warns.
+
+    Raises:
+        ModelError: a schedule on another model; ConfigError: bad options.
+    """
+
+    def __init__(
+        self,
+        model: SymbolicModel,
+        schedule: ConstraintSchedule,
+        action_set: ActionSet | None = None,
+        *,
+        spread: float = DEFAULT_SPREAD,
+        iterations: int = DEFAULT_ITERATIONS,
+        tol: float = 1e-10,
+        step_tol: float = 1e-9,
+        solver: str = "daqp",
+        rtol: float = 1e-10,
+        t0: int = 0,
+        trust: float = 0.5,
+    ) -> None:
+        self.functions = HorizonFunctions(model, schedule)
+        self.model, self.schedule = model, schedule
+        self.nx, self.nu, self.horizon = model.nx, model.nu, schedule.horizon
+        for name, value in (("spread", spread), ("tol", tol), ("step_tol", step_tol)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+                raise ConfigError(f"{name}: expected a non-negative number, got {value!r}")
+        if not isinstance(trust, (int, float)) or not trust > 0:
+            raise ConfigError(f"trust: expected a positive number, got {trust!r}")
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+            raise ConfigError(f"iterations: expected a positive integer, got {iterations!r}")
+        if not isinstance(rtol, float) or not 0.0 < rtol < 1.0:
+            raise ConfigError(f"rtol: expected a float in (0, 1), got {rtol!r}")
+        if action_set is not None:
+            if not isinstance(action_set, ActionSet):
+                raise ConfigError(
+                    f"action_set: expected an ActionSet (Box, Polytope) or None, "
+                    f"got {type(action_set).__name__}"
+                )
+            if action_set.nu != self.nu:
+                raise DimensionError(
+                    f"action_set: expected {self.nu} actions like the model, got {action_set.nu}"
+                )
+            self.solver = _check_backend(solver, "solver")
+        else:
+            self.solver = solver
+        self.action_set = action_set
+        self.spread, self.iterations, self.tol = float(spread), iterations, float(tol)
+        self.step_tol, self.rtol, self.trust = float(step_tol), rtol, float(trust)
+        self.t0 = check_time("t0", t0, 0, 2**62)
+        self._prediction: FloatArray | None = None
+        self._predicted_t = -1
+
+    def reset(self) -> None:
+        """Forget the prediction (the next call starts from the policy action repeated)."""
+        self._prediction, self._predicted_t = None, -1
+
+    def _set_data(self, n: int) -> dict[str, Any]:
+        s = self.action_set
+        if s is None:
+            return {}
+        lower, upper = np.tile(s.lower, n), np.tile(s.upper, n)
+        data: dict[str, Any] = {
+            "lower": lower if np.isfinite(lower).any() else None,
+            "upper": upper if np.isfinite(upper).any() else None,
+        }
+        if s.A.shape[0]:
+            data["C"] = np.kron(np.eye(n), s.A)
+            data["d"] = np.tile(s.b, n)
+        return data
+
+    def correct(self, t: int, x: Any, a: Any) -> NonlinearCorrection:
+        """Correct the policy action `a` at absolute time `t` and state `x` (see module doc).
+
+        Raises:
+            DimensionError: a non-integer `t`, wrong shapes or non-finite `x` or `a`.
+        """
+        t = check_time("t", t, 0, 2**62)
+        x = check_array("x", x, (self.nx,))
+        a = check_array("a", a, (self.nu,), copy=True)
+        k = t - self.t0
+        T, nu = self.horizon, self.nu
+        if not 0 <= k < T or self.functions.remaining_rows(k) == 0:
+            self.reset()
+            return _passed(a)
+        n = T - k
+        fun = self.functions.residual(k)
+        if self._prediction is not None and self._predicted_t == t:
+            U = self._prediction.ravel().copy()
+        else:
+            U = np.tile(a, n)
+        if self.action_set is not None:  # start inside the set: the steps keep it there
+            U = np.clip(U, np.tile(self.action_set.lower, n), np.tile(self.action_set.upper, n))
+        target = np.tile(a, n)
+        weights = np.full(n * nu, self.spread)
+        weights[:nu] = 1.0
+        set_data = self._set_data(n)
+        c, J = _evaluate(fun, x, U)
+        if not np.any(J):  # no remaining constraint depends on the actions
+            self.reset()
+            res = float(np.linalg.norm(c))
+            status = "pass" if res <= self.tol else "infeasible"
+            return _passed(a, status, res, n)
+        lin_error, outside = 0.0, False
+        status, step = "not converged", None
+        solver, fell_back, attempts = None, False, ()
+        it = 0
+        while it < self.iterations:
+            # The first step re-plans towards the policy; the next ones restore the nonlinear
+            # constraints with the smallest weighted change of the prediction (Gauss-Newton).
+            goal = target if it == 0 else U
+            step = plan_step(c, J, U, goal, weights, solver=self.solver, rtol=self.rtol, **set_data)
+            attempts += step.attempts
+            fell_back = fell_back or step.fell_back
+            if not step.found:
+                status = "failed"
+                break
+            solver = step.solver
+            it += 1
+            before = float(np.linalg.norm(c))
+            U = U + step.dU
+            c, J = _evaluate(fun, x, U)
+            res = float(np.linalg.norm(c))
+            if it == 1:
+                lin_error = abs(res - step.residual)
+                outside = lin_error > self.trust * max(before - step.residual, self.tol)
+            if res <= self.tol:
+                status = "exact"
+                break
+            size = float(np.linalg.norm(step.dU))
+            if it > 1 and size <= self.step_tol * (1.0 + float(np.linalg.norm(U))):
+                status = "infeasible"
+                break
+        res = float(np.linalg.norm(c))
+        if status == "not converged" and res <= self.tol:
+            status = "exact"
+        if outside and status != "failed":
+            warnings.warn(
+                f"t = {t}: the corrected action lies outside the region where the linear "
+                f"prediction matched the model (gap {lin_error:.3g}); increase spread",
+                NonlinearityWarning,
+                stacklevel=2,
+            )
+        to_go = step.residual if step is not None else res
+        prediction = U.reshape(n, nu)
+        self._prediction, self._predicted_t = prediction[1:].copy(), t + 1
+        if n == 1:
+            self._prediction = None
+        return NonlinearCorrection(
+            action=prediction[0].copy(),
+            status=status,
+            violation=res,
+            violation_to_go=float(to_go),
+            solver=solver,
+            fell_back=fell_back,
+            attempts=attempts,
+            nonlinear_residual=res,
+            iterations=it,
+            linearization_error=lin_error,
+            outside_linear_region=outside,
+            prediction=prediction.copy(),
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"NonlinearSafetyLayer({self.model.name!r}, horizon={self.horizon}, "
+            f"spread={self.spread:g}, iterations={self.iterations}, tol={self.tol:g}, "
+            f"action_set={self.action_set!r})"
+        )
+
+
+def _evaluate(fun: Any, x: FloatArray, U: FloatArray) -> tuple[FloatArray, FloatArray]:
+    out = fun.call([x, U])
+    c = out[0].full().ravel()
+    J = out[1].full()
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(J))):
+        raise ModelError("the model's rollout from x under the predicted actions is not finite")
+    return c, J
+
+
+def _passed(a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0) -> NonlinearCorrection:
+    return NonlinearCorrection(
+        action=a,
+        status=status,
+        violation=res,
+        violation_to_go=res,
+        solver=None,
+        fell_back=False,
+        attempts=(),
+        nonlinear_residual=res,
+        iterations=0,
+        linearization_error=0.0,
+        outside_linear_region=False,
+        prediction=np.tile(a, (n, 1)),
+    )
+
+
+__all__ = [
+    "DEFAULT_ITERATIONS",
+    "DEFAULT_SPREAD",
+    "NonlinearCorrection",
+    "NonlinearSafetyLayer",
+    "NonlinearityWarning",
+    "Step",
+    "plan_step",
+]
