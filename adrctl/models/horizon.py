@@ -8,6 +8,9 @@ For a start stage k and the n = T - k remaining actions stacked in `U = [u_k; ..
 - `J = dc/dU`, the condensed Jacobian (the sensitivities of the rows to every remaining action);
 - `X`: the predicted states `x_k..x_T`, shape (nx, n + 1).
 
+`newton(k)` is `(x, U, lam) -> (c, J, L)` with `L = sum_i lam_i d^2 c_i / dU^2`, the constraints'
+part of the Lagrangian's Hessian, for Newton steps.
+
 One call evaluates the rollout, the constraints and their Jacobians along the whole remaining
 horizon, so the per-step cost of a Gauss-Newton iteration is one CasADi call however long the
 horizon (about 10-40 us from Python). The functions are built once per start stage, on first
@@ -58,6 +61,7 @@ class HorizonFunctions:
         ]
         self._step = model.function()
         self._cache: dict[int, Any] = {}
+        self._newton: dict[int, Any] = {}
 
     def remaining_rows(self, k: int) -> int:
         """Number of constraint rows of the stages k..T."""
@@ -70,6 +74,24 @@ class HorizonFunctions:
         fun = self._cache.get(k)
         if fun is None:
             fun = self._cache[k] = self._build(k)
+        return fun
+
+    def newton(self, k: int) -> Any:
+        """The function `(x, U, lam) -> (c, J, L)` for start stage `k`; see module doc."""
+        fun = self._newton.get(k)
+        if fun is None:
+            res = self.residual(k)
+            x, U = cs.SX.sym("x", self.model.nx), cs.SX.sym("U", self.model.nu * (self.horizon - k))
+            lam = cs.SX.sym("lam", self.remaining_rows(k))
+            c, J, _ = res(x, U)
+            L = cs.hessian(cs.dot(lam, c), U)[0]
+            fun = self._newton[k] = cs.Function(
+                function_name(self.model.name, f"newton_{k}"),
+                [x, U, lam],
+                [c, J, L],
+                ["x", "U", "lam"],
+                ["c", "J", "L"],
+            )
         return fun
 
     def _build(self, k: int) -> Any:

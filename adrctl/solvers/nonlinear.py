@@ -58,6 +58,7 @@ from adrctl.solvers.lexqp import ActionSet, _check_backend, _qpsolvers
 DEFAULT_SPREAD = 1.0
 DEFAULT_ITERATIONS = 20
 FALLBACK = "clarabel"
+_BACKTRACKS = 8
 
 
 class NonlinearityWarning(UserWarning):
@@ -106,6 +107,8 @@ class Step:
     Attributes:
         dU: the step of the stacked actions.
         residual: `||c + J dU||`, the linearised residual after the step (level 1's optimum).
+        multipliers: the constraints' Lagrange multipliers after the step (for the next Newton
+            step), or None when the step was a Gauss-Newton one.
         found: whether the QPs (if any) were solved.
         solver: the backend that solved them, or None for the closed form.
         fell_back: whether the fallback backend was needed.
@@ -114,6 +117,7 @@ class Step:
 
     dU: FloatArray
     residual: float
+    multipliers: FloatArray | None
     found: bool
     solver: str | None = None
     fell_back: bool = False
@@ -127,6 +131,30 @@ def _range_basis(J: FloatArray, rtol: float) -> tuple[FloatArray, FloatArray, Fl
     return Uj[:, :r], s[:r], Vt.T
 
 
+def _newton_step(
+    c: FloatArray, J: FloatArray, e: FloatArray, weights: FloatArray, L: FloatArray, rtol: float
+) -> Step | None:
+    """Range-space Newton step with Hessian `diag(weights) + L`, or None if it is not definite.
+
+    Solves `min 1/2 dU' Hm dU + (W e)' dU` subject to `J dU = -c` in least squares:
+    `dU = Hm^-1 (J' mu - W e)` with `(J Hm^-1 J') mu = -c + J Hm^-1 W e`.
+    """
+    Hm = L + np.diag(weights)
+    try:
+        chol = np.linalg.cholesky(Hm)
+    except np.linalg.LinAlgError:
+        return None
+    HJ = _cho_solve(chol, J.T)
+    He = _cho_solve(chol, weights * e)
+    mu = np.linalg.lstsq(J @ HJ, J @ He - c, rcond=rtol)[0]
+    dU = HJ @ mu - He
+    return Step(dU, float(np.linalg.norm(c + J @ dU)), -mu, True)
+
+
+def _cho_solve(chol: FloatArray, rhs: FloatArray) -> FloatArray:
+    return np.linalg.solve(chol.T, np.linalg.solve(chol, rhs))
+
+
 def plan_step(
     c: FloatArray,
     J: FloatArray,
@@ -134,6 +162,7 @@ def plan_step(
     target: FloatArray,
     weights: FloatArray,
     *,
+    curvature: FloatArray | None = None,
     lower: FloatArray | None = None,
     upper: FloatArray | None = None,
     C: FloatArray | None = None,
@@ -147,39 +176,39 @@ def plan_step(
     target)_i^2` among level 1's minimisers (the residual vector `J dU` held), with the optional
     bounds `lower <= U + dU <= upper` and rows `C (U + dU) <= d` in both levels. Zero weights
     leave variables free; among the level-2 minimisers the smallest step is returned.
+    `curvature` (the constraints' part of the Lagrangian's Hessian) turns the Gauss-Newton step
+    into a Newton step when `diag(weights) + curvature` is positive definite and no bound binds.
     """
     bounded = lower is not None or upper is not None or C is not None
-    if bounded and np.all(weights > 0):
-        # Fast path: when the unbounded re-plan stays inside the set it solves the bounded one.
-        free = plan_step(c, J, U, target, weights, rtol=rtol)
-        V = U + free.dU
-        inside = (lower is None or bool(np.all(V >= lower))) and (
-            upper is None or bool(np.all(V <= upper))
-        )
-        if inside and (C is None or d is None or bool(np.all(C @ V <= d))):
-            return free
-    if not bounded and np.all(weights > 0):
-        # Closed form: dU = -e + W^-1 J^T mu with (J W^-1 J^T) mu = J e - c in least squares,
-        # so J dU is the projection of -c on the range of J (level 1) at the least weighted cost.
-        e = U - target
+    e = U - target
+    step: Step | None = None
+    if curvature is not None:
+        step = _newton_step(c, J, e, weights, curvature, rtol)
+    if step is None and np.all(weights > 0):
+        # Gauss-Newton in closed form (curvature 0): dU = W^-1 J' mu - e.
         JW = J / weights
-        M = JW @ J.T
-        mu = np.linalg.lstsq(M, J @ e - c, rcond=rtol)[0]
+        mu = np.linalg.lstsq(JW @ J.T, J @ e - c, rcond=rtol)[0]
         dU = JW.T @ mu - e
-        return Step(dU, float(np.linalg.norm(c + J @ dU)), True)
-    Ur, s, V = _range_basis(J, rtol)
-    r = s.size
-    if not bounded:
+        step = Step(dU, float(np.linalg.norm(c + J @ dU)), -mu, True)
+    if step is None and not bounded:
+        Ur, s, V = _range_basis(J, rtol)
+        r = s.size
         dp = -(V[:, :r] @ ((Ur.T @ c) / s))
         Vn = V[:, r:]
         sw = np.sqrt(weights)
         if Vn.shape[1]:
-            e = sw * (U + dp - target)
-            z = np.linalg.lstsq(sw[:, None] * Vn, -e, rcond=None)[0]
+            z = np.linalg.lstsq(sw[:, None] * Vn, -sw * (e + dp), rcond=None)[0]
             dp = dp + Vn @ z
-        res = math.sqrt(max(float(c @ c) - float(np.sum((Ur.T @ c) ** 2)), 0.0))
-        return Step(dp, res, True)
-    return _bounded_step(c, J, U, target, weights, V[:, :r], lower, upper, C, d, solver)
+        return Step(dp, float(np.linalg.norm(c + J @ dp)), None, True)
+    if step is not None:
+        V_new = U + step.dU
+        inside = (lower is None or bool(np.all(V_new >= lower))) and (
+            upper is None or bool(np.all(V_new <= upper))
+        )
+        if inside and (C is None or d is None or bool(np.all(C @ V_new <= d))):
+            return step
+    Ur, s, V = _range_basis(J, rtol)
+    return _bounded_step(c, J, U, target, weights, V[:, : s.size], lower, upper, C, d, solver)
 
 
 def _solve_qp(P: FloatArray, q: FloatArray, bounds: dict[str, Any], solver: str) -> Any:
@@ -224,7 +253,7 @@ def _bounded_step(
     P1 = J.T @ J + reg * np.eye(N)
     d1, name1, att1 = _solve_qp(P1, J.T @ c, bounds, solver)
     if d1 is None:
-        return Step(np.zeros(N), float(np.linalg.norm(c)), False, None, False, att1)
+        return Step(np.zeros(N), float(np.linalg.norm(c)), None, False, None, False, att1)
     held = dict(bounds)
     held["A"], held["b"] = np.array(Vr.T), np.array(Vr.T @ d1)
     w = weights + 1e-9 * (weights.max() if weights.size else 1.0)  # tiny weight on free moves
@@ -233,7 +262,7 @@ def _bounded_step(
     if d2 is None:  # level 2 failed: level 1's step still removes the most residual
         d2, name2 = d1, name1
     fell_back = any(n != solver for n in (name1, name2) if n is not None)
-    return Step(d2, float(np.linalg.norm(c + J @ d2)), True, name2, fell_back, attempts)
+    return Step(d2, float(np.linalg.norm(c + J @ d2)), None, True, name2, fell_back, attempts)
 
 
 class NonlinearSafetyLayer:
@@ -353,15 +382,41 @@ class NonlinearSafetyLayer:
             res = float(np.linalg.norm(c))
             status = "pass" if res <= self.tol else "infeasible"
             return _passed(a, status, res, n)
+        newton = self.functions.newton(k)
+        curvature: FloatArray | None = None
         lin_error, outside = 0.0, False
         status, step = "not converged", None
         solver, fell_back, attempts = None, False, ()
-        it = 0
+        it, restoring, first, rho = 0, False, 0.0, 0.0
+
+        def merit(V: FloatArray, r: FloatArray) -> float:
+            # Exact penalty function of the problem (or the residual alone, when restoring).
+            if restoring:
+                return float(np.abs(r).sum())
+            return 0.5 * float(weights @ (V - target) ** 2) + rho * float(np.abs(r).sum())
+
         while it < self.iterations:
-            # The first step re-plans towards the policy; the next ones restore the nonlinear
-            # constraints with the smallest weighted change of the prediction (Gauss-Newton).
-            goal = target if it == 0 else U
-            step = plan_step(c, J, U, goal, weights, solver=self.solver, rtol=self.rtol, **set_data)
+            # Step 1 re-plans on the linearisation (Gauss-Newton); the next ones are Newton steps
+            # with the previous step's multipliers, each damped until the exact penalty
+            # function decreases. A Newton step that does not halve the residual switches to
+            # restoration: Gauss-Newton steps back onto the constraints with the smallest
+            # weighted change, which converge quadratically.
+            step = plan_step(
+                c, J, U, U if restoring else target, weights,
+                curvature=None if restoring else curvature,
+                solver=self.solver, rtol=self.rtol, **set_data,
+            )  # fmt: skip
+            size = float(np.linalg.norm(step.dU))
+            if it == 0:
+                first = size
+            elif not restoring and size > first:
+                # A Newton step longer than the re-plan left the region where the local model
+                # holds (a nearly singular Hessian): restore from here instead.
+                restoring = True
+                step = plan_step(
+                    c, J, U, U, weights, solver=self.solver, rtol=self.rtol, **set_data
+                )
+                size = float(np.linalg.norm(step.dU))
             attempts += step.attempts
             fell_back = fell_back or step.fell_back
             if not step.found:
@@ -370,19 +425,35 @@ class NonlinearSafetyLayer:
             solver = step.solver
             it += 1
             before = float(np.linalg.norm(c))
-            U = U + step.dU
-            c, J = _evaluate(fun, x, U)
+            lam = step.multipliers
+            if lam is not None and lam.size:
+                rho = max(rho, 2.0 * float(np.abs(lam).max()))
+            phi0 = merit(U, c)
+            alpha = 1.0
+            for trial in range(_BACKTRACKS + 1):
+                V = U + alpha * step.dU
+                if lam is not None and not restoring:
+                    c_new, J_new, curvature = _evaluate_newton(newton, x, V, lam)
+                else:
+                    c_new, J_new = _evaluate(fun, x, V)
+                if it == 1 and trial == 0:
+                    lin_error = abs(float(np.linalg.norm(c_new)) - step.residual)
+                    outside = lin_error > self.trust * max(before - step.residual, self.tol)
+                if lam is None or merit(V, c_new) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
+                    break
+                alpha *= 0.5
+            U, c, J = V, c_new, J_new
+            size *= alpha
             res = float(np.linalg.norm(c))
-            if it == 1:
-                lin_error = abs(res - step.residual)
-                outside = lin_error > self.trust * max(before - step.residual, self.tol)
-            if res <= self.tol:
+            small = size <= self.step_tol * (1.0 + float(np.linalg.norm(U)))
+            if res <= self.tol and (small or restoring):
                 status = "exact"
                 break
-            size = float(np.linalg.norm(step.dU))
-            if it > 1 and size <= self.step_tol * (1.0 + float(np.linalg.norm(U))):
+            if small:
                 status = "infeasible"
                 break
+            if it >= 2 and res > 0.5 * before and res > self.tol and alpha == 1.0:
+                restoring = True
         res = float(np.linalg.norm(c))
         if status == "not converged" and res <= self.tol:
             status = "exact"
@@ -428,6 +499,16 @@ def _evaluate(fun: Any, x: FloatArray, U: FloatArray) -> tuple[FloatArray, Float
     if not (np.all(np.isfinite(c)) and np.all(np.isfinite(J))):
         raise ModelError("the model's rollout from x under the predicted actions is not finite")
     return c, J
+
+
+def _evaluate_newton(
+    fun: Any, x: FloatArray, U: FloatArray, lam: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    out = fun.call([x, U, lam])
+    c, J, L = out[0].full().ravel(), out[1].full(), out[2].full()
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(J)) and np.all(np.isfinite(L))):
+        raise ModelError("the model's rollout from x under the predicted actions is not finite")
+    return c, J, L
 
 
 def _passed(a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0) -> NonlinearCorrection:
