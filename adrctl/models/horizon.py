@@ -49,7 +49,7 @@ class HorizonFunctions:
             )
         if schedule.model is not model:
             raise ModelError(
-                f"schedule: built on the model {schedule.model.name!r}, not on {model.name!r}"
+                f"schedule: built on another model object ({schedule.model!r}), not on {model!r}"
             )
         self.model, self.schedule = model, schedule
         self.horizon = T = schedule.horizon

@@ -53,7 +53,7 @@ from adrctl.errors import ConfigError, DimensionError, ModelError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.horizon import HorizonFunctions
 from adrctl.models.symbolic import SymbolicModel
-from adrctl.solvers.lexqp import ActionSet, _check_backend, _qpsolvers
+from adrctl.solvers.lexqp import DEFAULT_OPTIONS, ActionSet, _check_backend, _qpsolvers
 
 DEFAULT_SPREAD = 1.0
 DEFAULT_ITERATIONS = 20
@@ -217,7 +217,7 @@ def _solve_qp(P: FloatArray, q: FloatArray, bounds: dict[str, Any], solver: str)
     attempts: list[tuple[str, str]] = []
     for name in dict.fromkeys((solver, FALLBACK)):
         try:
-            sol = qp.solve_problem(problem, solver=name)
+            sol = qp.solve_problem(problem, solver=name, **DEFAULT_OPTIONS.get(name, {}))
         except Exception as exc:  # a backend error is reported, not raised on the hot path
             attempts.append((name, f"error: {exc}"))
             continue
@@ -389,8 +389,11 @@ class NonlinearSafetyLayer:
         solver, fell_back, attempts = None, False, ()
         it, restoring, first, rho = 0, False, 0.0, 0.0
 
-        def merit(V: FloatArray, r: FloatArray) -> float:
-            # Exact penalty function of the problem (or the residual alone, when restoring).
+        def merit(V: FloatArray, r: FloatArray, least_squares: bool) -> float:
+            # Level 1 (constraints out of reach): the squared residual; restoration: the
+            # residual; otherwise the exact penalty function of the problem.
+            if least_squares:
+                return float(r @ r)
             if restoring:
                 return float(np.abs(r).sum())
             return 0.5 * float(weights @ (V - target) ** 2) + rho * float(np.abs(r).sum())
@@ -398,9 +401,9 @@ class NonlinearSafetyLayer:
         while it < self.iterations:
             # Step 1 re-plans on the linearisation (Gauss-Newton); the next ones are Newton steps
             # with the previous step's multipliers, each damped until the exact penalty
-            # function decreases. A Newton step that does not halve the residual switches to
-            # restoration: Gauss-Newton steps back onto the constraints with the smallest
-            # weighted change, which converge quadratically.
+            # function decreases. The last quarter of the budget (and any Newton step longer
+            # than the re-plan) switches to restoration: Gauss-Newton steps back onto the
+            # constraints with the smallest weighted change, which converge quadratically.
             step = plan_step(
                 c, J, U, U if restoring else target, weights,
                 curvature=None if restoring else curvature,
@@ -426,9 +429,15 @@ class NonlinearSafetyLayer:
             it += 1
             before = float(np.linalg.norm(c))
             lam = step.multipliers
-            if lam is not None and lam.size:
-                rho = max(rho, 2.0 * float(np.abs(lam).max()))
-            phi0 = merit(U, c)
+            if lam is None:  # least-squares multipliers of the QP steps, for the penalty only
+                grad = weights * (U + step.dU - target)
+                estimate = np.linalg.lstsq(J.T, -grad, rcond=self.rtol)[0]
+            else:
+                estimate = lam
+            if estimate.size:
+                rho = max(rho, 2.0 * float(np.abs(estimate).max()))
+            least_squares = step.residual > self.tol
+            phi0 = merit(U, c, least_squares)
             alpha = 1.0
             for trial in range(_BACKTRACKS + 1):
                 V = U + alpha * step.dU
@@ -436,10 +445,11 @@ class NonlinearSafetyLayer:
                     c_new, J_new, curvature = _evaluate_newton(newton, x, V, lam)
                 else:
                     c_new, J_new = _evaluate(fun, x, V)
+                    curvature = None
                 if it == 1 and trial == 0:
                     lin_error = abs(float(np.linalg.norm(c_new)) - step.residual)
                     outside = lin_error > self.trust * max(before - step.residual, self.tol)
-                if lam is None or merit(V, c_new) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
+                if merit(V, c_new, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
                     break
                 alpha *= 0.5
             U, c, J = V, c_new, J_new
@@ -452,8 +462,8 @@ class NonlinearSafetyLayer:
             if small:
                 status = "infeasible"
                 break
-            if it >= 2 and res > 0.5 * before and res > self.tol and alpha == 1.0:
-                restoring = True
+            if res > self.tol and it >= self.iterations - self.iterations // 4:
+                restoring = True  # the last quarter of the steps only restores the constraints
         res = float(np.linalg.norm(c))
         if status == "not converged" and res <= self.tol:
             status = "exact"

@@ -110,5 +110,5 @@ def test_horizon_functions_match_rollout_and_finite_differences(k):
 
 
 def test_horizon_functions_refuse_a_schedule_of_another_model():
-    with pytest.raises(ModelError, match="schedule: built on the model"):
+    with pytest.raises(ModelError, match="schedule: built on another model object"):
         HorizonFunctions(planar_quadrotor(), ConstraintSchedule(double_integrator(), 3))

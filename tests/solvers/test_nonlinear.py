@@ -1,0 +1,219 @@
+"""NonlinearSafetyLayer: constraints that hold on the CasADi model, against IPOPT and ADRPlan."""
+
+from __future__ import annotations
+
+import warnings
+
+import casadi as cs
+import numpy as np
+import pytest
+
+from adrctl.errors import ConfigError, DimensionError
+from adrctl.models import (
+    ConstraintSchedule,
+    cartpole,
+    cartpole_upright,
+    double_integrator,
+    hover_thrust,
+    planar_quadrotor,
+    quadrotor_altitude,
+)
+from adrctl.solvers import ADRPlan, Box
+from adrctl.solvers.nonlinear import NonlinearityWarning, NonlinearSafetyLayer
+
+H = hover_thrust()
+
+
+def ipopt_filter(model, schedule, k, x, a, spread, lower=None, upper=None, least_squares=False):
+    """Independent oracle: the layer's problem over the remaining horizon, solved by IPOPT."""
+    T = schedule.horizon
+    n = T - k
+    opti = cs.Opti()
+    U = opti.variable(model.nu, n)
+    step = model.function()
+    rows = [cs.Function(f"g{t}", [model.x, model.u], [schedule.expression(t)]) for t in range(T + 1)]
+    xs, c = [cs.DM(x)], []
+    for j in range(n):
+        c.append(rows[k + j](xs[-1], U[:, j]))
+        xs.append(step(xs[-1], U[:, j]))
+    c.append(rows[T](xs[-1], cs.DM.zeros(model.nu)))
+    c = cs.vertcat(*c)
+    A = cs.repmat(cs.DM(a), 1, n)
+    w = cs.DM([1.0] + [spread] * (n - 1)).T
+    if least_squares:
+        opti.minimize(cs.sumsqr(c))
+    else:
+        opti.minimize(cs.sum2(w * cs.sum1((U - A) ** 2)))
+        opti.subject_to(c == 0)
+    if lower is not None:
+        opti.subject_to(opti.bounded(lower, U, upper))
+    opti.set_initial(U, A)
+    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.tol": 1e-12, "ipopt.sb": "yes"}
+    opti.solver("ipopt", opts)
+    sol = opti.solve()
+    return np.array(sol.value(U)).reshape(model.nu, n).T, float(np.linalg.norm(sol.value(c)))
+
+
+def quadrotor_episodes(layer, episodes, seed=0, spread_thrust=0.3):
+    """Random thrusts hover ± 30 %, corrected at the real state on the RK4 model."""
+    m, rng = layer.model, np.random.default_rng(seed)
+    violations, thrusts, statuses = [], [], set()
+    for _ in range(episodes):
+        x, xs, us = np.zeros(6), [np.zeros(6)], []
+        layer.reset()
+        for t in range(20):
+            a = H * rng.uniform(1 - spread_thrust, 1 + spread_thrust, 2)
+            c = layer.correct(t, x, a)
+            statuses.add(c.status)
+            us.append(c.action)
+            x = m.step(x, c.action)
+            xs.append(x)
+        X = np.array(xs)
+        violations.append(np.sqrt((X[20, 1] - 1.0) ** 2 + np.sum(X[5:11, 2] ** 2)))
+        thrusts.append(np.array(us))
+    return np.array(violations), np.array(thrusts), statuses
+
+
+def test_quadrotor_targets_hold_on_the_true_model_over_200_episodes():
+    m = planar_quadrotor()
+    layer = NonlinearSafetyLayer(m, quadrotor_altitude(m))
+    violations, thrusts, statuses = quadrotor_episodes(layer, 200)
+    assert np.median(violations) <= 1e-9
+    assert np.percentile(violations, 95) <= 1e-6
+    assert thrusts.max() <= 10 * H
+    assert statuses == {"exact"}
+
+
+def test_quadrotor_targets_hold_with_a_thrust_box():
+    m = planar_quadrotor()
+    layer = NonlinearSafetyLayer(m, quadrotor_altitude(m), Box(0.0, 4 * H, (2,)))
+    violations, thrusts, _ = quadrotor_episodes(layer, 40, seed=1)
+    assert np.median(violations) <= 1e-9 and np.percentile(violations, 95) <= 1e-6
+    assert thrusts.min() >= -1e-9 and thrusts.max() <= 4 * H + 1e-9
+
+
+def test_unreachable_altitude_in_the_box_reaches_the_bounded_least_squares_minimum():
+    m = planar_quadrotor()
+    s = quadrotor_altitude(m, altitude=3.0)  # 1.5 x hover lifts at most 0.5 g: about 2.45 m in 1 s
+    box = Box(0.0, 1.5 * H, (2,))
+    _, best = ipopt_filter(m, s, 0, np.zeros(6), np.full(2, H), 1.0, 0.0, 1.5 * H, True)
+    layer = NonlinearSafetyLayer(m, s, box)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        x, statuses = np.zeros(6), set()
+        layer.reset()
+        for t in range(20):
+            c = layer.correct(t, x, H * rng.uniform(0.7, 1.3, 2))
+            statuses.add(c.status)
+            assert box.contains(c.action, tol=1e-9)
+            x = m.step(x, c.action)
+        assert abs(abs(x[1] - 3.0) - best) <= 1e-6 * (1 + best)
+        assert statuses == {"infeasible"}
+
+
+def test_reachable_altitude_with_an_active_box_is_met_inside_the_box():
+    m = planar_quadrotor()
+    s = quadrotor_altitude(m, altitude=2.0)
+    box = Box(0.0, 1.5 * H, (2,))
+    layer = NonlinearSafetyLayer(m, s, box)
+    x, rng, top = np.zeros(6), np.random.default_rng(4), 0.0
+    for t in range(20):
+        c = layer.correct(t, x, H * rng.uniform(0.7, 1.3, 2))
+        assert box.contains(c.action, tol=1e-9)
+        top = max(top, float(c.action.max()))
+        x = m.step(x, c.action)
+    assert top >= 1.5 * H - 1e-6  # the bound was active
+    assert abs(x[1] - 2.0) <= 1e-8
+
+
+@pytest.mark.parametrize(("k", "spread"), [(0, 1.0), (8, 1.0), (14, 0.3), (16, 3.0)])
+def test_correction_equals_the_ipopt_solution_of_the_same_problem(k, spread):
+    m = planar_quadrotor()
+    s = quadrotor_altitude(m)
+    rng = np.random.default_rng(k)
+    layer = NonlinearSafetyLayer(m, s, spread=spread)
+    x = np.zeros(6)  # reach stage k through the layer, so the remaining constraints can be met
+    for t in range(k):
+        x = m.step(x, layer.correct(t, x, H * rng.uniform(0.7, 1.3, 2)).action)
+    a = H * rng.uniform(0.7, 1.3, 2)
+    U, _ = ipopt_filter(m, s, k, x, a, spread)
+    layer.reset()  # no warm start: the layer and IPOPT both start from the policy action
+    c = layer.correct(k, x, a)
+    assert c.status == "exact" and c.nonlinear_residual <= 1e-10
+    np.testing.assert_allclose(c.action, U[0], atol=1e-6)
+
+
+def test_on_a_linear_model_without_spread_it_is_adrs_correction():
+    m = double_integrator()
+    T = 8
+    s = ConstraintSchedule(m, T).add(m.x[0] - 1.0, at="terminal").add(m.x[3], at=range(3, 5))
+    plan = ADRPlan(m.linearize(), s.linearize())
+    layer = NonlinearSafetyLayer(m, s, spread=0.0)
+    rng = np.random.default_rng(0)
+    x = np.array([0.2, -0.1, 0.3, 0.1])
+    for t in range(T):
+        a = rng.normal(size=m.nu)
+        c = layer.correct(t, x, a)
+        np.testing.assert_allclose(c.action, plan.correct(t, x, a), atol=1e-9)
+        x = m.step(x, c.action)
+    assert abs(x[0] - 1.0) <= 1e-10
+
+
+def test_cartpole_upright_holds_from_starts_near_upright():
+    m = cartpole()
+    layer = NonlinearSafetyLayer(m, cartpole_upright(m))
+    rng = np.random.default_rng(0)
+    finals = []
+    for _ in range(5):
+        x = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.1, 0.1), 0.0, 0.0])
+        layer.reset()
+        for t in range(50):
+            x = m.step(x, layer.correct(t, x, rng.uniform(-5, 5, 1)).action)
+        finals.append(np.linalg.norm(x[:2]))
+    assert max(finals) <= 1e-9
+
+
+def test_too_few_iterations_says_not_converged():
+    m = planar_quadrotor()
+    layer = NonlinearSafetyLayer(m, quadrotor_altitude(m), iterations=1)
+    c = layer.correct(0, np.zeros(6), np.array([1.3, 0.7]) * H)
+    assert c.status == "not converged" and c.iterations == 1
+    assert c.nonlinear_residual > layer.tol
+
+
+def test_greedy_correction_warns_that_it_left_the_linear_region():
+    m = planar_quadrotor()
+    layer = NonlinearSafetyLayer(m, quadrotor_altitude(m), spread=0.0)
+    rng = np.random.default_rng(0)
+    x, flagged = np.zeros(6), []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for t in range(20):
+            c = layer.correct(t, x, H * rng.uniform(0.7, 1.3, 2))
+            flagged.append(c.outside_linear_region)
+            x = m.step(x, c.action)
+    assert any(flagged)
+    assert any(issubclass(w.category, NonlinearityWarning) for w in caught)
+
+
+def test_steps_before_t0_and_after_the_horizon_pass_unchanged():
+    m = planar_quadrotor()
+    layer = NonlinearSafetyLayer(m, quadrotor_altitude(m), t0=5)
+    a = np.array([1.1, 0.9]) * H
+    for t in (0, 4, 25, 30):
+        c = layer.correct(t, np.zeros(6), a)
+        assert c.status == "pass" and np.array_equal(c.action, a) and c.action is not a
+    assert layer.correct(5, np.zeros(6), a).status == "exact"
+
+
+def test_bad_options_and_inputs_raise_typed_errors():
+    m = planar_quadrotor()
+    s = quadrotor_altitude(m)
+    with pytest.raises(ConfigError, match="spread: expected a non-negative number"):
+        NonlinearSafetyLayer(m, s, spread=-1.0)
+    with pytest.raises(ConfigError, match="iterations: expected a positive integer"):
+        NonlinearSafetyLayer(m, s, iterations=0)
+    with pytest.raises(DimensionError, match="action_set: expected 2 actions"):
+        NonlinearSafetyLayer(m, s, Box(0, 1, (3,)))
+    with pytest.raises(DimensionError, match=r"a: expected shape \(2,\)"):
+        NonlinearSafetyLayer(m, s).correct(0, np.zeros(6), np.zeros(3))
