@@ -41,7 +41,6 @@ had to remove: the corrected action then lies outside the region where the linea
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass
 from typing import Any
@@ -146,12 +145,12 @@ def _newton_step(
         return None
     HJ = _cho_solve(chol, J.T)
     He = _cho_solve(chol, weights * e)
-    mu = np.linalg.lstsq(J @ HJ, J @ He - c, rcond=rtol)[0]
+    mu: Any = np.linalg.lstsq(J @ HJ, J @ He - c, rcond=rtol)[0]
     dU = HJ @ mu - He
     return Step(dU, float(np.linalg.norm(c + J @ dU)), -mu, True)
 
 
-def _cho_solve(chol: FloatArray, rhs: FloatArray) -> FloatArray:
+def _cho_solve(chol: Any, rhs: Any) -> FloatArray:
     return np.linalg.solve(chol.T, np.linalg.solve(chol, rhs))
 
 
@@ -187,7 +186,7 @@ def plan_step(
     if step is None and np.all(weights > 0):
         # Gauss-Newton in closed form (curvature 0): dU = W^-1 J' mu - e.
         JW = J / weights
-        mu = np.linalg.lstsq(JW @ J.T, J @ e - c, rcond=rtol)[0]
+        mu: Any = np.linalg.lstsq(JW @ J.T, J @ e - c, rcond=rtol)[0]
         dU = JW.T @ mu - e
         step = Step(dU, float(np.linalg.norm(c + J @ dU)), -mu, True)
     if step is None and not bounded:
@@ -386,7 +385,8 @@ class NonlinearSafetyLayer:
         curvature: FloatArray | None = None
         lin_error, outside = 0.0, False
         status, step = "not converged", None
-        solver, fell_back, attempts = None, False, ()
+        solver, fell_back = None, False
+        attempts: tuple[tuple[str, str], ...] = ()
         it, restoring, first, rho = 0, False, 0.0, 0.0
 
         def merit(V: FloatArray, r: FloatArray, least_squares: bool) -> float:
@@ -521,7 +521,9 @@ def _evaluate_newton(
     return c, J, L
 
 
-def _passed(a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0) -> NonlinearCorrection:
+def _passed(
+    a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0
+) -> NonlinearCorrection:
     return NonlinearCorrection(
         action=a,
         status=status,

@@ -1,4 +1,4 @@
-"""planar_quadrotor and its task, cartpole_upright, ConstraintSchedule.expression, HorizonFunctions."""
+"""planar_quadrotor, its task, cartpole_upright, ConstraintSchedule.expression, HorizonFunctions."""
 
 from __future__ import annotations
 

@@ -31,7 +31,9 @@ def ipopt_filter(model, schedule, k, x, a, spread, lower=None, upper=None, least
     opti = cs.Opti()
     U = opti.variable(model.nu, n)
     step = model.function()
-    rows = [cs.Function(f"g{t}", [model.x, model.u], [schedule.expression(t)]) for t in range(T + 1)]
+    rows = [
+        cs.Function(f"g{t}", [model.x, model.u], [schedule.expression(t)]) for t in range(T + 1)
+    ]
     xs, c = [cs.DM(x)], []
     for j in range(n):
         c.append(rows[k + j](xs[-1], U[:, j]))
