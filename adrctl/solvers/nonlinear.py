@@ -41,6 +41,7 @@ had to remove: the corrected action then lies outside the region where the linea
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 from typing import Any
@@ -50,7 +51,7 @@ import numpy as np
 from adrctl._validation import FloatArray, check_array, check_time
 from adrctl.errors import ConfigError, DimensionError, ModelError
 from adrctl.models.constraints import ConstraintSchedule
-from adrctl.models.horizon import HorizonFunctions
+from adrctl.models.horizon import Evaluator, HorizonFunctions
 from adrctl.models.symbolic import SymbolicModel
 from adrctl.solvers.lexqp import DEFAULT_OPTIONS, ActionSet, _check_backend, _qpsolvers
 
@@ -130,28 +131,47 @@ def _range_basis(J: FloatArray, rtol: float) -> tuple[FloatArray, FloatArray, Fl
     return Uj[:, :r], s[:r], Vt.T
 
 
-def _newton_step(
-    c: FloatArray, J: FloatArray, e: FloatArray, weights: FloatArray, L: FloatArray, rtol: float
-) -> Step | None:
-    """Range-space Newton step with Hessian `diag(weights) + L`, or None if it is not definite.
+def _null_space_step(
+    c: FloatArray,
+    J: FloatArray,
+    e: FloatArray,
+    weights: FloatArray,
+    curvature: FloatArray | None,
+    rtol: float,
+) -> Step:
+    """Newton (or Gauss-Newton, `curvature=None`) step on the null space of `J`.
 
-    Solves `min 1/2 dU' Hm dU + (W e)' dU` subject to `J dU = -c` in least squares:
-    `dU = Hm^-1 (J' mu - W e)` with `(J Hm^-1 J') mu = -c + J Hm^-1 W e`.
+    Minimises `1/2 dU' Hm dU + (W e)' dU` with `Hm = W + curvature`, `W = diag(weights)`, over
+    the least-squares solutions of `J dU = -c`: `dU = dp + Z z` with `dp` the smallest one and
+    `Z` a basis of the null space of `J`. When `Z' Hm Z` is not positive definite the curvature
+    is dropped (Gauss-Newton); when `Z' W Z` is singular too (zero weights: free moves), `z` is
+    the smallest least-squares solution. The multipliers solve `J' lam = -(W e + Hm dU)`.
     """
-    Hm = L + np.diag(weights)
-    try:
-        chol = np.linalg.cholesky(Hm)
-    except np.linalg.LinAlgError:
-        return None
-    HJ = _cho_solve(chol, J.T)
-    He = _cho_solve(chol, weights * e)
-    mu: Any = np.linalg.lstsq(J @ HJ, J @ He - c, rcond=rtol)[0]
-    dU = HJ @ mu - He
-    return Step(dU, float(np.linalg.norm(c + J @ dU)), -mu, True)
-
-
-def _cho_solve(chol: Any, rhs: Any) -> FloatArray:
-    return np.linalg.solve(chol.T, np.linalg.solve(chol, rhs))
+    Ur, s, V = _range_basis(J, rtol)
+    r = s.size
+    Vr, Z = V[:, :r], V[:, r:]
+    dp = -(Vr @ ((Ur.T @ c) / s))
+    We = weights * e
+    W = np.diag(weights)
+    Hm = W
+    dU = dp
+    if Z.shape[1]:
+        z = None
+        for H in ([W + curvature] if curvature is not None else []) + [W]:
+            try:
+                chol = np.linalg.cholesky(Z.T @ H @ Z)
+            except np.linalg.LinAlgError:
+                continue
+            rhs = Z.T @ (We + H @ dp)
+            z = -np.linalg.solve(chol.T, np.linalg.solve(chol, rhs))
+            Hm = H
+            break
+        if z is None:  # free moves without weight: the smallest step among the minimisers
+            sw = np.sqrt(weights)
+            z = np.linalg.lstsq(sw[:, None] * Z, -sw * (e + dp), rcond=None)[0]
+        dU = dp + Z @ z
+    lam = -(Ur @ ((Vr.T @ (We + Hm @ dU)) / s)) if r else np.zeros(c.size)
+    return Step(dU, float(np.linalg.norm(c + J @ dU)), lam, True)
 
 
 def plan_step(
@@ -176,37 +196,19 @@ def plan_step(
     bounds `lower <= U + dU <= upper` and rows `C (U + dU) <= d` in both levels. Zero weights
     leave variables free; among the level-2 minimisers the smallest step is returned.
     `curvature` (the constraints' part of the Lagrangian's Hessian) turns the Gauss-Newton step
-    into a Newton step when `diag(weights) + curvature` is positive definite and no bound binds.
+    into a Newton step where it is positive definite on the null space of `J`. Without a set,
+    or when the unbounded step stays in it, the step is closed form; otherwise two QPs.
     """
-    bounded = lower is not None or upper is not None or C is not None
-    e = U - target
-    step: Step | None = None
-    if curvature is not None:
-        step = _newton_step(c, J, e, weights, curvature, rtol)
-    if step is None and np.all(weights > 0):
-        # Gauss-Newton in closed form (curvature 0): dU = W^-1 J' mu - e.
-        JW = J / weights
-        mu: Any = np.linalg.lstsq(JW @ J.T, J @ e - c, rcond=rtol)[0]
-        dU = JW.T @ mu - e
-        step = Step(dU, float(np.linalg.norm(c + J @ dU)), -mu, True)
-    if step is None and not bounded:
-        Ur, s, V = _range_basis(J, rtol)
-        r = s.size
-        dp = -(V[:, :r] @ ((Ur.T @ c) / s))
-        Vn = V[:, r:]
-        sw = np.sqrt(weights)
-        if Vn.shape[1]:
-            z = np.linalg.lstsq(sw[:, None] * Vn, -sw * (e + dp), rcond=None)[0]
-            dp = dp + Vn @ z
-        return Step(dp, float(np.linalg.norm(c + J @ dp)), None, True)
-    if step is not None:
-        V_new = U + step.dU
-        inside = (lower is None or bool(np.all(V_new >= lower))) and (
-            upper is None or bool(np.all(V_new <= upper))
-        )
-        if inside and (C is None or d is None or bool(np.all(C @ V_new <= d))):
-            return step
-    Ur, s, V = _range_basis(J, rtol)
+    step = _null_space_step(c, J, U - target, weights, curvature, rtol)
+    if lower is None and upper is None and C is None:
+        return step
+    V_new = U + step.dU
+    inside = (lower is None or bool(np.all(V_new >= lower))) and (
+        upper is None or bool(np.all(V_new <= upper))
+    )
+    if inside and (C is None or d is None or bool(np.all(C @ V_new <= d))):
+        return step
+    _, s, V = _range_basis(J, rtol)
     return _bounded_step(c, J, U, target, weights, V[:, : s.size], lower, upper, C, d, solver)
 
 
@@ -274,7 +276,8 @@ class NonlinearSafetyLayer:
         spread: weight of the future moves' distance to the policy action (see module doc).
         iterations: the most Gauss-Newton steps per call (the first one is the re-plan).
         tol: residual `||c||` at which the correction counts as exact.
-        step_tol: relative step size `||dU|| <= step_tol (1 + ||U||)` at which steps stop.
+        step_tol: relative step `||dU|| <= step_tol (1 + ||U||)` at which the prediction counts
+            as optimal; the steps after it only remove the residual left (chord steps).
         solver: qpsolvers backend for the bounded re-plans (FALLBACK after a failure).
         rtol: relative rank tolerance of the condensed Jacobian.
         t0: absolute time of stage 0 (sudden constraints): earlier and later steps pass.
@@ -293,7 +296,7 @@ class NonlinearSafetyLayer:
         spread: float = DEFAULT_SPREAD,
         iterations: int = DEFAULT_ITERATIONS,
         tol: float = 1e-10,
-        step_tol: float = 1e-9,
+        step_tol: float = 1e-6,
         solver: str = "daqp",
         rtol: float = 1e-10,
         t0: int = 0,
@@ -330,10 +333,34 @@ class NonlinearSafetyLayer:
         self.t0 = check_time("t0", t0, 0, 2**62)
         self._prediction: FloatArray | None = None
         self._predicted_t = -1
+        self._last: _Evaluation | None = None  # the final evaluation of the previous step
+        self._evaluators: dict[tuple[int, str], Evaluator] = {}
+
+    def prepare(self) -> NonlinearSafetyLayer:
+        """Build every stage's CasADi functions now (else each is built on its first use)."""
+        for k in range(self.horizon):
+            if self.functions.remaining_rows(k):
+                for kind in ("residual", "values", "newton"):
+                    self._evaluator(k, kind=kind)
+        return self
+
+    def __getstate__(self) -> dict[str, Any]:
+        # CasADi's evaluation buffers do not pickle: they are rebuilt on first use.
+        state = dict(self.__dict__)
+        state["_evaluators"], state["_last"] = {}, None
+        return state
+
+    def _evaluator(self, k: int, *, kind: str) -> Evaluator:
+        key = (k, kind)
+        ev = self._evaluators.get(key)
+        if ev is None:
+            f = getattr(self.functions, kind)(k)
+            ev = self._evaluators[key] = Evaluator(f)
+        return ev
 
     def reset(self) -> None:
         """Forget the prediction (the next call starts from the policy action repeated)."""
-        self._prediction, self._predicted_t = None, -1
+        self._prediction, self._predicted_t, self._last = None, -1, None
 
     def _set_data(self, n: int) -> dict[str, Any]:
         s = self.action_set
@@ -364,8 +391,10 @@ class NonlinearSafetyLayer:
             self.reset()
             return _passed(a)
         n = T - k
-        fun = self.functions.residual(k)
-        if self._prediction is not None and self._predicted_t == t:
+        fun = self._evaluator(k, kind="residual")
+        last = self._last
+        warm = self._prediction is not None and self._predicted_t == t
+        if self._prediction is not None and warm:
             U = self._prediction.ravel().copy()
         else:
             U = np.tile(a, n)
@@ -375,14 +404,27 @@ class NonlinearSafetyLayer:
         weights = np.full(n * nu, self.spread)
         weights[:nu] = 1.0
         set_data = self._set_data(n)
-        c, J = _evaluate(fun, x, U)
+        if (
+            warm
+            and last is not None
+            and self.action_set is None
+            and float(np.max(np.abs(x - last.x_next))) <= 1e-13 * (1.0 + float(np.max(np.abs(x))))
+        ):
+            # The state is the one predicted: the previous evaluation's rows of stages k..T and
+            # columns of the remaining actions are this step's linearisation.
+            drop = self.functions.rows[k - 1]
+            c, J = last.c[drop:], last.J[drop:, nu:]
+        else:
+            first_eval = _evaluate(fun, x, U, None)
+            c, J = first_eval.c, first_eval.J
         if not np.any(J):  # no remaining constraint depends on the actions
             self.reset()
             res = float(np.linalg.norm(c))
             status = "pass" if res <= self.tol else "infeasible"
             return _passed(a, status, res, n)
-        newton = self.functions.newton(k)
+        newton = self._evaluator(k, kind="newton")
         curvature: FloatArray | None = None
+        self._last = None
         lin_error, outside = 0.0, False
         status, step = "not converged", None
         solver, fell_back = None, False
@@ -398,7 +440,28 @@ class NonlinearSafetyLayer:
                 return float(np.abs(r).sum())
             return 0.5 * float(weights @ (V - target) ** 2) + rho * float(np.abs(r).sum())
 
+        chord: FloatArray | None = None  # W^-1 J' (J W^-1 J')^+ of a frozen Jacobian
+        values = self._evaluator(k, kind="values") if self.action_set is None else None
         while it < self.iterations:
+            if chord is not None and values is not None:
+                # Chord step: the constraints restored with the last Jacobian, frozen; only the
+                # residual is evaluated. Kept while it contracts the residual by half.
+                V = U - chord @ c
+                out = values.evaluate(x, V)
+                c_new = out[0].ravel().copy()
+                it += 1
+                if math.isfinite(float(c_new @ c_new)) and np.linalg.norm(c_new) <= 0.5 * res:
+                    U, c = V, c_new
+                    self._last = _Evaluation(c, J, out[1][:, 1].copy(), None)
+                    res = float(np.linalg.norm(c))
+                    if res <= self.tol:
+                        status = "exact"
+                        break
+                    continue
+                chord, curvature = None, None  # not contracting: back to full steps from U
+                full = _evaluate(fun, x, U, None)
+                c, J = full.c, full.J
+                continue
             # Step 1 re-plans on the linearisation (Gauss-Newton); the next ones are Newton steps
             # with the previous step's multipliers, each damped until the exact penalty
             # function decreases. The last quarter of the budget (and any Newton step longer
@@ -441,29 +504,33 @@ class NonlinearSafetyLayer:
             alpha = 1.0
             for trial in range(_BACKTRACKS + 1):
                 V = U + alpha * step.dU
-                if lam is not None and not restoring:
-                    c_new, J_new, curvature = _evaluate_newton(newton, x, V, lam)
-                else:
-                    c_new, J_new = _evaluate(fun, x, V)
-                    curvature = None
+                use_curvature = lam is not None and not restoring
+                evaluation = _evaluate(
+                    newton if use_curvature else fun, x, V, lam if use_curvature else None
+                )
                 if it == 1 and trial == 0:
-                    lin_error = abs(float(np.linalg.norm(c_new)) - step.residual)
+                    lin_error = abs(float(np.linalg.norm(evaluation.c)) - step.residual)
                     outside = lin_error > self.trust * max(before - step.residual, self.tol)
-                if merit(V, c_new, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
+                if merit(V, evaluation.c, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
                     break
                 alpha *= 0.5
-            U, c, J = V, c_new, J_new
+            U, c, J, curvature = V, evaluation.c, evaluation.J, evaluation.curvature
+            self._last = evaluation
             size *= alpha
             res = float(np.linalg.norm(c))
             small = size <= self.step_tol * (1.0 + float(np.linalg.norm(U)))
             if res <= self.tol and (small or restoring):
                 status = "exact"
                 break
-            if small:
+            if small and step.residual > self.tol:
                 status = "infeasible"
                 break
             if res > self.tol and it >= self.iterations - self.iterations // 4:
                 restoring = True  # the last quarter of the steps only restores the constraints
+            if values is not None and small and alpha == 1.0 and np.all(weights > 0):
+                # Optimal to step_tol: the chord steps only remove the residual left.
+                JW = J / weights
+                chord = JW.T @ np.linalg.pinv(JW @ J.T, rcond=self.rtol)
         res = float(np.linalg.norm(c))
         if status == "not converged" and res <= self.tol:
             status = "exact"
@@ -502,23 +569,25 @@ class NonlinearSafetyLayer:
         )
 
 
-def _evaluate(fun: Any, x: FloatArray, U: FloatArray) -> tuple[FloatArray, FloatArray]:
-    out = fun.call([x, U])
-    c = out[0].full().ravel()
-    J = out[1].full()
-    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(J))):
-        raise ModelError("the model's rollout from x under the predicted actions is not finite")
-    return c, J
+@dataclass(frozen=True)
+class _Evaluation:
+    """The model along a prediction: residual, Jacobian, the predicted next state, curvature."""
+
+    c: FloatArray
+    J: FloatArray
+    x_next: FloatArray
+    curvature: FloatArray | None
 
 
-def _evaluate_newton(
-    fun: Any, x: FloatArray, U: FloatArray, lam: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    out = fun.call([x, U, lam])
-    c, J, L = out[0].full().ravel(), out[1].full(), out[2].full()
-    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(J)) and np.all(np.isfinite(L))):
+def _evaluate(fun: Evaluator, x: FloatArray, U: FloatArray, lam: FloatArray | None) -> _Evaluation:
+    out = fun.evaluate(x, U) if lam is None else fun.evaluate(x, U, lam)
+    c, J = out[0].ravel().copy(), out[1].copy()
+    L = out[3].copy() if lam is not None else None
+    if not (math.isfinite(float(c @ c)) and math.isfinite(float(np.sum(J * J)))):
         raise ModelError("the model's rollout from x under the predicted actions is not finite")
-    return c, J, L
+    if L is not None and not np.all(np.isfinite(L)):
+        L = None
+    return _Evaluation(c, J, out[2][:, 1].copy(), L)
 
 
 def _passed(
