@@ -14,6 +14,10 @@ that already lies in them (within the projector's `tol`, the fast path of `proje
 without building a QP.
 The plan is built at reset and rebuilt, from the current step on (`t0 = t`), whenever the
 environment posts new constraints (its `constraints_version` changes).
+An environment that exposes `model` (a `SymbolicModel`) and `schedule` (a `ConstraintSchedule`)
+instead of `dynamics` and `constraints` gets the nonlinear layer (`NonlinearSafetyLayer`, with
+the action space's bounds as its set when bounded): `adr_residual` is then its predicted
+nonlinear residual and `qp_status` its status ("exact", "infeasible", "not converged", ...).
 
 It must be the last action transform before the base environment: an action wrapper below it
 (`ClipAction`, `RescaleAction`, any `gym.ActionWrapper`) would change the corrected action and
@@ -41,6 +45,7 @@ from adrctl.rl.envs.particle_world import ResetNeededError
 from adrctl.rl.envs.timeline import constraints_tail
 from adrctl.solvers.adr import ADRPlan
 from adrctl.solvers.lexqp import Box, LexicographicProjector, correct_bounded
+from adrctl.solvers.nonlinear import NonlinearSafetyLayer
 
 _REQUIRED = ("dynamics", "constraints", "state", "t")
 _F64 = np.dtype(np.float64)
@@ -122,8 +127,12 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         _check_no_action_wrapper_below(env)
         base = env.unwrapped
         self._base = base  # read at every step: cached, not looked up through the chain
+        # Nonlinear environments expose a SymbolicModel and a ConstraintSchedule instead.
+        nonlinear = not hasattr(base, "dynamics") and all(
+            hasattr(base, name) for name in ("model", "schedule", "state", "t")
+        )
         missing = [name for name in _REQUIRED if not hasattr(base, name)]
-        if missing:
+        if missing and not nonlinear:
             raise ModelError(
                 f"env: expected env.unwrapped to provide {', '.join(_REQUIRED)} "
                 f"(the model-based safety layer reads them); {type(base).__name__} lacks "
@@ -143,7 +152,15 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         finite = bool(np.isfinite(low).any() or np.isfinite(high).any())
         self.bounded = finite if bounded is None else bool(bounded)
         self.projector: LexicographicProjector | None = None
-        if self.bounded:
+        self.nonlinear: NonlinearSafetyLayer | None = None
+        if nonlinear:
+            self.nonlinear = NonlinearSafetyLayer(
+                base.model,  # type: ignore[attr-defined]
+                base.schedule,  # type: ignore[attr-defined]
+                Box(low, high) if self.bounded else None,
+                solver=solver,
+            )
+        elif self.bounded:
             if not finite:
                 raise ModelError(f"bounded: True, but the action space {space} has no bound")
             self.projector = LexicographicProjector(
@@ -191,6 +208,10 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
     ) -> tuple[Any, dict[str, Any]]:
         """Reset the environment and build the plan of the episode's constraints."""
         out = self.env.reset(seed=seed, options=options)
+        if self.nonlinear is not None:
+            self.nonlinear.reset()
+            self._version = 0  # the nonlinear layer needs no plan
+            return out
         self._build_plan()
         return out
 
@@ -198,6 +219,8 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
 
     def correct(self, action: Any) -> tuple[FloatArray, FloatArray, float, str]:
         """The action that `step` would execute now: (policy, corrected, residual, status)."""
+        if self.nonlinear is not None:
+            return self._correct_nonlinear(action, self.nonlinear)
         plan = self.plan
         if plan is None:
             raise ResetNeededError("ADRSafetyWrapper: call reset() before step()")
@@ -266,6 +289,17 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         else:
             status = "optimal"
         return a, bc.action, bc.residual, status
+
+    def _correct_nonlinear(
+        self, action: Any, layer: NonlinearSafetyLayer
+    ) -> tuple[FloatArray, FloatArray, float, str]:
+        """(policy, corrected, predicted nonlinear residual, status) from the nonlinear layer."""
+        if self._version is None:
+            raise ResetNeededError("ADRSafetyWrapper: call reset() before step()")
+        a = check_array("action", action, self._shape, copy=True)
+        base = self._base
+        c = layer.correct(int(base.t), base.state, a)  # type: ignore[attr-defined]
+        return a, c.action, c.nonlinear_residual, c.status
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Correct `action` (never modified) and step the environment with the float64 result."""

@@ -34,9 +34,9 @@ kept, never clipped).
 Spreading (`spread > 0`, the default here) distributes a correction over the remaining moves, so
 each move stays small and the linearisation valid; `spread = 0` leaves the whole correction to the
 last action that can make it, which on a quadrotor means hundreds of newtons. The layer also
-compares the linear prediction of the first step with the model (`linearization_error`) and
-warns with `NonlinearityWarning` when they differ by more than `trust` times the residual it
-had to remove: the corrected action then lies outside the region where the linearisation held.
+compares the linear prediction of the re-plan with the model (`linearization_error`) and warns
+with `NonlinearityWarning` when the gap exceeds `trust` times the step's first-order effect
+`||J|| ||dU||`: the correction then lies outside the region where the linearisation held.
 """
 
 from __future__ import annotations
@@ -80,9 +80,10 @@ class NonlinearCorrection:
         attempts: (backend, status) of every failed QP attempt.
         nonlinear_residual: `||c(x, U)||` on the CasADi model for the final prediction U.
         iterations: Gauss-Newton steps taken (the first one is the re-plan).
-        linearization_error: `| ||c(U_1)|| - ||c_0 + J_0 dU_0|| |`, the gap between the first
-            step's linear prediction and the model.
-        outside_linear_region: whether that gap exceeded `trust` times the residual removed.
+        linearization_error: `||c(U_0 + dU_0) - (c_0 + J_0 dU_0)||`, the gap between the
+            re-plan's linear prediction of the residual and the model.
+        outside_linear_region: whether that gap exceeded `trust` times the first-order size of
+            the step, `||J_0||_2 ||dU_0||` (the second-order terms rival the first-order ones).
         prediction: the predicted remaining actions, shape (T - k, nu).
     """
 
@@ -281,7 +282,8 @@ class NonlinearSafetyLayer:
         solver: qpsolvers backend for the bounded re-plans (FALLBACK after a failure).
         rtol: relative rank tolerance of the condensed Jacobian.
         t0: absolute time of stage 0 (sudden constraints): earlier and later steps pass.
-        trust: ratio of linearisation error to removed residual above which the layer warns.
+        trust: ratio of linearisation error to the step's first-order effect above which the
+            layer warns.
 
     Raises:
         ModelError: a schedule on another model; ConfigError: bad options.
@@ -343,12 +345,6 @@ class NonlinearSafetyLayer:
                 for kind in ("residual", "values", "newton"):
                     self._evaluator(k, kind=kind)
         return self
-
-    def __getstate__(self) -> dict[str, Any]:
-        # CasADi's evaluation buffers do not pickle: they are rebuilt on first use.
-        state = dict(self.__dict__)
-        state["_evaluators"], state["_last"] = {}, None
-        return state
 
     def _evaluator(self, k: int, *, kind: str) -> Evaluator:
         key = (k, kind)
@@ -490,7 +486,6 @@ class NonlinearSafetyLayer:
                 break
             solver = step.solver
             it += 1
-            before = float(np.linalg.norm(c))
             lam = step.multipliers
             if lam is None:  # least-squares multipliers of the QP steps, for the penalty only
                 grad = weights * (U + step.dU - target)
@@ -509,8 +504,9 @@ class NonlinearSafetyLayer:
                     newton if use_curvature else fun, x, V, lam if use_curvature else None
                 )
                 if it == 1 and trial == 0:
-                    lin_error = abs(float(np.linalg.norm(evaluation.c)) - step.residual)
-                    outside = lin_error > self.trust * max(before - step.residual, self.tol)
+                    lin_error = float(np.linalg.norm(evaluation.c - (c + J @ step.dU)))
+                    first_order = float(np.linalg.norm(J, 2)) * size
+                    outside = lin_error > self.trust * max(first_order, self.tol)
                 if merit(V, evaluation.c, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
                     break
                 alpha *= 0.5
@@ -536,8 +532,8 @@ class NonlinearSafetyLayer:
             status = "exact"
         if outside and status != "failed":
             warnings.warn(
-                f"t = {t}: the corrected action lies outside the region where the linear "
-                f"prediction matched the model (gap {lin_error:.3g}); increase spread",
+                "NonlinearSafetyLayer: a re-plan left the region where the linear prediction "
+                "matched the model (see Correction.linearization_error); increase spread",
                 NonlinearityWarning,
                 stacklevel=2,
             )

@@ -1,0 +1,111 @@
+"""Nonlinear envs (quadrotor, cart-pole) and ADRSafetyWrapper picking the nonlinear layer."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import adrctl.rl
+from adrctl.errors import DimensionError
+from adrctl.models import hover_thrust
+from adrctl.rl import ADRSafetyWrapper
+from adrctl.rl.envs.particle_world import ResetNeededError
+from adrctl.solvers.nonlinear import NonlinearSafetyLayer
+
+IDS = list(adrctl.rl.NONLINEAR_ENV_IDS)
+EXPECTED_WARNINGS = ("infinity", "symmetric and normalized")
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_env_passes_gymnasium_env_checker(env_id):
+    env = gym.make(env_id)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    unexpected = [
+        str(w.message) for w in caught if not any(e in str(w.message) for e in EXPECTED_WARNINGS)
+    ]
+    assert unexpected == []
+    assert env.spec.max_episode_steps == env.unwrapped.horizon
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_env_steps_the_symbolic_model_and_exposes_its_task(env_id):
+    env = gym.make(env_id).unwrapped
+    obs, _ = env.reset(seed=1)
+    x0 = env.state.copy()
+    a = env.action_space.sample().astype(np.float64)
+    obs, _, _, _, _ = env.step(a)
+    np.testing.assert_array_equal(env.state, env.model.step(x0, a))
+    np.testing.assert_allclose(obs[:-1], env.state.astype(np.float32))
+    assert env.t == 1 and obs[-1] == pytest.approx(1 / env.horizon)
+    assert env.schedule.model is env.model
+
+
+def test_quadrotor_violation_is_reported_on_the_constrained_steps():
+    env = gym.make("adrctl/PlanarQuadrotor-v0").unwrapped
+    env.reset(options={"state": np.zeros(6)})
+    h = hover_thrust()
+    infos = [env.step(np.array([h, h]))[4] for _ in range(20)]
+    constrained = [i for i, info in enumerate(infos) if info["constrained"]]
+    assert constrained == [4, 5, 6, 7, 8, 9, 19]  # steps reaching x_5..x_10 and x_20
+    assert infos[19]["constraint_violation"] == pytest.approx(1.0)  # hovering at 0, not 1 m
+    assert max(info["constraint_violation"] for info in infos[:19]) == pytest.approx(0.0)
+
+
+def test_env_needs_a_reset_and_refuses_bad_actions():
+    env = gym.make("adrctl/PlanarQuadrotor-v0").unwrapped
+    with pytest.raises(ResetNeededError):
+        env.step(np.zeros(2))
+    env.reset(seed=0)
+    with pytest.raises(DimensionError, match=r"action: expected shape \(2,\)"):
+        env.step(np.zeros(3))
+
+
+@pytest.mark.parametrize(
+    ("env_id", "tol"), [("adrctl/PlanarQuadrotor-v0", 1e-9), ("adrctl/CartPoleUpright-v0", 1e-9)]
+)
+def test_wrapper_picks_the_nonlinear_layer_and_meets_the_constraints(env_id, tol):
+    env = ADRSafetyWrapper(gym.make(env_id))
+    assert isinstance(env.nonlinear, NonlinearSafetyLayer)
+    assert env.nonlinear.action_set is not None  # the action space's bounds
+    rng = np.random.default_rng(0)
+    low, high = env.action_space.low, env.action_space.high
+    for episode in range(2):
+        env.reset(seed=episode)
+        mid, half = (low + high) / 2, (high - low) / 2
+        worst, done = 0.0, False
+        while not done:
+            a = (mid + 0.3 * half * rng.uniform(-1, 1, low.shape)).astype(np.float32)
+            _, _, term, trunc, info = env.step(a)
+            done = term or trunc
+            worst = max(worst, info["constraint_violation"])
+            assert np.all(info["corrected_action"] >= low - 1e-9)
+            assert np.all(info["corrected_action"] <= high + 1e-9)
+            assert info["qp_status"] == "exact"
+        assert worst <= tol
+
+
+def test_without_the_wrapper_random_thrusts_miss_the_altitude():
+    env = gym.make("adrctl/PlanarQuadrotor-v0")
+    env.reset(seed=0)
+    h, rng = hover_thrust(), np.random.default_rng(0)
+    for _ in range(20):
+        _, _, _, _, info = env.step(h * rng.uniform(0.7, 1.3, 2))
+    assert info["constraint_violation"] > 1e-2
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_env_pickles_midway_and_continues_identically(env_id):
+    env = gym.make(env_id).unwrapped
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    clone = pickle.loads(pickle.dumps(env))
+    a = env.action_space.sample()
+    np.testing.assert_array_equal(env.step(a)[0], clone.step(a)[0])
+    assert clone.t == env.t == 2
