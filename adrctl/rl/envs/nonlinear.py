@@ -113,7 +113,7 @@ class NonlinearTaskEnv(gym.Env[NDArray[np.float32], NDArray[np.floating[Any]]]):
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        type(self).__init__(self)  # type: ignore[misc, call-arg]
+        type(self).__init__(self)  # type: ignore[call-arg]
         self.__dict__.update(state)
 
 
