@@ -53,7 +53,13 @@ from adrctl.errors import ConfigError, DimensionError, ModelError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.horizon import Evaluator, HorizonFunctions
 from adrctl.models.symbolic import SymbolicModel
-from adrctl.solvers.lexqp import DEFAULT_OPTIONS, ActionSet, _check_backend, _qpsolvers
+from adrctl.solvers.lexqp import (
+    _DAQP_LEVEL1,
+    DEFAULT_OPTIONS,
+    ActionSet,
+    _check_backend,
+    _qpsolvers,
+)
 
 DEFAULT_SPREAD = 1.0
 DEFAULT_ITERATIONS = 20
@@ -210,16 +216,64 @@ def plan_step(
     if inside and (C is None or d is None or bool(np.all(C @ V_new <= d))):
         return step
     _, s, V = _range_basis(J, rtol)
-    return _bounded_step(c, J, U, target, weights, V[:, : s.size], lower, upper, C, d, solver)
+    step = _bounded_step(c, J, U, target, weights, V[:, : s.size], lower, upper, C, d, solver)
+    if step.found and C is None:
+        step = _polish(step, c, J, U, target, weights, lower, upper, rtol)
+    return step
 
 
-def _solve_qp(P: FloatArray, q: FloatArray, bounds: dict[str, Any], solver: str) -> Any:
+def _polish(
+    step: Step,
+    c: FloatArray,
+    J: FloatArray,
+    U: FloatArray,
+    target: FloatArray,
+    weights: FloatArray,
+    lower: FloatArray | None,
+    upper: FloatArray | None,
+    rtol: float,
+) -> Step:
+    """Re-solve the QPs' step in closed form on their active set (the bounds they hit).
+
+    A QP's residual is only as exact as its objective `||c + J dU||^2` resolves, about the
+    square root of round-off; with the moves at their bounds fixed, the free ones solve the
+    same lexicographic problem exactly. Kept when it stays inside the bounds and is no worse.
+    """
+    V = U + step.dU
+    scale = 1e-9 * (1.0 + np.abs(V))
+    lo = np.full(V.shape, -np.inf) if lower is None else lower
+    hi = np.full(V.shape, np.inf) if upper is None else upper
+    active = (lo + scale >= V) | (hi - scale <= V)
+    free = ~active
+    if not free.any():
+        return step
+    dU = step.dU.copy()
+    # The moves at a bound sit on it exactly (a QP returns them within its tolerance).
+    dU[active] = np.clip(V[active], lo[active], hi[active]) - U[active]
+    rest = c + J[:, active] @ dU[active]
+    sub = _null_space_step(rest, J[:, free], (U - target)[free], weights[free], None, rtol)
+    dU[free] = sub.dU
+    V = U + dU
+    if not (np.all(lo <= V) and np.all(hi >= V)) or sub.residual > step.residual:
+        return step
+    return Step(
+        dU, float(np.linalg.norm(c + J @ dU)), None, True, step.solver, step.fell_back,
+        step.attempts,
+    )  # fmt: skip
+
+
+def _solve_qp(
+    P: FloatArray, q: FloatArray, bounds: dict[str, Any], solver: str, *, psd: bool = False
+) -> Any:
     qp = _qpsolvers()
     problem = qp.Problem(P, q, **bounds)
     attempts: list[tuple[str, str]] = []
     for name in dict.fromkeys((solver, FALLBACK)):
+        options = dict(DEFAULT_OPTIONS.get(name, {}))
+        if psd and name == "daqp":  # daqp's proximal-point iterations solve the PSD level 1
+            options.update(_DAQP_LEVEL1)
         try:
-            sol = qp.solve_problem(problem, solver=name, **DEFAULT_OPTIONS.get(name, {}))
+            sol = qp.solve_problem(problem, solver=name, **options)
         except Exception as exc:  # a backend error is reported, not raised on the hot path
             attempts.append((name, f"error: {exc}"))
             continue
@@ -250,10 +304,10 @@ def _bounded_step(
         bounds["ub"] = np.array(upper - U)
     if C is not None and d is not None and C.shape[0]:
         bounds["G"], bounds["h"] = np.array(C), np.array(d - C @ U)
-    scale = max(float(np.linalg.norm(J, 2)) ** 2, 1.0)
-    reg = 1e-12 * scale  # daqp needs a positive-definite Hessian; far below the tolerances
-    P1 = J.T @ J + reg * np.eye(N)
-    d1, name1, att1 = _solve_qp(P1, J.T @ c, bounds, solver)
+    # Level 1 is only positive semi-definite: its Hessian is scaled to norm 2 for daqp's
+    # proximal-point iterations (no regularisation that would move the least-squares point).
+    scale = max(float(np.linalg.norm(J, 2)) ** 2, 1e-300) / 2.0
+    d1, name1, att1 = _solve_qp(J.T @ J / scale, J.T @ c / scale, bounds, solver, psd=True)
     if d1 is None:
         return Step(np.zeros(N), float(np.linalg.norm(c)), None, False, None, False, att1)
     held = dict(bounds)
