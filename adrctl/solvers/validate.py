@@ -13,6 +13,21 @@ Per seed (a new initial state, goal or random problem) the figures are:
 
 Each figure is the maximum over seeds and passes when it is at most its tolerance.
 
+Your own problem: `validate(dynamics, constraints, Q, R, Qf, x0s)` runs the same four figures on
+your linear data, one "seed" per initial state of `x0s`.
+
+Nonlinear models (`validate(model, schedule, Q, R, Qf, x0s)` with a `SymbolicModel` and a
+`ConstraintSchedule`, and the built-in `model="quadrotor"`): the reference is a CasADi
+`Opti`/IPOPT solve of the same equality-constrained optimal-control problem
+(`min sum x'Qx + u'Ru + x_T'Qf x_T` on the model's dynamics and constraints) and the figures are
+
+(i)   `nlp_violation`: worst constraint violation of the NLP optimum on the model;
+(ii)  `violation_layer`: worst violation on the model of `NonlinearSafetyLayer`-corrected
+      random-action rollouts (actions around the optimum's);
+(iii) `layer_fixed_point`: max |layer.correct(t, x*_t, u*_t) - u*_t| (relative) along the
+      optimum, with `spread = 0` (the optimum is feasible, so its action needs no correction);
+(iv)  `layer_fixed_point_violation`: the predicted nonlinear residual of those corrections.
+
 Deliberately inconsistent input (`inject_error`, CLI `--inject-error`), to check that the
 validation can fail: "constraint" shifts the offset g1 of the first constraint row by 0.1 in the
 data given to solve_kkt and ADR (ConstrainedLQR and the violation figures keep the true one);
@@ -23,7 +38,8 @@ true dynamics). Either must make figures fail.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,8 +50,9 @@ from adrctl.errors import AdrctlError, DimensionError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.kkt import solve_kkt
 from adrctl.solvers.lqr import ConstrainedLQR
+from adrctl.solvers.trajectory import Trajectory
 
-MODELS = ("particle", "double-integrator", "random")
+MODELS = ("particle", "double-integrator", "random", "quadrotor")
 TASKS = ("keep-straight", "intermediate-station")
 INJECTIONS = ("constraint", "dynamics")
 
@@ -60,6 +77,21 @@ DESCRIPTIONS: dict[str, str] = {
     "violation_adr": "(ii) constraint violation, ADR random actions",
     "adr_fixed_point": "(iii) ADR fixed point at the optimum",
     "adr_lqr_constraint_part": "(iv) P'u, ADR vs LQR",
+}
+
+NONLINEAR_TOLERANCES: dict[str, float] = {
+    "nlp_violation": 1e-8,
+    "violation_layer": 1e-8,
+    "layer_fixed_point": 1e-7,
+    "layer_fixed_point_violation": 1e-9,
+}
+"""Default tolerance of every nonlinear figure (IPOPT converges to about 1e-9 relative)."""
+
+NONLINEAR_DESCRIPTIONS: dict[str, str] = {
+    "nlp_violation": "(i) constraint violation, IPOPT optimum (model)",
+    "violation_layer": "(ii) constraint violation, layer, random actions (model)",
+    "layer_fixed_point": "(iii) nonlinear layer fixed point at the optimum",
+    "layer_fixed_point_violation": "(iv) predicted residual of those corrections",
 }
 
 
@@ -376,7 +408,28 @@ def _seed_figures(
     return out, notes
 
 
-def validate(
+def validate(*args: Any, **kwargs: Any) -> ValidationReport:
+    """The validation figures on a built-in model, or on your own problem.
+
+    - `validate(model="particle", task="keep-straight", seeds=3, ...)`: a built-in model
+      ("particle", "double-integrator", "random" or the nonlinear "quadrotor"); see
+      `validate_builtin`.
+    - `validate(dynamics, constraints, Q, R, Qf, x0s, ...)`: your linear problem; see
+      `validate_problem`.
+    - `validate(model, schedule, Q, R, Qf, x0s, ...)` with a `SymbolicModel` and a
+      `ConstraintSchedule`: your nonlinear problem against IPOPT; see `validate_nonlinear`.
+    """
+    from adrctl.models.symbolic import SymbolicModel
+
+    first = args[0] if args else kwargs.get("model", kwargs.get("dynamics"))
+    if isinstance(first, SymbolicModel):
+        return validate_nonlinear(*args, **kwargs)
+    if first is None or isinstance(first, str):
+        return validate_builtin(*args, **kwargs)
+    return validate_problem(*args, **kwargs)
+
+
+def validate_builtin(
     model: str = "particle",
     task: str = "keep-straight",
     seeds: int = 3,
@@ -389,8 +442,10 @@ def validate(
     """Compare ADR, ConstrainedLQR and solve_kkt on a model and task over several seeds.
 
     Args:
-        model: "particle" (MPE, the paper's), "double-integrator" or "random" (a random stable
-            system with random mixed, redundant and terminal constraints; `task` is then unused).
+        model: "particle" (MPE, the paper's), "double-integrator", "random" (a random stable
+            system with random mixed, redundant and terminal constraints; `task` is then unused)
+            or "quadrotor" (the nonlinear planar quadrotor and its task, against IPOPT; `task`
+            and `inject_error` unused).
         task: "keep-straight" or "intermediate-station" (the paper's Appendix B tasks).
         seeds: number of seeds (each: a new start, goal or random problem).
         seed: first seed.
@@ -414,6 +469,8 @@ def validate(
         )
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise DimensionError(f"seeds: expected a positive integer, got {seeds!r}")
+    if model == "quadrotor":
+        return _quadrotor(seeds, seed, rollouts, tolerances)
     tol = dict(TOLERANCES)
     for name, value in (tolerances or {}).items():
         if name not in tol:
@@ -442,12 +499,295 @@ def validate(
     )
 
 
+def _tolerances(defaults: Mapping[str, float], overrides: Mapping[str, float] | None) -> dict:
+    tol = dict(defaults)
+    for name, value in (overrides or {}).items():
+        if name not in tol:
+            raise DimensionError(f"tolerances: expected keys among {sorted(tol)}, got {name!r}")
+        tol[name] = float(value)
+    return tol
+
+
+def _initial_states(x0s: Any, nx: int) -> FloatArray:
+    from adrctl._validation import check_array
+
+    x0s = check_array("x0s", x0s, None)
+    if x0s.ndim == 1:
+        x0s = x0s[None, :]
+    if x0s.ndim != 2 or x0s.shape[1] != nx or x0s.shape[0] == 0:
+        raise DimensionError(f"x0s: expected shape (N, {nx}) with N >= 1, got {x0s.shape}")
+    return x0s
+
+
+def validate_problem(
+    dynamics: LinearDynamics | Sequence[LinearDynamics],
+    constraints: LinearConstraints,
+    Q: Any,
+    R: Any,
+    Qf: Any,
+    x0s: Any,
+    *,
+    N: Any = None,
+    seed: int = 0,
+    inject_error: str | None = None,
+    rollouts: int = 5,
+    tolerances: Mapping[str, float] | None = None,
+) -> ValidationReport:
+    """The four figures of `adrctl validate` on your own linear problem, one per start in `x0s`.
+
+    Args:
+        dynamics: one `LinearDynamics` or one per stage.
+        constraints: the `LinearConstraints` over the horizon.
+        Q: state cost weight, as for `ConstrainedLQR`.
+        R: action cost weight.
+        Qf: terminal state cost weight.
+        x0s: initial states, shape (N, nx) (or one state, (nx,)).
+        N: the optional state-action cross term of the cost.
+        seed: seed of the random actions of figures (ii) and (iv).
+        inject_error: as for `validate_builtin`.
+        rollouts: ADR-corrected random-action rollouts per start.
+        tolerances: overrides of `TOLERANCES` entries.
+
+    Raises:
+        DimensionError: bad shapes, an unknown injection or tolerance name.
+    """
+    from adrctl.models.linear import expand_dynamics
+
+    if not isinstance(constraints, LinearConstraints):
+        raise DimensionError(
+            f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
+        )
+    if inject_error is not None and inject_error not in INJECTIONS:
+        raise DimensionError(
+            f"inject_error: expected None or one of {INJECTIONS}, got {inject_error!r}"
+        )
+    steps = expand_dynamics(dynamics, constraints.horizon)
+    starts = _initial_states(x0s, constraints.nx)
+    tol = _tolerances(TOLERANCES, tolerances)
+    worst = dict.fromkeys(TOLERANCES, 0.0)
+    notes: list[str] = []
+    for i, x0 in enumerate(starts):
+        problem = Problem(steps, constraints, Q, R, np.asarray(Qf, dtype=np.float64), x0, N=N)
+        rng = np.random.default_rng(seed + i)
+        figures, seed_notes = _seed_figures(problem, inject_error, rng, rollouts)
+        notes.extend(f"x0s[{i}]: {n}" for n in seed_notes)
+        for name, value in figures.items():
+            worst[name] = max(worst[name], value) if math.isfinite(value) else math.inf
+    return ValidationReport(
+        model="user",
+        task="user",
+        seeds=len(starts),
+        inject_error=inject_error,
+        figures=tuple(Figure(n, worst[n], tol[n], DESCRIPTIONS[n]) for n in TOLERANCES),
+        notes=tuple(notes),
+    )
+
+
+def solve_nlp(
+    model: Any, schedule: Any, Q: Any, R: Any, Qf: Any, x0: Any, us_guess: Any = None
+) -> Trajectory:
+    """The equality-constrained optimal-control problem on a nonlinear model, by IPOPT.
+
+    `min sum_t x_t'Q x_t + u_t'R u_t + x_T'Qf x_T` subject to `x_{t+1} = f(x_t, u_t)` (the
+    model), `x_0 = x0` and every constraint of `schedule`, by CasADi `Opti` (multiple shooting,
+    IPOPT, tolerance 1e-12), started from `us_guess` (default zeros) rolled out on the model.
+
+    Raises:
+        SolverError: IPOPT did not converge.
+    """
+    import casadi as cs
+
+    from adrctl.errors import SolverError
+
+    T, nx, nu = schedule.horizon, model.nx, model.nu
+    guess = np.zeros((T, nu)) if us_guess is None else np.asarray(us_guess, dtype=np.float64)
+    xs_guess = model.rollout(x0, guess)
+    opti = cs.Opti()
+    X, U = opti.variable(nx, T + 1), opti.variable(nu, T)
+    step = model.function()
+    opti.subject_to(X[:, 0] == cs.DM(np.asarray(x0, dtype=np.float64)))
+    cost: Any = 0
+    Qd, Rd, Qfd = (cs.DM(np.asarray(M, dtype=np.float64)) for M in (Q, R, Qf))
+    for t in range(T + 1):
+        rows = schedule.rows(t)
+        u = U[:, t] if t < T else cs.DM.zeros(nu)
+        if rows:
+            g = cs.Function("g", [model.x, model.u], [schedule.expression(t)])
+            opti.subject_to(g(X[:, t], u) == 0)
+        if t < T:
+            opti.subject_to(X[:, t + 1] == step(X[:, t], U[:, t]))
+            cost += cs.bilin(Qd, X[:, t], X[:, t]) + cs.bilin(Rd, U[:, t], U[:, t])
+    cost += cs.bilin(Qfd, X[:, T], X[:, T])
+    opti.minimize(cost)
+    opti.set_initial(X, xs_guess.T)
+    opti.set_initial(U, guess.T)
+    opts: dict[str, Any] = {
+        "print_time": False,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.tol": 1e-12,
+    }
+    opti.solver("ipopt", opts)
+    try:
+        sol = opti.solve()
+    except RuntimeError as exc:
+        raise SolverError(f"IPOPT: the optimal-control problem did not converge: {exc}") from exc
+    xs = np.array(sol.value(X), dtype=np.float64).reshape(nx, T + 1).T
+    us = np.array(sol.value(U), dtype=np.float64).reshape(nu, T).T
+    return Trajectory(xs, us, float(sol.value(cost)))
+
+
+def _nonlinear_violation(functions: Any, xs: FloatArray, us: FloatArray) -> float:
+    """Worst 2-norm of the constraint rows per step along (xs, us), on the model."""
+    out = functions.residual(0)(xs[0], us.ravel())
+    c = np.array(out[0], dtype=np.float64).ravel()
+    worst, start = 0.0, 0
+    for rows in functions.rows:
+        if rows:
+            worst = max(worst, float(np.linalg.norm(c[start : start + rows])))
+        start += rows
+    return worst
+
+
+def validate_nonlinear(
+    model: Any,
+    schedule: Any,
+    Q: Any,
+    R: Any,
+    Qf: Any,
+    x0s: Any,
+    *,
+    us_guess: Any = None,
+    seed: int = 0,
+    rollouts: int = 3,
+    action_noise: float = 0.3,
+    tolerances: Mapping[str, float] | None = None,
+    label: str = "user",
+) -> ValidationReport:
+    """Validate the nonlinear safety layer on a `SymbolicModel` against an IPOPT optimum.
+
+    Per start in `x0s`: `solve_nlp`, then the figures of the module docstring. The random
+    actions of (ii) are the optimum's times `1 + action_noise * uniform(-1, 1)`.
+
+    Raises:
+        DimensionError: bad shapes or tolerance names; ModelError: a schedule of another model.
+    """
+    from adrctl.models.horizon import HorizonFunctions
+    from adrctl.solvers.nonlinear import NonlinearSafetyLayer
+
+    functions = HorizonFunctions(model, schedule)
+    starts = _initial_states(x0s, model.nx)
+    tol = _tolerances(NONLINEAR_TOLERANCES, tolerances)
+    worst = dict.fromkeys(NONLINEAR_TOLERANCES, 0.0)
+    notes: list[str] = []
+    fixed_layer = NonlinearSafetyLayer(model, schedule, spread=0.0)
+    layer = NonlinearSafetyLayer(model, schedule)
+    with warnings.catch_warnings():
+        _nonlinear_figures(
+            model, schedule, functions, starts, Q, R, Qf, us_guess, seed, rollouts,
+            action_noise, fixed_layer, layer, worst, notes,
+        )  # fmt: skip
+    return ValidationReport(
+        model=label if label != "user" else model.name,
+        task="user" if label == "user" else "quadrotor-altitude",
+        seeds=len(starts),
+        inject_error=None,
+        figures=tuple(
+            Figure(n, worst[n], tol[n], NONLINEAR_DESCRIPTIONS[n]) for n in NONLINEAR_TOLERANCES
+        ),
+        notes=tuple(notes),
+    )
+
+
+def _nonlinear_figures(
+    model: Any,
+    schedule: Any,
+    functions: Any,
+    starts: FloatArray,
+    Q: Any,
+    R: Any,
+    Qf: Any,
+    us_guess: Any,
+    seed: int,
+    rollouts: int,
+    action_noise: float,
+    fixed_layer: Any,
+    layer: Any,
+    worst: dict[str, float],
+    notes: list[str],
+) -> None:
+    """Fill `worst` (max over starts) and `notes` with the figures of `validate_nonlinear`."""
+    from adrctl.errors import SolverError
+    from adrctl.solvers.nonlinear import NonlinearityWarning
+
+    T = schedule.horizon
+    for i, x0 in enumerate(starts):
+        rng = np.random.default_rng(seed + i)
+        try:
+            opt = solve_nlp(model, schedule, Q, R, Qf, x0, us_guess)
+        except SolverError as exc:
+            notes.append(f"x0s[{i}]: {exc}")
+            worst.update(dict.fromkeys(worst, math.inf))
+            continue
+        worst["nlp_violation"] = max(
+            worst["nlp_violation"], _nonlinear_violation(functions, opt.xs, opt.us)
+        )
+        scale_u = max(1.0, float(np.abs(opt.us).max())) if T else 1.0
+        for t in range(T):
+            fixed_layer.reset()
+            c = fixed_layer.correct(t, opt.xs[t], opt.us[t])
+            worst["layer_fixed_point"] = max(
+                worst["layer_fixed_point"], float(np.abs(c.action - opt.us[t]).max()) / scale_u
+            )
+            worst["layer_fixed_point_violation"] = max(
+                worst["layer_fixed_point_violation"], c.nonlinear_residual
+            )
+        for _ in range(rollouts):
+            layer.reset()
+            warnings.simplefilter("ignore", NonlinearityWarning)  # inside catch_warnings
+            xs, us = np.empty((T + 1, model.nx)), np.empty((T, model.nu))
+            xs[0] = x0
+            for t in range(T):
+                a = opt.us[t] * (1.0 + action_noise * rng.uniform(-1.0, 1.0, model.nu))
+                us[t] = layer.correct(t, xs[t], a).action
+                xs[t + 1] = model.step(xs[t], us[t])
+            worst["violation_layer"] = max(
+                worst["violation_layer"], _nonlinear_violation(functions, xs, us)
+            )
+
+
+def _quadrotor(
+    seeds: int, seed: int, rollouts: int, tolerances: Mapping[str, float] | None
+) -> ValidationReport:
+    """The built-in nonlinear case: planar quadrotor, its task, starts near rest."""
+    from adrctl.models import hover_thrust, planar_quadrotor, quadrotor_altitude
+
+    model = planar_quadrotor()
+    schedule = quadrotor_altitude(model)
+    rng = np.random.default_rng(seed)
+    x0s = np.zeros((seeds, model.nx))
+    x0s[:, 0] = rng.uniform(-0.5, 0.5, seeds)
+    x0s[:, 3:5] = rng.uniform(-0.2, 0.2, (seeds, 2))
+    Q = np.diag([0.1, 0.1, 1.0, 0.1, 0.1, 0.1])
+    R = 0.01 * np.eye(model.nu)
+    guess = np.full((schedule.horizon, model.nu), hover_thrust())
+    return validate_nonlinear(
+        model, schedule, Q, R, 10 * Q, x0s, us_guess=guess, seed=seed,
+        rollouts=min(rollouts, 3), tolerances=tolerances, label="quadrotor",
+    )  # fmt: skip
+
+
 __all__ = [
+    "NONLINEAR_TOLERANCES",
     "TOLERANCES",
     "Figure",
     "Problem",
     "ValidationReport",
     "physical_problem",
     "random_problem",
+    "solve_nlp",
     "validate",
+    "validate_builtin",
+    "validate_nonlinear",
+    "validate_problem",
 ]
