@@ -45,7 +45,7 @@ class ViolationLogger(BaseCallback):
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
             self.steps += 1
-            status = info["qp_status"]
+            status = info["safety_status"]
             self.statuses[status] = self.statuses.get(status, 0) + 1
             if info["constrained"]:
                 self.violations.append(info["constraint_violation"])

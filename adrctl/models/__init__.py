@@ -13,6 +13,7 @@ from adrctl.models.tasks import (
     keep_straight,
     quadrotor_altitude,
 )
+from adrctl.models.timeline import constraints_tail, empty_constraints, place_constraints
 
 __all__ = [
     "ConstraintSchedule",
@@ -21,11 +22,14 @@ __all__ = [
     "SymbolicModel",
     "cartpole",
     "cartpole_upright",
+    "constraints_tail",
     "double_integrator",
+    "empty_constraints",
     "hover_thrust",
     "intermediate_station",
     "keep_straight",
     "particle",
+    "place_constraints",
     "planar_quadrotor",
     "quadrotor_altitude",
 ]

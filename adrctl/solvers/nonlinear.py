@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,17 +54,12 @@ from adrctl.errors import ConfigError, DimensionError, ModelError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.horizon import Evaluator, HorizonFunctions
 from adrctl.models.symbolic import SymbolicModel
-from adrctl.solvers.lexqp import (
-    _DAQP_LEVEL1,
-    DEFAULT_OPTIONS,
-    ActionSet,
-    _check_backend,
-    _qpsolvers,
-)
+from adrctl.solvers._backends import backend_chain, backend_options, solve_qp
+from adrctl.solvers.action_sets import ActionSet
+from adrctl.solvers.lookahead import _DAQP_PSD, FUTURE_WEIGHT
 
 DEFAULT_SPREAD = 1.0
 DEFAULT_ITERATIONS = 20
-FALLBACK = "clarabel"
 _BACKTRACKS = 8
 
 
@@ -90,7 +86,8 @@ class NonlinearCorrection:
             re-plan's linear prediction of the residual and the model.
         outside_linear_region: whether that gap exceeded `trust` times the first-order size of
             the step, `||J_0||_2 ||dU_0||` (the second-order terms rival the first-order ones).
-        prediction: the predicted remaining actions, shape (T - k, nu).
+        planned: the planned remaining moves, shape (T - k, nu) (row 0 is `action`), as in
+            `Correction.planned`.
     """
 
     action: FloatArray
@@ -104,7 +101,12 @@ class NonlinearCorrection:
     iterations: int
     linearization_error: float
     outside_linear_region: bool
-    prediction: FloatArray
+    planned: FloatArray
+
+    @property
+    def missed(self) -> bool:
+        """Whether the constraints will be missed (not "pass" or "exact")."""
+        return self.status not in ("pass", "exact")
 
 
 @dataclass(frozen=True)
@@ -193,7 +195,8 @@ def plan_step(
     upper: FloatArray | None = None,
     C: FloatArray | None = None,
     d: FloatArray | None = None,
-    solver: str = "daqp",
+    chain: tuple[str, ...] = ("daqp",),
+    options: dict[str, dict[str, Any]] | None = None,
     rtol: float = 1e-10,
 ) -> Step:
     """Lexicographic re-plan on the linear prediction `c + J dU` of the stacked actions `U`.
@@ -216,7 +219,9 @@ def plan_step(
     if inside and (C is None or d is None or bool(np.all(C @ V_new <= d))):
         return step
     _, s, V = _range_basis(J, rtol)
-    step = _bounded_step(c, J, U, target, weights, V[:, : s.size], lower, upper, C, d, solver)
+    step = _bounded_step(
+        c, J, U, target, weights, V[:, : s.size], lower, upper, C, d, chain, options or {}
+    )
     if step.found and C is None:
         step = _polish(step, c, J, U, target, weights, lower, upper, rtol)
     return step
@@ -263,23 +268,24 @@ def _polish(
 
 
 def _solve_qp(
-    P: FloatArray, q: FloatArray, bounds: dict[str, Any], solver: str, *, psd: bool = False
-) -> Any:
-    qp = _qpsolvers()
-    problem = qp.Problem(P, q, **bounds)
+    P: FloatArray,
+    q: FloatArray,
+    bounds: dict[str, Any],
+    chain: tuple[str, ...],
+    options: dict[str, dict[str, Any]],
+    *,
+    psd: bool = False,
+) -> tuple[FloatArray | None, str | None, tuple[tuple[str, str], ...]]:
+    """The first backend of `chain` that solves the QP: (point, backend, failed attempts)."""
     attempts: list[tuple[str, str]] = []
-    for name in dict.fromkeys((solver, FALLBACK)):
-        options = dict(DEFAULT_OPTIONS.get(name, {}))
+    for name in chain:
+        opts = dict(options.get(name, {}))
         if psd and name == "daqp":  # daqp's proximal-point iterations solve the PSD level 1
-            options.update(_DAQP_LEVEL1)
-        try:
-            sol = qp.solve_problem(problem, solver=name, **options)
-        except Exception as exc:  # a backend error is reported, not raised on the hot path
-            attempts.append((name, f"error: {exc}"))
-            continue
-        if sol.found and sol.x is not None and np.all(np.isfinite(sol.x)):
-            return sol.x, name, tuple(attempts)
-        attempts.append((name, "not found"))
+            opts = {**_DAQP_PSD, **opts}
+        out = solve_qp(name, P, q, options=opts, **bounds)
+        if out.x is not None:
+            return out.x, name, tuple(attempts)
+        attempts.append((name, out.why))
     return None, None, tuple(attempts)
 
 
@@ -294,7 +300,8 @@ def _bounded_step(
     upper: FloatArray | None,
     C: FloatArray | None,
     d: FloatArray | None,
-    solver: str,
+    chain: tuple[str, ...],
+    options: dict[str, dict[str, Any]],
 ) -> Step:
     N = U.shape[0]
     bounds: dict[str, Any] = {}
@@ -307,17 +314,17 @@ def _bounded_step(
     # Level 1 is only positive semi-definite: its Hessian is scaled to norm 2 for daqp's
     # proximal-point iterations (no regularisation that would move the least-squares point).
     scale = max(float(np.linalg.norm(J, 2)) ** 2, 1e-300) / 2.0
-    d1, name1, att1 = _solve_qp(J.T @ J / scale, J.T @ c / scale, bounds, solver, psd=True)
+    d1, name1, att1 = _solve_qp(J.T @ J / scale, J.T @ c / scale, bounds, chain, options, psd=True)
     if d1 is None:
         return Step(np.zeros(N), float(np.linalg.norm(c)), None, False, None, False, att1)
     held = dict(bounds)
     held["A"], held["b"] = np.array(Vr.T), np.array(Vr.T @ d1)
-    w = weights + 1e-9 * (weights.max() if weights.size else 1.0)  # tiny weight on free moves
-    d2, name2, att2 = _solve_qp(np.diag(w), w * (U - target), held, solver)
+    w = np.maximum(weights, FUTURE_WEIGHT)  # free moves: the lookahead's tiny weight
+    d2, name2, att2 = _solve_qp(np.diag(w), w * (U - target), held, chain, options)
     attempts = att1 + att2
     if d2 is None:  # level 2 failed: level 1's step still removes the most residual
         d2, name2 = d1, name1
-    fell_back = any(n != solver for n in (name1, name2) if n is not None)
+    fell_back = any(n != chain[0] for n in (name1, name2) if n is not None)
     return Step(d2, float(np.linalg.norm(c + J @ d2)), None, True, name2, fell_back, attempts)
 
 
@@ -333,7 +340,9 @@ class NonlinearSafetyLayer:
         tol: residual `||c||` at which the correction counts as exact.
         step_tol: relative step `||dU|| <= step_tol (1 + ||U||)` at which the prediction counts
             as optimal; the steps after it only remove the residual left (chord steps).
-        solver: qpsolvers backend for the bounded re-plans (FALLBACK after a failure).
+        solver: primary qpsolvers backend of the bounded re-plans.
+        fallback: backends tried after `solver` (None: the installed defaults; (): none).
+        solver_options: per-backend settings merged over the defaults.
         rtol: relative rank tolerance of the condensed Jacobian.
         t0: absolute time of stage 0 (sudden constraints): earlier and later steps pass.
         trust: ratio of linearisation error to the step's first-order effect above which the
@@ -354,6 +363,8 @@ class NonlinearSafetyLayer:
         tol: float = 1e-10,
         step_tol: float = 1e-6,
         solver: str = "daqp",
+        fallback: Sequence[str] | None = None,
+        solver_options: Mapping[str, Mapping[str, Any]] | None = None,
         rtol: float = 1e-10,
         t0: int = 0,
         trust: float = 0.5,
@@ -380,9 +391,9 @@ class NonlinearSafetyLayer:
                 raise DimensionError(
                     f"action_set: expected {self.nu} actions like the model, got {action_set.nu}"
                 )
-            self.solver = _check_backend(solver, "solver")
-        else:
-            self.solver = solver
+        self._chain = backend_chain(solver, fallback)
+        self._options = backend_options(self._chain, solver_options)
+        self.solver = self._chain[0]
         self.action_set = action_set
         self.spread, self.iterations, self.tol = float(spread), iterations, float(tol)
         self.step_tol, self.rtol, self.trust = float(step_tol), rtol, float(trust)
@@ -407,6 +418,17 @@ class NonlinearSafetyLayer:
             f = getattr(self.functions, kind)(k)
             ev = self._evaluators[key] = Evaluator(f)
         return ev
+
+    plan: None = None
+    """No single `ADRPlan`: the layer re-linearises at every step (kept for the common API)."""
+    projector: None = None
+    """No one-step projector (kept for the common API)."""
+
+    def violation_to_go(self, t: int, x: Any) -> float:
+        """NaN: the reachable violation is known only after a correction (`violation_to_go`)."""
+        check_time("t", t, 0, 2**62)
+        check_array("x", x, (self.nx,))
+        return math.nan
 
     def reset(self) -> None:
         """Forget the prediction (the next call starts from the policy action repeated)."""
@@ -520,7 +542,7 @@ class NonlinearSafetyLayer:
             step = plan_step(
                 c, J, U, U if restoring else target, weights,
                 curvature=None if restoring else curvature,
-                solver=self.solver, rtol=self.rtol, **set_data,
+                chain=self._chain, options=self._options, rtol=self.rtol, **set_data,
             )  # fmt: skip
             size = float(np.linalg.norm(step.dU))
             if it == 0:
@@ -530,7 +552,15 @@ class NonlinearSafetyLayer:
                 # holds (a nearly singular Hessian): restore from here instead.
                 restoring = True
                 step = plan_step(
-                    c, J, U, U, weights, solver=self.solver, rtol=self.rtol, **set_data
+                    c,
+                    J,
+                    U,
+                    U,
+                    weights,
+                    chain=self._chain,
+                    options=self._options,
+                    rtol=self.rtol,
+                    **set_data,
                 )
                 size = float(np.linalg.norm(step.dU))
             attempts += step.attempts
@@ -608,7 +638,7 @@ class NonlinearSafetyLayer:
             iterations=it,
             linearization_error=lin_error,
             outside_linear_region=outside,
-            prediction=prediction.copy(),
+            planned=prediction.copy(),
         )
 
     def __repr__(self) -> str:
@@ -655,7 +685,7 @@ def _passed(
         iterations=0,
         linearization_error=0.0,
         outside_linear_region=False,
-        prediction=np.tile(a, (n, 1)),
+        planned=np.tile(a, (n, 1)),
     )
 
 

@@ -87,7 +87,7 @@ def test_wrapper_picks_the_nonlinear_layer_and_meets_the_constraints(env_id, tol
             worst = max(worst, info["constraint_violation"])
             assert np.all(info["corrected_action"] >= low - 1e-9)
             assert np.all(info["corrected_action"] <= high + 1e-9)
-            assert info["qp_status"] == "exact"
+            assert info["safety_status"] == "exact"
         assert worst <= tol
 
 
@@ -109,3 +109,16 @@ def test_env_pickles_midway_and_continues_identically(env_id):
     a = env.action_space.sample()
     np.testing.assert_array_equal(env.step(a)[0], clone.step(a)[0])
     assert clone.t == env.t == 2
+
+
+def test_from_model_is_the_nonlinear_layer_and_the_wrapper_spreads_by_default():
+    from adrctl.models import planar_quadrotor, quadrotor_altitude
+    from adrctl.solvers import SafetyLayer
+    from adrctl.solvers.nonlinear import DEFAULT_SPREAD
+
+    m = planar_quadrotor()
+    layer = SafetyLayer.from_model(m, quadrotor_altitude(m), spread=0.5, lookahead=True)
+    assert isinstance(layer, NonlinearSafetyLayer) and layer.spread == 0.5
+    wrapped = ADRSafetyWrapper(gym.make("adrctl/PlanarQuadrotor-v0"))
+    assert wrapped.nonlinear.spread == DEFAULT_SPREAD > 0
+    assert ADRSafetyWrapper(gym.make("adrctl/PlanarQuadrotor-v0"), spread=0.0).nonlinear.spread == 0
