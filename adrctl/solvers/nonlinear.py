@@ -1,4 +1,4 @@
-"""The nonlinear safety layer: re-linearise along the prediction, re-plan, refine by Gauss-Newton.
+"""The nonlinear safety layer: re-linearise along the prediction, re-plan, refine by Newton steps.
 
 At absolute time t (stage k = t - t0 of a horizon T) with state x and policy action a, the layer
 looks for the n = T - k remaining actions `U = [a_k; ...; a_{T-1}]` that solve
@@ -7,36 +7,43 @@ looks for the n = T - k remaining actions `U = [a_k; ...; a_{T-1}]` that solve
     s.t. c(x, U) = 0   (every constraint row of the stages k..T along the model's rollout)
          a_j in the action set (when one is given),
 
-and returns a_k. `c` is evaluated on the CasADi model itself (`HorizonFunctions`), so the
+and returns a_k. `c` is evaluated on the CasADi model itself (`adrctl.models.horizon`), so the
 constraints hold on the true plant, not on a linearisation.
 
 Each step, real-time-iteration style:
 
 1. Re-linearise: the rollout, the residual `c` and the condensed Jacobian `J = dc/dU` along the
    predicted trajectory from the current state, the shifted previous prediction (or the policy
-   action repeated, at the first step), in one CasADi call.
+   action repeated, at the first step), in one CasADi call. When the state is the one the
+   previous step predicted, that step's last evaluation is reused (its rows and columns of
+   the remaining stages), and no call is needed.
 2. Re-plan on the linear prediction `c + J dU` (`plan_step`): level 1, the smallest
    `||c + J dU||` (the set's bounds included); level 2, the objective above subject to level 1's
-   residual vector. Without a set this is closed form (SVD); with a set two QPs through
-   qpsolvers. With `spread = 0` the future actions are free and a_k is the projection of `a` on
-   the actions after which the linearised constraints can still be met: ADR's correction on the
-   time-varying linearisation (the tests check it equals `ADRPlan.correct` on linear models).
-3. Refine: repeat 1-2 from the new actions (Gauss-Newton steps on the true constraints) until the
-   predicted nonlinear residual `||c(x, U)||` is <= `tol` and the last step is below `step_tol`,
-   or `iterations` steps were taken. The fixed point is a KKT point of the problem above.
+   residual vector. Without a set this is closed form (null-space method); with a set two QPs
+   through qpsolvers, polished in closed form on their active set. With `spread = 0` the
+   future actions are free and a_k is the projection of `a` on the actions after which the
+   linearised constraints can still be met: ADR's correction on the time-varying
+   linearisation (the tests check it equals `ADRPlan.correct` on linear models).
+3. Refine: Newton steps (the constraints' curvature `sum lam_i d^2 c_i / dU^2` with the previous
+   step's multipliers, where it is positive definite on the null space of `J`; Gauss-Newton
+   otherwise), each damped until an exact penalty function decreases, until the step is
+   below `step_tol` (the prediction is optimal: a KKT point of the problem above); then chord
+   steps with that Jacobian frozen remove the residual left, until the predicted nonlinear
+   residual `||c(x, U)||` is <= `tol`. The last quarter of `iterations` only restores the
+   constraints (Gauss-Newton steps towards the nearest feasible prediction).
 
 Statuses: "pass" (no constraint the remaining actions affect, action unchanged), "exact"
 (residual <= tol), "infeasible" (the steps converged to a least-squares point whose residual
 exceeds tol: nothing reachable does better on the linearisation), "not converged" (stopped by
-`iterations` with a residual above tol), "failed" (a QP backend failed; the last prediction is
-kept, never clipped).
+`iterations` with a residual above tol), "failed" (a QP failed on every backend; the last
+prediction is kept, never clipped).
 
 Spreading (`spread > 0`, the default here) distributes a correction over the remaining moves, so
 each move stays small and the linearisation valid; `spread = 0` leaves the whole correction to the
-last action that can make it, which on a quadrotor means hundreds of newtons. The layer also
+last action that can make it, on the quadrotor thousands of times the hover thrust. The layer also
 compares the linear prediction of the re-plan with the model (`linearization_error`) and warns
 with `NonlinearityWarning` when the gap exceeds `trust` times the step's first-order effect
-`||J|| ||dU||`: the correction then lies outside the region where the linearisation held.
+`||J||_F ||dU||`: the correction then lies outside the region where the linearisation held.
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.linalg import cho_solve
 
 from adrctl._validation import FloatArray, check_array, check_time
 from adrctl.errors import ConfigError, DimensionError, ModelError
@@ -85,7 +93,7 @@ class NonlinearCorrection:
         linearization_error: `||c(U_0 + dU_0) - (c_0 + J_0 dU_0)||`, the gap between the
             re-plan's linear prediction of the residual and the model.
         outside_linear_region: whether that gap exceeded `trust` times the first-order size of
-            the step, `||J_0||_2 ||dU_0||` (the second-order terms rival the first-order ones).
+            the step, `||J_0||_F ||dU_0||` (the second-order terms rival the first-order ones).
         planned: the planned remaining moves, shape (T - k, nu) (row 0 is `action`), as in
             `Correction.planned`.
     """
@@ -171,8 +179,7 @@ def _null_space_step(
                 chol = np.linalg.cholesky(Z.T @ H @ Z)
             except np.linalg.LinAlgError:
                 continue
-            rhs = Z.T @ (We + H @ dp)
-            z = -np.linalg.solve(chol.T, np.linalg.solve(chol, rhs))
+            z = -cho_solve((chol, True), Z.T @ (We + H @ dp))
             Hm = H
             break
         if z is None:  # free moves without weight: the smallest step among the minimisers
@@ -336,7 +343,7 @@ class NonlinearSafetyLayer:
         schedule: its equality constraints over the horizon T (linear or not).
         action_set: optional convex action set (`Box`, `Polytope`, intersections), every move.
         spread: weight of the future moves' distance to the policy action (see module doc).
-        iterations: the most Gauss-Newton steps per call (the first one is the re-plan).
+        iterations: the most steps per call (re-plan, Newton, chord and restoration steps).
         tol: residual `||c||` at which the correction counts as exact.
         step_tol: relative step `||dU|| <= step_tol (1 + ||U||)` at which the prediction counts
             as optimal; the steps after it only remove the residual left (chord steps).
@@ -349,7 +356,10 @@ class NonlinearSafetyLayer:
             layer warns.
 
     Raises:
-        ModelError: a schedule on another model; ConfigError: bad options.
+        ModelError: a schedule on another model.
+        ConfigError: bad options.
+        DimensionError: an action set of another size.
+        SolverError: an unknown backend name.
     """
 
     def __init__(
@@ -581,15 +591,19 @@ class NonlinearSafetyLayer:
             least_squares = step.residual > self.tol
             phi0 = merit(U, c, least_squares)
             alpha = 1.0
+            # In Newton's quadratic regime (a step below sqrt(step_tol)) the next step would be
+            # below step_tol: no curvature is needed any more, chord steps finish the job.
+            scale_U = 1.0 + float(np.linalg.norm(U))
+            near = size <= math.sqrt(self.step_tol) * scale_U and it > 1
             for trial in range(_BACKTRACKS + 1):
                 V = U + alpha * step.dU
-                use_curvature = lam is not None and not restoring
+                use_curvature = lam is not None and not restoring and not near
                 evaluation = _evaluate(
                     newton if use_curvature else fun, x, V, lam if use_curvature else None
                 )
                 if it == 1 and trial == 0:
                     lin_error = float(np.linalg.norm(evaluation.c - (c + J @ step.dU)))
-                    first_order = float(np.linalg.norm(J, 2)) * size
+                    first_order = float(np.linalg.norm(J)) * size  # Frobenius: cheap bound
                     outside = lin_error > self.trust * max(first_order, self.tol)
                 if merit(V, evaluation.c, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
                     break
@@ -598,7 +612,9 @@ class NonlinearSafetyLayer:
             self._last = evaluation
             size *= alpha
             res = float(np.linalg.norm(c))
-            small = size <= self.step_tol * (1.0 + float(np.linalg.norm(U)))
+            small = size <= self.step_tol * (1.0 + float(np.linalg.norm(U))) or (
+                near and alpha == 1.0
+            )
             if res <= self.tol and (small or restoring):
                 status = "exact"
                 break
@@ -663,7 +679,7 @@ def _evaluate(fun: Evaluator, x: FloatArray, U: FloatArray, lam: FloatArray | No
     out = fun.evaluate(x, U) if lam is None else fun.evaluate(x, U, lam)
     c, J = out[0].ravel().copy(), out[1].copy()
     L = out[3].copy() if lam is not None else None
-    if not (math.isfinite(float(c @ c)) and math.isfinite(float(np.sum(J * J)))):
+    if not math.isfinite(float(c @ c) + float(J.sum())):
         raise ModelError("the model's rollout from x under the predicted actions is not finite")
     if L is not None and not np.all(np.isfinite(L)):
         L = None
