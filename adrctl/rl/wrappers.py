@@ -15,7 +15,9 @@ An environment that exposes `model` (a `SymbolicModel`) and `schedule` (a `Const
 instead of `dynamics` and `constraints` gets the nonlinear layer, `SafetyLayer.from_model`
 (`adrctl.solvers.nonlinear`), with the action space's bounds as its set when bounded and
 `spread = adrctl.solvers.nonlinear.DEFAULT_SPREAD` unless given. Its reset info reports
-`violation_to_go` as NaN (not computed before the first correction).
+`violation_to_go` as NaN (not computed before the first correction). The nonlinear layer holds
+CasADi symbols and does not pickle: vector environments build it in each worker (their
+`env_fns`), which gymnasium's and SB3's subprocess vector envs do.
 
 It must be the last action transform before the base environment: an action wrapper below it
 (`ClipAction`, `RescaleAction`, any `gym.ActionWrapper`) would change the corrected action and
