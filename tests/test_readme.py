@@ -40,7 +40,7 @@ def test_readme_example_runs_and_prints_the_linear_data(tmp_path):
 
 
 def test_adr_and_wrapper_examples_run_and_meet_the_constraint(tmp_path):
-    blocks = _blocks("python")[1:]
+    blocks = _blocks("python")[1:3]  # the ADR and wrapper examples; later sections test theirs
     assert len(blocks) == 2
     script = tmp_path / "more.py"
     script.write_text(
