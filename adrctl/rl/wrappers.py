@@ -11,6 +11,14 @@ built at reset from the remaining constraints (`t0 = t`) and rebuilt whenever th
 posts new ones (its `constraints_version` changes); a task that only moves its target between
 episodes shares the lookahead matrices of the previous layer.
 
+An environment that exposes `model` (a `SymbolicModel`) and `schedule` (a `ConstraintSchedule`)
+instead of `dynamics` and `constraints` gets the nonlinear layer, `SafetyLayer.from_model`
+(`adrctl.solvers.nonlinear`), with the action space's bounds as its set when bounded and
+`spread = adrctl.solvers.nonlinear.DEFAULT_SPREAD` unless given. Its reset info reports
+`violation_to_go` as NaN (not computed before the first correction). The nonlinear layer holds
+CasADi symbols and does not pickle: vector environments build it in each worker (their
+`env_fns`), which gymnasium's and SB3's subprocess vector envs do.
+
 It must be the last action transform before the base environment: an action wrapper below it
 (`ClipAction`, `RescaleAction`, any `gym.ActionWrapper`) would change the corrected action and
 re-break the equality, so construction raises `WrapperOrderError`. Put such wrappers above it.
@@ -22,7 +30,6 @@ scalars, strings or fixed-shape arrays, reset info carries the same keys, and it
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Mapping, Sequence
 from time import perf_counter
@@ -45,6 +52,7 @@ from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.timeline import constraints_tail
 from adrctl.solvers.action_sets import Box
 from adrctl.solvers.lexqp import LexicographicProjector
+from adrctl.solvers.nonlinear import NonlinearCorrection, NonlinearSafetyLayer
 from adrctl.solvers.safety import Correction, SafetyLayer
 
 _REQUIRED = ("dynamics", "constraints", "state", "t")
@@ -60,6 +68,7 @@ _QP_STATUS = {
     "lookahead": "optimal",
     "infeasible": "optimal",
     "failed": "failed",
+    "not converged": "failed",
     "reset": "inside",
 }
 
@@ -128,7 +137,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         env: gym.Env[Any, Any],
         *,
         lookahead: bool = True,
-        spread: float = 0.0,
+        spread: float | None = None,
         solver: str = "daqp",
         on_failure: Literal["raise", "unbounded"] = "raise",
         bounded: bool | None = None,
@@ -157,8 +166,9 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         _check_no_action_wrapper_below(env)
         base = env.unwrapped
         self._base = base  # read at every step: cached, not looked up through the chain
+        model_data = _nonlinear_model(base)
         missing = [name for name in _REQUIRED if not hasattr(base, name)]
-        if missing:
+        if missing and model_data is None:
             raise ModelError(
                 f"env: expected env.unwrapped to provide {', '.join(_REQUIRED)} "
                 f"(the model-based safety layer reads them); {type(base).__name__} lacks "
@@ -203,11 +213,26 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             options.update(projector_options)
         self._options: dict[str, Any] = {
             "lookahead": lookahead,
-            "spread": spread,
+            "spread": 0.0 if spread is None else spread,
             "solver": solver,
             "rtol": rtol,
             **options,
         }
+        self.layer: SafetyLayer | NonlinearSafetyLayer | None = None
+        self.nonlinear: NonlinearSafetyLayer | None = None
+        self.safety_seconds = 0.0  # cumulative wall time inside the correction [s]
+        self.safety_calls = 0
+        self._version: Any = None
+        self._planned: tuple[Any, Any, int] | None = None  # (constraints, dynamics, t) planned
+        self._warned = False
+        if model_data is not None:
+            nonlinear_options = {**self._options}
+            if spread is None:
+                nonlinear_options.pop("spread")
+            self.nonlinear = SafetyLayer.from_model(
+                *model_data, self.action_set, **nonlinear_options
+            )
+            return
         # Every option is checked now, by the layer itself, on the model without constraints.
         dynamics = base.dynamics  # type: ignore[attr-defined]
         probe = dynamics if isinstance(dynamics, LinearDynamics) else next(iter(dynamics))
@@ -217,12 +242,6 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             )
         none = LinearConstraints([], [], [], nx=probe.nx, nu=probe.nu)
         self._make_layer(probe, none, 0)
-        self.layer: SafetyLayer | None = None
-        self.safety_seconds = 0.0  # cumulative wall time inside the correction [s]
-        self.safety_calls = 0
-        self._version: Any = None
-        self._planned: tuple[Any, Any, int] | None = None  # (constraints, dynamics, t) planned
-        self._warned = False
 
     # -- the layer -----------------------------------------------------------------------------
 
@@ -249,6 +268,10 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
 
     def _build_layer(self) -> None:
         """Plan the remaining constraints from the current step t (stage 0 = absolute t)."""
+        if self.nonlinear is not None:  # one layer for every episode; it forgets its plan
+            self.nonlinear.reset()
+            self.layer = self.nonlinear
+            return
         base = self._base
         t = int(base.t)  # type: ignore[attr-defined]
         constraints: LinearConstraints = base.constraints  # type: ignore[attr-defined]
@@ -267,7 +290,8 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         if not isinstance(dynamics, LinearDynamics):
             dynamics = list(dynamics)[t:]
         tail = constraints_tail(constraints, t)
-        self.layer = self._make_layer(dynamics, tail, t, reuse=self.layer)
+        previous = self.layer if isinstance(self.layer, SafetyLayer) else None
+        self.layer = self._make_layer(dynamics, tail, t, reuse=previous)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -280,7 +304,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         info = dict(info)
         x = np.asarray(self._base.state, dtype=_F64)  # type: ignore[attr-defined]
         t = int(self._base.t)  # type: ignore[attr-defined]
-        togo = layer.violation_to_go(t, x) if layer is not None else 0.0
+        togo = 0.0 if layer is None else layer.violation_to_go(t, x)
         zeros = np.zeros(self.nu)
         info["policy_action"] = zeros
         info["corrected_action"] = zeros.copy()
@@ -293,7 +317,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
 
     # -- one step ------------------------------------------------------------------------------
 
-    def correct(self, action: Any) -> tuple[FloatArray, Correction]:
+    def correct(self, action: Any) -> tuple[FloatArray, Correction | NonlinearCorrection]:
         """What `step` would do now: the policy's action as float64 and the `Correction`."""
         layer = self.layer
         if layer is None:
@@ -319,7 +343,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             check_array("action", a, self._shape)  # name the action if it is the culprit
             raise
         except SolverError:
-            if self.on_failure == "raise":
+            if self.on_failure == "raise" or not isinstance(layer, SafetyLayer):
                 raise
             unbounded = layer.plan.correct(t, x, a)
             violation = layer.plan.residual_to_go(t, np.asarray(x, dtype=_F64))
@@ -331,7 +355,11 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         policy, c = self.correct(action)
         self.safety_seconds += perf_counter() - start
         self.safety_calls += 1
-        if c.status in ("infeasible", "failed") and not self._warned and self.warn_on_miss:
+        if (
+            c.status in ("infeasible", "failed", "not converged")
+            and not self._warned
+            and self.warn_on_miss
+        ):
             self._warn(c)
         obs, reward, terminated, truncated, info = self.env.step(c.action)
         info = dict(info)
@@ -347,14 +375,23 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         info["qp_status"] = qp if self.bounded else "unbounded"
         return obs, reward, terminated, truncated, info
 
-    def _warn(self, c: Correction) -> None:
+    def _warn(self, c: Correction | NonlinearCorrection) -> None:
         """Warn once per episode that the constraints will be missed, and by how much."""
         self._warned = True
         layer = self.layer
         base = self._base
         t = int(base.t)  # type: ignore[attr-defined]
         x = np.asarray(base.state, dtype=_F64)  # type: ignore[attr-defined]
-        free = layer.plan.residual_to_go(t, x) if layer is not None else math.nan
+        if not isinstance(layer, SafetyLayer):
+            warnings.warn(
+                f"ADRSafetyWrapper: the nonlinear layer says {c.status!r} at t={t}: predicted "
+                f"residual {c.violation:.3g}, smallest reachable on its linearisation "
+                f"{c.violation_to_go:.3g}. Warned once per episode",
+                ConstraintMissWarning,
+                stacklevel=3,
+            )
+            return
+        free = layer.plan.residual_to_go(t, x)
         if c.status == "failed":
             cause = "a QP failed on every backend (see Correction.attempts)"
         elif self.bounded and layer is not None and free <= layer.threshold(t, x):
@@ -368,6 +405,15 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             ConstraintMissWarning,
             stacklevel=3,
         )
+
+
+def _nonlinear_model(base: Any) -> tuple[Any, Any] | None:
+    """(model, schedule) of an environment that exposes a nonlinear model, else None."""
+    if hasattr(base, "dynamics") or not all(
+        hasattr(base, name) for name in ("model", "schedule", "state", "t")
+    ):
+        return None
+    return base.model, base.schedule
 
 
 def _check_no_action_wrapper_below(env: gym.Env[Any, Any]) -> None:

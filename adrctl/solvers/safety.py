@@ -20,7 +20,7 @@ import math
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -38,6 +38,9 @@ from adrctl.solvers.lookahead import (
     check_weight,
     same_rows,
 )
+
+if TYPE_CHECKING:
+    from adrctl.solvers.nonlinear import NonlinearSafetyLayer
 
 Status = Literal["pass", "exact", "inside", "projected", "lookahead", "infeasible", "failed"]
 
@@ -226,6 +229,23 @@ class SafetyLayer:
         self._no_p = readonly(np.zeros((plan.nu, 0)))
         self._shape = (plan.nu,)
         self._xshape = (plan.nx,)
+
+    @staticmethod
+    def from_model(
+        model: Any, schedule: Any, action_set: ActionSet | None = None, **options: Any
+    ) -> NonlinearSafetyLayer:
+        """The safety layer of a nonlinear `SymbolicModel` and `ConstraintSchedule`.
+
+        Returns a `NonlinearSafetyLayer` (`adrctl.solvers.nonlinear`): the same
+        `correct(t, x, a)` contract, its `NonlinearCorrection` adding `nonlinear_residual`,
+        `iterations` and status "not converged". `options` are its keyword arguments
+        (`spread`, `iterations`, `tol`, `solver`, ...); `lookahead` is accepted and ignored
+        (the nonlinear layer always plans the remaining moves).
+        """
+        from adrctl.solvers.nonlinear import NonlinearSafetyLayer
+
+        options.pop("lookahead", None)
+        return NonlinearSafetyLayer(model, schedule, action_set, **options)
 
     # -- helpers ------------------------------------------------------------------------------
 
