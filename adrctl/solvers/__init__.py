@@ -6,6 +6,7 @@ from adrctl.solvers.kkt import solve_kkt
 from adrctl.solvers.lexqp import LexicographicProjector, Projection
 from adrctl.solvers.lookahead import Lookahead, LookaheadSolution
 from adrctl.solvers.lqr import ConstrainedLQR, FiniteHorizonLQR, finite_horizon_lqr
+from adrctl.solvers.nonlinear import NonlinearCorrection, NonlinearSafetyLayer
 from adrctl.solvers.safety import (
     BoundedCorrection,
     Correction,
@@ -13,6 +14,7 @@ from adrctl.solvers.safety import (
     correct_bounded,
 )
 from adrctl.solvers.trajectory import Trajectory
+from adrctl.solvers.validate import validate
 
 __all__ = [
     "ADRPlan",
@@ -26,6 +28,8 @@ __all__ = [
     "LexicographicProjector",
     "Lookahead",
     "LookaheadSolution",
+    "NonlinearCorrection",
+    "NonlinearSafetyLayer",
     "Polytope",
     "Projection",
     "SafetyLayer",
@@ -33,4 +37,5 @@ __all__ = [
     "correct_bounded",
     "finite_horizon_lqr",
     "solve_kkt",
+    "validate",
 ]

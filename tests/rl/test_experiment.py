@@ -45,7 +45,7 @@ def _results(directory: Path) -> list[tuple[str, ...]]:
 
 
 def _checkpoint_tensors(directory: Path) -> dict[str, torch.Tensor]:
-    agent = torch.load(directory / "checkpoint.pt", weights_only=True)["agent"]
+    agent = torch.load(directory / "checkpoint.pt", weights_only=True)["learner"]["agent"]
     out = {}
     for net in ("actor", "critic", "actor_target", "critic_target"):
         for name, value in agent[net].items():
@@ -102,7 +102,7 @@ def test_train_arguments_accept_repeats_comma_lists_and_ranges() -> None:
     )
     assert args.seeds == [0, 1, 2, 5]
     assert args.method == ["ddpg,ddpg+adr", "ddpg"]
-    assert (args.out, args.workers, args.variant, args.resume) == ("runs", 2, "openai", False)
+    assert (args.out, args.workers, args.variant, args.resume) == ("runs", 2, None, False)
     with pytest.raises(SystemExit):
         parser.parse_args(["--task", "keep-straight", "--method", "ddpg", "--seeds", "3-1"])
 
@@ -336,7 +336,7 @@ def test_parallel_runs_match_sequential_ones_and_failures_are_reported(tmp_path:
 
 def test_shaping_without_a_station_is_rejected_before_anything_runs(tmp_path: Path) -> None:
     # Reward shaping is defined by the station's potential (Section 6.2.2): keep straight has none.
-    with pytest.raises(ValueError, match="station_reward"):
+    with pytest.raises(ValueError, match="shaping_potential"):
         run_many("keep-straight", ["ddpg", "ddpg+shaping"], [0], 2, tmp_path, progress=False)
     assert not any(tmp_path.iterdir())
 
@@ -361,7 +361,7 @@ def test_run_many_returns_the_run_directories_in_order(tmp_path: Path) -> None:
 
 
 def test_unknown_names_are_rejected_before_anything_runs(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="task"):
+    with pytest.raises(ValueError, match="env"):
         run_many("keep-curvy", "ddpg", [0], 1, tmp_path)
     with pytest.raises(ValueError, match="method"):
         run_experiment("keep-straight", "td3", 0, 1, tmp_path)
@@ -389,7 +389,7 @@ def test_reproduce_writes_the_claims_table_and_keeps_adr_exact(
         summaries = [summarize(log) for log in find_runs(tmp_path)]
         claims = check_claims(summaries)
     else:
-        methods = ("ddpg", "ddpg+adr", "ddpg+shaping")
+        methods = ("ddpg", "ddpg+adr", "ddpg+adr-onestep", "ddpg+shaping")
         setup = {
             "keep-straight": ReproduceSetup(methods[:2], (0, 1), 30, FAST),
             "intermediate-station": ReproduceSetup(methods, (0,), 20, FAST),
@@ -399,7 +399,10 @@ def test_reproduce_writes_the_claims_table_and_keeps_adr_exact(
         assert all(p.exists() and p.stat().st_size > 0 for p in report.figures)
         summaries, claims = report.summaries, report.claims
     verdicts = {(c.task, c.claim): c.reproduced for c in claims}
-    assert len(verdicts) == 6 and None not in verdicts.values()
+    assert len(verdicts) == 8 and None not in verdicts.values()
+    station = [c for (task, c) in verdicts if task == "intermediate-station"]
+    for name in ("DDPG+ADR", "DDPG+ADR one-step"):
+        assert f"{name} return above DDPG" in station and f"{name} violation below DDPG" in station
     # By construction, whatever the training does: ADR keeps keep-straight exact.
     exact = [v for (_, c), v in verdicts.items() if "round-off level in every" in c]
     assert exact == [True]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -10,7 +11,13 @@ import pytest
 from scipy.optimize import lsq_linear
 
 import adrctl.rl
-from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
+from adrctl.errors import (
+    ConfigError,
+    ConstraintMissWarning,
+    DimensionError,
+    ModelError,
+    SolverError,
+)
 from adrctl.models import LinearConstraints
 from adrctl.rl.envs import IntermediateStationEnv
 from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
@@ -334,6 +341,7 @@ def test_ddpg_actions_through_the_wrapper_meet_the_constraints():
         ({"spread": float("nan")}, ConfigError, "spread: expected a finite number >= 0"),
         ({"tol": 0.0}, ConfigError, "tol: expected a finite number > 0"),
         ({"lookahead": "yes"}, ConfigError, "lookahead: expected True or False"),
+        ({"warn_on_miss": 1}, ConfigError, "warn_on_miss: expected True or False"),
         ({"solver": "nope"}, SolverError, "solver: expected a name in qpsolvers"),
         ({"fallback": "clarabel"}, SolverError, "fallback: expected a sequence of names"),
         ({"fallback": ("nope",)}, SolverError, "fallback: expected a name in qpsolvers"),
@@ -609,3 +617,155 @@ def test_huge_finite_actions_pass_unchanged_where_nothing_is_constrained():
     policy, c = env.correct(huge)
     np.testing.assert_array_equal(c.action, huge)
     assert c.violation == 0.0 and c.status == "pass" and c.action is not policy
+
+
+# ---------------------------------------------------------------------------------------------
+# The lookahead on the intermediate station (issue 10): oracle = bounded least squares
+# ---------------------------------------------------------------------------------------------
+
+
+def _station_minimum(base, x, t):
+    """Smallest station error reachable from x at step t with actions in [0, 1]^5 (lsq_linear)."""
+    d = base.dynamics
+    moves = base.at - t
+    X = np.zeros((4, moves * 5))
+    xc = x.copy()
+    for j in range(moves):
+        X = d.Fs @ X
+        X[:, j * 5 : (j + 1) * 5] += d.Fa
+        xc = d.Fs @ xc + d.f1
+    target = base.goal + base.offset
+    M, c = X[:2], xc[:2] - target
+    res = lsq_linear(M, -c, bounds=(0.0, 1.0), tol=1e-13, max_iter=5000)
+    return float(np.linalg.norm(M @ res.x + c))
+
+
+def station_errors(episodes=60, seed=0, announce_at=0):
+    """Station error |p(x_12) - station| per episode: no wrapper, one step, lookahead, minimum."""
+    out = {"none": [], "one-step": [], "lookahead": [], "minimum": []}
+    envs = {
+        "none": IntermediateStationEnv(announce_at=announce_at),
+        "one-step": ADRSafetyWrapper(
+            IntermediateStationEnv(announce_at=announce_at), lookahead=False
+        ),
+        "lookahead": ADRSafetyWrapper(IntermediateStationEnv(announce_at=announce_at)),
+    }
+    for ep in range(episodes):
+        for name, env in envs.items():
+            rng = np.random.default_rng(seed + ep)  # the same random policy for every mode
+            env.reset(seed=seed + ep)
+            base = env.unwrapped
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConstraintMissWarning)
+                for t in range(base.at):
+                    if name == "lookahead" and t == announce_at:
+                        out["minimum"].append(_station_minimum(base, base.state, t))
+                    _, _, _, _, info = env.step(rng.uniform(0, 1, 5).astype(np.float32))
+            out[name].append(info["constraint_violation"])
+    return {k: np.array(v) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("announce_at", [0, 5])
+def test_lookahead_reaches_the_bounded_minimum_at_the_station_in_every_episode(announce_at):
+    errors = station_errors(60, seed=1000, announce_at=announce_at)
+    # Every episode: the lookahead reaches the smallest station error reachable in the box
+    # from the state at which the station became known; the other two do not.
+    np.testing.assert_allclose(errors["lookahead"], errors["minimum"], atol=1e-6, rtol=0)
+    assert np.all(errors["one-step"] >= errors["minimum"] - 1e-9)
+    assert np.mean(errors["one-step"] - errors["lookahead"]) > 0.1
+    assert np.mean(errors["none"] - errors["lookahead"]) > 0.1
+
+
+def test_lookahead_wrapper_reports_the_reachable_violation_and_warns_once_on_a_miss():
+    env = ADRSafetyWrapper(IntermediateStationEnv())
+    start = {"agent": [-1.0, -1.0], "goal": [1.0, 1.0]}  # station (1.3, 1.3): out of reach
+    _, info = env.reset(seed=0, options=start)
+    assert info["safety_status"] == "reset" and info["violation_to_go"] > 0.1
+    best = _station_minimum(env.unwrapped, env.unwrapped.state, 0)
+    assert info["violation_to_go"] == pytest.approx(best, abs=1e-6)
+    with pytest.warns(ConstraintMissWarning, match="action bounds force it") as caught:
+        for _ in range(12):
+            _, _, _, _, info = env.step(np.full(5, 0.5, dtype=np.float32))
+            assert info["safety_status"] == "infeasible"
+            assert info["violation_to_go"] == pytest.approx(best, abs=1e-6)
+    assert len([w for w in caught if issubclass(w.category, ConstraintMissWarning)]) == 1
+    assert info["constraint_violation"] == pytest.approx(best, abs=1e-6)
+    quiet = ADRSafetyWrapper(IntermediateStationEnv(), warn_on_miss=False)
+    quiet.reset(seed=0, options=start)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConstraintMissWarning)
+        for _ in range(12):
+            assert quiet.step(np.full(5, 0.5, dtype=np.float32))[4]["safety_status"] == "infeasible"
+
+
+F32_MAX = float(np.finfo(np.float32).max)
+
+
+@pytest.mark.parametrize("lookahead", [True, False])
+@pytest.mark.parametrize("env_id", list(adrctl.rl.ENV_IDS))
+def test_float32_max_and_1e300_actions_are_executed_inside_the_box_never_outside(env_id, lookahead):
+    env = ADRSafetyWrapper(gym.make(env_id), lookahead=lookahead)
+    rng = np.random.default_rng(21)
+    huge = [
+        np.full(5, F32_MAX, dtype=np.float32),
+        np.array([F32_MAX, -F32_MAX, F32_MAX, -F32_MAX, 0.5], dtype=np.float32),
+        np.array([1e300, -1e300, 1e300, 1e300, -1e300]),
+        np.array([1e300, 0.3, -1e300, 0.7, 1e16]),
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConstraintMissWarning)
+        for ep in range(2):
+            env.reset(seed=ep)
+            for t in range(26):
+                a = huge[int(rng.integers(len(huge)))]
+                _, _, _, _, info = env.step(a)
+                executed = info["corrected_action"]
+                assert np.isfinite(executed).all()
+                assert executed.min() >= -1e-8 and executed.max() <= 1 + 1e-8, (t, executed)
+                assert info["safety_status"] in {"pass", "projected", "lookahead", "infeasible"}
+                if "Straight" in env_id and info["constrained"]:
+                    assert info["constraint_violation"] <= 1e-9  # v_y = 0 stays reachable
+
+
+@pytest.mark.parametrize("env_id", list(adrctl.rl.ENV_IDS))
+def test_lookahead_wrapper_executes_the_safety_layers_action(env_id):
+    # The wrapper adds nothing to the layer: a layer built by hand from the same remaining
+    # constraints gives the executed action (to the solver's round-off: warm starts differ).
+    from adrctl.models.timeline import constraints_tail
+    from adrctl.solvers import Box, SafetyLayer
+
+    env = ADRSafetyWrapper(gym.make(env_id))
+    base = env.unwrapped
+    rng = np.random.default_rng(17)
+    statuses = set()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConstraintMissWarning)
+        for ep in range(3):
+            env.reset(seed=ep)
+            mine = SafetyLayer(
+                base.dynamics, constraints_tail(base.constraints, 0), Box(0.0, 1.0, (5,))
+            )
+            for _ in range(26):
+                a = rng.uniform(0, 1, 5).astype(np.float32)
+                expected = mine.correct(base.t, base.state.copy(), a.astype(np.float64))
+                _, _, _, _, info = env.step(a)
+                np.testing.assert_allclose(info["corrected_action"], expected.action, atol=1e-9)
+                assert info["safety_status"] == expected.status
+                assert info["violation_to_go"] == pytest.approx(expected.violation_to_go, abs=1e-9)
+                statuses.add(info["safety_status"])
+    assert "lookahead" in statuses
+
+
+def test_reset_info_carries_the_step_keys_in_vector_envs():
+    vec = gym.vector.SyncVectorEnv([_make("openai", "adrctl/IntermediateStation-v0")] * 2)
+    try:
+        _, info = vec.reset(seed=0)
+        keys = ("policy_action", "corrected_action", "constraint_violation", "violation_to_go")
+        for key in (*keys, "safety_status"):
+            assert key in info and info[f"_{key}"].all(), key
+        assert info["corrected_action"].shape == (2, 5)
+        assert list(info["safety_status"]) == ["reset", "reset"]
+        _, _, _, _, step = vec.step(np.full((2, 5), 0.5, dtype=np.float32))
+        assert {*keys, "safety_status"} <= set(step)
+    finally:
+        vec.close()
