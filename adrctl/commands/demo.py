@@ -84,7 +84,7 @@ def _training(args: argparse.Namespace) -> tuple[str, Path, float]:
     )
     lines = [
         f"   {'method':<10} {'episodes':>8} {'return, last 10 %':>18} "
-        f"{'violation, worst episode':>25} {'round-off episodes':>19}"
+        f"{'violation, worst episode':>25} {'episodes <= 1e-12':>19}"
     ]
     worst_adr = 0.0
     for s in summaries:
@@ -113,7 +113,8 @@ def command(args: argparse.Namespace) -> int:
     print(f"2. plan       keep straight: v_y = 0 at t = 1..5; rank of Na per step {ranks[:8]}...")
     print(f"              free direction count at t = 0: {plan.Z[0].shape[1]} of {dyn.nu}")
     figs = rollout_figures(dyn, constraints, plan, args.episodes, args.seed)
-    print(f"3. rollouts   {figs.episodes} random-action episodes, worst constraint violation")
+    print(f"3. rollouts   {figs.episodes} episodes of uniform [0, 1] actions (ADR unbounded)")
+    print("              worst constraint violation")
     print(f"              {'without ADR':>12} {figs.worst_uncorrected:10.3e}")
     print(f"              {'with ADR':>12} {figs.worst_corrected:10.3e}")
     report = validate("particle", "keep-straight", seeds=1, seed=args.seed)
@@ -122,7 +123,8 @@ def command(args: argparse.Namespace) -> int:
     ok = figs.worst_corrected <= 1e-12 and report.passed
     if not args.no_train:
         print(
-            f"5. training   DDPG vs DDPG+ADR on keep straight, {args.train_episodes} episodes each"
+            f"5. training   DDPG vs DDPG+ADR on keep straight, {args.train_episodes} episodes each\n"
+            "              actions in Box(0, 1): ADR with the lookahead correction"
         )
         table, png, worst_adr = _training(args)
         print(table)
