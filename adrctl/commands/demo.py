@@ -123,8 +123,8 @@ def command(args: argparse.Namespace) -> int:
     ok = figs.worst_corrected <= 1e-12 and report.passed
     if not args.no_train:
         print(
-            f"5. training   DDPG vs DDPG+ADR on keep straight, {args.train_episodes} episodes each\n"
-            "              actions in Box(0, 1): ADR with the lookahead correction"
+            f"5. training   DDPG vs DDPG+ADR on keep straight, {args.train_episodes} episodes"
+            " each\n              actions in Box(0, 1): ADR with the lookahead correction"
         )
         table, png, worst_adr = _training(args)
         print(table)
