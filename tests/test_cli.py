@@ -81,7 +81,7 @@ def test_demo_without_training_stops_after_validation(tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
-DOCUMENTED = ("demo", "validate", "train", "plot", "reproduce", "sweep")
+DOCUMENTED = ("demo", "validate", "train", "plot", "reproduce", "sweep", "bench")
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "commands"
 
 
