@@ -14,6 +14,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from adrctl.rl.ddpg import DDPGConfig
 from adrctl.rl.experiment import DEFAULT_CHECKPOINT_EVERY, RunSpec, run_jobs, spec_jobs
 from adrctl.rl.runs import ADR_TOLERANCE, RunSummary, find_runs, summarize, summary_table
@@ -115,8 +117,14 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
     else:
         claims.append(Claim(ks, text, "min 7.4e-8", "no runs", None))
 
-    def compare(task: str, first: str, second: str, text: str, paper: str, *, key: str) -> Claim:
-        """Claim: `first` has the larger return (key "return") / smaller violation."""
+    def compare(
+        task: str, first: str, second: str, text: str, paper: str, *, key: str, tie: float = 0.0
+    ) -> Claim:
+        """Claim: `first` has the larger return (key "return") / smaller violation.
+
+        With `tie > 0` a violation within `tie` of the other's counts as "at or below" (two
+        methods both at round-off are not ranked by their round-off).
+        """
         a, b = pick(task, first), pick(task, second)
         if not a or not b:
             return Claim(task, text, paper, "no runs", None)
@@ -128,7 +136,12 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
             f"all: {ma:.4g} vs {mb:.4g}; last 10 %: {fa:.4g} vs {fb:.4g} "
             f"({len(a)} vs {len(b)} seeds)"
         )
-        ok = ma > mb and fa > fb if key == "return" else ma < mb and fa < fb
+        if key == "return":
+            ok = ma > mb and fa > fb
+        elif tie > 0.0:
+            ok = ma <= mb + tie and fa <= fb + tie
+        else:
+            ok = ma < mb and fa < fb
         return Claim(task, text, paper, found, bool(ok))
 
     claims.append(
@@ -175,67 +188,122 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
                 task,
                 "ddpg+adr-inactor",
                 "ddpg+adr",
-                "beyond the paper: in-actor DDPG+ADR violation below wrapper-only DDPG+ADR",
+                "beyond the paper: in-actor DDPG+ADR violation at or below wrapper-only DDPG+ADR",
                 "(not in the paper)",
                 key="violation",
+                tie=ADR_TOLERANCE,
             )
         )
     return claims
 
 
-def random_policy_violation(
-    task: str, method: str, *, episodes: int = 200, seed: int = 0, variant: str = "openai"
-) -> float:
-    """Mean per-episode violation (the runs' ``violation_sum``) of uniformly random actions.
+@dataclass(frozen=True)
+class Reference:
+    """A random policy replayed on the last episodes of one training run (same starts).
 
-    The reference against which training is judged: a method whose trained violation lies
-    above this value makes the violation worse than not learning at all.
+    The environment is reset with the run's seed once and without one after that, as in
+    training, so episode k starts from the same state and goal as the run's episode k.
+
+    Attributes:
+        episodes: the episode indices replayed (the run's last 10 %).
+        random_violation: per episode, the violation of uniformly random actions through the
+            same wrapper (the runs' ``violation_sum``).
+        minimum: per episode, the smallest violation reachable within the action set from
+            the state at which the constraints become known (`violation_to_go` at reset).
     """
+
+    episodes: range
+    random_violation: np.ndarray
+    minimum: np.ndarray
+
+
+def random_reference(
+    task: str, method: str, seed: int, episodes: int, *, variant: str = "openai"
+) -> Reference:
+    """Replay a random policy on the last 10 % of the episodes of run (task, method, seed)."""
     from adrctl.rl.methods import make_env
 
-    env = make_env(RunSpec(env=task, method=method, variant=variant))
+    env = make_env(
+        RunSpec(env=task, method=method, variant=variant, safety={"warn_on_miss": False})
+    )
+    tail = max(1, episodes // 10)
+    first = episodes - tail
     env.action_space.seed(seed)
-    total = 0.0
+    base = env.unwrapped
+    violations = np.zeros(tail)
+    minima = np.zeros(tail)
     for episode in range(episodes):
-        env.reset(seed=seed + episode)
-        done = False
+        if episode < first:  # the same draws as training, without planning or stepping
+            base.reset(seed=seed if episode == 0 else None)
+            continue
+        _, info = env.reset(seed=seed if episode == 0 else None)
+        minima[episode - first] = float(info.get("violation_to_go", 0.0))
+        done, total = False, 0.0
         while not done:
             _, _, terminated, truncated, info = env.step(env.action_space.sample())
             total += float(info.get("constraint_violation", 0.0))
             done = terminated or truncated
+        violations[episode - first] = total
     env.close()
-    return total / episodes
+    return Reference(range(first, episodes), violations, minima)
 
 
-def random_policy_claims(
-    summaries: Sequence[RunSummary], *, episodes: int = 200, variant: str = "openai"
+def reference_claims(
+    out_dir: str | os.PathLike[str], summaries: Sequence[RunSummary], *, variant: str = "openai"
 ) -> list[Claim]:
-    """Beyond the paper: is each safe method's trained violation at or below a random policy's?
+    """Beyond the paper: each ADR method against a random policy and the bounded minimum.
 
-    For every (task, method) with "adr" in its name, the median over seeds of the mean
-    violation over the last 10 % of training against `random_policy_violation` through the
-    same wrapper.
+    For every run of a method with "adr" in its name, a random policy is replayed on the
+    run's last 10 % of episodes (`random_reference`, the same starts). Two rows per (task,
+    method): whether the trained violation stays at or below the random policy's (median over
+    seeds of the mean), and whether it equals the smallest violation reachable within the
+    action set in every one of those episodes (within 1e-6).
     """
+    runs_by_key = {(log.task, log.method, log.seed): log for log in find_runs(out_dir)}
     claims: list[Claim] = []
     pairs = sorted({(s.task, s.method) for s in summaries if "adr" in s.method})
     for task, method in pairs:
-        runs = [s for s in summaries if s.task == task and s.method == method]
-        trained = _median(s.final_violation for s in runs)
-        random_ = random_policy_violation(task, method, episodes=episodes, variant=variant)
-        found = (
-            f"last 10 %: {trained:.4g} vs random policy {random_:.4g} "
-            f"({len(runs)} seeds; random: {episodes} episodes)"
-        )
+        trained_means, random_means, gaps = [], [], []
+        for s in (s for s in summaries if s.task == task and s.method == method):
+            log = runs_by_key.get((task, method, s.seed))
+            if log is None:
+                continue
+            ref = random_reference(task, method, s.seed, s.episodes, variant=variant)
+            trained = np.asarray(log.violation_sum[ref.episodes.start : ref.episodes.stop])
+            trained_means.append(float(np.mean(trained)))
+            random_means.append(float(np.mean(ref.random_violation)))
+            gaps.append(trained - ref.minimum)
+        if not gaps:
+            continue
+        trained_m, random_m = _median(trained_means), _median(random_means)
+        n = len(gaps)
         claims.append(
             Claim(
                 task,
                 f"beyond the paper: {method} trained violation at or below a random policy's",
                 "(not in the paper)",
-                found,
-                bool(trained <= random_ + ADR_TOLERANCE),
+                f"last 10 %: {trained_m:.4g} vs random policy {random_m:.4g} on the same "
+                f"episodes ({n} seeds)",
+                bool(trained_m <= random_m + ADR_TOLERANCE),
+            )
+        )
+        gap = np.concatenate(gaps)
+        above = int(np.sum(gap > _MINIMUM_TOLERANCE))
+        claims.append(
+            Claim(
+                task,
+                f"beyond the paper: {method} violation at the bounded minimum in every episode",
+                "(not in the paper)",
+                f"last 10 %: {above} of {gap.size} episodes above the minimum by more than "
+                f"{_MINIMUM_TOLERANCE:g}; largest excess {float(np.max(gap)):.3g} ({n} seeds)",
+                above == 0,
             )
         )
     return claims
+
+
+_MINIMUM_TOLERANCE = 1e-6
+"""How far above the bounded minimum an episode's violation may lie and still count as at it."""
 
 
 def claims_markdown(claims: Sequence[Claim], header: str = "") -> str:
@@ -307,7 +375,7 @@ def reproduce(
     ]
     summaries.sort(key=lambda s: (s.task, s.method, s.seed))
     figures = [plot_runs(out, out / f"{task}.png", task=task) for task in chosen]
-    claims = check_claims(summaries) + random_policy_claims(summaries, variant=variant)
+    claims = check_claims(summaries) + reference_claims(out, summaries, variant=variant)
     elapsed = time.perf_counter() - started
     setup_text = "; ".join(
         f"{task}: {', '.join(s.methods)} x {len(s.seeds)} seeds x {s.episodes} episodes"
@@ -333,11 +401,12 @@ __all__ = [
     "FULL_SETUP",
     "QUICK_SETUP",
     "Claim",
+    "Reference",
     "ReproduceReport",
     "ReproduceSetup",
     "check_claims",
     "claims_markdown",
-    "random_policy_claims",
-    "random_policy_violation",
+    "random_reference",
+    "reference_claims",
     "reproduce",
 ]

@@ -389,17 +389,28 @@ def test_reproduce_writes_the_claims_table_and_keeps_adr_exact(
         summaries = [summarize(log) for log in find_runs(tmp_path)]
         claims = check_claims(summaries)
     else:
-        methods = ("ddpg", "ddpg+adr", "ddpg+adr-onestep", "ddpg+shaping")
+        methods = ("ddpg", "ddpg+adr", "ddpg+adr-inactor", "ddpg+adr-onestep", "ddpg+shaping")
         setup = {
-            "keep-straight": ReproduceSetup(methods[:2], (0, 1), 30, FAST),
+            "keep-straight": ReproduceSetup(methods[:3], (0, 1), 30, FAST),
             "intermediate-station": ReproduceSetup(methods, (0,), 20, FAST),
         }
         report = reproduce(tmp_path, setup=setup, workers=2, progress=False)
         assert report.table_path.read_text() == report.markdown
         assert all(p.exists() and p.stat().st_size > 0 for p in report.figures)
-        summaries, claims = report.summaries, report.claims
+        summaries = report.summaries
+        claims = check_claims(summaries)
+        # The lookahead reaches the bounded minimum whatever the policy: checked per episode
+        # against a random policy replayed on the same starts (violation_to_go at reset).
+        at_minimum = {
+            (c.task, c.claim.split()[3]): c.reproduced
+            for c in report.claims
+            if "at the bounded minimum" in c.claim
+        }
+        assert len(at_minimum) == 5
+        for (task, method), holds in at_minimum.items():
+            assert holds is (method != "ddpg+adr-onestep"), (task, method)
     verdicts = {(c.task, c.claim): c.reproduced for c in claims}
-    assert len(verdicts) == 8 and None not in verdicts.values()
+    assert len(verdicts) == 12 and None not in verdicts.values()
     station = [c for (task, c) in verdicts if task == "intermediate-station"]
     for name in ("DDPG+ADR", "DDPG+ADR one-step"):
         assert f"{name} return above DDPG" in station and f"{name} violation below DDPG" in station
