@@ -371,6 +371,73 @@ class SafetyLayer:
             f"t0={self.t0}, action_set={self.action_set!r}, solver={self.solver!r})"
         )
 
+    # -- added for the vector wrappers (adrctl.rl.vector, adrctl.rl.sb3) ------------------------
+
+    def correct_rows(self, t: int, X: Any, A: Any) -> BatchCorrection:
+        """`correct(t, X[i], A[i])` for N rows at one time, batched where no QP runs.
+
+        The rows `correct` answers with ADR's own action (no set; or one-step: the ADR action
+        lies in the set) share one `ADRPlan.correct_batch` and one batched `||H x + h||`, with
+        `correct`'s statuses and threshold; the others run `correct` one by one: the ADR action
+        leaves the set, or the stage has a lookahead (it plans the bounded moves ahead, so its
+        action can differ from ADR's even inside the set). Batched actions equal `correct`'s up
+        to the round-off of a matrix product against a mat-vec (BLAS sums in another order).
+
+        Raises:
+            DimensionError: bad shapes or values.
+            SolverError: as `correct`, for a row that runs it.
+        """
+        t = check_time("t", t, -(2**62), 2**62)
+        X = check_array("X", X, (None, self.nx))
+        A = check_array("A", A, (X.shape[0], self.nu))
+        plan, n, k = self.plan, X.shape[0], t - self.t0
+        actions = plan.correct_batch(t, X, A)
+        look = self._looks[k] if 0 <= k < self.horizon else None
+        if look is not None:
+            one_by_one = np.arange(n)
+        elif self.action_set is None or self.projector is None:
+            one_by_one = np.arange(0)
+        else:
+            C, d = self.action_set.rows
+            gap = (actions @ C.T - d).max(axis=1, initial=-math.inf)
+            one_by_one = np.flatnonzero(gap > self.projector.tol)
+        violation = np.zeros(n)
+        if 0 <= k <= self.horizon and plan.H[k].shape[0]:
+            violation = np.linalg.norm(X @ plan.H[k].T + plan.h[k], axis=1)
+        ranked = 0 <= k < self.horizon and plan.rank[k] > 0
+        status = ("exact" if self.action_set is None else "inside") if ranked else "pass"
+        size = self._size[k] if 0 <= k < self.horizon else 1.0
+        threshold = self.tol * size * np.maximum(1.0, np.abs(X).max(axis=1, initial=0.0))
+        missed = (violation > self.tol) & (violation > threshold)
+        statuses = ["infeasible" if m else status for m in missed.tolist()]
+        singles: dict[int, Correction] = {}
+        for i in one_by_one.tolist():
+            c = singles[i] = self.correct(t, X[i], A[i])
+            actions[i], statuses[i], violation[i] = c.action, c.status, c.violation
+        togo = violation.copy()
+        for i, c in singles.items():
+            togo[i] = c.violation_to_go
+        return BatchCorrection(actions, tuple(statuses), violation, togo, singles)
+
+
+@dataclass(frozen=True, slots=True)
+class BatchCorrection:
+    """What `SafetyLayer.correct_rows` did to N rows at one time.
+
+    Attributes:
+        actions: the actions to execute, float64, shape (N, nu) (a new array).
+        status: per row, `Correction.status`.
+        violation: per row, `Correction.violation`, shape (N,).
+        violation_to_go: per row, `Correction.violation_to_go`, shape (N,).
+        corrections: the full `Correction` of each row that ran `correct`, by row index.
+    """
+
+    actions: FloatArray
+    status: tuple[str, ...]
+    violation: FloatArray
+    violation_to_go: FloatArray
+    corrections: Mapping[int, Correction]
+
 
 # --------------------------------------------------------------------------------------------
 # Deprecated: the one-step correction's old entry point
@@ -444,6 +511,7 @@ def correct_bounded(
 
 __all__ = [
     "STATUSES",
+    "BatchCorrection",
     "BoundedCorrection",
     "Correction",
     "LookaheadSolution",

@@ -1,0 +1,602 @@
+"""Safety for vector environments: one batched `SafetyLayer` correction per step for all envs.
+
+`VectorSafety` is the engine behind `ADRVectorSafetyWrapper` (gymnasium vector envs) and
+`adrctl.rl.sb3.ADRVecEnvWrapper` (Stable-Baselines3 `VecEnv`s). Per env it keeps the layer the
+single-env `ADRSafetyWrapper` would keep (built at reset from the remaining constraints,
+`t0 = t`, rebuilt when `constraints_version` changes) and per step it
+
+1. reads every env's `state`, `t` and `constraints_version`;
+2. groups the envs by (layer, t): envs whose dynamics, constraints and `t0` are equal in value
+   share one layer (so KeepStraight's 64 envs are one group), others get their own;
+3. calls `SafetyLayer.correct_rows` once per group: one `ADRPlan.correct_batch` for the rows
+   ADR answers alone, `SafetyLayer.correct` for the rows that need a QP.
+
+Each env's statuses, violations and QP calls are those of the single wrapper; the batched
+exact actions equal its mat-vec results up to round-off (BLAS sums a matrix product in
+another order), so the two agree to about 1e-15 relative, not bit for bit.
+
+Reading the model data. In-process vector envs (`SyncVectorEnv`, SB3 `DummyVecEnv`) are
+read directly on the sub-envs' `unwrapped` objects, as the single wrapper reads its own
+(about 0.15 µs per env and attribute). Envs in other processes (`AsyncVectorEnv`,
+`SubprocVecEnv`) are read with `get_attr`: three round trips to every worker per step, and
+`constraints`/`dynamics` when a version changes. That is correct without any help from the
+env, but it costs about as much as the step itself (see the README's "Vector environments");
+the alternative, states published in `info`, would need every env to publish them and would
+miss changes made between steps (a `call("post_constraints", ...)`), so it is not used.
+
+Autoreset. gymnasium's default `NEXT_STEP` mode ignores the action sent right after an
+episode ended (the env resets instead): that row is not corrected, its action is sent
+unchanged and its `info` is the single wrapper's reset info (status "reset", zero actions,
+`violation_to_go` from the new state). `DISABLED` mode resets through
+`reset(options={"reset_mask": ...})`. `SAME_STEP` mode is refused (`ConfigError`).
+SB3 resets inside `step_wait`: the step's info is the terminal step's, the reset info goes to
+`reset_infos`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from time import perf_counter
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+from adrctl._validation import FloatArray, check_array
+from adrctl.errors import (
+    ConfigError,
+    ConstraintMissWarning,
+    ModelError,
+    ResetNeededError,
+    SolverError,
+    WrapperOrderError,
+)
+from adrctl.models.linear import LinearConstraints, LinearDynamics
+from adrctl.models.timeline import constraints_tail
+from adrctl.rl.wrappers import _QP_STATUS, _check_no_action_wrapper_below
+from adrctl.solvers.action_sets import Box
+from adrctl.solvers.safety import BatchCorrection, Correction, SafetyLayer
+
+_REQUIRED = ("dynamics", "constraints", "state", "t")
+_F64 = np.dtype(np.float64)
+
+#: Reads attribute `name` of the envs `indices` (None: all), in order.
+Reader = Callable[[str, Sequence[int] | None], list[Any]]
+
+
+@dataclass(frozen=True, slots=True)
+class VectorCorrection:
+    """What `VectorSafety.correct` did to the N envs at one step.
+
+    Attributes:
+        policy_action: the actions received, float64, shape (N, nu) (zeros where `active` is
+            False, as the single wrapper's reset info).
+        corrected_action: the actions to send, float64, shape (N, nu); where `active` is
+            False, the received action (the env ignores it) but reported as zeros in `info`.
+        violation: per env, `Correction.violation` (0 where inactive).
+        violation_to_go: per env, `Correction.violation_to_go`.
+        status: per env, `Correction.status` ("reset" where inactive).
+        qp_status: per env, the single wrapper's deprecated `qp_status`.
+        active: which envs were corrected (False: the env resets instead of stepping).
+    """
+
+    policy_action: FloatArray
+    corrected_action: FloatArray
+    violation: FloatArray
+    violation_to_go: FloatArray
+    status: list[str]
+    qp_status: list[str]
+    active: NDArray[np.bool_]
+
+
+def _digest(dynamics: Any, constraints: LinearConstraints, t: int) -> bytes:
+    """A content key of (dynamics, remaining constraints, t): equal for equal values."""
+    h = hashlib.blake2b(digest_size=20)
+    h.update(repr((t, constraints.horizon, constraints.nx, constraints.nu)).encode())
+    arrays: list[Any] = [*constraints.Gs, *constraints.Ga, *constraints.g1]
+    arrays += [constraints.GsT, constraints.g1T]
+    steps = [dynamics] if isinstance(dynamics, LinearDynamics) else list(dynamics)
+    h.update(repr(isinstance(dynamics, LinearDynamics)).encode())
+    for d in steps:
+        arrays += [d.Fs, d.Fa, d.f1]
+    for arr in arrays:
+        arr = np.ascontiguousarray(arr, dtype=_F64)
+        h.update(repr(arr.shape).encode())
+        h.update(arr.tobytes())
+    return h.digest()
+
+
+class VectorSafety:
+    """Per-env safety layers of a vector env and one batched correction per step.
+
+    Args:
+        num_envs: number of envs N.
+        action_space: the sub-envs' (single) action space, a 1-D `Box`.
+        read: reads an attribute of the sub-envs' `unwrapped` objects (see `Reader`).
+        lookahead, spread, solver, on_failure, bounded, rtol, tol, fallback, solver_options:
+            as `ADRSafetyWrapper` (every option is checked here).
+
+    Attributes:
+        layers: the current `SafetyLayer` per env (None before the first reset); equal
+            constraints share one object.
+        safety_seconds: cumulative wall time inside `begin`, `correct`, `after_reset` [s].
+        read_seconds: the part spent reading the envs' model data [s].
+        build_seconds: the part spent building layers [s].
+        steps: calls of `correct`.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        action_space: gym.spaces.Space[Any],
+        read: Reader,
+        *,
+        lookahead: bool = True,
+        spread: float = 0.0,
+        solver: str = "daqp",
+        on_failure: Literal["raise", "unbounded"] = "raise",
+        bounded: bool | None = None,
+        rtol: float = 1e-10,
+        tol: float = 1e-9,
+        fallback: Sequence[str] | None = None,
+        solver_options: Mapping[str, Mapping[str, Any]] | None = None,
+    ) -> None:
+        if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
+            raise ModelError(f"env: expected a 1-D Box action space per env, got {action_space}")
+        if on_failure not in ("raise", "unbounded"):
+            raise ConfigError(f"on_failure: expected 'raise' or 'unbounded', got {on_failure!r}")
+        if bounded is not None and not isinstance(bounded, (bool, np.bool_)):
+            raise ConfigError(f"bounded: expected None, True or False, got {bounded!r}")
+        self.num_envs = int(num_envs)
+        self.read = read
+        self.on_failure = on_failure
+        self.nu = int(action_space.shape[0])
+        low = np.asarray(action_space.low, dtype=_F64)
+        high = np.asarray(action_space.high, dtype=_F64)
+        finite = bool(np.isfinite(low).any() or np.isfinite(high).any())
+        self.bounded = finite if bounded is None else bool(bounded)
+        if self.bounded and not finite:
+            raise ConfigError(f"bounded: True, but the action space {action_space} has no bound")
+        self.action_set: Box | None = Box(low, high) if self.bounded else None
+        self._options: dict[str, Any] = {
+            "lookahead": lookahead, "spread": spread, "solver": solver, "rtol": rtol,
+            "tol": tol, "fallback": fallback,
+        }  # fmt: skip
+        if solver_options is not None:
+            self._options["solver_options"] = solver_options
+        try:
+            names = [n for n in _REQUIRED if not all(v is not None for v in read(n, None))]
+        except AttributeError as exc:
+            raise ModelError(
+                f"env: expected every sub-env's unwrapped env to provide {', '.join(_REQUIRED)} "
+                f"(the model-based safety layer reads them): {exc}"
+            ) from exc
+        if "dynamics" in names or "constraints" in names:
+            missing = [n for n in names if n in ("dynamics", "constraints")]
+            raise ModelError(
+                f"env: expected every sub-env's unwrapped env to provide {', '.join(_REQUIRED)};"
+                f" {', '.join(missing)} missing or None"
+            )
+        try:
+            read("constraints_version", None)
+            self._versioned = True
+        except AttributeError:
+            self._versioned = False
+        probe = read("dynamics", [0])[0]
+        probe = probe if isinstance(probe, LinearDynamics) else next(iter(probe))
+        if not isinstance(probe, LinearDynamics):
+            raise ModelError(f"env: expected dynamics to be LinearDynamics, got {type(probe)}")
+        none = LinearConstraints([], [], [], nx=probe.nx, nu=probe.nu)
+        SafetyLayer(probe, none, self.action_set, **self._options)  # checks every option
+        self.nx = probe.nx
+        n = self.num_envs
+        self.layers: list[SafetyLayer | None] = [None] * n
+        self._planned: list[tuple[Any, Any, int] | None] = [None] * n
+        self._keys: list[bytes | None] = [None] * n
+        self._cache: dict[bytes, SafetyLayer] = {}
+        self._same: dict[bytes, LinearDynamics] = {}  # one object per dynamics value
+        self._codes = np.zeros(n, dtype=np.int64)  # a small integer per layer, for grouping
+        self._versions: list[Any] = [None] * n
+        self._warned = [False] * n
+        self.X = np.zeros((n, self.nx))
+        self.T = np.zeros(n, dtype=np.int64)
+        self.safety_seconds = 0.0
+        self.read_seconds = 0.0
+        self.build_seconds = 0.0
+        self.steps = 0
+
+    # -- model data ----------------------------------------------------------------------------
+
+    def _read_state(self) -> None:
+        """Read every env's state, time and constraints version; rebuild the stale layers."""
+        start = perf_counter()
+        read = self.read
+        states = read("state", None)
+        times = read("t", None)
+        versions = read("constraints_version", None) if self._versioned else [None] * len(times)
+        try:
+            self.X = np.array(states, dtype=_F64).reshape(self.num_envs, self.nx)
+        except (TypeError, ValueError) as exc:
+            raise ModelError(
+                f"env: expected every state to be a real array of {self.nx} entries"
+            ) from exc
+        self.T = np.array(times, dtype=np.int64)
+        self.read_seconds += perf_counter() - start
+        if versions != self._versions:
+            stale = [i for i, (v, w) in enumerate(zip(versions, self._versions, strict=True))
+                     if v != w]  # fmt: skip
+            self._build(stale)
+
+    def _canonical(self, dynamics: Any) -> Any:
+        """The same dynamics object for equal values (layers then share lookahead matrices)."""
+        if isinstance(dynamics, LinearDynamics):
+            arrays = (dynamics.Fs, dynamics.Fa, dynamics.f1)
+            key = b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)
+            key += repr(tuple(a.shape for a in arrays)).encode()
+            return self._same.setdefault(key, dynamics)
+        return [self._canonical(d) for d in dynamics]
+
+    def _build(self, indices: Sequence[int]) -> None:
+        """Plan env i's remaining constraints from its current t, as `ADRSafetyWrapper` does."""
+        if not indices:
+            return
+        start = perf_counter()
+        read, idx = self.read, list(indices)
+        constraints = read("constraints", idx)
+        dynamics = read("dynamics", idx)
+        versions = read("constraints_version", idx) if self._versioned else [None] * len(idx)
+        self.read_seconds += perf_counter() - start
+        for i, lc, dyn, version in zip(idx, constraints, dynamics, versions, strict=True):
+            t = int(self.T[i])
+            self._versions[i] = version
+            planned = self._planned[i]
+            if planned is not None and planned[0] is lc and planned[1] is dyn and planned[2] == t:
+                continue  # the same constraints from the same step (a new episode of a fixed task)
+            self._planned[i] = (lc, dyn, t)
+            if not isinstance(lc, LinearConstraints):
+                raise ModelError(f"env: expected constraints to be LinearConstraints, got {lc!r}")
+            steps = self._canonical(dyn if isinstance(dyn, LinearDynamics) else list(dyn)[t:])
+            tail = constraints_tail(lc, t)
+            key = _digest(steps, tail, t)
+            layer = self._cache.get(key)
+            if layer is None:
+                layer = SafetyLayer(
+                    steps, tail, self.action_set, t0=t, reuse=self.layers[i], **self._options
+                )
+                self._cache[key] = layer
+            self.layers[i], self._keys[i] = layer, key
+        used = set(self._keys)
+        self._cache = {k: v for k, v in self._cache.items() if k in used}
+        codes = {id(layer): c for c, layer in enumerate(self._cache.values())}
+        self._codes = np.array([codes.get(id(layer), -1) for layer in self.layers], np.int64)
+        self.build_seconds += perf_counter() - start
+
+    def after_reset(self, indices: Sequence[int]) -> tuple[FloatArray, list[float]]:
+        """Envs `indices` were reset: read them, rebuild their layers, and their reset values.
+
+        Returns:
+            The states of all envs (N, nx) and, per env in `indices`, `violation_to_go`.
+        """
+        start = t0 = perf_counter()
+        states = self.read("state", None)
+        times = self.read("t", None)
+        self.X = np.array(states, dtype=_F64).reshape(self.num_envs, self.nx)
+        self.T = np.array(times, dtype=np.int64)
+        self.read_seconds += perf_counter() - t0
+        for i in indices:
+            self._warned[i] = False
+        self._build(list(indices))
+        togo = []
+        for i in indices:
+            layer = self.layers[i]
+            togo.append(
+                0.0 if layer is None else layer.violation_to_go(int(self.T[i]), self.X[i])
+            )
+        self.safety_seconds += perf_counter() - start
+        return self.X, togo
+
+    # -- one step ------------------------------------------------------------------------------
+
+    def correct(self, actions: Any, active: NDArray[np.bool_] | None = None) -> VectorCorrection:
+        """Correct the N actions (never modified) of the envs `active` (default: all).
+
+        Raises:
+            ResetNeededError: before the first reset.
+            DimensionError: actions of the wrong shape or non-finite.
+            SolverError: no QP backend could give an action in the bounds (`on_failure`
+                "raise").
+        """
+        start = perf_counter()
+        n, nu = self.num_envs, self.nu
+        if any(layer is None for layer in self.layers):
+            raise ResetNeededError("vector safety wrapper: call reset() before step()")
+        if type(actions) is np.ndarray and actions.dtype.kind in "fiu":
+            A = actions.astype(_F64)  # always a copy
+            if A.shape != (n, nu):
+                check_array("actions", actions, (n, nu))
+        else:
+            A = check_array("actions", actions, (n, nu), copy=True)
+        if not np.isfinite(A).all():
+            check_array("actions", A, (n, nu))
+        self._read_state()
+        act = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        executed = A.copy()
+        violation = np.zeros(n)
+        togo = np.zeros(n)
+        status = ["reset"] * n
+        qp = ["inside"] * n
+        rows = np.flatnonzero(act)
+        if rows.size:
+            keys = self._codes[rows] * (2**31) + self.T[rows]
+            if keys.min() == keys.max():
+                groups = [rows]
+            else:
+                _, inverse = np.unique(keys, return_inverse=True)
+                order = np.argsort(inverse, kind="stable")
+                bounds = np.flatnonzero(np.diff(inverse[order])) + 1
+                groups = np.split(rows[order], bounds)
+            for group in groups:
+                i0 = int(group[0])
+                layer, t = self.layers[i0], int(self.T[i0])
+                if layer is None:  # pragma: no cover - checked above
+                    raise ResetNeededError("no layer")
+                batch = self._correct_group(layer, t, group, A)
+                executed[group] = batch.actions
+                violation[group] = batch.violation
+                togo[group] = batch.violation_to_go
+                for j, i in enumerate(group.tolist()):
+                    s = status[i] = batch.status[j]
+                    c = batch.corrections.get(j)
+                    q = _QP_STATUS[s]
+                    if q == "optimal" and c is not None and c.fell_back and c.solver is not None:
+                        q = f"fallback:{c.solver}"
+                    qp[i] = q if self.bounded else "unbounded"
+                    if s in ("infeasible", "failed") and not self._warned[i]:
+                        self._warn(i, layer, t, togo[i], s)
+        policy = np.where(act[:, None], A, 0.0)
+        self.steps += 1
+        self.safety_seconds += perf_counter() - start
+        return VectorCorrection(policy, executed, violation, togo, status, qp, act)
+
+    def _correct_group(
+        self, layer: SafetyLayer, t: int, group: NDArray[np.intp], A: FloatArray
+    ) -> BatchCorrection:
+        """`layer.correct_rows` of one group; with `on_failure="unbounded"`, row by row on a
+        `SolverError`, executing ADR's unbounded action for the rows that fail."""
+        X = self.X[group]
+        try:
+            return layer.correct_rows(t, X, A[group])
+        except SolverError:
+            if self.on_failure == "raise":
+                raise
+        actions = np.empty((group.size, self.nu))
+        status: list[str] = []
+        viol, togo = np.empty(group.size), np.empty(group.size)
+        singles: dict[int, Correction] = {}
+        for j in range(group.size):
+            try:
+                c = layer.correct(t, X[j], A[group[j]])
+            except SolverError:
+                v = layer.plan.residual_to_go(t, X[j])
+                c = Correction(layer.plan.correct(t, X[j], A[group[j]]), "failed", v, v, None, True)
+            actions[j], viol[j], togo[j], singles[j] = c.action, c.violation, c.violation_to_go, c
+            status.append(c.status)
+        return BatchCorrection(actions, tuple(status), viol, togo, singles)
+
+    def _warn(self, i: int, layer: SafetyLayer, t: int, togo: float, status: str) -> None:
+        """Warn once per episode of env i that its constraints will be missed, and by how much."""
+        self._warned[i] = True
+        x = self.X[i]
+        free = layer.plan.residual_to_go(t, x)
+        if status == "failed":
+            cause = "a QP failed on every backend (see Correction.attempts)"
+        elif self.bounded and free <= layer.threshold(t, x):
+            cause = "the action bounds force it (reachable without them)"
+        else:
+            cause = "it cannot be met even without action bounds"
+        warnings.warn(
+            f"vector safety wrapper: env {i}: the constraints will be missed from t={t}: "
+            f"smallest reachable violation {togo:.3g} (without bounds {free:.3g}); {cause}. "
+            "Warned once per episode and env",
+            ConstraintMissWarning,
+            stacklevel=4,
+        )
+
+
+# ------------------------------------------------------------------------------------------------
+# gymnasium
+# ------------------------------------------------------------------------------------------------
+
+
+def local_reader(bases: Sequence[Any]) -> Reader:
+    """A `Reader` of in-process envs: their `unwrapped` objects' attributes, read directly."""
+
+    def read(name: str, indices: Sequence[int] | None) -> list[Any]:
+        envs = bases if indices is None else [bases[i] for i in indices]
+        if name == "constraints_version" and not all(hasattr(b, name) for b in envs):
+            raise AttributeError(name)
+        return [getattr(b, name) for b in envs]
+
+    return read
+
+
+def _gym_remote_reader(venv: gym.vector.VectorEnv[Any, Any, Any]) -> Reader:
+    def read(name: str, indices: Sequence[int] | None) -> list[Any]:
+        values = list(venv.get_attr(name))
+        return values if indices is None else [values[i] for i in indices]
+
+    return read
+
+
+_INFO_KEYS = (
+    "policy_action",
+    "corrected_action",
+    "constraint_violation",
+    "violation_to_go",
+    "safety_status",
+    "adr_residual",
+    "qp_status",
+)
+
+
+class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
+    """`ADRSafetyWrapper` for a gymnasium vector env: one batched correction per step.
+
+    Every sub-env must provide, on its `unwrapped` env, what the single wrapper reads
+    (`dynamics`, `constraints`, `state`, `t`, optional `constraints_version`); the actions
+    each env executes, its statuses and violations are the single wrapper's (see
+    `adrctl.rl.vector` for the batching, the reading of the model data and autoreset).
+
+    `info` holds the single wrapper's keys as vector-env arrays, each with its `_key` mask
+    (all True): `policy_action` and `corrected_action` (N, nu) float64, `constraint_violation`
+    (the env's own value where it reports one), `violation_to_go`, `adr_residual` (N,) float64,
+    `safety_status` and `qp_status` (N,) object arrays of strings.
+
+    Args:
+        env: a gymnasium `VectorEnv` (`SyncVectorEnv`, `AsyncVectorEnv`, ...) in the
+            `NEXT_STEP` (default) or `DISABLED` autoreset mode, without an action wrapper
+            below this one.
+        lookahead, spread, solver, on_failure, bounded, rtol, tol, fallback, solver_options:
+            as `ADRSafetyWrapper`.
+
+    Attributes:
+        safety: the `VectorSafety` engine (its `layers`, `safety_seconds`, ...).
+
+    Raises:
+        WrapperOrderError: an action wrapper below this one (vector or inside a sub-env).
+        ModelError: the sub-envs provide no model data, or their action space is not a Box.
+        ConfigError: a bad option value, or the `SAME_STEP` autoreset mode.
+        SolverError: an unknown backend name.
+    """
+
+    def __init__(
+        self,
+        env: gym.vector.VectorEnv[Any, Any, Any],
+        *,
+        lookahead: bool = True,
+        spread: float = 0.0,
+        solver: str = "daqp",
+        on_failure: Literal["raise", "unbounded"] = "raise",
+        bounded: bool | None = None,
+        rtol: float = 1e-10,
+        tol: float = 1e-9,
+        fallback: Sequence[str] | None = None,
+        solver_options: Mapping[str, Mapping[str, Any]] | None = None,
+    ) -> None:
+        if not isinstance(env, gym.vector.VectorEnv):
+            raise ModelError(f"env: expected a gymnasium VectorEnv, got {type(env).__name__}")
+        super().__init__(env)
+        current: Any = env
+        while isinstance(current, gym.vector.VectorWrapper):
+            if isinstance(current, gym.vector.VectorActionWrapper):
+                raise WrapperOrderError(
+                    f"env: expected no action wrapper between ADRVectorSafetyWrapper and the "
+                    f"vector env, found {type(current).__name__}; it would change the corrected "
+                    "actions. Apply it above ADRVectorSafetyWrapper instead"
+                )
+            current = current.env
+        mode = str(getattr(env.metadata.get("autoreset_mode"), "value", "NextStep"))
+        if mode not in ("NextStep", "Disabled"):
+            raise ConfigError(
+                f"env: expected the NEXT_STEP or DISABLED autoreset mode, got {mode!r} "
+                "(SAME_STEP resets inside step, after the correction was reported)"
+            )
+        self._next_step = mode == "NextStep"
+        base = env.unwrapped
+        if isinstance(base, gym.vector.SyncVectorEnv):
+            for sub in base.envs:
+                _check_no_action_wrapper_below(sub)
+            read = local_reader([sub.unwrapped for sub in base.envs])
+        else:
+            read = _gym_remote_reader(env)
+        self.safety = VectorSafety(
+            env.num_envs, env.single_action_space, read, lookahead=lookahead, spread=spread,
+            solver=solver, on_failure=on_failure, bounded=bounded, rtol=rtol, tol=tol,
+            fallback=fallback, solver_options=solver_options,
+        )  # fmt: skip
+        self._autoreset = np.zeros(env.num_envs, dtype=bool)
+
+    @property
+    def safety_seconds(self) -> float:
+        """Cumulative wall time inside the wrapper's own work (reads, builds, corrections) [s]."""
+        return self.safety.safety_seconds
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Reset the envs (all, or `options["reset_mask"]`), build their layers, add reset info."""
+        mask = None if options is None else options.get("reset_mask")
+        obs, info = self.env.reset(seed=seed, options=options)
+        n = self.num_envs
+        rows = np.arange(n) if mask is None else np.flatnonzero(np.asarray(mask, dtype=bool))
+        self._autoreset[rows] = False
+        _, togo = self.safety.after_reset(rows.tolist())
+        info = dict(info)
+        fill = np.zeros(n, dtype=bool)
+        fill[rows] = True
+        zeros = np.zeros((n, self.safety.nu))
+        values: dict[str, Any] = {
+            "policy_action": zeros,
+            "corrected_action": zeros.copy(),
+            "violation_to_go": np.zeros(n),
+            "safety_status": np.full(n, None, dtype=object),
+            "adr_residual": np.zeros(n),
+            "qp_status": np.full(n, None, dtype=object),
+        }
+        values["violation_to_go"][rows] = togo
+        values["safety_status"][rows] = "reset"
+        values["qp_status"][rows] = "inside"
+        for key, value in values.items():
+            info[key], info[f"_{key}"] = value, fill.copy()
+        own_mask = np.asarray(info.get("_constraint_violation", np.zeros(n, bool)), dtype=bool)
+        info["constraint_violation"] = _own_or(info, "constraint_violation", np.zeros(n), fill)
+        info["_constraint_violation"] = fill | own_mask
+        return obs, info
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        """Correct `actions` (never modified) and step the vector env with the float64 result."""
+        resetting = self._autoreset.copy() if self._next_step else np.zeros(self.num_envs, bool)
+        c = self.safety.correct(actions, ~resetting)
+        obs, reward, terminated, truncated, info = self.env.step(c.corrected_action)
+        togo = c.violation_to_go
+        if resetting.any():  # these envs reset instead of stepping: the single wrapper's reset
+            rows = np.flatnonzero(resetting)
+            _, reset_togo = self.safety.after_reset(rows.tolist())
+            togo = togo.copy()
+            togo[rows] = reset_togo
+        start = perf_counter()
+        info = dict(info)
+        ones = np.ones(self.num_envs, dtype=bool)
+        values = {
+            "policy_action": c.policy_action,
+            "corrected_action": np.where(c.active[:, None], c.corrected_action, 0.0),
+            "constraint_violation": _own_or(info, "constraint_violation", c.violation, c.active),
+            "violation_to_go": togo,
+            "safety_status": np.array(c.status, dtype=object),
+            "adr_residual": c.violation,
+            "qp_status": np.array(c.qp_status, dtype=object),
+        }
+        for key, value in values.items():
+            info[key], info[f"_{key}"] = value, ones.copy()
+        self._autoreset = np.logical_or(terminated, truncated)
+        self.safety.safety_seconds += perf_counter() - start
+        return obs, reward, terminated, truncated, info
+
+
+def _own_or(
+    info: dict[str, Any], key: str, ours: FloatArray, active: NDArray[np.bool_]
+) -> FloatArray:
+    """The env's own `info[key]` where it reports one, else `ours` (0 where not `active`)."""
+    out = np.where(active, ours, 0.0)
+    own, mask = info.get(key), info.get(f"_{key}")
+    if own is not None and mask is not None:
+        out = np.where(np.asarray(mask, dtype=bool), np.asarray(own, dtype=_F64), out)
+    return out
+
+
+__all__ = ["ADRVectorSafetyWrapper", "Reader", "VectorCorrection", "VectorSafety", "local_reader"]
