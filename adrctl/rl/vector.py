@@ -80,8 +80,8 @@ class VectorCorrection:
             False, the received action (the env ignores it) but reported as zeros in `info`.
         violation: per env, `Correction.violation` (0 where inactive).
         violation_to_go: per env, `Correction.violation_to_go`.
-        status: per env, `Correction.status` ("reset" where inactive).
-        qp_status: per env, the single wrapper's deprecated `qp_status`.
+        status: per env, `Correction.status` ("reset" where inactive), an object array.
+        qp_status: per env, the single wrapper's deprecated `qp_status`, an object array.
         active: which envs were corrected (False: the env resets instead of stepping).
     """
 
@@ -89,8 +89,8 @@ class VectorCorrection:
     corrected_action: FloatArray
     violation: FloatArray
     violation_to_go: FloatArray
-    status: list[str]
-    qp_status: list[str]
+    status: NDArray[np.object_]
+    qp_status: NDArray[np.object_]
     active: NDArray[np.bool_]
 
 
@@ -209,6 +209,7 @@ class VectorSafety:
         self.read_seconds = 0.0
         self.build_seconds = 0.0
         self.steps = 0
+        self._ready = False
 
     # -- model data ----------------------------------------------------------------------------
 
@@ -216,21 +217,27 @@ class VectorSafety:
         """Read every env's state, time and constraints version; rebuild the stale layers."""
         start = perf_counter()
         read = self.read
-        states = read("state", None)
-        times = read("t", None)
-        versions = read("constraints_version", None) if self._versioned else [None] * len(times)
-        try:
-            self.X = np.array(states, dtype=_F64).reshape(self.num_envs, self.nx)
-        except (TypeError, ValueError) as exc:
-            raise ModelError(
-                f"env: expected every state to be a real array of {self.nx} entries"
-            ) from exc
-        self.T = np.array(times, dtype=np.int64)
+        versions = read("constraints_version", None) if self._versioned else self._versions
+        self._store_state(read("state", None), read("t", None))
         self.read_seconds += perf_counter() - start
         if versions != self._versions:
             stale = [i for i, (v, w) in enumerate(zip(versions, self._versions, strict=True))
                      if v != w]  # fmt: skip
             self._build(stale)
+
+    def _store_state(self, states: list[Any], times: list[Any]) -> None:
+        """`X` (N, nx) float64 and `T` (N,) int64 from the envs' `state` and `t`."""
+        n, nx = self.num_envs, self.nx
+        try:
+            X = np.concatenate(states, dtype=_F64) if len(states) == n else None
+            if X is None or X.shape != (n * nx,):
+                X = np.array(states, dtype=_F64)
+        except (TypeError, ValueError) as exc:
+            raise ModelError(f"env: expected every state to be a real array of {nx} entries") from exc
+        if X.size != n * nx:
+            raise ModelError(f"env: expected every state to be a real array of {nx} entries")
+        self.X = X.reshape(n, nx)
+        self.T = np.fromiter(times, dtype=np.int64, count=n)
 
     def _canonical(self, dynamics: Any) -> Any:
         """The same dynamics object for equal values (layers then share lookahead matrices)."""
@@ -283,14 +290,12 @@ class VectorSafety:
             The states of all envs (N, nx) and, per env in `indices`, `violation_to_go`.
         """
         start = t0 = perf_counter()
-        states = self.read("state", None)
-        times = self.read("t", None)
-        self.X = np.array(states, dtype=_F64).reshape(self.num_envs, self.nx)
-        self.T = np.array(times, dtype=np.int64)
+        self._store_state(self.read("state", None), self.read("t", None))
         self.read_seconds += perf_counter() - t0
         for i in indices:
             self._warned[i] = False
         self._build(list(indices))
+        self._ready = all(layer is not None for layer in self.layers)
         togo = []
         for i in indices:
             layer = self.layers[i]
@@ -313,24 +318,20 @@ class VectorSafety:
         """
         start = perf_counter()
         n, nu = self.num_envs, self.nu
-        if any(layer is None for layer in self.layers):
+        if not self._ready:
             raise ResetNeededError("vector safety wrapper: call reset() before step()")
-        if type(actions) is np.ndarray and actions.dtype.kind in "fiu":
+        if type(actions) is np.ndarray and actions.dtype.kind in "fiu" and actions.shape == (n, nu):
             A = actions.astype(_F64)  # always a copy
-            if A.shape != (n, nu):
-                check_array("actions", actions, (n, nu))
         else:
             A = check_array("actions", actions, (n, nu), copy=True)
-        if not np.isfinite(A).all():
-            check_array("actions", A, (n, nu))
         self._read_state()
+        everyone = active is None or bool(np.all(active))
         act = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
-        executed = A.copy()
-        violation = np.zeros(n)
-        togo = np.zeros(n)
-        status = ["reset"] * n
-        qp = ["inside"] * n
-        rows = np.flatnonzero(act)
+        rows = np.arange(n) if everyone else np.flatnonzero(act)
+        executed = A if everyone else A.copy()
+        violation, togo = np.zeros(n), np.zeros(n)
+        status = np.array(["reset"] * n, dtype=object)
+        qp = np.array(["inside" if self.bounded else "unbounded"] * n, dtype=object)
         if rows.size:
             keys = self._codes[rows] * (2**31) + self.T[rows]
             if keys.min() == keys.max():
@@ -338,27 +339,28 @@ class VectorSafety:
             else:
                 _, inverse = np.unique(keys, return_inverse=True)
                 order = np.argsort(inverse, kind="stable")
-                bounds = np.flatnonzero(np.diff(inverse[order])) + 1
-                groups = np.split(rows[order], bounds)
+                groups = np.split(rows[order], np.flatnonzero(np.diff(inverse[order])) + 1)
             for group in groups:
                 i0 = int(group[0])
                 layer, t = self.layers[i0], int(self.T[i0])
-                if layer is None:  # pragma: no cover - checked above
+                if layer is None:  # pragma: no cover - checked by _ready
                     raise ResetNeededError("no layer")
                 batch = self._correct_group(layer, t, group, A)
                 executed[group] = batch.actions
                 violation[group] = batch.violation
                 togo[group] = batch.violation_to_go
-                for j, i in enumerate(group.tolist()):
-                    s = status[i] = batch.status[j]
-                    c = batch.corrections.get(j)
-                    q = _QP_STATUS[s]
-                    if q == "optimal" and c is not None and c.fell_back and c.solver is not None:
-                        q = f"fallback:{c.solver}"
-                    qp[i] = q if self.bounded else "unbounded"
-                    if s in ("infeasible", "failed") and not self._warned[i]:
-                        self._warn(i, layer, t, togo[i], s)
-        policy = np.where(act[:, None], A, 0.0)
+                status[group] = batch.status
+                if self.bounded:
+                    qp[group] = [_QP_STATUS[s] for s in batch.status]
+                    for j, c in batch.corrections.items():
+                        if qp[group[j]] == "optimal" and c.fell_back and c.solver is not None:
+                            qp[group[j]] = f"fallback:{c.solver}"
+                if "infeasible" in batch.status or "failed" in batch.status:
+                    for j, s in enumerate(batch.status):
+                        i = int(group[j])
+                        if s in ("infeasible", "failed") and not self._warned[i]:
+                            self._warn(i, layer, t, float(togo[i]), s)
+        policy = A if everyone else np.where(act[:, None], A, 0.0)
         self.steps += 1
         self.safety_seconds += perf_counter() - start
         return VectorCorrection(policy, executed, violation, togo, status, qp, act)
@@ -418,8 +420,6 @@ def local_reader(bases: Sequence[Any]) -> Reader:
 
     def read(name: str, indices: Sequence[int] | None) -> list[Any]:
         envs = bases if indices is None else [bases[i] for i in indices]
-        if name == "constraints_version" and not all(hasattr(b, name) for b in envs):
-            raise AttributeError(name)
         return [getattr(b, name) for b in envs]
 
     return read
@@ -574,12 +574,15 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         ones = np.ones(self.num_envs, dtype=bool)
         values = {
             "policy_action": c.policy_action,
-            "corrected_action": np.where(c.active[:, None], c.corrected_action, 0.0),
+            "corrected_action": (
+                c.corrected_action if not resetting.any()
+                else np.where(c.active[:, None], c.corrected_action, 0.0)
+            ),
             "constraint_violation": _own_or(info, "constraint_violation", c.violation, c.active),
             "violation_to_go": togo,
-            "safety_status": np.array(c.status, dtype=object),
+            "safety_status": c.status,
             "adr_residual": c.violation,
-            "qp_status": np.array(c.qp_status, dtype=object),
+            "qp_status": c.qp_status,
         }
         for key, value in values.items():
             info[key], info[f"_{key}"] = value, ones.copy()
@@ -592,8 +595,10 @@ def _own_or(
     info: dict[str, Any], key: str, ours: FloatArray, active: NDArray[np.bool_]
 ) -> FloatArray:
     """The env's own `info[key]` where it reports one, else `ours` (0 where not `active`)."""
-    out = np.where(active, ours, 0.0)
     own, mask = info.get(key), info.get(f"_{key}")
+    if own is not None and mask is not None and bool(np.all(mask)):
+        return np.asarray(own, dtype=_F64)
+    out = np.where(active, ours, 0.0)
     if own is not None and mask is not None:
         out = np.where(np.asarray(mask, dtype=bool), np.asarray(own, dtype=_F64), out)
     return out

@@ -387,36 +387,39 @@ class SafetyLayer:
             DimensionError: bad shapes or values.
             SolverError: as `correct`, for a row that runs it.
         """
-        t = check_time("t", t, -(2**62), 2**62)
-        X = check_array("X", X, (None, self.nx))
-        A = check_array("A", A, (X.shape[0], self.nu))
-        plan, n, k = self.plan, X.shape[0], t - self.t0
-        actions = plan.correct_batch(t, X, A)
+        if type(t) is not int:
+            t = check_time("t", t, -(2**62), 2**62)
+        plan = self.plan
+        actions = plan.correct_batch(t, X, A)  # checks X and A
+        X, A = np.asarray(X, dtype=_F64), np.asarray(A, dtype=_F64)
+        n, k = X.shape[0], t - self.t0
         look = self._looks[k] if 0 <= k < self.horizon else None
         if look is not None:
-            one_by_one = np.arange(n)
+            one_by_one: list[int] = list(range(n))
         elif self.action_set is None or self.projector is None:
-            one_by_one = np.arange(0)
+            one_by_one = []
         else:
             C, d = self.action_set.rows
             gap = (actions @ C.T - d).max(axis=1, initial=-math.inf)
-            one_by_one = np.flatnonzero(gap > self.projector.tol)
+            one_by_one = np.flatnonzero(gap > self.projector.tol).tolist()
         violation = np.zeros(n)
         if 0 <= k <= self.horizon and plan.H[k].shape[0]:
-            violation = np.linalg.norm(X @ plan.H[k].T + plan.h[k], axis=1)
+            r = X @ plan.H[k].T + plan.h[k]
+            violation = np.sqrt(np.einsum("ij,ij->i", r, r))
         ranked = 0 <= k < self.horizon and plan.rank[k] > 0
         status = ("exact" if self.action_set is None else "inside") if ranked else "pass"
-        size = self._size[k] if 0 <= k < self.horizon else 1.0
-        threshold = self.tol * size * np.maximum(1.0, np.abs(X).max(axis=1, initial=0.0))
-        missed = (violation > self.tol) & (violation > threshold)
-        statuses = ["infeasible" if m else status for m in missed.tolist()]
+        statuses = [status] * n
+        if n and violation.max() > self.tol:
+            size = self._size[k] if 0 <= k < self.horizon else 1.0
+            threshold = self.tol * size * np.maximum(1.0, np.abs(X).max(axis=1))
+            for i in np.flatnonzero((violation > self.tol) & (violation > threshold)).tolist():
+                statuses[i] = "infeasible"
         singles: dict[int, Correction] = {}
-        for i in one_by_one.tolist():
-            c = singles[i] = self.correct(t, X[i], A[i])
-            actions[i], statuses[i], violation[i] = c.action, c.status, c.violation
         togo = violation.copy()
-        for i, c in singles.items():
-            togo[i] = c.violation_to_go
+        for i in one_by_one:
+            c = singles[i] = self.correct(t, X[i], A[i])
+            actions[i], statuses[i] = c.action, c.status
+            violation[i], togo[i] = c.violation, c.violation_to_go
         return BatchCorrection(actions, tuple(statuses), violation, togo, singles)
 
 
