@@ -13,6 +13,7 @@ from adrctl.rl.envs import IntermediateStationEnv, KeepStraightEnv, ParticleWorl
 from adrctl.rl.experiment import run_experiment, run_many
 from adrctl.rl.reproduce import reproduce
 from adrctl.rl.shaping import RewardShapingWrapper
+from adrctl.rl.vector import ADRVectorSafetyWrapper
 from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
 
 ENV_IDS = {
@@ -28,6 +29,7 @@ __all__ = [
     "DDPG",
     "ENV_IDS",
     "ADRSafetyWrapper",
+    "ADRVectorSafetyWrapper",
     "DDPGConfig",
     "EpisodeStats",
     "IntermediateStationEnv",

@@ -322,16 +322,18 @@ class VectorSafety:
             raise ResetNeededError("vector safety wrapper: call reset() before step()")
         if type(actions) is np.ndarray and actions.dtype.kind in "fiu" and actions.shape == (n, nu):
             A = actions.astype(_F64)  # always a copy
+            if not np.isfinite(A).all():
+                check_array("actions", A, (n, nu))  # raises, naming the argument
         else:
             A = check_array("actions", actions, (n, nu), copy=True)
         self._read_state()
         everyone = active is None or bool(np.all(active))
         act = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
         rows = np.arange(n) if everyone else np.flatnonzero(act)
-        executed = A if everyone else A.copy()
+        executed = A.copy()
         violation, togo = np.zeros(n), np.zeros(n)
         status = np.array(["reset"] * n, dtype=object)
-        qp = np.array(["inside" if self.bounded else "unbounded"] * n, dtype=object)
+        qp = np.array(["inside"] * n, dtype=object)  # the single wrapper's reset value
         if rows.size:
             keys = self._codes[rows] * (2**31) + self.T[rows]
             if keys.min() == keys.max():
@@ -350,7 +352,9 @@ class VectorSafety:
                 violation[group] = batch.violation
                 togo[group] = batch.violation_to_go
                 status[group] = batch.status
-                if self.bounded:
+                if not self.bounded:
+                    qp[group] = "unbounded"
+                else:
                     qp[group] = [_QP_STATUS[s] for s in batch.status]
                     for j, c in batch.corrections.items():
                         if qp[group[j]] == "optimal" and c.fell_back and c.solver is not None:

@@ -1,0 +1,364 @@
+"""The vector safety wrappers execute, env by env, what the single-env ADRSafetyWrapper executes.
+
+The oracle of every comparison is a vector env of single-wrapped envs (gymnasium's
+`SyncVectorEnv`, SB3's `DummyVecEnv` of `ADRSafetyWrapper`s), driven with the same seeds and
+actions: same statuses, same info values, the same executed actions (to round-off: a batched
+matrix product sums in another order than a mat-vec).
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+import adrctl.rl
+from adrctl.errors import (
+    ConfigError,
+    ConstraintMissWarning,
+    DimensionError,
+    ModelError,
+    ResetNeededError,
+    WrapperOrderError,
+)
+from adrctl.models.linear import LinearConstraints
+from adrctl.rl import ADRSafetyWrapper, ADRVectorSafetyWrapper
+from adrctl.rl.sb3 import ADRVecEnvWrapper
+from adrctl.solvers import SafetyLayer
+from adrctl.solvers.action_sets import Box
+
+TASKS = ("adrctl/KeepStraight-v0", "adrctl/IntermediateStation-v0")
+BOUNDS = {"bounded": (0.0, 1.0), "unbounded": None}
+N = 3
+STEPS = 60  # more than two 26-step episodes: covers the autoresets
+
+
+def _maker(env_id: str, bounds: Any, single: bool, **kwargs: Any) -> Any:
+    def make() -> gym.Env[Any, Any]:
+        import adrctl.rl  # a spawned worker must register the environments itself
+
+        del adrctl
+        env = gym.make(env_id, action_bounds=bounds, **kwargs)
+        return ADRSafetyWrapper(env) if single else env
+
+    return make
+
+
+def _actions(rng: np.random.Generator, bounds: Any, n: int = N) -> np.ndarray:
+    if bounds is None:
+        return rng.standard_normal((n, 5)).astype(np.float32)
+    return rng.uniform(0.0, 1.0, (n, 5)).astype(np.float32)
+
+
+def _assert_same_step(got: dict[str, Any], want: dict[str, Any], where: str) -> None:
+    """The vector wrapper's info arrays against the single-wrapped vector env's."""
+    assert list(got["safety_status"]) == list(want["safety_status"]), where
+    assert list(got["qp_status"]) == list(want["qp_status"]), where
+    for key in ("policy_action", "corrected_action"):
+        assert got[key].dtype == np.float64 and got[key].shape == want[key].shape, (key, where)
+        scale = 1.0 + np.abs(want[key])
+        np.testing.assert_array_less(np.abs(got[key] - want[key]), 1e-12 * scale + 1e-300)
+    for key in ("constraint_violation", "violation_to_go", "adr_residual"):
+        np.testing.assert_allclose(got[key], want[key], rtol=1e-9, atol=1e-10, err_msg=key)
+    for key in ("policy_action", "corrected_action", "safety_status", "violation_to_go"):
+        assert got[f"_{key}"].all() and want[f"_{key}"].all(), (key, where)
+
+
+# ------------------------------------------------------------------ gymnasium vector envs
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+@pytest.mark.parametrize("bounds", BOUNDS.values(), ids=BOUNDS.keys())
+@pytest.mark.parametrize("env_id", TASKS)
+def test_vector_wrapper_executes_the_single_wrappers_actions_env_by_env(env_id, bounds, mode):
+    cls = gym.vector.SyncVectorEnv if mode == "sync" else gym.vector.AsyncVectorEnv
+    venv = ADRVectorSafetyWrapper(cls([_maker(env_id, bounds, False) for _ in range(N)]))
+    oracle = gym.vector.SyncVectorEnv([_maker(env_id, bounds, True) for _ in range(N)])
+    try:
+        obs, info = venv.reset(seed=7)
+        obs_o, info_o = oracle.reset(seed=7)
+        np.testing.assert_array_equal(obs, obs_o)
+        assert list(info["safety_status"]) == ["reset"] * N
+        np.testing.assert_allclose(info["violation_to_go"], info_o["violation_to_go"], atol=1e-10)
+        rng = np.random.default_rng(0)
+        statuses = set()
+        for step in range(STEPS):
+            a = _actions(rng, bounds)
+            a_before = a.copy()
+            obs, reward, term, trunc, info = venv.step(a)
+            obs_o, reward_o, term_o, trunc_o, info_o = oracle.step(a)
+            np.testing.assert_array_equal(a, a_before)  # the caller's actions are untouched
+            np.testing.assert_allclose(obs, obs_o, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(reward, reward_o, rtol=1e-9, atol=1e-9)
+            np.testing.assert_array_equal(term | trunc, term_o | trunc_o)
+            _assert_same_step(info, info_o, f"step {step}")
+            statuses |= set(info["safety_status"])
+        # The right paths ran: the autoreset steps, and the task's correction.
+        assert "reset" in statuses
+        assert statuses & ({"lookahead"} if bounds else {"exact"})
+    finally:
+        venv.close()
+        oracle.close()
+
+
+def test_equal_constraints_share_one_layer_and_a_new_station_per_env_gets_its_own():
+    keep = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False) for _ in range(4)])
+    )
+    keep.reset(seed=0)
+    assert len({id(layer) for layer in keep.safety.layers}) == 1
+    station = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(TASKS[1], None, False) for _ in range(4)])
+    )
+    station.reset(seed=0)
+    assert len({id(layer) for layer in station.safety.layers}) == 4  # one goal per env
+
+
+def test_envs_at_different_times_and_with_posted_constraints_match_the_single_wrapper():
+    """DISABLED autoreset: env 1 restarts mid-episode (its own t), env 0 gets a sudden
+    constraint (its own layer); the groups still execute the single wrapper's actions."""
+    env_id, bounds = TASKS[0], None
+    kwargs = {"autoreset_mode": gym.vector.AutoresetMode.DISABLED}
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(env_id, bounds, False) for _ in range(N)], **kwargs)
+    )
+    oracle = gym.vector.SyncVectorEnv([_maker(env_id, bounds, True) for _ in range(N)], **kwargs)
+    venv.reset(seed=3)
+    oracle.reset(seed=3)
+    rng = np.random.default_rng(1)
+    # "vx = 0.2 at every remaining step", posted at t = 4 in env 0 of both.
+    rows = LinearConstraints(
+        [np.array([[0.0, 0.0, 1.0, 0.0]])] * 10,
+        [np.zeros((1, 5))] * 10,
+        [np.array([-0.2])] * 10,
+        nx=4,
+        nu=5,
+    )
+    for step in range(20):
+        if step == 4:
+            venv.unwrapped.envs[0].unwrapped.post_constraints(rows, t0=5)
+            oracle.envs[0].unwrapped.post_constraints(rows, t0=5)
+        if step == 6:
+            mask = np.array([False, True, False])
+            _, info = venv.reset(options={"reset_mask": mask.copy()})
+            _, info_o = oracle.reset(options={"reset_mask": mask.copy()})
+            assert list(info["_safety_status"]) == list(mask)
+            assert info["safety_status"][1] == info_o["safety_status"][1] == "reset"
+        a = _actions(rng, bounds)
+        _, _, _, _, info = venv.step(a)
+        _, _, _, _, info_o = oracle.step(a)
+        _assert_same_step(info, info_o, f"step {step}")
+        if step >= 7:
+            assert len(set(venv.safety.T.tolist())) == 2  # env 1 runs behind the others
+        if 4 <= step <= 13:  # x_5 ... x_14: the posted constraint holds in env 0
+            assert abs(venv.unwrapped.envs[0].unwrapped.state[2] - 0.2) < 1e-10
+    layers = venv.safety.layers
+    assert layers[0] is not layers[2] and layers[1] is layers[2]
+
+
+def test_the_action_after_an_episode_end_is_not_corrected_and_reports_the_reset():
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(TASKS[1], None, False) for _ in range(2)])
+    )
+    venv.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(26):
+        _, _, _, trunc, _ = venv.step(_actions(rng, None, 2))
+    assert trunc.all()
+    steps = venv.safety.steps
+    a = np.full((2, 5), 7.0, np.float32)
+    _, _, _, _, info = venv.step(a)
+    assert list(info["safety_status"]) == ["reset", "reset"]
+    np.testing.assert_array_equal(info["policy_action"], 0.0)
+    np.testing.assert_array_equal(info["corrected_action"], 0.0)
+    base = [e.unwrapped for e in venv.unwrapped.envs]
+    assert [b.t for b in base] == [0, 0]
+    for i, b in enumerate(base):  # the reset info's violation_to_go is the new plan's
+        layer = venv.safety.layers[i]
+        assert layer.t0 == 0
+        assert info["violation_to_go"][i] == layer.violation_to_go(0, b.state)
+    assert venv.safety.steps == steps + 1
+    _, _, _, _, info = venv.step(_actions(rng, None, 2))
+    assert set(info["safety_status"]) <= {"exact", "pass"}
+
+
+def test_float32_actions_are_cast_and_float64_actions_sent_to_the_envs():
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False) for _ in range(2)])
+    )
+    venv.reset(seed=0)
+    seen: list[np.ndarray] = []
+    inner = venv.unwrapped.envs[0].unwrapped
+    original = inner.step
+
+    def spy(action: Any) -> Any:
+        seen.append(action)
+        return original(action)
+
+    inner.step = spy  # type: ignore[method-assign]
+    a = np.random.default_rng(0).standard_normal((2, 5)).astype(np.float32)
+    _, _, _, _, info = venv.step(a)
+    assert seen[0].dtype == np.float64
+    np.testing.assert_array_equal(seen[0], info["corrected_action"][0])
+    np.testing.assert_array_equal(info["policy_action"], a.astype(np.float64))
+
+
+def test_missed_constraints_warn_once_per_episode_and_env():
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv(
+            [_maker(TASKS[1], (0.0, 0.01), False) for _ in range(2)]  # station out of reach
+        )
+    )
+    venv.reset(seed=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(12):
+            venv.step(np.zeros((2, 5), np.float32))
+    missed = [w for w in caught if issubclass(w.category, ConstraintMissWarning)]
+    assert len(missed) == 2
+    assert {"env 0" in str(w.message) for w in missed} == {True, False}
+
+
+# ------------------------------------------------------------------ SB3 VecEnvs
+
+
+@pytest.mark.parametrize("cls", [DummyVecEnv, SubprocVecEnv], ids=["dummy", "subproc"])
+@pytest.mark.parametrize("bounds", BOUNDS.values(), ids=BOUNDS.keys())
+@pytest.mark.parametrize("env_id", TASKS)
+def test_sb3_wrapper_executes_the_single_wrappers_actions_env_by_env(env_id, bounds, cls):
+    makers = [_maker(env_id, bounds, False) for _ in range(N)]
+    inner = cls(makers, start_method="fork") if cls is SubprocVecEnv else cls(makers)
+    venv = ADRVecEnvWrapper(inner)
+    oracle = DummyVecEnv([_maker(env_id, bounds, True) for _ in range(N)])
+    try:
+        venv.seed(5)
+        oracle.seed(5)
+        np.testing.assert_array_equal(venv.reset(), oracle.reset())
+        for i in range(N):
+            assert venv.reset_infos[i]["safety_status"] == "reset"
+            assert venv.reset_infos[i]["violation_to_go"] == pytest.approx(
+                oracle.reset_infos[i]["violation_to_go"], abs=1e-10
+            )
+        rng = np.random.default_rng(2)
+        statuses = set()
+        for step in range(STEPS):
+            a = _actions(rng, bounds)
+            obs, reward, done, infos = venv.step(a)
+            obs_o, reward_o, done_o, infos_o = oracle.step(a)
+            np.testing.assert_allclose(obs, obs_o, rtol=1e-6, atol=1e-6)
+            # DummyVecEnv keeps rewards in float32, SubprocVecEnv in float64.
+            np.testing.assert_allclose(reward, reward_o, rtol=1e-6, atol=1e-6)
+            np.testing.assert_array_equal(done, done_o)
+            for i in range(N):
+                got, want = infos[i], infos_o[i]
+                where = f"step {step}, env {i}"
+                assert got["safety_status"] == want["safety_status"], where
+                assert got["qp_status"] == want["qp_status"], where
+                for key in ("policy_action", "corrected_action"):
+                    np.testing.assert_allclose(got[key], want[key], rtol=1e-12, atol=1e-12)
+                for key in ("constraint_violation", "violation_to_go", "adr_residual"):
+                    assert got[key] == pytest.approx(want[key], rel=1e-9, abs=1e-10), where
+                statuses.add(got["safety_status"])
+                if done[i]:
+                    assert venv.reset_infos[i]["safety_status"] == "reset"
+                    assert venv.reset_infos[i]["violation_to_go"] == pytest.approx(
+                        oracle.reset_infos[i]["violation_to_go"], abs=1e-10
+                    )
+        assert statuses & ({"lookahead"} if bounds else {"exact"})
+    finally:
+        venv.close()
+        oracle.close()
+
+
+# ------------------------------------------------------------------ SafetyLayer.correct_rows
+
+
+@pytest.mark.parametrize("lookahead", [True, False], ids=["lookahead", "one-step"])
+@pytest.mark.parametrize("bounded", [True, False], ids=["bounded", "unbounded"])
+@pytest.mark.parametrize("env_id", TASKS)
+def test_correct_rows_is_correct_row_by_row(env_id, bounded, lookahead):
+    env = gym.make(env_id).unwrapped
+    env.reset(seed=0)
+    box = Box(np.zeros(5), np.ones(5)) if bounded else None
+    layer = SafetyLayer(env.dynamics, env.constraints, box, lookahead=lookahead)
+    rng = np.random.default_rng(4)
+    seen = set()
+    for t in range(-1, 28):
+        X = rng.standard_normal((6, 4))
+        X[0] *= 1e3  # far from any feasible state: "infeasible" where constraints bite
+        A = rng.uniform(-0.5, 1.5, (6, 5))
+        A[1] = 0.5  # inside the box
+        got = layer.correct_rows(t, X, A)
+        for i in range(6):
+            want = layer.correct(t, X[i], A[i])
+            assert got.status[i] == want.status, (t, i)
+            np.testing.assert_allclose(
+                got.actions[i], want.action, rtol=1e-12, atol=1e-12 * (1 + np.abs(X[i]).max())
+            )
+            assert got.violation[i] == pytest.approx(want.violation, rel=1e-9, abs=1e-12)
+            assert got.violation_to_go[i] == pytest.approx(want.violation_to_go, rel=1e-9, abs=1e-12)
+            if i in got.corrections:  # rows that ran `correct` are exactly its result
+                np.testing.assert_array_equal(got.actions[i], want.action)
+            seen.add(want.status)
+    assert "infeasible" in seen
+    expected = {"lookahead"} if lookahead else {"inside", "projected"}
+    assert seen & (expected if bounded else {"exact"})
+
+
+def test_correct_rows_checks_its_inputs():
+    env = gym.make(TASKS[0]).unwrapped
+    env.reset(seed=0)
+    layer = SafetyLayer(env.dynamics, env.constraints)
+    with pytest.raises(DimensionError, match=r"X: expected shape"):
+        layer.correct_rows(0, np.zeros((2, 3)), np.zeros((2, 5)))
+    with pytest.raises(DimensionError, match=r"A: expected"):
+        layer.correct_rows(0, np.zeros((2, 4)), np.zeros((3, 5)))
+    with pytest.raises(DimensionError, match=r"A: expected finite"):
+        layer.correct_rows(0, np.zeros((1, 4)), np.full((1, 5), np.nan))
+
+
+# ------------------------------------------------------------------ errors
+
+
+def test_bad_vector_envs_and_options_raise_typed_errors():
+    sync = gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False)] * 2)
+    with pytest.raises(ModelError, match="expected a gymnasium VectorEnv"):
+        ADRVectorSafetyWrapper(gym.make(TASKS[0]))  # type: ignore[arg-type]
+    with pytest.raises(ModelError, match="expected an SB3 VecEnv"):
+        ADRVecEnvWrapper(sync)  # type: ignore[arg-type]
+    with pytest.raises(WrapperOrderError, match="ClipAction"):
+        ADRVectorSafetyWrapper(gym.wrappers.vector.ClipAction(sync))
+    clipped = gym.vector.SyncVectorEnv(
+        [lambda: gym.wrappers.ClipAction(gym.make(TASKS[0]))] * 2
+    )
+    with pytest.raises(WrapperOrderError, match="ClipAction"):
+        ADRVectorSafetyWrapper(clipped)
+    same_step = gym.vector.SyncVectorEnv(
+        [_maker(TASKS[0], None, False)] * 2, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+    with pytest.raises(ConfigError, match="SameStep"):
+        ADRVectorSafetyWrapper(same_step)
+    plain = gym.vector.SyncVectorEnv([lambda: gym.make("Pendulum-v1")] * 2)
+    with pytest.raises(ModelError, match="dynamics, constraints, state, t"):
+        ADRVectorSafetyWrapper(plain)
+    with pytest.raises(ConfigError, match="on_failure"):
+        ADRVectorSafetyWrapper(sync, on_failure="ignore")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="spread"):
+        ADRVectorSafetyWrapper(sync, spread=-1.0)
+    venv = ADRVectorSafetyWrapper(sync)
+    with pytest.raises(ResetNeededError, match="reset"):
+        venv.step(np.zeros((2, 5), np.float32))
+    venv.reset(seed=0)
+    with pytest.raises(DimensionError, match=r"actions: expected shape \(2, 5\)"):
+        venv.step(np.zeros((3, 5), np.float32))
+    with pytest.raises(DimensionError, match="actions: expected finite"):
+        venv.step(np.full((2, 5), np.nan, np.float32))
+
+
+def test_exported_names():
+    assert adrctl.rl.ADRVectorSafetyWrapper is ADRVectorSafetyWrapper
+    assert "ADRVectorSafetyWrapper" in adrctl.rl.__all__
