@@ -6,9 +6,9 @@ trains): per vector step, the actor's forward pass on the N observations (torch,
 the exploration noise, the wrapped vector step, and N `observe` calls (one gradient step every
 100 transitions). The safety cost is timed inside the wrapper (`safety_seconds`: reading the
 envs' model data, building layers at resets, the grouped corrections and the `info` arrays);
-its share is that time over the loop's wall time, per task (KeepStraight, IntermediateStation)
-and action space (unbounded: ADR alone; bounded Box(0, 1): lookahead QPs where the stage has
-them, as the single wrapper).
+its share is that time over the block's wall time (the median over blocks), per task
+(KeepStraight, IntermediateStation) and action space (unbounded: ADR alone; bounded Box(0, 1):
+lookahead QPs where the stage has them, as the single wrapper).
 
 The same loop without the wrapper gives the raw step rate (interleaved blocks, medians), and
 one `AsyncVectorEnv` of a few envs gives the cost of reading the model data through
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import statistics
 import time
+import warnings
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -118,7 +119,7 @@ def _async_read_cost(n: int) -> dict[str, float]:
             venv.step(a)
             t1 = time.perf_counter()
             for name in ("state", "t", "constraints_version"):
-                venv.get_attr(name)
+                venv.get_attr(name)  # type: ignore[attr-defined]
             t2 = time.perf_counter()
             step.append(t1 - t0)
             read.append(t2 - t1)
@@ -129,6 +130,14 @@ def _async_read_cost(n: int) -> dict[str, float]:
 
 def run(config: VectorConfig) -> FigureResult:
     """Time the wrapped and raw training loops side by side; the wrapper's share."""
+    from adrctl.errors import ConstraintMissWarning
+
+    with warnings.catch_warnings():  # out-of-reach stations under random policies: expected
+        warnings.simplefilter("ignore", ConstraintMissWarning)
+        return _run(config)
+
+
+def _run(config: VectorConfig) -> FigureResult:
     n = config.num_envs
     variants = [
         _make(task, bounded, wrapped, n, config.warmup)
@@ -141,6 +150,7 @@ def run(config: VectorConfig) -> FigureResult:
         while len(v.agent.buffer) < config.warmup + n:
             _block(v, 1, rng)
     seconds: dict[str, list[float]] = {v.name: [] for v in variants}
+    shares: dict[str, list[float]] = {v.name: [] for v in variants}
     safety0 = {v.name: v.venv.safety_seconds for v in variants if v.wrapped}
     parts0 = {
         v.name: (v.venv.safety.read_seconds, v.venv.safety.build_seconds)
@@ -150,12 +160,15 @@ def run(config: VectorConfig) -> FigureResult:
     for r in range(config.rounds):
         shift = r % len(variants)
         for v in variants[shift:] + variants[:shift]:
-            seconds[v.name].append(_block(v, config.steps, rng))
+            before = v.venv.safety_seconds if v.wrapped else 0.0
+            sec = _block(v, config.steps, rng)
+            seconds[v.name].append(sec)
+            if v.wrapped:
+                shares[v.name].append((v.venv.safety_seconds - before) / sec)
     record: dict[str, Any] = {"num_envs": n, "steps_per_block": config.steps, "variants": {}}
     ratios: dict[str, float] = {}
     rows = []
     for v in variants:
-        total = sum(seconds[v.name])
         per_step = statistics.median(seconds[v.name]) / config.steps
         row: dict[str, Any] = {"step_us": per_step * 1e6}
         if v.wrapped:
@@ -163,7 +176,7 @@ def run(config: VectorConfig) -> FigureResult:
             safety = v.venv.safety_seconds - safety0[v.name]
             read = s.read_seconds - parts0[v.name][0]
             build = s.build_seconds - parts0[v.name][1]
-            share = 100.0 * safety / total
+            share = 100.0 * statistics.median(shares[v.name])  # per block, then the median
             raw = statistics.median(seconds[v.name.removesuffix("+adr")]) / config.steps
             row.update(
                 safety_share_percent=share,

@@ -21,7 +21,17 @@ from adrctl.rl.wrappers import _check_no_action_wrapper_below
 
 
 def _remote_reader(venv: VecEnv) -> Reader:
+    """A `Reader` through `get_attr`, each name first looked for with `has_attr`.
+
+    A failed `get_attr` would end a `SubprocVecEnv`'s workers.
+    """
+    present: dict[str, bool] = {}
+
     def read(name: str, indices: Sequence[int] | None) -> list[Any]:
+        if name not in present:
+            present[name] = venv.has_attr(name)
+        if not present[name]:
+            raise AttributeError(f"a sub-env has no attribute {name!r}")
         return list(venv.get_attr(name, indices=None if indices is None else list(indices)))
 
     return read

@@ -36,7 +36,6 @@ SB3 resets inside `step_wait`: the step's info is the terminal step's, the reset
 from __future__ import annotations
 
 import hashlib
-import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -233,7 +232,9 @@ class VectorSafety:
             if X is None or X.shape != (n * nx,):
                 X = np.array(states, dtype=_F64)
         except (TypeError, ValueError) as exc:
-            raise ModelError(f"env: expected every state to be a real array of {nx} entries") from exc
+            raise ModelError(
+                f"env: expected every state to be a real array of {nx} entries"
+            ) from exc
         if X.size != n * nx:
             raise ModelError(f"env: expected every state to be a real array of {nx} entries")
         self.X = X.reshape(n, nx)
@@ -299,9 +300,7 @@ class VectorSafety:
         togo = []
         for i in indices:
             layer = self.layers[i]
-            togo.append(
-                0.0 if layer is None else layer.violation_to_go(int(self.T[i]), self.X[i])
-            )
+            togo.append(0.0 if layer is None else layer.violation_to_go(int(self.T[i]), self.X[i]))
         self.safety_seconds += perf_counter() - start
         return self.X, togo
 
@@ -330,53 +329,80 @@ class VectorSafety:
         everyone = active is None or bool(np.all(active))
         act = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
         rows = np.arange(n) if everyone else np.flatnonzero(act)
-        executed = A.copy()
-        violation, togo = np.zeros(n), np.zeros(n)
-        status = np.array(["reset"] * n, dtype=object)
-        qp = np.array(["inside"] * n, dtype=object)  # the single wrapper's reset value
-        if rows.size:
-            keys = self._codes[rows] * (2**31) + self.T[rows]
-            if keys.min() == keys.max():
-                groups = [rows]
-            else:
+        keys = self._codes[rows] * (2**31) + self.T[rows]
+        if everyone and keys.min() == keys.max():  # one group of all envs: no scatter
+            layer, t = self.layers[0], int(self.T[0])
+            if layer is None:  # pragma: no cover - checked by _ready
+                raise ResetNeededError("no layer")
+            batch = self._correct_group(layer, t, rows, A)
+            executed, violation, togo = batch.actions, batch.violation, batch.violation_to_go
+            status = np.array(batch.status, dtype=object)
+            qp = self._qp_status(batch, rows, np.array(["unbounded"] * n, dtype=object))
+            self._check_missed(batch, rows, layer, t)
+            groups: list[NDArray[np.intp]] = []
+        else:
+            executed = A.copy()
+            violation, togo = np.zeros(n), np.zeros(n)
+            status = np.array(["reset"] * n, dtype=object)
+            qp = np.array(["inside"] * n, dtype=object)  # the single wrapper's reset value
+            groups = []
+            if rows.size:
                 _, inverse = np.unique(keys, return_inverse=True)
                 order = np.argsort(inverse, kind="stable")
                 groups = np.split(rows[order], np.flatnonzero(np.diff(inverse[order])) + 1)
-            for group in groups:
-                i0 = int(group[0])
-                layer, t = self.layers[i0], int(self.T[i0])
-                if layer is None:  # pragma: no cover - checked by _ready
-                    raise ResetNeededError("no layer")
-                batch = self._correct_group(layer, t, group, A)
-                executed[group] = batch.actions
-                violation[group] = batch.violation
-                togo[group] = batch.violation_to_go
-                status[group] = batch.status
-                if not self.bounded:
-                    qp[group] = "unbounded"
-                else:
-                    qp[group] = [_QP_STATUS[s] for s in batch.status]
-                    for j, c in batch.corrections.items():
-                        if qp[group[j]] == "optimal" and c.fell_back and c.solver is not None:
-                            qp[group[j]] = f"fallback:{c.solver}"
-                if "infeasible" in batch.status or "failed" in batch.status:
-                    for j, s in enumerate(batch.status):
-                        i = int(group[j])
-                        if s in ("infeasible", "failed") and not self._warned[i]:
-                            self._warn(i, layer, t, float(togo[i]), s)
+        for group in groups:
+            i0 = int(group[0])
+            layer, t = self.layers[i0], int(self.T[i0])
+            if layer is None:  # pragma: no cover - checked by _ready
+                raise ResetNeededError("no layer")
+            batch = self._correct_group(layer, t, group, A)
+            executed[group] = batch.actions
+            violation[group] = batch.violation
+            togo[group] = batch.violation_to_go
+            status[group] = batch.status
+            self._qp_status(batch, group, qp)
+            self._check_missed(batch, group, layer, t)
         policy = A if everyone else np.where(act[:, None], A, 0.0)
         self.steps += 1
         self.safety_seconds += perf_counter() - start
         return VectorCorrection(policy, executed, violation, togo, status, qp, act)
 
+    def _qp_status(
+        self, batch: BatchCorrection, group: NDArray[np.intp], qp: NDArray[np.object_]
+    ) -> NDArray[np.object_]:
+        """Write the single wrapper's `qp_status` of the rows `group` into `qp`."""
+        if not self.bounded:
+            qp[group] = "unbounded"
+            return qp
+        qp[group] = [_QP_STATUS[s] for s in batch.status]
+        for j, c in batch.corrections.items():
+            if qp[group[j]] == "optimal" and c.fell_back and c.solver is not None:
+                qp[group[j]] = f"fallback:{c.solver}"
+        return qp
+
+    def _check_missed(
+        self, batch: BatchCorrection, group: NDArray[np.intp], layer: SafetyLayer, t: int
+    ) -> None:
+        """Warn for the rows of `group` whose constraints will be missed (once per episode)."""
+        if "infeasible" in batch.status or "failed" in batch.status:
+            for j, s in enumerate(batch.status):
+                i = int(group[j])
+                if s in ("infeasible", "failed") and not self._warned[i]:
+                    self._warn(i, layer, t, float(batch.violation_to_go[j]), s)
+
     def _correct_group(
         self, layer: SafetyLayer, t: int, group: NDArray[np.intp], A: FloatArray
     ) -> BatchCorrection:
-        """`layer.correct_rows` of one group; with `on_failure="unbounded"`, row by row on a
-        `SolverError`, executing ADR's unbounded action for the rows that fail."""
-        X = self.X[group]
+        """`layer.correct_rows` of one group.
+
+        With `on_failure="unbounded"`, on a `SolverError` the group runs row by row and the
+        rows that fail execute ADR's unbounded action (status "failed"), as the single wrapper.
+        """
+        whole = group.size == self.num_envs  # then group is 0..N-1, in order
+        X = self.X if whole else self.X[group]
+        A = A if whole else A[group]
         try:
-            return layer.correct_rows(t, X, A[group])
+            return layer.correct_rows(t, X, A)
         except SolverError:
             if self.on_failure == "raise":
                 raise
@@ -386,10 +412,10 @@ class VectorSafety:
         singles: dict[int, Correction] = {}
         for j in range(group.size):
             try:
-                c = layer.correct(t, X[j], A[group[j]])
+                c = layer.correct(t, X[j], A[j])
             except SolverError:
                 v = layer.plan.residual_to_go(t, X[j])
-                c = Correction(layer.plan.correct(t, X[j], A[group[j]]), "failed", v, v, None, True)
+                c = Correction(layer.plan.correct(t, X[j], A[j]), "failed", v, v, None, True)
             actions[j], viol[j], togo[j], singles[j] = c.action, c.violation, c.violation_to_go, c
             status.append(c.status)
         return BatchCorrection(actions, tuple(status), viol, togo, singles)
@@ -430,8 +456,18 @@ def local_reader(bases: Sequence[Any]) -> Reader:
 
 
 def _gym_remote_reader(venv: gym.vector.VectorEnv[Any, Any, Any]) -> Reader:
+    """A `Reader` through `get_attr`, each name first looked for with `has_wrapper_attr`.
+
+    A failed `get_attr` would end an `AsyncVectorEnv`'s workers.
+    """
+    present: dict[str, bool] = {}
+
     def read(name: str, indices: Sequence[int] | None) -> list[Any]:
-        values = list(venv.get_attr(name))
+        if name not in present:
+            present[name] = all(venv.call("has_wrapper_attr", name))  # type: ignore[attr-defined]
+        if not present[name]:
+            raise AttributeError(f"a sub-env has no attribute {name!r}")
+        values = list(venv.get_attr(name))  # type: ignore[attr-defined]
         return values if indices is None else [values[i] for i in indices]
 
     return read
@@ -535,7 +571,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
     ) -> tuple[Any, dict[str, Any]]:
         """Reset the envs (all, or `options["reset_mask"]`), build their layers, add reset info."""
         mask = None if options is None else options.get("reset_mask")
-        obs, info = self.env.reset(seed=seed, options=options)
+        obs, info = self.env.reset(seed=seed, options=options)  # type: ignore[arg-type]
         n = self.num_envs
         rows = np.arange(n) if mask is None else np.flatnonzero(np.asarray(mask, dtype=bool))
         self._autoreset[rows] = False
@@ -579,7 +615,8 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         values = {
             "policy_action": c.policy_action,
             "corrected_action": (
-                c.corrected_action if not resetting.any()
+                c.corrected_action
+                if not resetting.any()
                 else np.where(c.active[:, None], c.corrected_action, 0.0)
             ),
             "constraint_violation": _own_or(info, "constraint_violation", c.violation, c.active),

@@ -23,6 +23,7 @@ from adrctl.errors import (
     DimensionError,
     ModelError,
     ResetNeededError,
+    SolverError,
     WrapperOrderError,
 )
 from adrctl.models.linear import LinearConstraints
@@ -300,7 +301,9 @@ def test_correct_rows_is_correct_row_by_row(env_id, bounded, lookahead):
                 got.actions[i], want.action, rtol=1e-12, atol=1e-12 * (1 + np.abs(X[i]).max())
             )
             assert got.violation[i] == pytest.approx(want.violation, rel=1e-9, abs=1e-12)
-            assert got.violation_to_go[i] == pytest.approx(want.violation_to_go, rel=1e-9, abs=1e-12)
+            assert got.violation_to_go[i] == pytest.approx(
+                want.violation_to_go, rel=1e-9, abs=1e-12
+            )
             if i in got.corrections:  # rows that ran `correct` are exactly its result
                 np.testing.assert_array_equal(got.actions[i], want.action)
             seen.add(want.status)
@@ -332,9 +335,7 @@ def test_bad_vector_envs_and_options_raise_typed_errors():
         ADRVecEnvWrapper(sync)  # type: ignore[arg-type]
     with pytest.raises(WrapperOrderError, match="ClipAction"):
         ADRVectorSafetyWrapper(gym.wrappers.vector.ClipAction(sync))
-    clipped = gym.vector.SyncVectorEnv(
-        [lambda: gym.wrappers.ClipAction(gym.make(TASKS[0]))] * 2
-    )
+    clipped = gym.vector.SyncVectorEnv([lambda: gym.wrappers.ClipAction(gym.make(TASKS[0]))] * 2)
     with pytest.raises(WrapperOrderError, match="ClipAction"):
         ADRVectorSafetyWrapper(clipped)
     same_step = gym.vector.SyncVectorEnv(
@@ -359,6 +360,57 @@ def test_bad_vector_envs_and_options_raise_typed_errors():
         venv.step(np.full((2, 5), np.nan, np.float32))
 
 
+@pytest.mark.parametrize("kind", ["async", "subproc"])
+def test_remote_envs_without_model_data_are_rejected_and_stay_usable(kind):
+    makers = [lambda: gym.make("Pendulum-v1")] * 2
+    if kind == "async":
+        venv: Any = gym.vector.AsyncVectorEnv(makers)
+        with pytest.raises(ModelError, match="dynamics, constraints, state, t"):
+            ADRVectorSafetyWrapper(venv)
+        venv.reset(seed=0)  # the workers are still alive
+    else:
+        venv = SubprocVecEnv(makers, start_method="fork")
+        with pytest.raises(ModelError, match="dynamics, constraints, state, t"):
+            ADRVecEnvWrapper(venv)
+        venv.reset()
+    venv.close()
+
+
 def test_exported_names():
     assert adrctl.rl.ADRVectorSafetyWrapper is ADRVectorSafetyWrapper
     assert "ADRVectorSafetyWrapper" in adrctl.rl.__all__
+
+
+@pytest.mark.parametrize("on_failure", ["raise", "unbounded"])
+def test_a_failed_qp_raises_or_executes_the_single_wrappers_fallback(on_failure):
+    # osqp stopped after one iteration cannot solve level 1 at the station's last move.
+    options = {
+        "lookahead": False,
+        "solver": "osqp",
+        "fallback": (),
+        "solver_options": {"osqp": {"max_iter": 1}},
+        "on_failure": on_failure,
+    }
+    start = {"agent": [-1.0, -1.0], "goal": [1.0, 1.0]}
+
+    def make() -> gym.Env[Any, Any]:
+        return adrctl.rl.IntermediateStationEnv()
+
+    venv = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([make] * 2), **options)
+    oracle = gym.vector.SyncVectorEnv([lambda: ADRSafetyWrapper(make(), **options)] * 2)
+    venv.reset(seed=0, options=start)
+    oracle.reset(seed=0, options=start)
+    a = np.full((2, 5), 0.5, dtype=np.float32)
+    for _ in range(11):
+        _, _, _, _, info = venv.step(a)
+        _assert_same_step(info, oracle.step(a)[4], "before the failure")
+    if on_failure == "raise":
+        with pytest.raises(SolverError, match="level 1"):
+            venv.step(a)
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConstraintMissWarning)
+        _, _, _, _, info = venv.step(a)
+        _assert_same_step(info, oracle.step(a)[4], "the failed step")
+    assert list(info["qp_status"]) == ["failed", "failed"]
+    assert info["corrected_action"].max() > 1.0  # ADR's unbounded action, outside the box
