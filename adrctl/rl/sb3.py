@@ -88,7 +88,7 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         if isinstance(base, DummyVecEnv) and base is venv:
             for sub in base.envs:
                 _check_no_action_wrapper_below(sub)
-            read = local_reader([sub.unwrapped for sub in base.envs])
+            read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:
             read = _remote_reader(venv)
         self.safety = VectorSafety(

@@ -17,12 +17,13 @@ another order), so the two agree to about 1e-15 relative, not bit for bit.
 
 Reading the model data. In-process vector envs (`SyncVectorEnv`, SB3 `DummyVecEnv`) are
 read directly on the sub-envs' `unwrapped` objects, as the single wrapper reads its own
-(about 0.15 µs per env and attribute). Envs in other processes (`AsyncVectorEnv`,
-`SubprocVecEnv`) are read with `get_attr`: three round trips to every worker per step, and
-`constraints`/`dynamics` when a version changes. That is correct without any help from the
-env, but it costs about as much as the step itself (see the README's "Vector environments");
-the alternative, states published in `info`, would need every env to publish them and would
-miss changes made between steps (a `call("post_constraints", ...)`), so it is not used.
+(the three attributes of 64 envs: about 3 µs, plus 10 µs to stack them). Envs in other
+processes (`AsyncVectorEnv`, `SubprocVecEnv`) are read with `get_attr`: three round trips
+to every worker per step, and `constraints`/`dynamics` when a version changes. That is
+correct without any help from the env, but it costs about as much as the step itself
+(measured by `adrctl bench --only vector`); the alternative, states published in `info`,
+would need every env to publish them and would miss changes made between steps (a
+`call("post_constraints", ...)`), so it is not used.
 
 Autoreset. gymnasium's default `NEXT_STEP` mode ignores the action sent right after an
 episode ended (the env resets instead): that row is not corrected, its action is sent
@@ -39,6 +40,7 @@ import hashlib
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from operator import attrgetter
 from time import perf_counter
 from typing import Any, Literal
 
@@ -216,8 +218,18 @@ class VectorSafety:
         """Read every env's state, time and constraints version; rebuild the stale layers."""
         start = perf_counter()
         read = self.read
-        versions = read("constraints_version", None) if self._versioned else self._versions
-        self._store_state(read("state", None), read("t", None))
+        if isinstance(read, LocalReader):  # one pass over the envs' objects
+            if self._versioned:
+                rows = read.rows("state", "t", "constraints_version")
+                states, times, got = zip(*rows, strict=True)
+                versions = list(got)
+            else:
+                states, times = zip(*read.rows("state", "t"), strict=True)
+                versions = self._versions
+            self._store_state(list(states), list(times))
+        else:
+            versions = read("constraints_version", None) if self._versioned else self._versions
+            self._store_state(read("state", None), read("t", None))
         self.read_seconds += perf_counter() - start
         if versions != self._versions:
             stale = [i for i, (v, w) in enumerate(zip(versions, self._versions, strict=True))
@@ -445,14 +457,29 @@ class VectorSafety:
 # ------------------------------------------------------------------------------------------------
 
 
-def local_reader(bases: Sequence[Any]) -> Reader:
-    """A `Reader` of in-process envs: their `unwrapped` objects' attributes, read directly."""
+class LocalReader:
+    """A `Reader` of in-process envs: their `unwrapped` objects' attributes, read directly.
 
-    def read(name: str, indices: Sequence[int] | None) -> list[Any]:
-        envs = bases if indices is None else [bases[i] for i in indices]
+    Args:
+        bases: the sub-envs' `unwrapped` objects, in order.
+    """
+
+    def __init__(self, bases: Sequence[Any]) -> None:
+        self.bases = list(bases)
+
+    def __call__(self, name: str, indices: Sequence[int] | None) -> list[Any]:
+        """Attribute `name` of the envs `indices` (None: all)."""
+        envs = self.bases if indices is None else [self.bases[i] for i in indices]
         return [getattr(b, name) for b in envs]
 
-    return read
+    def rows(self, *names: str) -> list[Any]:
+        """Per env, the tuple of attributes `names`, in one pass over the envs."""
+        return list(map(attrgetter(*names), self.bases))
+
+
+def local_reader(bases: Sequence[Any]) -> LocalReader:
+    """A `LocalReader` of the in-process envs `bases` (their `unwrapped` objects)."""
+    return LocalReader(bases)
 
 
 def _gym_remote_reader(venv: gym.vector.VectorEnv[Any, Any, Any]) -> Reader:
@@ -551,7 +578,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         if isinstance(base, gym.vector.SyncVectorEnv):
             for sub in base.envs:
                 _check_no_action_wrapper_below(sub)
-            read = local_reader([sub.unwrapped for sub in base.envs])
+            read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:
             read = _gym_remote_reader(env)
         self.safety = VectorSafety(
@@ -645,4 +672,11 @@ def _own_or(
     return out
 
 
-__all__ = ["ADRVectorSafetyWrapper", "Reader", "VectorCorrection", "VectorSafety", "local_reader"]
+__all__ = [
+    "ADRVectorSafetyWrapper",
+    "LocalReader",
+    "Reader",
+    "VectorCorrection",
+    "VectorSafety",
+    "local_reader",
+]
