@@ -65,6 +65,7 @@ from adrctl.solvers.safety import BatchCorrection, Correction, SafetyLayer
 
 _REQUIRED = ("dynamics", "constraints", "state", "t")
 _F64 = np.dtype(np.float64)
+_SMALL = 4  # groups of fewer rows run `SafetyLayer.correct` per row (cheaper than a batch)
 
 #: Reads attribute `name` of the envs `indices` (None: all), in order.
 Reader = Callable[[str, Sequence[int] | None], list[Any]]
@@ -129,6 +130,7 @@ class VectorSafety:
         read_seconds: the part spent reading the envs' model data [s].
         build_seconds: the part spent building layers [s].
         steps: calls of `correct`.
+        env_steps: env steps corrected (the action after an episode end does not count).
     """
 
     def __init__(
@@ -210,6 +212,7 @@ class VectorSafety:
         self.read_seconds = 0.0
         self.build_seconds = 0.0
         self.steps = 0
+        self.env_steps = 0
         self._ready = False
 
     # -- model data ----------------------------------------------------------------------------
@@ -376,6 +379,7 @@ class VectorSafety:
             self._check_missed(batch, group, layer, t)
         policy = A if everyone else np.where(act[:, None], A, 0.0)
         self.steps += 1
+        self.env_steps += int(rows.size)
         self.safety_seconds += perf_counter() - start
         return VectorCorrection(policy, executed, violation, togo, status, qp, act)
 
@@ -405,19 +409,22 @@ class VectorSafety:
     def _correct_group(
         self, layer: SafetyLayer, t: int, group: NDArray[np.intp], A: FloatArray
     ) -> BatchCorrection:
-        """`layer.correct_rows` of one group.
+        """`layer.correct_rows` of one group (`layer.correct` per row below `_SMALL` rows).
 
-        With `on_failure="unbounded"`, on a `SolverError` the group runs row by row and the
-        rows that fail execute ADR's unbounded action (status "failed"), as the single wrapper.
+        A group of fewer than `_SMALL` rows (an env with constraints of its own) runs
+        `SafetyLayer.correct` row by row: about 3 µs a row against 10 µs for a batch. With
+        `on_failure="unbounded"`, on a `SolverError` the group runs row by row and the rows
+        that fail execute ADR's unbounded action (status "failed"), as the single wrapper.
         """
         whole = group.size == self.num_envs  # then group is 0..N-1, in order
         X = self.X if whole else self.X[group]
         A = A if whole else A[group]
-        try:
-            return layer.correct_rows(t, X, A)
-        except SolverError:
-            if self.on_failure == "raise":
-                raise
+        if group.size >= _SMALL:
+            try:
+                return layer.correct_rows(t, X, A)
+            except SolverError:
+                if self.on_failure == "raise":
+                    raise
         actions = np.empty((group.size, self.nu))
         status: list[str] = []
         viol, togo = np.empty(group.size), np.empty(group.size)
@@ -426,6 +433,8 @@ class VectorSafety:
             try:
                 c = layer.correct(t, X[j], A[j])
             except SolverError:
+                if self.on_failure == "raise":
+                    raise
                 v = layer.plan.residual_to_go(t, X[j])
                 c = Correction(layer.plan.correct(t, X[j], A[j]), "failed", v, v, None, True)
             actions[j], viol[j], togo[j], singles[j] = c.action, c.violation, c.violation_to_go, c

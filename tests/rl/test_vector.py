@@ -34,7 +34,7 @@ from adrctl.solvers.action_sets import Box
 
 TASKS = ("adrctl/KeepStraight-v0", "adrctl/IntermediateStation-v0")
 BOUNDS = {"bounded": (0.0, 1.0), "unbounded": None}
-N = 3
+N = 5  # >= 4: groups of fewer rows run `correct` per row, here the batched path runs too
 STEPS = 60  # more than two 26-step episodes: covers the autoresets
 
 
@@ -124,10 +124,11 @@ def test_envs_at_different_times_and_with_posted_constraints_match_the_single_wr
     constraint (its own layer); the groups still execute the single wrapper's actions."""
     env_id, bounds = TASKS[0], None
     kwargs = {"autoreset_mode": gym.vector.AutoresetMode.DISABLED}
+    n = 6  # env 0: its own constraints; env 1: its own time; envs 2-5: one batched group
     venv = ADRVectorSafetyWrapper(
-        gym.vector.SyncVectorEnv([_maker(env_id, bounds, False) for _ in range(N)], **kwargs)
+        gym.vector.SyncVectorEnv([_maker(env_id, bounds, False) for _ in range(n)], **kwargs)
     )
-    oracle = gym.vector.SyncVectorEnv([_maker(env_id, bounds, True) for _ in range(N)], **kwargs)
+    oracle = gym.vector.SyncVectorEnv([_maker(env_id, bounds, True) for _ in range(n)], **kwargs)
     venv.reset(seed=3)
     oracle.reset(seed=3)
     rng = np.random.default_rng(1)
@@ -144,12 +145,12 @@ def test_envs_at_different_times_and_with_posted_constraints_match_the_single_wr
             venv.unwrapped.envs[0].unwrapped.post_constraints(rows, t0=5)
             oracle.envs[0].unwrapped.post_constraints(rows, t0=5)
         if step == 6:
-            mask = np.array([False, True, False])
+            mask = np.array([False, True, False, False, False, False])
             _, info = venv.reset(options={"reset_mask": mask.copy()})
             _, info_o = oracle.reset(options={"reset_mask": mask.copy()})
             assert list(info["_safety_status"]) == list(mask)
             assert info["safety_status"][1] == info_o["safety_status"][1] == "reset"
-        a = _actions(rng, bounds)
+        a = _actions(rng, bounds, n)
         _, _, _, _, info = venv.step(a)
         _, _, _, _, info_o = oracle.step(a)
         _assert_same_step(info, info_o, f"step {step}")
@@ -158,7 +159,7 @@ def test_envs_at_different_times_and_with_posted_constraints_match_the_single_wr
         if 4 <= step <= 13:  # x_5 ... x_14: the posted constraint holds in env 0
             assert abs(venv.unwrapped.envs[0].unwrapped.state[2] - 0.2) < 1e-10
     layers = venv.safety.layers
-    assert layers[0] is not layers[2] and layers[1] is layers[2]
+    assert layers[0] is not layers[2] and all(layers[i] is layers[2] for i in range(1, n))
 
 
 def test_the_action_after_an_episode_end_is_not_corrected_and_reports_the_reset():
@@ -170,7 +171,7 @@ def test_the_action_after_an_episode_end_is_not_corrected_and_reports_the_reset(
     for _ in range(26):
         _, _, _, trunc, _ = venv.step(_actions(rng, None, 2))
     assert trunc.all()
-    steps = venv.safety.steps
+    steps, env_steps = venv.safety.steps, venv.safety.env_steps
     a = np.full((2, 5), 7.0, np.float32)
     _, _, _, _, info = venv.step(a)
     assert list(info["safety_status"]) == ["reset", "reset"]
@@ -182,7 +183,7 @@ def test_the_action_after_an_episode_end_is_not_corrected_and_reports_the_reset(
         layer = venv.safety.layers[i]
         assert layer.t0 == 0
         assert info["violation_to_go"][i] == layer.violation_to_go(0, b.state)
-    assert venv.safety.steps == steps + 1
+    assert (venv.safety.steps, venv.safety.env_steps) == (steps + 1, env_steps)  # not counted
     _, _, _, _, info = venv.step(_actions(rng, None, 2))
     assert set(info["safety_status"]) <= {"exact", "pass"}
 
