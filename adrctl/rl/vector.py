@@ -214,6 +214,11 @@ class VectorSafety:
         self.steps = 0
         self.env_steps = 0
         self._ready = False
+        self._one_layer = self._one_time = False
+        self._all = np.ones(n, dtype=bool)
+        self._all.flags.writeable = False
+        self._rows = np.arange(n)
+        self._rows.flags.writeable = False
 
     # -- model data ----------------------------------------------------------------------------
 
@@ -254,6 +259,7 @@ class VectorSafety:
             raise ModelError(f"env: expected every state to be a real array of {nx} entries")
         self.X = X.reshape(n, nx)
         self.T = np.fromiter(times, dtype=np.int64, count=n)
+        self._one_time = times.count(times[0]) == n
 
     def _canonical(self, dynamics: Any) -> Any:
         """The same dynamics object for equal values (layers then share lookahead matrices)."""
@@ -297,6 +303,7 @@ class VectorSafety:
         self._cache = {k: v for k, v in self._cache.items() if k in used}
         codes = {id(layer): c for c, layer in enumerate(self._cache.values())}
         self._codes = np.array([codes.get(id(layer), -1) for layer in self.layers], np.int64)
+        self._one_layer = bool((self._codes == self._codes[0]).all())
         self.build_seconds += perf_counter() - start
 
     def after_reset(self, indices: Sequence[int]) -> tuple[FloatArray, list[float]]:
@@ -342,25 +349,26 @@ class VectorSafety:
             A = check_array("actions", actions, (n, nu), copy=True)
         self._read_state()
         everyone = active is None or bool(np.all(active))
-        act = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
-        rows = np.arange(n) if everyone else np.flatnonzero(act)
-        keys = self._codes[rows] * (2**31) + self.T[rows]
-        if everyone and keys.min() == keys.max():  # one group of all envs: no scatter
+        act = self._all if everyone else np.asarray(active, dtype=bool)
+        rows = self._rows if everyone else np.flatnonzero(act)
+        groups: list[NDArray[np.intp]] = []
+        if everyone and self._one_layer and self._one_time:  # one group of all envs
             layer, t = self.layers[0], int(self.T[0])
             if layer is None:  # pragma: no cover - checked by _ready
                 raise ResetNeededError("no layer")
             batch = self._correct_group(layer, t, rows, A)
             executed, violation, togo = batch.actions, batch.violation, batch.violation_to_go
             status = np.array(batch.status, dtype=object)
-            qp = self._qp_status(batch, rows, np.array(["unbounded"] * n, dtype=object))
+            qp = np.array(["unbounded"] * n, dtype=object)
+            if self.bounded:
+                self._qp_status(batch, rows, qp)
             self._check_missed(batch, rows, layer, t)
-            groups: list[NDArray[np.intp]] = []
         else:
+            keys = self._codes[rows] * (2**31) + self.T[rows]
             executed = A.copy()
             violation, togo = np.zeros(n), np.zeros(n)
             status = np.array(["reset"] * n, dtype=object)
             qp = np.array(["inside"] * n, dtype=object)  # the single wrapper's reset value
-            groups = []
             if rows.size:
                 _, inverse = np.unique(keys, return_inverse=True)
                 order = np.argsort(inverse, kind="stable")
@@ -596,6 +604,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             fallback=fallback, solver_options=solver_options,
         )  # fmt: skip
         self._autoreset = np.zeros(env.num_envs, dtype=bool)
+        self._any_autoreset = False
 
     @property
     def safety_seconds(self) -> float:
@@ -611,6 +620,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         n = self.num_envs
         rows = np.arange(n) if mask is None else np.flatnonzero(np.asarray(mask, dtype=bool))
         self._autoreset[rows] = False
+        self._any_autoreset = bool(self._autoreset.any())
         _, togo = self.safety.after_reset(rows.tolist())
         info = dict(info)
         fill = np.zeros(n, dtype=bool)
@@ -636,11 +646,11 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         """Correct `actions` (never modified) and step the vector env with the float64 result."""
-        resetting = self._autoreset.copy() if self._next_step else np.zeros(self.num_envs, bool)
-        c = self.safety.correct(actions, ~resetting)
+        resetting = self._autoreset if self._next_step and self._any_autoreset else None
+        c = self.safety.correct(actions, None if resetting is None else ~resetting)
         obs, reward, terminated, truncated, info = self.env.step(c.corrected_action)
         togo = c.violation_to_go
-        if resetting.any():  # these envs reset instead of stepping: the single wrapper's reset
+        if resetting is not None:  # they reset instead of stepping: the single wrapper's reset
             rows = np.flatnonzero(resetting)
             _, reset_togo = self.safety.after_reset(rows.tolist())
             togo = togo.copy()
@@ -652,7 +662,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             "policy_action": c.policy_action,
             "corrected_action": (
                 c.corrected_action
-                if not resetting.any()
+                if resetting is None
                 else np.where(c.active[:, None], c.corrected_action, 0.0)
             ),
             "constraint_violation": _own_or(info, "constraint_violation", c.violation, c.active),
@@ -664,6 +674,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         for key, value in values.items():
             info[key], info[f"_{key}"] = value, ones.copy()
         self._autoreset = np.logical_or(terminated, truncated)
+        self._any_autoreset = bool(self._autoreset.any())
         self.safety.safety_seconds += perf_counter() - start
         return obs, reward, terminated, truncated, info
 
