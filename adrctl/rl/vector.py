@@ -9,7 +9,8 @@ single-env `ADRSafetyWrapper` would keep (built at reset from the remaining cons
 2. groups the envs by (layer, t): envs whose dynamics, constraints and `t0` are equal in value
    share one layer (so KeepStraight's 64 envs are one group), others get their own;
 3. calls `SafetyLayer.correct_rows` once per group: one `ADRPlan.correct_batch` for the rows
-   ADR answers alone, `SafetyLayer.correct` for the rows that need a QP.
+   ADR answers alone, `SafetyLayer.correct` for the rows that need a QP (and for every row
+   of a group of fewer than 4 envs, where one batch costs more than their `correct` calls).
 
 Each env's statuses, violations and QP calls are those of the single wrapper; the batched
 exact actions equal its mat-vec results up to round-off (BLAS sums a matrix product in
