@@ -10,9 +10,11 @@ its share is that time over the block's wall time (the median over blocks), per 
 (KeepStraight, IntermediateStation) and action space (unbounded: ADR alone; bounded Box(0, 1):
 lookahead QPs where the stage has them, as the single wrapper).
 
-The same loop without the wrapper gives the raw step rate (interleaved blocks, medians), and
-one `AsyncVectorEnv` of a few envs gives the cost of reading the model data through
-`get_attr` against its step, once.
+The same loop without the wrapper gives the raw step rate, and with one `ADRSafetyWrapper`
+inside each env (KeepStraight) the cost of the single-env wrappers (the sum of their
+`safety_seconds`, which time `correct` only, not their `info`) for comparison; all variants
+run in interleaved blocks. One `AsyncVectorEnv` of a few envs gives the cost of reading the
+model data through `get_attr` against its step, once.
 """
 
 from __future__ import annotations
@@ -54,26 +56,45 @@ class _Variant:
     name: str
     venv: Any
     agent: Any
-    wrapped: bool
+    kind: str  # "raw", "vector" (ADRVectorSafetyWrapper), "single" (ADRSafetyWrapper per env)
     obs: Any = None
 
+    @property
+    def wrapped(self) -> bool:
+        return self.kind != "raw"
 
-def _make(task: str, bounded: bool, wrapped: bool, n: int, warmup: int) -> _Variant:
+    def safety_seconds(self) -> float:
+        """The wrapper's own time so far [s]; for "single", the sum over the envs' wrappers."""
+        if self.kind == "vector":
+            return float(self.venv.safety_seconds)
+        if self.kind == "single":
+            return float(sum(env.safety_seconds for env in self.venv.envs))
+        return 0.0
+
+
+def _make(task: str, bounded: bool, kind: str, n: int, warmup: int) -> _Variant:
     import gymnasium as gym
 
     import adrctl.rl  # registers the environments
     from adrctl.rl.ddpg import DDPG, DDPGConfig
     from adrctl.rl.vector import ADRVectorSafetyWrapper
+    from adrctl.rl.wrappers import ADRSafetyWrapper
 
     kwargs: dict[str, Any] = {} if bounded else {"action_bounds": None}
-    venv: Any = gym.vector.SyncVectorEnv([lambda: gym.make(TASKS[task], **kwargs)] * n)
-    if wrapped:
+
+    def make() -> Any:
+        env = gym.make(TASKS[task], **kwargs)
+        return ADRSafetyWrapper(env) if kind == "single" else env
+
+    venv: Any = gym.vector.SyncVectorEnv([make] * n)
+    if kind == "vector":
         venv = ADRVectorSafetyWrapper(venv)
     config = replace(DDPGConfig(), learning_starts=warmup)
     agent = DDPG(venv.single_observation_space, venv.single_action_space, config, seed=0)
-    name = f"{task}/{'bounded' if bounded else 'unbounded'}" + ("+adr" if wrapped else "")
+    suffix = {"raw": "", "vector": "+adr", "single": "+single"}[kind]
+    name = f"{task}/{'bounded' if bounded else 'unbounded'}{suffix}"
     del adrctl
-    return _Variant(name, venv, agent, wrapped)
+    return _Variant(name, venv, agent, kind)
 
 
 def _block(v: _Variant, steps: int, rng: np.random.Generator) -> float:
@@ -140,10 +161,15 @@ def run(config: VectorConfig) -> FigureResult:
 def _run(config: VectorConfig) -> FigureResult:
     n = config.num_envs
     variants = [
-        _make(task, bounded, wrapped, n, config.warmup)
+        _make(task, bounded, kind, n, config.warmup)
         for task in TASKS
         for bounded in (False, True)
-        for wrapped in (False, True)
+        for kind in ("raw", "vector")
+    ]
+    # One ADRSafetyWrapper per env, for comparison; KeepStraight only: the station's plans are
+    # rebuilt in every reset, which the single wrapper does not time.
+    variants += [
+        _make("keep_straight", bounded, "single", n, config.warmup) for bounded in (False, True)
     ]
     rng = np.random.default_rng(0)
     for v in variants:  # fill the buffers (not timed)
@@ -151,20 +177,19 @@ def _run(config: VectorConfig) -> FigureResult:
             _block(v, 1, rng)
     seconds: dict[str, list[float]] = {v.name: [] for v in variants}
     shares: dict[str, list[float]] = {v.name: [] for v in variants}
-    safety0 = {v.name: v.venv.safety_seconds for v in variants if v.wrapped}
+    safety0 = {v.name: v.safety_seconds() for v in variants}
     parts0 = {
         v.name: (v.venv.safety.read_seconds, v.venv.safety.build_seconds)
         for v in variants
-        if v.wrapped
+        if v.kind == "vector"
     }
     for r in range(config.rounds):
         shift = r % len(variants)
         for v in variants[shift:] + variants[:shift]:
-            before = v.venv.safety_seconds if v.wrapped else 0.0
+            before = v.safety_seconds()
             sec = _block(v, config.steps, rng)
             seconds[v.name].append(sec)
-            if v.wrapped:
-                shares[v.name].append((v.venv.safety_seconds - before) / sec)
+            shares[v.name].append((v.safety_seconds() - before) / sec)
     record: dict[str, Any] = {"num_envs": n, "steps_per_block": config.steps, "variants": {}}
     ratios: dict[str, float] = {}
     rows = []
@@ -172,25 +197,29 @@ def _run(config: VectorConfig) -> FigureResult:
         per_step = statistics.median(seconds[v.name]) / config.steps
         row: dict[str, Any] = {"step_us": per_step * 1e6}
         if v.wrapped:
-            s = v.venv.safety
-            safety = v.venv.safety_seconds - safety0[v.name]
-            read = s.read_seconds - parts0[v.name][0]
-            build = s.build_seconds - parts0[v.name][1]
+            steps = config.rounds * config.steps
+            safety = v.safety_seconds() - safety0[v.name]
             share = 100.0 * statistics.median(shares[v.name])  # per block, then the median
-            raw = statistics.median(seconds[v.name.removesuffix("+adr")]) / config.steps
+            base = v.name.split("+")[0]
+            raw = statistics.median(seconds[base]) / config.steps
             row.update(
                 safety_share_percent=share,
-                safety_us_per_step=safety / (config.rounds * config.steps) * 1e6,
-                read_us_per_step=read / (config.rounds * config.steps) * 1e6,
-                build_us_per_step=build / (config.rounds * config.steps) * 1e6,
+                safety_us_per_step=safety / steps * 1e6,
                 slowdown=per_step / raw,
             )
-            key = v.name.removesuffix("+adr").replace("/", ".")
-            ratios[f"{key}.safety_share"] = share / 100.0
-            ratios[f"{key}.slowdown"] = per_step / raw
+            read = build = None
+            if v.kind == "vector":
+                s = v.venv.safety
+                read = (s.read_seconds - parts0[v.name][0]) / steps * 1e6
+                build = (s.build_seconds - parts0[v.name][1]) / steps * 1e6
+                row.update(read_us_per_step=read, build_us_per_step=build)
+                key = base.replace("/", ".")
+                ratios[f"{key}.safety_share"] = share / 100.0
+                ratios[f"{key}.slowdown"] = per_step / raw
+            label = base if v.kind == "vector" else f"{base}, {n} ADRSafetyWrappers"
             rows.append(
-                (v.name.removesuffix("+adr"), n, row["step_us"], row["safety_us_per_step"],
-                 row["read_us_per_step"], row["build_us_per_step"], share, row["slowdown"])
+                (label, n, row["step_us"], row["safety_us_per_step"], read, build, share,
+                 row["slowdown"])
             )  # fmt: skip
         record["variants"][v.name] = row
     for v in variants:
@@ -205,7 +234,12 @@ def _run(config: VectorConfig) -> FigureResult:
             f"through get_attr costs {cost['read_us']:.0f} µs against a {cost['step_us']:.0f} µs "
             "step"
         )
-    main = record["variants"]["keep_straight/unbounded+adr"]["safety_share_percent"]
+    got = record["variants"]
+    for bounds in ("unbounded", "bounded"):
+        single = got[f"keep_straight/{bounds}+single"]["safety_share_percent"]
+        vector = got[f"keep_straight/{bounds}+adr"]["safety_share_percent"]
+        ratios[f"keep_straight.{bounds}.vector_over_single"] = vector / single
+    main = got["keep_straight/unbounded+adr"]["safety_share_percent"]
     target = Target(
         "vector_safety_share",
         f"vector wrapper <= {TARGET_SHARE_PERCENT:g} % of a vectorised DDPG step at {n} envs "
