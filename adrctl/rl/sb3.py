@@ -16,8 +16,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from adrctl.errors import ModelError
-from adrctl.rl.vector import Reader, VectorCorrection, VectorSafety, local_reader
-from adrctl.rl.wrappers import _check_no_action_wrapper_below
+from adrctl.rl.vector import Reader, VectorCorrection, VectorSafety, check_sub_env, local_reader
 
 
 def _remote_reader(venv: VecEnv) -> Reader:
@@ -63,7 +62,8 @@ class ADRVecEnvWrapper(VecEnvWrapper):
     Raises:
         WrapperOrderError: an action wrapper inside a `DummyVecEnv`'s sub-env.
         ModelError: the sub-envs provide no model data, or their action space is not a Box.
-        ConfigError: a bad option value.
+        ConfigError: a bad option value, or an `ADRSafetyWrapper` inside a `DummyVecEnv`'s
+            sub-env.
         SolverError: an unknown backend name.
     """
 
@@ -87,7 +87,7 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         base = venv.unwrapped
         if isinstance(base, DummyVecEnv) and base is venv:
             for sub in base.envs:
-                _check_no_action_wrapper_below(sub)
+                check_sub_env(sub)
             read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:
             read = _remote_reader(venv)

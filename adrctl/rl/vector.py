@@ -60,7 +60,7 @@ from adrctl.errors import (
 )
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.timeline import constraints_tail
-from adrctl.rl.wrappers import _QP_STATUS, _check_no_action_wrapper_below
+from adrctl.rl.wrappers import _QP_STATUS, ADRSafetyWrapper, _check_no_action_wrapper_below
 from adrctl.solvers.action_sets import Box
 from adrctl.solvers.safety import BatchCorrection, Correction, SafetyLayer
 
@@ -500,6 +500,24 @@ def local_reader(bases: Sequence[Any]) -> LocalReader:
     return LocalReader(bases)
 
 
+def check_sub_env(env: gym.Env[Any, Any]) -> None:
+    """Raise if an in-process sub-env cannot sit below a vector safety wrapper.
+
+    Raises:
+        WrapperOrderError: an action wrapper in its chain (it would re-break the constraints).
+        ConfigError: an `ADRSafetyWrapper` in its chain (every action would be corrected twice).
+    """
+    _check_no_action_wrapper_below(env)
+    current: Any = env
+    while isinstance(current, gym.Wrapper):
+        if isinstance(current, ADRSafetyWrapper):
+            raise ConfigError(
+                "env: expected sub-envs without ADRSafetyWrapper (the vector wrapper corrects "
+                "every action itself), found one; wrap the vector env or its sub-envs, not both"
+            )
+        current = current.env
+
+
 def _gym_remote_reader(venv: gym.vector.VectorEnv[Any, Any, Any]) -> Reader:
     """A `Reader` through `get_attr`, each name first looked for with `has_wrapper_attr`.
 
@@ -555,7 +573,8 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
     Raises:
         WrapperOrderError: an action wrapper below this one (vector or inside a sub-env).
         ModelError: the sub-envs provide no model data, or their action space is not a Box.
-        ConfigError: a bad option value, or the `SAME_STEP` autoreset mode.
+        ConfigError: a bad option value, the `SAME_STEP` autoreset mode, or an
+            `ADRSafetyWrapper` inside an in-process sub-env.
         SolverError: an unknown backend name.
     """
 
@@ -595,7 +614,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         base = env.unwrapped
         if isinstance(base, gym.vector.SyncVectorEnv):
             for sub in base.envs:
-                _check_no_action_wrapper_below(sub)
+                check_sub_env(sub)
             read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:
             read = _gym_remote_reader(env)
@@ -699,5 +718,6 @@ __all__ = [
     "Reader",
     "VectorCorrection",
     "VectorSafety",
+    "check_sub_env",
     "local_reader",
 ]

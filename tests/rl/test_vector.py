@@ -344,6 +344,11 @@ def test_bad_vector_envs_and_options_raise_typed_errors():
     )
     with pytest.raises(ConfigError, match="SameStep"):
         ADRVectorSafetyWrapper(same_step)
+    twice = gym.vector.SyncVectorEnv([_maker(TASKS[0], None, True)] * 2)
+    with pytest.raises(ConfigError, match="without ADRSafetyWrapper"):
+        ADRVectorSafetyWrapper(twice)
+    with pytest.raises(ConfigError, match="without ADRSafetyWrapper"):
+        ADRVecEnvWrapper(DummyVecEnv([_maker(TASKS[0], None, True)] * 2))
     plain = gym.vector.SyncVectorEnv([lambda: gym.make("Pendulum-v1")] * 2)
     with pytest.raises(ModelError, match="dynamics, constraints, state, t"):
         ADRVectorSafetyWrapper(plain)
