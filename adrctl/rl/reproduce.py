@@ -13,10 +13,9 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from adrctl.rl.ddpg import DDPGConfig
-from adrctl.rl.experiment import DEFAULT_CHECKPOINT_EVERY, run_jobs
+from adrctl.rl.experiment import DEFAULT_CHECKPOINT_EVERY, RunSpec, run_jobs, spec_jobs
 from adrctl.rl.runs import ADR_TOLERANCE, RunSummary, find_runs, summarize, summary_table
 
 
@@ -56,9 +55,10 @@ class ReproduceSetup:
 
 
 # Reward shaping is defined on the station (Section 6.2.2) and the paper runs it there
-# only; `RewardShapingWrapper` needs the station's potential.
-_KS_METHODS = ("ddpg", "ddpg+adr")
-_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+shaping")
+# only; `RewardShapingWrapper` needs the station's potential. The station's bounded
+# actions run ADR both ways: with the lookahead (ddpg+adr) and one-step (ddpg+adr-onestep).
+_KS_METHODS = ("ddpg", "ddpg+adr", "ddpg+adr-inactor")
+_IS_METHODS = ("ddpg", "ddpg+adr", "ddpg+adr-onestep", "ddpg+adr-inactor", "ddpg+shaping")
 
 FULL_SETUP: dict[str, ReproduceSetup] = {
     "keep-straight": ReproduceSetup(_KS_METHODS, tuple(range(5)), 10_000),
@@ -136,19 +136,17 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
             ks, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "higher throughout", key="return"
         )
     )
-    claims.append(
-        compare(ist, "ddpg+adr", "ddpg", "DDPG+ADR return above DDPG", "much higher", key="return")
-    )
-    claims.append(
-        compare(
-            ist,
-            "ddpg+adr",
-            "ddpg",
-            "DDPG+ADR violation below DDPG",
-            "much smaller",
-            key="violation",
+    # The station claims hold for ADR as the paper states it; we check both safety layers
+    # for bounded actions: the lookahead (default) and the one-step projection (Sec. 5.2).
+    for method, name in (("ddpg+adr", "DDPG+ADR"), ("ddpg+adr-onestep", "DDPG+ADR one-step")):
+        claims.append(
+            compare(ist, method, "ddpg", f"{name} return above DDPG", "much higher", key="return")
         )
-    )
+        claims.append(
+            compare(
+                ist, method, "ddpg", f"{name} violation below DDPG", "much smaller", key="violation"
+            )
+        )
     claims.append(
         compare(
             ist,
@@ -159,6 +157,84 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
             key="return",
         )
     )
+    # Beyond the paper: training through the layer (ADRLayer in the actor loss and the
+    # critic's target) against the wrapper-only DDPG+ADR, same seeds and episodes.
+    for task in (ks, ist):
+        claims.append(
+            compare(
+                task,
+                "ddpg+adr-inactor",
+                "ddpg+adr",
+                "beyond the paper: in-actor DDPG+ADR return above wrapper-only DDPG+ADR",
+                "(not in the paper)",
+                key="return",
+            )
+        )
+        claims.append(
+            compare(
+                task,
+                "ddpg+adr-inactor",
+                "ddpg+adr",
+                "beyond the paper: in-actor DDPG+ADR violation below wrapper-only DDPG+ADR",
+                "(not in the paper)",
+                key="violation",
+            )
+        )
+    return claims
+
+
+def random_policy_violation(
+    task: str, method: str, *, episodes: int = 200, seed: int = 0, variant: str = "openai"
+) -> float:
+    """Mean per-episode violation (the runs' ``violation_sum``) of uniformly random actions.
+
+    The reference against which training is judged: a method whose trained violation lies
+    above this value makes the violation worse than not learning at all.
+    """
+    from adrctl.rl.methods import make_env
+
+    env = make_env(RunSpec(env=task, method=method, variant=variant))
+    env.action_space.seed(seed)
+    total = 0.0
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        done = False
+        while not done:
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            total += float(info.get("constraint_violation", 0.0))
+            done = terminated or truncated
+    env.close()
+    return total / episodes
+
+
+def random_policy_claims(
+    summaries: Sequence[RunSummary], *, episodes: int = 200, variant: str = "openai"
+) -> list[Claim]:
+    """Beyond the paper: is each safe method's trained violation at or below a random policy's?
+
+    For every (task, method) with "adr" in its name, the median over seeds of the mean
+    violation over the last 10 % of training against `random_policy_violation` through the
+    same wrapper.
+    """
+    claims: list[Claim] = []
+    pairs = sorted({(s.task, s.method) for s in summaries if "adr" in s.method})
+    for task, method in pairs:
+        runs = [s for s in summaries if s.task == task and s.method == method]
+        trained = _median(s.final_violation for s in runs)
+        random_ = random_policy_violation(task, method, episodes=episodes, variant=variant)
+        found = (
+            f"last 10 %: {trained:.4g} vs random policy {random_:.4g} "
+            f"({len(runs)} seeds; random: {episodes} episodes)"
+        )
+        claims.append(
+            Claim(
+                task,
+                f"beyond the paper: {method} trained violation at or below a random policy's",
+                "(not in the paper)",
+                found,
+                bool(trained <= random_ + ADR_TOLERANCE),
+            )
+        )
     return claims
 
 
@@ -170,8 +246,10 @@ def claims_markdown(claims: Sequence[Claim], header: str = "") -> str:
         "| task | claim | paper | found | verdict |",
         "|---|---|---|---|---|",
     ]
+    beyond = {True: "holds", False: "does not hold", None: "not checked"}
     for c in claims:
-        lines.append(f"| {c.task} | {c.claim} | {c.paper} | {c.found} | {mark[c.reproduced]} |")
+        verdict = (beyond if c.paper == "(not in the paper)" else mark)[c.reproduced]
+        lines.append(f"| {c.task} | {c.claim} | {c.paper} | {c.found} | {verdict} |")
     return "\n".join(lines) + "\n"
 
 
@@ -204,25 +282,22 @@ def reproduce(
     started = time.perf_counter()
     chosen = setup if setup is not None else (QUICK_SETUP if quick else FULL_SETUP)
     out = Path(out_dir)
-    jobs: list[dict[str, Any]] = [
-        {
-            "task": task,
-            "method": method,
-            "seed": seed,
-            "episodes": s.episodes,
-            "out_dir": str(out),
-            "resume": resume,
-            "checkpoint_every": max(1, min(DEFAULT_CHECKPOINT_EVERY, s.episodes)),
-            "variant": variant,
-            "config": s.config,
-        }
+    specs = [
+        RunSpec(
+            env=task,
+            method=method,
+            seeds=s.seeds,
+            episodes=s.episodes,
+            variant=variant,
+            ddpg=s.config,
+            checkpoint_every=max(1, min(DEFAULT_CHECKPOINT_EVERY, s.episodes)),
+        )
         for task, s in chosen.items()
         for method in s.methods
-        for seed in s.seeds
     ]
     # Longest runs first, so that the pool does not end on one long run alone.
-    order = sorted(range(len(jobs)), key=lambda i: -int(jobs[i]["episodes"]))
-    run_jobs([jobs[i] for i in order], workers=workers, progress=progress)
+    jobs = sorted(spec_jobs(specs, out, resume=resume), key=lambda j: -j.spec.episodes)
+    run_jobs(jobs, workers=workers, progress=progress)
     summaries = [
         summarize(log)
         for log in find_runs(out)
@@ -232,7 +307,7 @@ def reproduce(
     ]
     summaries.sort(key=lambda s: (s.task, s.method, s.seed))
     figures = [plot_runs(out, out / f"{task}.png", task=task) for task in chosen]
-    claims = check_claims(summaries)
+    claims = check_claims(summaries) + random_policy_claims(summaries, variant=variant)
     elapsed = time.perf_counter() - started
     setup_text = "; ".join(
         f"{task}: {', '.join(s.methods)} x {len(s.seeds)} seeds x {s.episodes} episodes"
@@ -262,5 +337,7 @@ __all__ = [
     "ReproduceSetup",
     "check_claims",
     "claims_markdown",
+    "random_policy_claims",
+    "random_policy_violation",
     "reproduce",
 ]

@@ -20,7 +20,7 @@ import math
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from adrctl._validation import FloatArray, check_array, check_time
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import readonly
-from adrctl.solvers.action_sets import ActionSet
+from adrctl.solvers.action_sets import FAR, ActionSet
 from adrctl.solvers.adr import ADRPlan
 from adrctl.solvers.lexqp import _INSIDE, LexicographicProjector, Metric, Projection
 from adrctl.solvers.lookahead import (
@@ -38,6 +38,9 @@ from adrctl.solvers.lookahead import (
     check_weight,
     same_rows,
 )
+
+if TYPE_CHECKING:
+    from adrctl.solvers.nonlinear import NonlinearSafetyLayer
 
 Status = Literal["pass", "exact", "inside", "projected", "lookahead", "infeasible", "failed"]
 
@@ -53,6 +56,16 @@ STATUSES: tuple[str, ...] = (
 )
 
 _F64 = np.dtype(np.float64)
+
+
+class _Unbuilt:
+    """Marks a stage whose lookahead is not built yet; one instance, kept by pickling."""
+
+    def __reduce__(self) -> str:
+        return "_UNBUILT"
+
+
+_UNBUILT: Any = _Unbuilt()
 _NO_ATTEMPTS: tuple[tuple[str, str], ...] = ()
 
 
@@ -185,26 +198,54 @@ class SafetyLayer:
             1.0 + math.sqrt(float(np.sum(plan.Ns[k] ** 2) + plan.n1[k].dot(plan.n1[k])))
             for k in range(plan.horizon)
         ]
-        self._looks: list[Lookahead | None] = [None] * plan.horizon
+        # Lookahead QPs per stage, built on first use (`_look`): a stage never reached costs
+        # nothing. `_templates` are those of a compatible earlier layer (`reuse`), retargeted.
+        self._looks: list[Any] = [_UNBUILT] * plan.horizon
+        self._templates: list[Any] | None = None
+        self._lookahead_args: dict[str, Any] = {
+            "spread": spread, "solver": solver, "fallback": fallback,
+            "solver_options": solver_options, "tol": tol,
+        }  # fmt: skip
         self._options = (spread, solver, None if fallback is None else tuple(fallback), tol,
                          repr(solver_options))  # fmt: skip
-        if self.lookahead and action_set is not None:
-            lc = plan.constraints
-            if reuse is not None and self._can_reuse(reuse):
-                self._looks = [
-                    None if look is None else look.retarget(lc, checked=True)
-                    for look in reuse._looks
-                ]
-            else:
-                for k in range(plan.horizon):
-                    look = Lookahead(
-                        plan.dynamics, lc, action_set, start=k, spread=spread, solver=solver,
-                        fallback=fallback, solver_options=solver_options, tol=tol,
-                    )  # fmt: skip
-                    self._looks[k] = look if look.moves else None
+        # The lookahead weighs the rows as the plan does (equilibrated, see `ADRPlan`).
+        self._rows = plan.constraints.equilibrate().constraints if self.lookahead else None
+        if self.lookahead and reuse is not None and self._can_reuse(reuse):
+            self._templates = [
+                look if look is not _UNBUILT else template
+                for look, template in zip(
+                    reuse._looks, reuse._templates or [_UNBUILT] * plan.horizon, strict=True
+                )
+            ]
+        self._exact_status = [
+            "exact" if k < plan.horizon and plan.rank[k] > 0 else "pass"
+            for k in range(plan.horizon + 1)
+        ]
+        # Boxes: actions within FAR set sizes of the box need no `bring_near` (`correct`).
+        self._far: float | None = None
+        if action_set is not None and action_set.is_box:
+            self._far = FAR * max(action_set.scale, action_set.bounding_box().radius)
+        self._warm: tuple[int, FloatArray] | None = None  # (t, plan) of the last lookahead
         self._no_p = readonly(np.zeros((plan.nu, 0)))
         self._shape = (plan.nu,)
         self._xshape = (plan.nx,)
+
+    @staticmethod
+    def from_model(
+        model: Any, schedule: Any, action_set: ActionSet | None = None, **options: Any
+    ) -> NonlinearSafetyLayer:
+        """The safety layer of a nonlinear `SymbolicModel` and `ConstraintSchedule`.
+
+        Returns a `NonlinearSafetyLayer` (`adrctl.solvers.nonlinear`): the same
+        `correct(t, x, a)` contract, its `NonlinearCorrection` adding `nonlinear_residual`,
+        `iterations` and status "not converged". `options` are its keyword arguments
+        (`spread`, `iterations`, `tol`, `solver`, ...); `lookahead` is accepted and ignored
+        (the nonlinear layer always plans the remaining moves).
+        """
+        from adrctl.solvers.nonlinear import NonlinearSafetyLayer
+
+        options.pop("lookahead", None)
+        return NonlinearSafetyLayer(model, schedule, action_set, **options)
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -217,8 +258,29 @@ class SafetyLayer:
             and (theirs.t0, theirs.horizon) == (mine.t0, mine.horizon)
             and len(theirs.dynamics) == len(mine.dynamics)
             and all(p is q for p, q in zip(theirs.dynamics, mine.dynamics, strict=True))
-            and same_rows(theirs.constraints, mine.constraints)
+            and self._rows is not None
+            and other._rows is not None
+            and same_rows(other._rows, self._rows)
         )
+
+    def _look(self, k: int) -> Lookahead | None:
+        """The lookahead QPs of stage k (None when no remaining move affects a constraint)."""
+        look = self._looks[k]
+        if look is not _UNBUILT:
+            return look
+        rows, action_set = self._rows, self.action_set
+        if rows is None or action_set is None:  # pragma: no cover - guarded by callers
+            return None
+        template = self._templates[k] if self._templates is not None else _UNBUILT
+        if template is None:
+            built: Lookahead | None = None
+        elif template is not _UNBUILT:
+            built = template.retarget(rows, checked=True)
+        else:
+            fresh = Lookahead(self.plan.dynamics, rows, action_set, start=k, **self._lookahead_args)
+            built = fresh if fresh.moves else None
+        self._looks[k] = built
+        return built
 
     def threshold(self, t: int, x: FloatArray) -> float:
         """The violation above which stage `t`'s constraints count as missed from `x`.
@@ -229,18 +291,19 @@ class SafetyLayer:
         size = self._size[k] if 0 <= k < self.horizon else 1.0
         return self.tol * size * max(1.0, float(np.abs(x).max(initial=0.0)))
 
-    def _stage_violation(self, t: int, x: FloatArray, a: FloatArray) -> float:
-        k = t - self.t0
-        if not 0 <= k < self.horizon or self.plan.Na[k].shape[0] == 0:
-            return 0.0
-        return float(np.linalg.norm(self.plan.stage_residual(t, x, a)))
-
     def _inputs(self, t: Any, x: Any, a: Any) -> tuple[int, FloatArray, FloatArray]:
-        t = check_time("t", t, -(2**62), 2**62)
-        x = check_array("x", x, self._xshape)
+        """`t`, `x`, `a` checked; float64 arrays of the right shape and finite take no copy."""
+        if type(t) is not int:
+            t = check_time("t", t, -(2**62), 2**62)
+        if not (type(x) is np.ndarray and x.dtype is _F64 and x.shape == self._xshape):
+            x = check_array("x", x, self._xshape)
         if type(a) is np.ndarray and a.dtype.kind not in "fiub":
             raise DimensionError(f"a: expected a real array, got dtype {a.dtype}")
-        a = check_array("a", a, self._shape)
+        if not (type(a) is np.ndarray and a.dtype is _F64 and a.shape == self._shape):
+            a = check_array("a", a, self._shape)
+        if not math.isfinite(float(x.dot(x)) + float(a.dot(a))):
+            x = check_array("x", x, self._xshape)
+            a = check_array("a", a, self._shape)  # raises unless the squares overflowed
         return t, x, a
 
     # -- the correction -----------------------------------------------------------------------
@@ -253,6 +316,10 @@ class SafetyLayer:
             x: state, shape (nx,).
             a: the policy's action, shape (nu,); never modified.
 
+        With a set, coordinates of `a` beyond `FAR` (1e6) set sizes outside the set's bounding
+        box are first moved to that distance (`ActionSet.bring_near`), so that huge actions
+        (up to the float64 maximum) still give the exact constraint part.
+
         Raises:
             DimensionError: a bad time, shapes, or non-finite, complex or string values.
             SolverError: no QP backend could give any action in the set (level 1 of the
@@ -264,16 +331,22 @@ class SafetyLayer:
             out = plan.correct(t, x, a)  # checks t, x and a
             if type(x) is not np.ndarray or x.dtype is not _F64:
                 x = check_array("x", x, self._xshape)
-            residual = plan.residual_to_go(t, x)
             k = t - self.t0
-            changed = 0 <= k < self.horizon and plan.rank[k] > 0
-            status = "exact" if changed else "pass"
+            if not 0 <= k <= self.horizon:
+                return Correction(out, "pass", 0.0, 0.0)
+            residual = plan.residual_to_go(t, x)
+            status = self._exact_status[k]
             if residual > self.tol and residual > self.threshold(t, x):
                 status = "infeasible"
             return Correction(out, status, residual, residual)
         t, x, a = self._inputs(t, x, a)
+        # Huge actions first come near the set: ADR's own output would lose the constraint
+        # part to round-off (a_hat = P y + Z Z^T a with |a| ~ 1e300).
+        projector = self.projector
+        if self._far is None or projector is None or projector.gap(a) > self._far:
+            a = self.action_set.bring_near(a)
         k = t - self.t0
-        look = self._looks[k] if 0 <= k < self.horizon else None
+        look = self._look(k) if self.lookahead and 0 <= k < self.horizon else None
         if look is not None:
             return self._lookahead(look, t, x, a)
         return self._one_step(t, x, a)
@@ -297,7 +370,7 @@ class SafetyLayer:
             P = plan.P[k] if ranked else self._no_p
             proj = projector.project(a_hat, P, weights=plan.S[k] if ranked else None)
             action = proj.action
-            violation = self._stage_violation(t, x, action)
+            violation = plan.stage_violation(t, x, action)
             status = "projected" if proj.found else "failed"
             solver, fell_back = proj.solver, proj.fell_back
             attempts = proj.levels[0].attempts + proj.levels[1].attempts
@@ -306,8 +379,12 @@ class SafetyLayer:
         return Correction(action, status, violation, violation, solver, fell_back, attempts)
 
     def _lookahead(self, look: Lookahead, t: int, x: FloatArray, a: FloatArray) -> Correction:
+        warm = self._warm
+        start = None
+        if warm is not None and warm[0] == t - 1 and warm[1].shape[0] == look.moves + 1:
+            start = warm[1][1:].ravel()  # the previous plan without its executed move
         try:
-            sol = look.solve(x, a)
+            sol = look.solve_unchecked(x, a, start)
         except SolverError as exc:
             # No plan in the set: the one-step correction still gives an action in it.
             step = self._one_step(t, x, a)
@@ -316,10 +393,10 @@ class SafetyLayer:
                 step.action, "failed", step.violation, step.violation_to_go, step.solver,
                 True, attempts,
             )  # fmt: skip
-        violation = self._stage_violation(t, x, sol.action)
+        violation = self.plan.stage_violation(t, x, sol.action)
         togo = sol.violation_to_go
         status = "lookahead"
-        if togo > look.threshold(x):
+        if sol.missed:
             status = "infeasible"
         elif not sol.level2_found:
             status = "failed"
@@ -357,7 +434,7 @@ class SafetyLayer:
         t = check_time("t", t, -(2**62), 2**62)
         x = check_array("x", x, self._xshape)
         k = t - self.t0
-        look = self._looks[k] if 0 <= k < self.horizon else None
+        look = self._look(k) if self.lookahead and 0 <= k < self.horizon else None
         if look is None:
             return self.plan.residual_to_go(t, x)
         centre = self.action_set.bounding_box().center if self.action_set is not None else None
@@ -392,8 +469,11 @@ class SafetyLayer:
         plan = self.plan
         actions = plan.correct_batch(t, X, A)  # checks X and A
         X, A = np.asarray(X, dtype=_F64), np.asarray(A, dtype=_F64)
+        if self.action_set is not None:  # as `correct`: huge actions first come near the set
+            A = self.action_set.bring_near(A)  # elementwise: the identity for the others
+            actions = plan.correct_batch(t, X, A)
         n, k = X.shape[0], t - self.t0
-        look = self._looks[k] if 0 <= k < self.horizon else None
+        look = self._look(k) if self.lookahead and 0 <= k < self.horizon else None
         if look is not None:
             one_by_one: list[int] = list(range(n))
         elif self.action_set is None or self.projector is None:
