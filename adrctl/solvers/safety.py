@@ -467,10 +467,12 @@ class SafetyLayer:
         if type(t) is not int:
             t = check_time("t", t, -(2**62), 2**62)
         plan = self.plan
-        actions = plan.correct_batch(t, X, A)  # checks X and A
-        X, A = np.asarray(X, dtype=_F64), np.asarray(A, dtype=_F64)
-        if self.action_set is not None:  # as `correct`: huge actions first come near the set
-            A = self.action_set.bring_near(A)  # elementwise: the identity for the others
+        if self.action_set is None:
+            actions = plan.correct_batch(t, X, A)  # checks X and A
+            X, A = np.asarray(X, dtype=_F64), np.asarray(A, dtype=_F64)
+        else:  # as `correct`: huge actions first come near the set (elementwise, else identity)
+            X = check_array("X", X, (None, self.nx))
+            A = self.action_set.bring_near(check_array("A", A, (X.shape[0], self.nu)))
             actions = plan.correct_batch(t, X, A)
         n, k = X.shape[0], t - self.t0
         look = self._look(k) if self.lookahead and 0 <= k < self.horizon else None

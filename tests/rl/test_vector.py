@@ -279,6 +279,7 @@ def test_sb3_wrapper_executes_the_single_wrappers_actions_env_by_env(env_id, bou
 # ------------------------------------------------------------------ SafetyLayer.correct_rows
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # the 1e300 row
 @pytest.mark.parametrize("lookahead", [True, False], ids=["lookahead", "one-step"])
 @pytest.mark.parametrize("bounded", [True, False], ids=["bounded", "unbounded"])
 @pytest.mark.parametrize("env_id", TASKS)
@@ -294,6 +295,8 @@ def test_correct_rows_is_correct_row_by_row(env_id, bounded, lookahead):
         X[0] *= 1e3  # far from any feasible state: "infeasible" where constraints bite
         A = rng.uniform(-0.5, 1.5, (6, 5))
         A[1] = 0.5  # inside the box
+        if bounded:  # huge actions come near the box first, as in `correct`
+            A[2] = [1e300, -1e300, 0.5, 2e6, -1e8]
         got = layer.correct_rows(t, X, A)
         for i in range(6):
             want = layer.correct(t, X[i], A[i])
