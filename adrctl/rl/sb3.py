@@ -53,8 +53,8 @@ class ADRVecEnvWrapper(VecEnvWrapper):
 
     Args:
         venv: the SB3 `VecEnv`, with no action-transforming wrapper below this one.
-        lookahead, spread, solver, on_failure, bounded, rtol, tol, fallback, solver_options:
-            as `ADRSafetyWrapper`.
+        lookahead, spread, solver, on_failure, bounded, rtol, tol, fallback, solver_options,
+            warn_on_miss: as `ADRSafetyWrapper`.
 
     Attributes:
         safety: the `VectorSafety` engine (its `layers`, `safety_seconds`, ...).
@@ -72,7 +72,7 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         venv: VecEnv,
         *,
         lookahead: bool = True,
-        spread: float = 0.0,
+        spread: float | None = None,
         solver: str = "daqp",
         on_failure: Literal["raise", "unbounded"] = "raise",
         bounded: bool | None = None,
@@ -80,6 +80,7 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         tol: float = 1e-9,
         fallback: Sequence[str] | None = None,
         solver_options: Mapping[str, Mapping[str, Any]] | None = None,
+        warn_on_miss: bool = True,
     ) -> None:
         if not isinstance(venv, VecEnv):
             raise ModelError(f"venv: expected an SB3 VecEnv, got {type(venv).__name__}")
@@ -94,7 +95,7 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         self.safety = VectorSafety(
             venv.num_envs, venv.action_space, read, lookahead=lookahead, spread=spread,
             solver=solver, on_failure=on_failure, bounded=bounded, rtol=rtol, tol=tol,
-            fallback=fallback, solver_options=solver_options,
+            fallback=fallback, solver_options=solver_options, warn_on_miss=warn_on_miss,
         )  # fmt: skip
         self._correction: VectorCorrection | None = None
 

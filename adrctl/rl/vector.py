@@ -121,8 +121,8 @@ class VectorSafety:
         num_envs: number of envs N.
         action_space: the sub-envs' (single) action space, a 1-D `Box`.
         read: reads an attribute of the sub-envs' `unwrapped` objects (see `Reader`).
-        lookahead, spread, solver, on_failure, bounded, rtol, tol, fallback, solver_options:
-            as `ADRSafetyWrapper` (every option is checked here).
+        lookahead, spread, solver, on_failure, bounded, rtol, tol, fallback, solver_options,
+            warn_on_miss: as `ADRSafetyWrapper` (every option is checked here).
 
     Attributes:
         layers: the current `SafetyLayer` per env (None before the first reset); equal
@@ -141,7 +141,7 @@ class VectorSafety:
         read: Reader,
         *,
         lookahead: bool = True,
-        spread: float = 0.0,
+        spread: float | None = None,
         solver: str = "daqp",
         on_failure: Literal["raise", "unbounded"] = "raise",
         bounded: bool | None = None,
@@ -149,7 +149,11 @@ class VectorSafety:
         tol: float = 1e-9,
         fallback: Sequence[str] | None = None,
         solver_options: Mapping[str, Mapping[str, Any]] | None = None,
+        warn_on_miss: bool = True,
     ) -> None:
+        if not isinstance(warn_on_miss, (bool, np.bool_)):
+            raise ConfigError(f"warn_on_miss: expected True or False, got {warn_on_miss!r}")
+        self.warn_on_miss = bool(warn_on_miss)
         if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
             raise ModelError(f"env: expected a 1-D Box action space per env, got {action_space}")
         if on_failure not in ("raise", "unbounded"):
@@ -168,7 +172,8 @@ class VectorSafety:
             raise ConfigError(f"bounded: True, but the action space {action_space} has no bound")
         self.action_set: Box | None = Box(low, high) if self.bounded else None
         self._options: dict[str, Any] = {
-            "lookahead": lookahead, "spread": spread, "solver": solver, "rtol": rtol,
+            "lookahead": lookahead, "spread": 0.0 if spread is None else spread,
+            "solver": solver, "rtol": rtol,
             "tol": tol, "fallback": fallback,
         }  # fmt: skip
         if solver_options is not None:
@@ -178,13 +183,15 @@ class VectorSafety:
         except AttributeError as exc:
             raise ModelError(
                 f"env: expected every sub-env's unwrapped env to provide {', '.join(_REQUIRED)} "
-                f"(the model-based safety layer reads them): {exc}"
+                f"(the model-based safety layer reads them; the vector wrappers take linear "
+                f"models, for `model`/`schedule` envs put an ADRSafetyWrapper in each env): {exc}"
             ) from exc
         if "dynamics" in names or "constraints" in names:
             missing = [n for n in names if n in ("dynamics", "constraints")]
             raise ModelError(
                 f"env: expected every sub-env's unwrapped env to provide {', '.join(_REQUIRED)};"
-                f" {', '.join(missing)} missing or None"
+                f" {', '.join(missing)} missing or None (the vector wrappers take linear "
+                "models; for `model`/`schedule` envs put an ADRSafetyWrapper in each env)"
             )
         try:
             read("constraints_version", None)
@@ -409,7 +416,7 @@ class VectorSafety:
         self, batch: BatchCorrection, group: NDArray[np.intp], layer: SafetyLayer, t: int
     ) -> None:
         """Warn for the rows of `group` whose constraints will be missed (once per episode)."""
-        if "infeasible" in batch.status or "failed" in batch.status:
+        if self.warn_on_miss and ("infeasible" in batch.status or "failed" in batch.status):
             for j, s in enumerate(batch.status):
                 i = int(group[j])
                 if s in ("infeasible", "failed") and not self._warned[i]:
@@ -564,8 +571,8 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         env: a gymnasium `VectorEnv` (`SyncVectorEnv`, `AsyncVectorEnv`, ...) in the
             `NEXT_STEP` (default) or `DISABLED` autoreset mode, without an action wrapper
             below this one.
-        lookahead, spread, solver, on_failure, bounded, rtol, tol, fallback, solver_options:
-            as `ADRSafetyWrapper`.
+        lookahead, spread, solver, on_failure, bounded, rtol, tol, fallback, solver_options,
+            warn_on_miss: as `ADRSafetyWrapper`.
 
     Attributes:
         safety: the `VectorSafety` engine (its `layers`, `safety_seconds`, ...).
@@ -583,7 +590,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         env: gym.vector.VectorEnv[Any, Any, Any],
         *,
         lookahead: bool = True,
-        spread: float = 0.0,
+        spread: float | None = None,
         solver: str = "daqp",
         on_failure: Literal["raise", "unbounded"] = "raise",
         bounded: bool | None = None,
@@ -591,6 +598,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         tol: float = 1e-9,
         fallback: Sequence[str] | None = None,
         solver_options: Mapping[str, Mapping[str, Any]] | None = None,
+        warn_on_miss: bool = True,
     ) -> None:
         if not isinstance(env, gym.vector.VectorEnv):
             raise ModelError(f"env: expected a gymnasium VectorEnv, got {type(env).__name__}")
@@ -621,7 +629,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         self.safety = VectorSafety(
             env.num_envs, env.single_action_space, read, lookahead=lookahead, spread=spread,
             solver=solver, on_failure=on_failure, bounded=bounded, rtol=rtol, tol=tol,
-            fallback=fallback, solver_options=solver_options,
+            fallback=fallback, solver_options=solver_options, warn_on_miss=warn_on_miss,
         )  # fmt: skip
         self._autoreset = np.zeros(env.num_envs, dtype=bool)
         self._any_autoreset = False

@@ -223,6 +223,16 @@ def test_missed_constraints_warn_once_per_episode_and_env():
     missed = [w for w in caught if issubclass(w.category, ConstraintMissWarning)]
     assert len(missed) == 2
     assert {"env 0" in str(w.message) for w in missed} == {True, False}
+    quiet = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(TASKS[1], (0.0, 0.01), False) for _ in range(2)]),
+        warn_on_miss=False,
+    )
+    quiet.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConstraintMissWarning)
+        for _ in range(12):
+            _, _, _, _, info = quiet.step(np.zeros((2, 5), np.float32))
+    assert "infeasible" in set(info["safety_status"])  # reported, not warned
 
 
 # ------------------------------------------------------------------ SB3 VecEnvs
@@ -359,6 +369,8 @@ def test_bad_vector_envs_and_options_raise_typed_errors():
         ADRVectorSafetyWrapper(sync, on_failure="ignore")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="spread"):
         ADRVectorSafetyWrapper(sync, spread=-1.0)
+    with pytest.raises(ConfigError, match="warn_on_miss"):
+        ADRVectorSafetyWrapper(sync, warn_on_miss="no")  # type: ignore[arg-type]
     venv = ADRVectorSafetyWrapper(sync)
     with pytest.raises(ResetNeededError, match="reset"):
         venv.step(np.zeros((2, 5), np.float32))
