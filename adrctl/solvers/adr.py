@@ -114,17 +114,22 @@ def _fro(arr: FloatArray) -> float:
     return math.sqrt(float(flat.dot(flat)))
 
 
-def _compress(Hh: FloatArray, scale_x: float, scale_c: float, rtol: float) -> FloatArray:
+def _compress(
+    Hh: FloatArray, scale_x: float, scale_c: float, rtol: float, keep: list[Any] | None = None
+) -> FloatArray:
     """Compress `Hh = [H h]` to at most nx state rows and one constant row, keeping `||H x + h||`.
 
     With `H = U diag(s) V^T`, the rows `diag(s) V^T x + U^T h` for `s > rtol * scale_x` keep
     the state-dependent part; the rest of `U^T h` folds into one row `[0 ... 0, c0]`, the
     violation no state can remove (nonzero only for infeasible stacks). Its zero coefficients
     are exact, so round-off there can never grow into a spurious action coupling upstream.
-    Returns the compressed `[H h]`.
+    Returns the compressed `[H h]`; appends `(U, q, c0 kept)` to `keep` (None for no rows),
+    what `ADRPlan.retarget` needs to compress new offsets alike.
     """
     nx = Hh.shape[1] - 1
     if Hh.shape[0] == 0:
+        if keep is not None:
+            keep.append(None)
         return np.zeros((0, nx + 1))
     U, s, Vt = np.linalg.svd(Hh[:, :nx], full_matrices=True)
     q = int(np.count_nonzero(s > max(rtol * max(scale_x, float(s[0]) if s.size else 0.0), _TINY)))
@@ -136,6 +141,8 @@ def _compress(Hh: FloatArray, scale_x: float, scale_c: float, rtol: float) -> Fl
     out[:q, nx] = proj[:q]
     if keep_c0:
         out[q, nx] = c0
+    if keep is not None:
+        keep.append((_frozen(U), q, bool(keep_c0), rtol))
     return out
 
 
@@ -219,11 +226,23 @@ class ADRPlan:
         no_s = _frozen(np.zeros(0))
         # Rank decisions and compression run on equilibrated rows (see module doc); `rollout`
         # and `self.constraints` keep the rows as given.
-        lc = constraints.equilibrate().constraints
+        equilibrated = constraints.equilibrate()
+        lc = equilibrated.constraints
+        self._weights: list[FloatArray] | None = (
+            None if equilibrated.identity else equilibrated.weights
+        )
+        # For `retarget` (the offsets only): per stage k the left singular vectors U_perp of
+        # the rows the action cannot remove (None at rank 0: all rows), the compression's
+        # (U, q, c0 kept) (None for no rows), the norms of the stage's matrices; index T is
+        # the terminal stage's compression.
+        self._perp: list[FloatArray | None] = [None] * T
+        squeeze: list[Any] = []
+        self._norms: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)] * T
         # Rows are kept augmented: [H h] acts on [x; 1], a stage block [Ga Gs g1] on [a; x; 1].
         Hh = np.hstack([lc.GsT, lc.g1T[:, None]])
         scale_x = _fro(lc.GsT)  # size of the state coefficients before projection
-        Hh = _compress(Hh, scale_x, _fro(Hh), self.rtol)
+        self._norm_GsT = scale_x
+        Hh = _compress(Hh, scale_x, _fro(Hh), self.rtol, squeeze)
         rel_next = self.rtol  # relative round-off level of H_{t+1} against scale_x
         self.H[T], self.h[T] = _frozen(Hh[:, :nx]), _frozen(Hh[:, nx])
         dyn: dict[int, tuple[FloatArray, float, float, float]] = {}
@@ -252,6 +271,7 @@ class ADRPlan:
             scale_HFa = max(norm_H, scale_x) * norm_Fa
             scale_x = max(norm_Gs, norm_H * norm_Fs)
             scale_c = max(math.hypot(norm_Gs, norm_g1), norm_Hh * norm_phi)
+            self._norms[k] = (norm_Gs, norm_H, norm_phi)
             r = 0
             if stacked.shape[0]:
                 Ufull, sig, Vt = np.linalg.svd(Na, full_matrices=True)
@@ -275,18 +295,85 @@ class ADRPlan:
                 self._KT[k] = _frozen(np.ascontiguousarray(W[:, nu:-1].T))
                 self.P[k], self.Z[k] = _frozen(P), _frozen(Z)
                 self.S[k], self.U[k] = _frozen(Sr.copy()), _frozen(np.ascontiguousarray(Ur))
-                B_perp = Ufull[:, r:].T @ B
+                perp = Ufull[:, r:]
+                self._perp[k] = _frozen(perp)
+                B_perp = perp.T @ B
                 # U_perp carries round-off of about eps * cond(Na P): rows below it are noise.
                 rel_next = max(self.rtol, _EPS * float(sig[0] / sig[r - 1]))
             self.rank[k] = r
             _frozen(stacked)
             self.Na[k], self.Ns[k], self.n1[k] = stacked[:, :nu], stacked[:, nu:-1], stacked[:, -1]
-            Hh = _frozen(_compress(B_perp, scale_x, scale_c, rel_next))
+            Hh = _frozen(_compress(B_perp, scale_x, scale_c, rel_next, squeeze))
             self.H[k], self.h[k] = Hh[:, :nx], Hh[:, nx]
+        self._squeeze: list[Any] = squeeze[::-1]  # index k: stage k, T: terminal
 
         self._xshape: tuple[int, ...] = (nx,)
         self._ashape: tuple[int, ...] = (nu,)
         self._one = _frozen(np.ones(1))
+
+    def retarget(self, constraints: LinearConstraints) -> ADRPlan:
+        """This plan for constraints that differ from its own only in the offsets `g1`, `g1T`.
+
+        Recomputes only the offset part of the backward pass (`h`, `n1` and the affine offset
+        `k` of each stage, a few mat-vecs per stage); the matrices (`Na`, `Ns`, `P`, `Z`, `S`,
+        `U`, `H`, `M`, `K`), the rank decisions and the equilibration weights (they depend on
+        the rows only) are this plan's, shared. The result equals
+        `ADRPlan(self.dynamics, constraints, rtol=self.rtol, t0=self.t0)` up to round-off
+        (mat-vecs instead of a matrix product). A fresh plan is built instead when the rows
+        `Gs`, `Ga`, `GsT` differ in value, or when the new offsets change whether a stage keeps
+        its constant row of contradicting constraints (see the module doc).
+
+        Raises:
+            DimensionError: `constraints` are not `LinearConstraints` of this plan's sizes.
+        """
+        if not isinstance(constraints, LinearConstraints):
+            raise DimensionError(
+                f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
+            )
+        T, nx = self.horizon, self.nx
+        sizes = (constraints.horizon, constraints.nx, constraints.nu)
+        if sizes != (T, nx, self.nu):
+            raise DimensionError(
+                f"constraints: expected horizon, nx, nu = {(T, nx, self.nu)} like the plan, "
+                f"got {sizes}"
+            )
+        if not _same_matrices(self.constraints, constraints):
+            return ADRPlan(self.dynamics, constraints, rtol=self.rtol, t0=self.t0)
+        w = self._weights
+        g1 = constraints.g1 if w is None else [w[k] * constraints.g1[k] for k in range(T)]
+        g1T = constraints.g1T if w is None else w[T] * constraints.g1T
+        h: list[FloatArray] = [np.empty(0)] * (T + 1)
+        n1: list[FloatArray] = [np.empty(0)] * T
+        W = list(self._W)
+        hk = _squeeze_offset(self._squeeze[T], g1T, math.hypot(self._norm_GsT, _fro(g1T)))
+        if hk is None:
+            return ADRPlan(self.dynamics, constraints, rtol=self.rtol, t0=self.t0)
+        h[T] = hk
+        for k in range(T - 1, -1, -1):
+            H_next, h_next, d = self.H[k + 1], h[k + 1], self.dynamics[k]
+            c = g1[k].shape[0]
+            n1k = np.empty(c + H_next.shape[0])
+            n1k[:c] = g1[k]
+            n1k[c:] = H_next.dot(d.f1)
+            n1k[c:] += h_next
+            n1[k] = _frozen(n1k)
+            norm_Gs, norm_H, norm_phi = self._norms[k]
+            norm_Hh = math.hypot(norm_H, _fro(h_next))
+            scale_c = max(math.hypot(norm_Gs, _fro(g1[k])), norm_Hh * norm_phi)
+            Wk, perp = self._W[k], self._perp[k]
+            if Wk is not None and perp is not None:
+                Wk = Wk.copy()
+                Wk[:, -1] = -(self.P[k] @ (self.U[k].T.dot(n1k) / self.S[k]))
+                W[k] = _frozen(Wk)
+                n1k = perp.T.dot(n1k)
+            hk = _squeeze_offset(self._squeeze[k], n1k, scale_c)
+            if hk is None:
+                return ADRPlan(self.dynamics, constraints, rtol=self.rtol, t0=self.t0)
+            h[k] = hk
+        plan = object.__new__(ADRPlan)
+        plan.__dict__.update(self.__dict__)
+        plan.constraints, plan.n1, plan.h, plan._W = constraints, n1, h, W
+        return plan
 
     # ------------------------------------------------------------------ hot path
 
@@ -526,6 +613,38 @@ class ADRPlan:
         r += self.Ns[k].dot(x)
         r += self.n1[k]
         return math.sqrt(r.dot(r))
+
+
+def _same_matrices(a: LinearConstraints, b: LinearConstraints) -> bool:
+    """Whether `a` and `b` have the same Gs, Ga and GsT (identical objects or equal values)."""
+    if (a.horizon, a.nx, a.nu) != (b.horizon, b.nx, b.nu):
+        return False
+    pairs = [*zip(a.Gs, b.Gs, strict=True), *zip(a.Ga, b.Ga, strict=True), (a.GsT, b.GsT)]
+    # Bytes, not values: a -0.0 against a 0.0 counts as different (then a fresh plan is built).
+    return all(
+        p is q or (p.shape == q.shape and p.dtype == q.dtype and p.tobytes() == q.tobytes())
+        for p, q in pairs
+    )
+
+
+def _squeeze_offset(data: Any, b: FloatArray, scale_c: float) -> FloatArray | None:
+    """The offsets `h` that `_compress` gives for new offsets `b` of the same rows.
+
+    `data` is what `_compress` recorded, `(U, q, c0 kept, rtol)` (None: no rows). None when
+    the constant row would be kept where it was not, or the reverse (a new structure).
+    """
+    if data is None:
+        return _frozen(np.zeros(0))
+    U, q, kept, rtol = data
+    proj = U.T.dot(b)
+    c0 = _fro(proj[q:])
+    if (c0 > max(rtol * scale_c, _TINY)) != kept:
+        return None
+    out = np.empty(q + 1) if kept else np.empty(q)
+    out[:q] = proj[:q]
+    if kept:
+        out[q] = c0
+    return _frozen(out)
 
 
 def _to_array(name: str, value: Any) -> FloatArray:

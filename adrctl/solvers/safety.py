@@ -171,7 +171,7 @@ class SafetyLayer:
         self.tol = check_positive("tol", tol)
         if metric not in ("paper", "residual"):
             raise ConfigError(f"metric: expected 'paper' or 'residual', got {metric!r}")
-        self.plan = ADRPlan(dynamics, constraints, rtol=rtol, t0=t0)
+        self.plan = _plan(dynamics, constraints, rtol, t0, None if reuse is None else reuse.plan)
         plan = self.plan
         if action_set is not None and action_set.nu != plan.nu:
             raise DimensionError(
@@ -498,6 +498,33 @@ class SafetyLayer:
             actions[i], statuses[i] = c.action, c.status
             violation[i], togo[i] = c.violation, c.violation_to_go
         return BatchCorrection(actions, tuple(statuses), violation, togo, singles)
+
+
+def _plan(
+    dynamics: LinearDynamics | Sequence[LinearDynamics],
+    constraints: LinearConstraints,
+    rtol: float,
+    t0: int,
+    reuse: ADRPlan | None,
+) -> ADRPlan:
+    """`ADRPlan(dynamics, constraints, rtol=rtol, t0=t0)`, retargeted from `reuse` if it can be.
+
+    `reuse.retarget` (new offsets only) when `reuse` has the same dynamics objects, `t0`,
+    `rtol` and horizon; it builds a fresh plan itself when the rows differ.
+    """
+    if reuse is not None and isinstance(constraints, LinearConstraints):
+        mine = (t0, rtol, constraints.horizon, constraints.nx, constraints.nu)
+        if (reuse.t0, reuse.rtol, reuse.horizon, reuse.nx, reuse.nu) == mine:
+            steps = (
+                [dynamics] * constraints.horizon
+                if isinstance(dynamics, LinearDynamics)
+                else list(dynamics)
+            )
+            if len(steps) == len(reuse.dynamics) and all(
+                p is q for p, q in zip(steps, reuse.dynamics, strict=True)
+            ):
+                return reuse.retarget(constraints)
+    return ADRPlan(dynamics, constraints, rtol=rtol, t0=t0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -656,3 +656,116 @@ def test_correct_batch_rejects_nan_actions_even_where_the_free_map_is_zero():
     assert plan.rank[0] == 1
     with pytest.raises(DimensionError, match="A: expected finite"):
         plan.correct_batch(0, np.zeros((3, 2)), np.full((3, 1), np.nan))
+
+
+# ---------------------------------------------------------------- retarget (new offsets only)
+
+
+def _shifted(lc, rng, scale):
+    """The rows of `lc` with new random offsets g1, g1T (same shapes)."""
+    return LinearConstraints(
+        lc.Gs,
+        lc.Ga,
+        [scale * rng.standard_normal(g.shape) for g in lc.g1],
+        lc.GsT,
+        scale * rng.standard_normal(lc.g1T.shape),
+        nx=lc.nx,
+        nu=lc.nu,
+    )
+
+
+def assert_plans_equal(got, fresh, tol=1e-12):
+    """Same ranks and matrices; offsets h, n1, k and corrections within `tol` relative."""
+    assert got.rank == fresh.rank
+    T = fresh.horizon
+    for k in range(T + 1):
+        size = 1.0 + np.linalg.norm(fresh.h[k]) + np.linalg.norm(fresh.H[k])
+        assert got.H[k].shape == fresh.H[k].shape
+        np.testing.assert_allclose(got.H[k], fresh.H[k], rtol=0, atol=tol * size)
+        np.testing.assert_allclose(got.h[k], fresh.h[k], rtol=0, atol=tol * size)
+    for k in range(T):
+        np.testing.assert_array_equal(got.P[k], fresh.P[k])
+        np.testing.assert_array_equal(got.Z[k], fresh.Z[k])
+        size = 1.0 + np.linalg.norm(fresh.n1[k]) + np.linalg.norm(fresh.Ns[k])
+        np.testing.assert_allclose(got.n1[k], fresh.n1[k], rtol=0, atol=tol * size)
+        mine, theirs = got.affine_map(fresh.t0 + k), fresh.affine_map(fresh.t0 + k)
+        size = 1.0 + np.linalg.norm(theirs.k) + np.linalg.norm(theirs.K)
+        np.testing.assert_allclose(mine.M, theirs.M, rtol=0, atol=tol * size)
+        np.testing.assert_allclose(mine.K, theirs.K, rtol=0, atol=tol * size)
+        np.testing.assert_allclose(mine.k, theirs.k, rtol=0, atol=tol * size)
+
+
+@SETTINGS
+@given(data=st.data(), scale=SCALES)
+def test_retarget_equals_a_fresh_plan_of_the_new_offsets(data, scale, linear_problems):
+    problem = data.draw(linear_problems(contradictory=st.booleans()))
+    rng = np.random.default_rng(data.draw(SEEDS))
+    t0 = data.draw(st.integers(0, 3))
+    plan = ADRPlan(problem.dynamics, problem.constraints, t0=t0)
+    # Feasible new offsets (constraints along another trajectory) and random (infeasible) ones.
+    us = rng.standard_normal(problem.us_ref.shape)
+    xs = [problem.x0 + rng.standard_normal(problem.nx)]
+    for k, d in enumerate(problem.steps):
+        xs.append(d.Fs @ xs[-1] + d.Fa @ us[k] + d.f1)
+    lc = problem.constraints
+    along = LinearConstraints(
+        lc.Gs,
+        lc.Ga,
+        [-(lc.Gs[k] @ xs[k] + lc.Ga[k] @ us[k]) for k in range(lc.horizon)],
+        lc.GsT,
+        -(lc.GsT @ xs[-1]),
+        nx=lc.nx,
+        nu=lc.nu,
+    )
+    for target in (along, _shifted(lc, rng, scale)):
+        got = plan.retarget(target)
+        fresh = ADRPlan(problem.dynamics, target, t0=t0)
+        assert got.constraints is target and got.t0 == t0
+        assert_plans_equal(got, fresh)
+        x = rng.standard_normal(problem.nx)
+        for k in range(lc.horizon):
+            a = rng.standard_normal(problem.nu)
+            want = fresh.correct(t0 + k, x, a)
+            np.testing.assert_allclose(
+                got.correct(t0 + k, x, a), want, rtol=0, atol=1e-11 * (1 + np.abs(want).max())
+            )
+        assert abs(got.infeasibility(x) - fresh.infeasibility(x)) <= 1e-11 * (
+            1 + fresh.infeasibility(x)
+        )
+    # The feasible retarget shares the plan's matrices (same rows, no new contradiction rows).
+    got = plan.retarget(along)
+    if [H.shape for H in got.H] == [H.shape for H in plan.H]:
+        assert all(p is q for p, q in zip(got.P, plan.P, strict=True))
+        assert all(p is q for p, q in zip(got.H, plan.H, strict=True))
+
+
+def test_retarget_of_other_rows_builds_a_fresh_plan_and_checks_sizes(problem_tools):
+    rng = np.random.default_rng(7)
+    d = problem_tools.random_dynamics(rng, 3, 2)
+    us_ref = rng.standard_normal((4, 2))
+    x0 = rng.standard_normal(3)
+    xs_ref = problem_tools.rollout_open_loop([d] * 4, x0, us_ref)
+    lc = problem_tools.constraints_along(rng, xs_ref, us_ref, kind="mixed", density=1.0, max_rows=1)
+    plan = ADRPlan(d, lc)
+    other = LinearConstraints(
+        [2.0 * g for g in lc.Gs], lc.Ga, lc.g1, lc.GsT, lc.g1T, nx=lc.nx, nu=lc.nu
+    )
+    assert_plans_equal(plan.retarget(other), ADRPlan(d, other), tol=0.0)
+    with pytest.raises(DimensionError, match="constraints"):
+        plan.retarget(LinearConstraints([], [], [], nx=3, nu=2))
+    with pytest.raises(DimensionError, match="constraints"):
+        plan.retarget("g1")  # type: ignore[arg-type]
+
+
+def test_retarget_equilibrated_rows_applies_the_row_weights():
+    # Rows of sizes 1 and 1e-6: the small one is lifted (weight 1e3); its new offset must be too.
+    d = LinearDynamics(np.eye(2), np.eye(2), np.zeros(2))
+    Gs = [np.array([[1.0, 0.0], [0.0, 1e-6]])] * 3
+    Ga = [np.zeros((2, 2))] * 3
+    lc = LinearConstraints(Gs, Ga, [np.zeros(2)] * 3, np.eye(2), np.zeros(2), nx=2, nu=2)
+    plan = ADRPlan(d, lc)
+    assert plan._weights is not None
+    rng = np.random.default_rng(3)
+    target = _shifted(lc, rng, 1e-6)
+    got, fresh = plan.retarget(target), ADRPlan(d, target)
+    assert_plans_equal(got, fresh)
