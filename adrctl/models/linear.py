@@ -158,6 +158,17 @@ class LinearConstraints:
         self.GsT: FloatArray = _frozen(gst)
         self.g1T: FloatArray = _frozen(check_array("g1T", g1T, (gst.shape[0],), copy=True))
 
+    def stages_from(self, t: int) -> LinearConstraints:
+        """Stages t..T-1 and the terminal one, sharing this object's (read-only) arrays.
+
+        `t` must be an integer in 0..T (not checked: `constraints_tail` checks it); no copy.
+        """
+        out = object.__new__(LinearConstraints)
+        out.nx, out.nu = self.nx, self.nu
+        out.Gs, out.Ga, out.g1 = self.Gs[t:], self.Ga[t:], self.g1[t:]
+        out.GsT, out.g1T = self.GsT, self.g1T
+        return out
+
     @property
     def horizon(self) -> int:
         """Number of stages T (the terminal constraint acts on x_T)."""

@@ -28,15 +28,7 @@ def constraints_tail(constraints: LinearConstraints, t: int) -> LinearConstraint
     """The stages t..T-1 and the terminal one, as constraints whose stage 0 is absolute time t."""
     T = constraints.horizon
     t = check_time("t", t, 0, T)
-    return LinearConstraints(
-        constraints.Gs[t:],
-        constraints.Ga[t:],
-        constraints.g1[t:],
-        constraints.GsT,
-        constraints.g1T,
-        nx=constraints.nx,
-        nu=constraints.nu,
-    )
+    return constraints.stages_from(t)  # the arrays are read-only copies already: shared
 
 
 def place_constraints(

@@ -97,21 +97,30 @@ class VectorCorrection:
     active: NDArray[np.bool_]
 
 
-def _digest(dynamics: Any, constraints: LinearConstraints, t: int) -> bytes:
-    """A content key of (dynamics, remaining constraints, t): equal for equal values."""
+def _digest(dynamics: Any, constraints: LinearConstraints, t: int) -> tuple[bytes, bytes]:
+    """Content keys of (dynamics, remaining constraints, t): equal for equal values.
+
+    Returns the key of the matrices (dynamics, `Gs`, `Ga`, `GsT`, t) and the key of all
+    (the matrices and the offsets `g1`, `g1T`).
+    """
     h = hashlib.blake2b(digest_size=20)
     h.update(repr((t, constraints.horizon, constraints.nx, constraints.nu)).encode())
-    arrays: list[Any] = [*constraints.Gs, *constraints.Ga, *constraints.g1]
-    arrays += [constraints.GsT, constraints.g1T]
+    arrays: list[Any] = [*constraints.Gs, *constraints.Ga, constraints.GsT]
     steps = [dynamics] if isinstance(dynamics, LinearDynamics) else list(dynamics)
     h.update(repr(isinstance(dynamics, LinearDynamics)).encode())
     for d in steps:
         arrays += [d.Fs, d.Fa, d.f1]
+    _update(h, arrays)
+    matrices = h.digest()
+    _update(h, [*constraints.g1, constraints.g1T])
+    return matrices, h.digest()
+
+
+def _update(h: Any, arrays: list[Any]) -> None:
     for arr in arrays:
         arr = np.ascontiguousarray(arr, dtype=_F64)
         h.update(repr(arr.shape).encode())
         h.update(arr.tobytes())
-    return h.digest()
 
 
 class VectorSafety:
@@ -210,6 +219,9 @@ class VectorSafety:
         self._planned: list[tuple[Any, Any, int] | None] = [None] * n
         self._keys: list[bytes | None] = [None] * n
         self._cache: dict[bytes, SafetyLayer] = {}
+        self._families: dict[bytes, SafetyLayer] = {}  # by matrices key: a layer to retarget
+        self._fams = np.zeros(n, dtype=np.int64)  # a small integer per plan matrices token
+        self._one_family = False
         self._same: dict[bytes, LinearDynamics] = {}  # one object per dynamics value
         self._codes = np.zeros(n, dtype=np.int64)  # a small integer per layer, for grouping
         self._versions: list[Any] = [None] * n
@@ -299,19 +311,33 @@ class VectorSafety:
                 raise ModelError(f"env: expected constraints to be LinearConstraints, got {lc!r}")
             steps = self._canonical(dyn if isinstance(dyn, LinearDynamics) else list(dyn)[t:])
             tail = constraints_tail(lc, t)
-            key = _digest(steps, tail, t)
+            matrices, key = _digest(steps, tail, t)
             layer = self._cache.get(key)
             if layer is None:
+                # A layer of the same matrices: only the offsets are planned (`ADRPlan.retarget`).
+                reuse = self._families.get(matrices, self.layers[i])
                 layer = SafetyLayer(
-                    steps, tail, self.action_set, t0=t, reuse=self.layers[i], **self._options
+                    steps, tail, self.action_set, t0=t, reuse=reuse, **self._options
                 )
                 self._cache[key] = layer
+            self._families[matrices] = layer
             self.layers[i], self._keys[i] = layer, key
         used = set(self._keys)
         self._cache = {k: v for k, v in self._cache.items() if k in used}
+        alive = {id(layer) for layer in self.layers}
+        self._families = {k: v for k, v in self._families.items() if id(v) in alive}
         codes = {id(layer): c for c, layer in enumerate(self._cache.values())}
         self._codes = np.array([codes.get(id(layer), -1) for layer in self.layers], np.int64)
         self._one_layer = bool((self._codes == self._codes[0]).all())
+        tokens: dict[int, int] = {}
+        self._fams = np.array(
+            [
+                -1 if layer is None else tokens.setdefault(id(layer.plan.matrices), len(tokens))
+                for layer in self.layers
+            ],
+            np.int64,
+        )
+        self._one_family = bool((self._fams == self._fams[0]).all())
         self.build_seconds += perf_counter() - start
 
     def after_reset(self, indices: Sequence[int]) -> tuple[FloatArray, list[float]]:
@@ -360,7 +386,7 @@ class VectorSafety:
         act = self._all if everyone else np.asarray(active, dtype=bool)
         rows = self._rows if everyone else np.flatnonzero(act)
         groups: list[NDArray[np.intp]] = []
-        if everyone and self._one_layer and self._one_time:  # one group of all envs
+        if everyone and self._one_family and self._one_time:  # one group of all envs
             layer, t = self.layers[0], int(self.T[0])
             if layer is None:  # pragma: no cover - checked by _ready
                 raise ResetNeededError("no layer")
@@ -372,7 +398,7 @@ class VectorSafety:
                 self._qp_status(batch, rows, qp)
             self._check_missed(batch, rows, layer, t)
         else:
-            keys = self._codes[rows] * (2**31) + self.T[rows]
+            keys = self._fams[rows] * (2**31) + self.T[rows]
             executed = A.copy()
             violation, togo = np.zeros(n), np.zeros(n)
             status = np.array(["reset"] * n, dtype=object)
@@ -420,7 +446,8 @@ class VectorSafety:
             for j, s in enumerate(batch.status):
                 i = int(group[j])
                 if s in ("infeasible", "failed") and not self._warned[i]:
-                    self._warn(i, layer, t, float(batch.violation_to_go[j]), s)
+                    own = self.layers[i] or layer  # env i's own offsets
+                    self._warn(i, own, t, float(batch.violation_to_go[j]), s)
 
     def _correct_group(
         self, layer: SafetyLayer, t: int, group: NDArray[np.intp], A: FloatArray
@@ -435,9 +462,13 @@ class VectorSafety:
         whole = group.size == self.num_envs  # then group is 0..N-1, in order
         X = self.X if whole else self.X[group]
         A = A if whole else A[group]
+        codes = self._codes if whole else self._codes[group]
+        layers: list[SafetyLayer] | None = None
+        if codes.size and not bool((codes == codes[0]).all()):  # same matrices, other offsets
+            layers = [self.layers[i] for i in group.tolist()]  # type: ignore[misc]
         if group.size >= _SMALL:
             try:
-                return layer.correct_rows(t, X, A)
+                return layer.correct_rows(t, X, A, layers)
             except SolverError:
                 if self.on_failure == "raise":
                     raise
@@ -446,13 +477,14 @@ class VectorSafety:
         viol, togo = np.empty(group.size), np.empty(group.size)
         singles: dict[int, Correction] = {}
         for j in range(group.size):
+            own = layer if layers is None else layers[j]
             try:
-                c = layer.correct(t, X[j], A[j])
+                c = own.correct(t, X[j], A[j])
             except SolverError:
                 if self.on_failure == "raise":
                     raise
-                v = layer.plan.residual_to_go(t, X[j])
-                c = Correction(layer.plan.correct(t, X[j], A[j]), "failed", v, v, None, True)
+                v = own.plan.residual_to_go(t, X[j])
+                c = Correction(own.plan.correct(t, X[j], A[j]), "failed", v, v, None, True)
             actions[j], viol[j], togo[j], singles[j] = c.action, c.violation, c.violation_to_go, c
             status.append(c.status)
         return BatchCorrection(actions, tuple(status), viol, togo, singles)

@@ -310,6 +310,7 @@ class ADRPlan:
         self._xshape: tuple[int, ...] = (nx,)
         self._ashape: tuple[int, ...] = (nu,)
         self._one = _frozen(np.ones(1))
+        self._matrices = _MatrixToken()
 
     def retarget(self, constraints: LinearConstraints) -> ADRPlan:
         """This plan for constraints that differ from its own only in the offsets `g1`, `g1T`.
@@ -375,6 +376,21 @@ class ADRPlan:
         plan.constraints, plan.n1, plan.h, plan._W = constraints, n1, h, W
         return plan
 
+    @property
+    def matrices(self) -> object:
+        """A token shared by this plan and the plans `retarget` made from it (or its source).
+
+        Plans with the same token have the same matrices and ranks at every stage (they differ
+        only in `h`, `n1` and the offsets `k`), so their rows can share one `correct_batch`.
+        """
+        return self._matrices
+
+    def offset(self, t: int) -> FloatArray | None:
+        """The affine offset `k` of absolute time `t` (read-only), None where actions pass."""
+        k = t - self.t0
+        W = self._W[k] if 0 <= k < self.horizon else None
+        return None if W is None else W[:, -1]
+
     # ------------------------------------------------------------------ hot path
 
     def correct(self, t: int, x: Any, a: Any) -> FloatArray:
@@ -417,13 +433,19 @@ class ADRPlan:
             self._check_inputs(x, a)
         return out
 
-    def correct_batch(self, t: int, X: Any, A: Any) -> FloatArray:
+    def correct_batch(
+        self, t: int, X: Any, A: Any, offsets: FloatArray | None = None
+    ) -> FloatArray:
         """Correct N actions at once: row i of the result is `correct(t, X[i], A[i])`.
 
         Args:
             t: absolute time step, shared by all rows.
             X: states, shape (N, nx).
             A: actions, shape (N, nu).
+            offsets: optional, float64 (N, nu): per row the affine offset `k` of stage `t`
+                (`affine_map(t).k`) of another plan with this plan's matrices (`retarget`);
+                row i is then that plan's correction. Not checked; ignored where the stage
+                passes actions through.
 
         Raises:
             DimensionError: a non-integer `t`, wrong shapes or non-finite entries.
@@ -456,7 +478,7 @@ class ADRPlan:
         try:
             out = A.dot(MT)
             out += X.dot(KT)
-            out += W[:, -1]
+            out += W[:, -1] if offsets is None else offsets
         except (TypeError, ValueError):  # string or object arrays: name the argument
             self._check_batch(X, A)
             raise
@@ -613,6 +635,12 @@ class ADRPlan:
         r += self.Ns[k].dot(x)
         r += self.n1[k]
         return math.sqrt(r.dot(r))
+
+
+class _MatrixToken:
+    """Identity of a plan's matrices (`ADRPlan.matrices`)."""
+
+    __slots__ = ()
 
 
 def _same_matrices(a: LinearConstraints, b: LinearConstraints) -> bool:

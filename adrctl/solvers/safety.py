@@ -194,9 +194,14 @@ class SafetyLayer:
             )
         self.solver = self.projector.solver if self.projector is not None else solver
         # Per stage: the rows' size behind the "infeasible" threshold, and the lookahead QPs.
+        # `||Ns||^2` depends on the matrices only: shared with `reuse` when its plan was retargeted.
+        shared = reuse is not None and reuse.plan.Ns is plan.Ns
+        self._ns2: list[float] = (
+            reuse._ns2 if reuse is not None and shared else [float(np.sum(N**2)) for N in plan.Ns]
+        )
         self._size = [
-            1.0 + math.sqrt(float(np.sum(plan.Ns[k] ** 2) + plan.n1[k].dot(plan.n1[k])))
-            for k in range(plan.horizon)
+            1.0 + math.sqrt(ns2 + float(n1.dot(n1)))
+            for ns2, n1 in zip(self._ns2, plan.n1, strict=True)
         ]
         # Lookahead QPs per stage, built on first use (`_look`): a stage never reached costs
         # nothing. `_templates` are those of a compatible earlier layer (`reuse`), retargeted.
@@ -445,8 +450,15 @@ class SafetyLayer:
 
     # -- added for the vector wrappers (adrctl.rl.vector, adrctl.rl.sb3) ------------------------
 
-    def correct_rows(self, t: int, X: Any, A: Any) -> BatchCorrection:
+    def correct_rows(
+        self, t: int, X: Any, A: Any, layers: Sequence[SafetyLayer] | None = None
+    ) -> BatchCorrection:
         """`correct(t, X[i], A[i])` for N rows at one time, batched where no QP runs.
+
+        With `layers` (one per row), row i is `layers[i].correct(t, X[i], A[i])`: layers of
+        this layer's set object and options whose plans share this plan's matrices
+        (`ADRPlan.matrices`, plans made by `ADRPlan.retarget`, as `reuse` does), so that the
+        rows differ only in their offsets and still share one batched product (checked).
 
         The rows `correct` answers with ADR's own action (no set; or one-step: the ADR action
         lies in the set) share one `ADRPlan.correct_batch` and one batched `||H x + h||`, with
@@ -462,14 +474,26 @@ class SafetyLayer:
         if type(t) is not int:
             t = check_time("t", t, -(2**62), 2**62)
         plan = self.plan
+        k = t - self.t0
+        offsets: FloatArray | None = None
+        h_rows: FloatArray | None = None
+        sizes: FloatArray | None = None
+        if layers is not None:
+            rows = X.shape[0] if isinstance(X, np.ndarray) and X.ndim == 2 else len(X)
+            if len(layers) != rows:
+                raise DimensionError(
+                    f"layers: expected one layer per row ({rows}), got {len(layers)}"
+                )
+            offsets, h_rows, sizes = self._row_offsets(layers, k)
         if self.action_set is None:
-            actions = plan.correct_batch(t, X, A)  # checks X and A
+            actions = plan.correct_batch(t, X, A, offsets)  # checks X and A
             X, A = np.asarray(X, dtype=_F64), np.asarray(A, dtype=_F64)
         else:  # as `correct`: huge actions first come near the set (elementwise, else identity)
             X = check_array("X", X, (None, self.nx))
             A = self.action_set.bring_near(check_array("A", A, (X.shape[0], self.nu)))
-            actions = plan.correct_batch(t, X, A)
-        n, k = X.shape[0], t - self.t0
+            actions = plan.correct_batch(t, X, A, offsets)
+        n = X.shape[0]
+        # Whether a stage has a lookahead depends on the matrices only (same for all layers).
         look = self._look(k) if self.lookahead and 0 <= k < self.horizon else None
         if look is not None:
             one_by_one: list[int] = list(range(n))
@@ -481,23 +505,56 @@ class SafetyLayer:
             one_by_one = np.flatnonzero(gap > self.projector.tol).tolist()
         violation = np.zeros(n)
         if 0 <= k <= self.horizon and plan.H[k].shape[0]:
-            r = X @ plan.H[k].T + plan.h[k]
+            r = X @ plan.H[k].T
+            r += plan.h[k] if h_rows is None else h_rows
             violation = np.sqrt(np.einsum("ij,ij->i", r, r))
         ranked = 0 <= k < self.horizon and plan.rank[k] > 0
         status = ("exact" if self.action_set is None else "inside") if ranked else "pass"
         statuses = [status] * n
         if n and violation.max() > self.tol:
-            size = self._size[k] if 0 <= k < self.horizon else 1.0
+            size: Any = self._size[k] if 0 <= k < self.horizon else 1.0
+            if sizes is not None and 0 <= k < self.horizon:
+                size = sizes
             threshold = self.tol * size * np.maximum(1.0, np.abs(X).max(axis=1))
             for i in np.flatnonzero((violation > self.tol) & (violation > threshold)).tolist():
                 statuses[i] = "infeasible"
         singles: dict[int, Correction] = {}
         togo = violation.copy()
         for i in one_by_one:
-            c = singles[i] = self.correct(t, X[i], A[i])
+            layer = self if layers is None else layers[i]
+            c = singles[i] = layer.correct(t, X[i], A[i])
             actions[i], statuses[i] = c.action, c.status
             violation[i], togo[i] = c.violation, c.violation_to_go
         return BatchCorrection(actions, tuple(statuses), violation, togo, singles)
+
+    def _row_offsets(
+        self, layers: Sequence[SafetyLayer], k: int
+    ) -> tuple[FloatArray | None, FloatArray | None, FloatArray | None]:
+        """Per row of `layers` at stage k: the affine offsets, the `h` and the rows' sizes.
+
+        Raises:
+            ConfigError: a layer with other matrices, set object or options than this one.
+        """
+        token = self.plan.matrices
+        for layer in layers:
+            if layer is not self and (
+                layer.plan.matrices is not token
+                or layer.action_set is not self.action_set
+                or layer._options != self._options
+                or layer.lookahead != self.lookahead
+            ):
+                raise ConfigError(
+                    "layers: expected layers whose plans share this plan's matrices "
+                    "(ADRPlan.retarget) with the same set and options"
+                )
+        offsets = h_rows = sizes = None
+        if 0 <= k < self.horizon and self.plan.rank[k] > 0:
+            offsets = np.array([layer.plan._W[k][:, -1] for layer in layers])  # type: ignore[index]
+        if 0 <= k <= self.horizon and self.plan.H[k].shape[0]:
+            h_rows = np.array([layer.plan.h[k] for layer in layers])
+        if 0 <= k < self.horizon:
+            sizes = np.array([layer._size[k] for layer in layers])
+        return offsets, h_rows, sizes
 
 
 def _plan(

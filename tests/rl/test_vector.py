@@ -117,6 +117,51 @@ def test_equal_constraints_share_one_layer_and_a_new_station_per_env_gets_its_ow
     )
     station.reset(seed=0)
     assert len({id(layer) for layer in station.safety.layers}) == 4  # one goal per env
+    # ... but one set of matrices (the goal is an offset): their plans were retargeted.
+    assert len({id(layer.plan.matrices) for layer in station.safety.layers}) == 1
+
+
+@pytest.mark.parametrize("lookahead", [True, False], ids=["lookahead", "one-step"])
+@pytest.mark.parametrize("bounded", [True, False], ids=["bounded", "unbounded"])
+def test_correct_rows_of_layers_with_other_offsets_is_each_layers_correct(bounded, lookahead):
+    box = Box(np.zeros(5), np.ones(5)) if bounded else None
+    first: SafetyLayer | None = None
+    layers = []
+    env = gym.make(TASKS[1]).unwrapped
+    for seed in range(6):  # six goals: six offsets, one set of matrices (and dynamics object)
+        env.reset(seed=seed)
+        layer = SafetyLayer(env.dynamics, env.constraints, box, lookahead=lookahead, reuse=first)
+        first = first or layer
+        layers.append(layer)
+    assert len({id(layer.plan.matrices) for layer in layers}) == 1
+    assert len({np.concatenate(layer.plan.n1).tobytes() for layer in layers}) == 6
+    rng = np.random.default_rng(5)
+    seen = set()
+    for t in range(-1, 28):
+        X = rng.standard_normal((6, 4))
+        X[0] *= 1e3  # "infeasible" where constraints bite
+        A = rng.uniform(-0.5, 1.5, (6, 5))
+        got = layers[0].correct_rows(t, X, A, layers)
+        for i in range(6):
+            want = layers[i].correct(t, X[i], A[i])
+            assert got.status[i] == want.status, (t, i)
+            np.testing.assert_allclose(
+                got.actions[i], want.action, rtol=1e-12, atol=1e-12 * (1 + np.abs(X[i]).max())
+            )
+            assert got.violation[i] == pytest.approx(want.violation, rel=1e-9, abs=1e-12)
+            assert got.violation_to_go[i] == pytest.approx(
+                want.violation_to_go, rel=1e-9, abs=1e-12
+            )
+            seen.add(want.status)
+    assert "infeasible" in seen
+    assert seen & ({"lookahead", "inside", "projected"} if bounded else {"exact"})
+    env = gym.make(TASKS[1]).unwrapped
+    env.reset(seed=0)
+    other = SafetyLayer(env.dynamics, env.constraints, box, lookahead=lookahead)  # own matrices
+    with pytest.raises(ConfigError, match="layers"):
+        layers[0].correct_rows(12, X[:2], A[:2], [layers[1], other])
+    with pytest.raises(DimensionError, match="layers"):
+        layers[0].correct_rows(12, X[:2], A[:2], layers[:1])
 
 
 def test_envs_at_different_times_and_with_posted_constraints_match_the_single_wrapper():
