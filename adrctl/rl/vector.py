@@ -38,6 +38,7 @@ SB3 resets inside `step_wait`: the step's info is the terminal step's, the reset
 from __future__ import annotations
 
 import hashlib
+import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -377,7 +378,8 @@ class VectorSafety:
             raise ResetNeededError("vector safety wrapper: call reset() before step()")
         if type(actions) is np.ndarray and actions.dtype.kind in "fiu" and actions.shape == (n, nu):
             A = actions.astype(_F64)  # always a copy
-            if not np.isfinite(A).all():
+            flat = A.ravel()
+            if not math.isfinite(flat.dot(flat)):  # NaN, inf (or squares that overflow)
                 check_array("actions", A, (n, nu))  # raises, naming the argument
         else:
             A = check_array("actions", actions, (n, nu), copy=True)
@@ -392,8 +394,9 @@ class VectorSafety:
                 raise ResetNeededError("no layer")
             batch = self._correct_group(layer, t, rows, A)
             executed, violation, togo = batch.actions, batch.violation, batch.violation_to_go
-            status = np.array(batch.status, dtype=object)
-            qp = np.array(["unbounded"] * n, dtype=object)
+            status = np.empty(n, dtype=object)
+            status[:] = batch.status
+            qp = np.full(n, "unbounded", dtype=object)
             if self.bounded:
                 self._qp_status(batch, rows, qp)
             self._check_missed(batch, rows, layer, t)
@@ -585,6 +588,8 @@ _INFO_KEYS = (
     "qp_status",
 )
 
+_MASK_KEYS = {key: f"_{key}" for key in _INFO_KEYS}
+
 
 class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
     """`ADRSafetyWrapper` for a gymnasium vector env: one batched correction per step.
@@ -717,7 +722,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             togo[rows] = reset_togo
         start = perf_counter()
         info = dict(info)
-        ones = np.ones(self.num_envs, dtype=bool)
+        masks = np.ones((len(_INFO_KEYS), self.num_envs), dtype=bool)  # one row per key
         values = {
             "policy_action": c.policy_action,
             "corrected_action": (
@@ -728,11 +733,11 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             "constraint_violation": _own_or(info, "constraint_violation", c.violation, c.active),
             "violation_to_go": togo,
             "safety_status": c.status,
-            "adr_residual": c.violation,
+            "adr_residual": c.violation.copy(),
             "qp_status": c.qp_status,
         }
-        for key, value in values.items():
-            info[key], info[f"_{key}"] = value, ones.copy()
+        for j, (key, value) in enumerate(values.items()):
+            info[key], info[_MASK_KEYS[key]] = value, masks[j]
         self._autoreset = np.logical_or(terminated, truncated)
         self._any_autoreset = bool(self._autoreset.any())
         self.safety.safety_seconds += perf_counter() - start
