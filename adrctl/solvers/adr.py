@@ -350,9 +350,14 @@ class ADRPlan:
         if hk is None:
             return ADRPlan(self.dynamics, constraints, rtol=self.rtol, t0=self.t0)
         h[T] = hk
+        empty = _frozen(np.zeros(0))
         for k in range(T - 1, -1, -1):
-            H_next, h_next, d = self.H[k + 1], h[k + 1], self.dynamics[k]
+            H_next, h_next = self.H[k + 1], h[k + 1]
             c = g1[k].shape[0]
+            if c == 0 and H_next.shape[0] == 0:  # no rows at all: nothing to retarget
+                n1[k] = h[k] = empty
+                continue
+            d = self.dynamics[k]
             n1k = np.empty(c + H_next.shape[0])
             n1k[:c] = g1[k]
             n1k[c:] = H_next.dot(d.f1)
@@ -384,6 +389,11 @@ class ADRPlan:
         only in `h`, `n1` and the offsets `k`), so their rows can share one `correct_batch`.
         """
         return self._matrices
+
+    @property
+    def row_weights(self) -> list[FloatArray] | None:
+        """The equilibration weights of the rows (`LinearConstraints.equilibrate`), None: all 1."""
+        return self._weights
 
     def offset(self, t: int) -> FloatArray | None:
         """The affine offset `k` of absolute time `t` (read-only), None where actions pass."""

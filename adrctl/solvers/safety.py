@@ -214,7 +214,10 @@ class SafetyLayer:
         self._options = (spread, solver, None if fallback is None else tuple(fallback), tol,
                          repr(solver_options))  # fmt: skip
         # The lookahead weighs the rows as the plan does (equilibrated, see `ADRPlan`).
-        self._rows = plan.constraints.equilibrate().constraints if self.lookahead else None
+        self._rows: LinearConstraints | None = None
+        if self.lookahead:  # the plan knows whether a row is rescaled (equilibrate's identity)
+            rows = plan.constraints
+            self._rows = rows if plan.row_weights is None else rows.equilibrate().constraints
         if self.lookahead and reuse is not None and self._can_reuse(reuse):
             self._templates = [
                 look if look is not _UNBUILT else template
