@@ -6,11 +6,15 @@ single-env `ADRSafetyWrapper` would keep (built at reset from the remaining cons
 `t0 = t`, rebuilt when `constraints_version` changes) and per step it
 
 1. reads every env's `state`, `t` and `constraints_version`;
-2. groups the envs by (layer, t): envs whose dynamics, constraints and `t0` are equal in value
-   share one layer (so KeepStraight's 64 envs are one group), others get their own;
-3. calls `SafetyLayer.correct_rows` once per group: one `ADRPlan.correct_batch` for the rows
-   ADR answers alone, `SafetyLayer.correct` for the rows that need a QP (and for every row
-   of a group of fewer than 4 envs, where one batch costs more than their `correct` calls).
+2. groups the envs by (plan matrices, t): envs whose dynamics, constraints and `t0` are equal
+   in value share one layer (so KeepStraight's 64 envs are one group); envs whose constraints
+   differ only in their offsets `g1`, `g1T` (the station's goal) get layers of their own whose
+   plans are retargeted from one another (`ADRPlan.retarget`: only the offsets are planned at
+   reset) and so share the matrices, and one group;
+3. calls `SafetyLayer.correct_rows` once per group: one `ADRPlan.correct_batch` (with per-row
+   offsets where the layers differ) for the rows ADR answers alone, `SafetyLayer.correct` of
+   the row's own layer for the rows that need a QP (and for every row of a group of fewer
+   than 4 envs, where one batch costs more than their `correct` calls).
 
 Each env's statuses, violations and QP calls are those of the single wrapper; the batched
 exact actions equal its mat-vec results up to round-off (BLAS sums a matrix product in
@@ -468,7 +472,7 @@ class VectorSafety:
         codes = self._codes if whole else self._codes[group]
         layers: list[SafetyLayer] | None = None
         if codes.size and not bool((codes == codes[0]).all()):  # same matrices, other offsets
-            layers = [self.layers[i] for i in group.tolist()]  # type: ignore[misc]
+            layers = [own for i in group.tolist() if (own := self.layers[i]) is not None]
         if group.size >= _SMALL:
             try:
                 return layer.correct_rows(t, X, A, layers)

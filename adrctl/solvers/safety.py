@@ -171,7 +171,8 @@ class SafetyLayer:
         self.tol = check_positive("tol", tol)
         if metric not in ("paper", "residual"):
             raise ConfigError(f"metric: expected 'paper' or 'residual', got {metric!r}")
-        self.plan = _plan(dynamics, constraints, rtol, t0, None if reuse is None else reuse.plan)
+        source: ADRPlan | None = None if reuse is None else reuse.plan
+        self.plan: ADRPlan = _plan(dynamics, constraints, rtol, t0, source)
         plan = self.plan
         if action_set is not None and action_set.nu != plan.nu:
             raise DimensionError(
