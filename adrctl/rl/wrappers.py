@@ -52,7 +52,7 @@ from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.timeline import constraints_tail
 from adrctl.solvers.action_sets import Box
 from adrctl.solvers.lexqp import LexicographicProjector
-from adrctl.solvers.nonlinear import NonlinearCorrection, NonlinearSafetyLayer
+from adrctl.solvers.nonlinear import NonlinearSafetyLayer
 from adrctl.solvers.safety import Correction, SafetyLayer
 
 _REQUIRED = ("dynamics", "constraints", "state", "t")
@@ -317,7 +317,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
 
     # -- one step ------------------------------------------------------------------------------
 
-    def correct(self, action: Any) -> tuple[FloatArray, Correction | NonlinearCorrection]:
+    def correct(self, action: Any) -> tuple[FloatArray, Correction]:
         """What `step` would do now: the policy's action as float64 and the `Correction`."""
         layer = self.layer
         if layer is None:
@@ -375,7 +375,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         info["qp_status"] = qp if self.bounded else "unbounded"
         return obs, reward, terminated, truncated, info
 
-    def _warn(self, c: Correction | NonlinearCorrection) -> None:
+    def _warn(self, c: Correction) -> None:
         """Warn once per episode that the constraints will be missed, and by how much."""
         self._warned = True
         layer = self.layer

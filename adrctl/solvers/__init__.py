@@ -10,6 +10,7 @@ from adrctl.solvers.nonlinear import NonlinearCorrection, NonlinearSafetyLayer
 from adrctl.solvers.safety import (
     BoundedCorrection,
     Correction,
+    NonlinearDetails,
     SafetyLayer,
     correct_bounded,
 )
@@ -29,6 +30,7 @@ __all__ = [
     "Lookahead",
     "LookaheadSolution",
     "NonlinearCorrection",
+    "NonlinearDetails",
     "NonlinearSafetyLayer",
     "Polytope",
     "Projection",

@@ -20,8 +20,10 @@ horizon). Since the rest of the previous plan stays feasible, the reachable viol
 grows along the way (recursive feasibility). Without active bounds, `spread = 0` gives exactly
 ADR's action, the projection of `a` onto the actions from which the constraints can be met.
 
-All matrices depend only on the stage, so `Lookahead` builds them once; per call only the
-vectors change with `x` and `a`. Level 1 has a semi-definite Hessian `A^T A` (daqp solves it
+The two QPs on condensed data `r(u) = A u + b` have one home, `TwoLevelQP`, shared with the
+nonlinear layer (which feeds it its per-iteration linearisation). Here all matrices depend only
+on the stage, so `Lookahead` builds its `TwoLevelQP` once; per call only the vectors
+`b = B x + e` and the target `a` change. Level 1 has a semi-definite Hessian `A^T A` (daqp solves it
 with its proximal-point iterations). Level 2 is semi-definite in the future moves when
 `spread = 0`; they get the tiny weight `FUTURE_WEIGHT`, which backends that need a positive
 definite Hessian (daqp, quadprog) require, and which leaves `a_0` unchanged to about 1e-9
@@ -55,8 +57,8 @@ from adrctl.solvers.action_sets import ActionSet
 
 #: Weight of the future moves in level 2 when `spread` is smaller (see the module doc).
 FUTURE_WEIGHT = 1e-10
-# daqp's proximal-point iterations for the semi-definite level 1 (Hessian normalised to 2).
-_DAQP_PSD = {"eps_prox": 1e-3, "eta_prox": 1e-12}
+#: daqp's proximal-point iterations for the semi-definite level 1 (Hessian normalised to 2).
+DAQP_PSD = {"eps_prox": 1e-3, "eta_prox": 1e-12}
 _RANK_RTOL = 1e-10
 
 
@@ -100,6 +102,231 @@ class _BackendData:
     ub: FloatArray | None
     E: Any
     daqp: dict[tuple[str, bool], DaqpQP] | None = None  # daqp's own problems, by (H, E)
+
+
+@dataclass(frozen=True, slots=True)
+class TwoLevelSolution:
+    """Result of `TwoLevelQP.solve`.
+
+    Attributes:
+        moves: the plan u, flat, shape (m * nu,) (a new array).
+        violation: `||A u + b||` at the plan.
+        solver: the backend of the accepted level-2 point (level 1's if level 2 failed).
+        fell_back: whether a backend other than the primary one, or level 1's point, was used.
+        level2_found: False when level 2 failed on every backend (the plan is level 1's).
+        attempts: (level, backend, outcome) for every backend tried, in order.
+    """
+
+    moves: FloatArray
+    violation: float
+    solver: str
+    fell_back: bool
+    level2_found: bool
+    attempts: tuple[tuple[int, str, str], ...]
+
+
+class TwoLevelQP:
+    """The lexicographic pair of QPs on condensed data, the one home of that solve.
+
+    For the residual `r(u) = A u + b` of the stacked moves `u = (a_0, ..., a_{m-1})`, every
+    move in the set D:
+
+    * level 1: `min ||r(u)||^2`, the smallest violation reachable within D;
+    * level 2: `min sum_i weights_i (u - target)_i^2` with level 1's residual vector held
+      (`V u = V u1`, V spanning the row space of A).
+
+    The matrices depend on `A`, D and the weights only: `Lookahead` builds one per stage from
+    its precomputed prediction, the nonlinear layer one per iteration from its linearisation;
+    `solve` takes the vectors `b` and `target`. Level 1 is scaled so that its Hessian has
+    norm 2 (daqp's proximal-point iterations solve the semi-definite problem). Backends that
+    need a positive definite Hessian get the weight `FUTURE_WEIGHT` at least (see module doc).
+
+    Args:
+        A: the residual's matrix, shape (rows, m * nu).
+        action_set: D.
+        weights: level 2's weight of every coordinate of u, shape (m * nu,), >= 0.
+        chain: the backends, primary first (`backend_chain`).
+        options: their settings (`backend_options`).
+        tol: feasibility tolerance [action units]: a backend's moves are accepted when no row
+            of D is violated by more than `10 tol` times the set's scale.
+        rank_rtol: relative singular-value tolerance of the row space V.
+    """
+
+    def __init__(
+        self,
+        A: FloatArray,
+        action_set: ActionSet,
+        weights: FloatArray,
+        *,
+        chain: tuple[str, ...],
+        options: dict[str, dict[str, Any]],
+        tol: float,
+        rank_rtol: float = _RANK_RTOL,
+    ) -> None:
+        nu = action_set.nu
+        nv = A.shape[1]
+        self.moves, self.nu = nv // nu, nu
+        self.chain, self.options, self.action_set = chain, options, action_set
+        self.A = A
+        # Level 1 in units where its Hessian has norm 2: (1/2) u^T H1 u + (AT1 b)^T u.
+        U, s, Vt = np.linalg.svd(A, full_matrices=False)
+        top = float(s[0]) if s.size else 0.0
+        w1 = 1.0 / top**2 if top > 0 else 1.0
+        self._H1 = 2.0 * w1 * (A.T @ A)
+        self.AT1 = 2.0 * w1 * A.T
+        rank = int(np.count_nonzero(s > rank_rtol * top)) if top > 0 else 0
+        self.V = np.ascontiguousarray(Vt[:rank])  # level-2 equality rows
+        # The exact plan's equality V u = -(U^T b) / s.
+        self.Ur = U[:, :rank] / s[:rank]
+        self._w = weights  # backends that need a PD Hessian get FUTURE_WEIGHT at least
+        self._w2 = -2.0 * weights.reshape(self.moves, nu)  # q2 = (w2 * target).ravel()
+        self._C, self._d = action_set.rows
+        self._box: tuple[FloatArray, FloatArray] | None = None
+        if action_set.is_box:
+            m = self.moves
+            self._box = (np.tile(action_set.lower, m), np.tile(action_set.upper, m))
+        self._accept = 10.0 * tol * action_set.scale
+        self._data: dict[str, _BackendData] = {}
+
+    def _matrices(self, backend: str) -> _BackendData:
+        got = self._data.get(backend)
+        if got is not None:
+            return got
+        m = self.moves
+        sparse = backend not in qpsolvers().dense_solvers
+        conv: Any = spa.csc_matrix if sparse else np.array
+        D = self.action_set
+        lb = ub = None
+        if backend == "daqp":  # the box as simple bounds, only the general rows as G
+            G0, h0 = D.general_rows
+            if np.isfinite(D.lower).any() or np.isfinite(D.upper).any():
+                lb, ub = np.tile(D.lower, m), np.tile(D.upper, m)
+        else:
+            G0, h0 = D.rows
+        G = np.kron(np.eye(m), G0) if G0.shape[0] else None
+        H1, w = self._H1, self._w
+        if backend not in PSD_BACKENDS:  # quadprog & co.: positive definite Hessians only
+            H1 = H1 + 2.0 * FUTURE_WEIGHT * np.eye(H1.shape[0])
+            w = np.maximum(w, FUTURE_WEIGHT)
+        out = _BackendData(
+            H1=conv(H1),
+            H2=conv(np.diag(2.0 * w)),
+            G=None if G is None else conv(G),
+            h=np.tile(h0, m) if G0.shape[0] else None,
+            lb=lb,
+            ub=ub,
+            E=conv(self.V) if self.V.shape[0] else None,
+            daqp={} if backend == "daqp" else None,
+        )
+        self._data[backend] = out
+        return out
+
+    def outside(self, u: FloatArray) -> float:
+        """Largest violation of D over the moves of `u` (a distance)."""
+        if self._box is not None:  # a box: compare with the tiled bounds directly
+            lo, hi = self._box
+            return max(0.0, float(np.maximum(u - hi, lo - u).max()))
+        if not self._d.size:
+            return 0.0
+        U = u.reshape(self.moves, self.nu)
+        return max(0.0, float(np.max(U @ self._C.T - self._d)))
+
+    def _level(
+        self, level: int, backends: Sequence[str], H: str, q: FloatArray, E: bool,
+        rhs: FloatArray | None, attempts: list[tuple[int, str, str]],
+        start: FloatArray | None = None,
+    ) -> tuple[FloatArray | None, str]:  # fmt: skip
+        """One QP over the moves with the backends in turn; the first point accepted in D.
+
+        `q` and `rhs` must be new arrays (daqp writes into nothing, but needs them writable).
+        """
+        accept = self._accept
+        for backend in backends:
+            data = self._matrices(backend)
+            if data.daqp is not None:  # daqp directly: its matrices are built once
+                qp = data.daqp.get((H, E))
+                if qp is None:
+                    opts = {**DAQP_PSD, **self.options[backend]}
+                    qp = data.daqp[(H, E)] = DaqpQP(
+                        getattr(data, H), data.G, data.h, data.E if E else None, data.lb,
+                        data.ub, opts,
+                    )  # fmt: skip
+                got = qp.solve(q, rhs, start)
+            else:
+                got = solve_qp(
+                    backend, getattr(data, H), q, data.G, data.h, data.E if E else None, rhs,
+                    data.lb, data.ub, self.options[backend], start,
+                )  # fmt: skip
+            why = got.why
+            if got.x is not None:
+                v = self.outside(got.x)
+                if v <= accept:
+                    attempts.append((level, backend, why))
+                    return got.x, backend
+                why = f"moves outside D by {v:.3g} > {accept:.3g}"
+            attempts.append((level, backend, why))
+        return None, ""
+
+    def unavoidable(self, b: FloatArray) -> float:
+        """`||r||` that no moves can remove, even unbounded (rows that contradict each other)."""
+        if self.V.shape[0] == 0:
+            return float(np.linalg.norm(b))
+        # b minus its part in the range of A: A pinv(A) b = A V^T (Ur^T b).
+        return float(np.linalg.norm(b - self.A @ (self.V.T @ (self.Ur.T @ b))))
+
+    def solve(
+        self,
+        b: FloatArray,
+        target: FloatArray,
+        threshold: float,
+        start: FloatArray | None = None,
+    ) -> TwoLevelSolution:
+        """Level 1 then level 2 for the residual offset `b`, with a shortcut.
+
+        First one QP: level 2 with the residual's reachable part held at zero (the plan that
+        meets every constraint, when one exists in D), on the primary backend only; kept
+        when its residual is within `threshold` of the unavoidable one. Otherwise level 1
+        and then level 2 run on the whole backend chain.
+
+        Args:
+            b: the residual's offset, shape (rows,).
+            target: level 2's target, shape (nu,) (every move's) or (m * nu,).
+            threshold: the violation accepted as "met" (the caller's scale).
+            start: optional warm start of the moves, shape (m * nu,); changes the work only.
+
+        Raises:
+            SolverError: level 1 failed on every backend (no move in D could be found).
+        """
+        q2 = (self._w2 * target.reshape(-1, self.nu)).ravel()
+        attempts: list[tuple[int, str, str]] = []
+        has_rows = self.V.shape[0] > 0
+        A = self.A
+        exact = -(self.Ur.T @ b) if has_rows else None
+        u, second = self._level(2, self.chain[:1], "H2", q2, has_rows, exact, attempts, start)
+        if u is not None:
+            r = A @ u + b
+            violation = math.sqrt(r.dot(r))
+            if violation <= threshold or violation <= threshold + self.unavoidable(b):
+                return self._solution(u, violation, second, True, attempts)
+            attempts.append((2, second, f"exact plan off by {violation:.3g}: least squares"))
+        # Level 1: the least violation within D; level 2 with that residual held.
+        u1, first = self._level(1, self.chain, "H1", self.AT1 @ b, False, None, attempts, start)
+        if u1 is None:
+            detail = "; ".join(f"{s}: {w}" for _, s, w in attempts)
+            raise SolverError(f"level 1 failed on every backend ({detail})")
+        held = self.V @ u1 if has_rows else None
+        u2, second = self._level(2, self.chain, "H2", q2.copy(), has_rows, held, attempts, u1)
+        u = u2 if u2 is not None else u1
+        violation = float(np.linalg.norm(A @ u + b))
+        return self._solution(u, violation, second or first, u2 is not None, attempts)
+
+    def _solution(
+        self, u: FloatArray, violation: float, solver: str, found2: bool,
+        attempts: list[tuple[int, str, str]],
+    ) -> TwoLevelSolution:  # fmt: skip
+        used = {backend for _, backend, why in attempts if why == "ok"}
+        fell_back = not found2 or bool(used - {self.chain[0]})
+        return TwoLevelSolution(u, violation, solver, fell_back, found2, tuple(attempts))
 
 
 class Lookahead:
@@ -211,28 +438,11 @@ class Lookahead:
         self._last = last
         self._e_dynamics = readonly(np.concatenate(e_rows))  # the part of e due to f1
         self.A, self.B = readonly(A), readonly(B)
-        # Level 1 in units where its Hessian has norm 2: (1/2) u^T H1 u + (c1 x + d1)^T u.
-        U, s, Vt = np.linalg.svd(A, full_matrices=False)
-        top = float(s[0]) if s.size else 0.0
-        w1 = 1.0 / top**2 if top > 0 else 1.0
-        self._H1 = readonly(2.0 * w1 * (A.T @ A))
-        self._c1 = readonly(2.0 * w1 * (A.T @ B))
-        self._AT1 = readonly(2.0 * w1 * A.T)
-        rank = int(np.count_nonzero(s > _RANK_RTOL * top)) if top > 0 else 0
-        self._V = readonly(np.ascontiguousarray(Vt[:rank]))  # level-2 equality rows
-        # The exact plan's equality V u = -(U^T (B x + e)) / s, as one affine map of x.
-        self._Ur = readonly(U[:, :rank] / s[:rank])
-        self._exact_x = readonly(-(self._Ur.T @ B))
         weights = np.full(nv, self.spread)
         weights[:nu] = 1.0
-        self._w = readonly(weights)  # backends that need a PD Hessian get FUTURE_WEIGHT at least
-        self._C, self._d = action_set.rows
-        self._box: tuple[FloatArray, FloatArray] | None = None
-        if action_set.is_box:
-            self._box = (np.tile(action_set.lower, m), np.tile(action_set.upper, m))
-        self._w2 = readonly(-2.0 * weights.reshape(m, nu))  # q2 = (w2 * a).ravel()
-        self._accept = 10.0 * self.tol * action_set.scale
-        self._data: dict[str, _BackendData] = {}
+        self._qp = TwoLevelQP(
+            A, action_set, readonly(weights), chain=self.chain, options=self.options, tol=self.tol
+        )
         self._set_offsets(constraints)
 
     def _set_offsets(self, constraints: LinearConstraints) -> None:
@@ -245,8 +455,6 @@ class Lookahead:
         ]
         e = self._e_dynamics + np.concatenate(parts)
         self.e = readonly(e)
-        self._d1 = readonly(self._AT1 @ e)
-        self._exact_1 = readonly(-(self._Ur.T @ e))
         self._size = 1.0 + math.sqrt(float(np.sum(self.B * self.B) + e.dot(e)))
 
     def retarget(self, constraints: LinearConstraints, *, checked: bool = False) -> Lookahead:
@@ -269,51 +477,6 @@ class Lookahead:
             other._set_offsets(constraints)
         return other
 
-    # -- per backend --------------------------------------------------------------------------
-
-    def _matrices(self, backend: str) -> _BackendData:
-        got = self._data.get(backend)
-        if got is not None:
-            return got
-        m = self.moves
-        sparse = backend not in qpsolvers().dense_solvers
-        conv: Any = spa.csc_matrix if sparse else np.array
-        D = self.action_set
-        lb = ub = None
-        if backend == "daqp":  # the box as simple bounds, only the general rows as G
-            G0, h0 = D.general_rows
-            if np.isfinite(D.lower).any() or np.isfinite(D.upper).any():
-                lb, ub = np.tile(D.lower, m), np.tile(D.upper, m)
-        else:
-            G0, h0 = D.rows
-        G = np.kron(np.eye(m), G0) if G0.shape[0] else None
-        H1, w = self._H1, self._w
-        if backend not in PSD_BACKENDS:  # quadprog & co.: positive definite Hessians only
-            H1 = H1 + 2.0 * FUTURE_WEIGHT * np.eye(H1.shape[0])
-            w = np.maximum(w, FUTURE_WEIGHT)
-        out = _BackendData(
-            H1=conv(H1),
-            H2=conv(np.diag(2.0 * w)),
-            G=None if G is None else conv(G),
-            h=np.tile(h0, m) if G0.shape[0] else None,
-            lb=lb,
-            ub=ub,
-            E=conv(self._V) if self._V.shape[0] else None,
-            daqp={} if backend == "daqp" else None,
-        )
-        self._data[backend] = out
-        return out
-
-    def _outside(self, u: FloatArray) -> float:
-        """Largest violation of D over the moves of `u` (a distance)."""
-        if self._box is not None:  # a box: compare with the tiled bounds directly
-            lo, hi = self._box
-            return max(0.0, float(np.maximum(u - hi, lo - u).max()))
-        if not self._d.size:
-            return 0.0
-        U = u.reshape(self.moves, self.nu)
-        return max(0.0, float(np.max(U @ self._C.T - self._d)))
-
     # -- the two QPs --------------------------------------------------------------------------
 
     def residual(self, x: FloatArray, u: FloatArray) -> FloatArray:
@@ -326,42 +489,6 @@ class Lookahead:
         `tol * (1 + ||[B e]||_F) * max(1, ||x||_inf)`: relative to the rows' own size.
         """
         return self.tol * self._size * max(1.0, float(np.abs(x).max(initial=0.0)))
-
-    def _level(
-        self, level: int, backends: Sequence[str], H: str, q: FloatArray, E: bool,
-        rhs: FloatArray | None, attempts: list[tuple[int, str, str]],
-        start: FloatArray | None = None,
-    ) -> tuple[FloatArray | None, str]:  # fmt: skip
-        """One QP over the moves with the backends in turn; the first point accepted in D.
-
-        `q` and `rhs` must be new arrays (daqp writes into nothing, but needs them writable).
-        """
-        accept = self._accept
-        for backend in backends:
-            data = self._matrices(backend)
-            if data.daqp is not None:  # daqp directly: its matrices are built once per stage
-                qp = data.daqp.get((H, E))
-                if qp is None:
-                    opts = {**_DAQP_PSD, **self.options[backend]}
-                    qp = data.daqp[(H, E)] = DaqpQP(
-                        getattr(data, H), data.G, data.h, data.E if E else None, data.lb,
-                        data.ub, opts,
-                    )  # fmt: skip
-                got = qp.solve(q, rhs, start)
-            else:
-                got = solve_qp(
-                    backend, getattr(data, H), q, data.G, data.h, data.E if E else None, rhs,
-                    data.lb, data.ub, self.options[backend], start,
-                )  # fmt: skip
-            why = got.why
-            if got.x is not None:
-                v = self._outside(got.x)
-                if v <= accept:
-                    attempts.append((level, backend, why))
-                    return got.x, backend
-                why = f"moves outside D by {v:.3g} > {accept:.3g}"
-            attempts.append((level, backend, why))
-        return None, ""
 
     def solve(self, x: Any, a: Any, *, start: Any = None) -> LookaheadSolution:
         """Run the lookahead from state `x` with the policy's action `a`.
@@ -398,58 +525,21 @@ class Lookahead:
         `x` and `a` must be finite float64 arrays of shapes (nx,) and (nu,), `a` already
         brought near the set; `start` None or a flat float64 array of m * nu moves.
         """
-        q2 = (self._w2 * a).ravel()
-        attempts: list[tuple[int, str, str]] = []
-        primary = self.chain[0]
-        has_rows = self._V.shape[0] > 0
-        # The exact plan: every reachable residual direction at zero.
-        exact = self._exact_x @ x + self._exact_1 if has_rows else None
-        u, second = self._level(2, (primary,), "H2", q2, has_rows, exact, attempts, start)
         threshold = self.threshold(x)
-        if u is not None:
-            r = self.residual(x, u)
-            violation = math.sqrt(r.dot(r))
-            if violation <= threshold or violation <= threshold + self._unavoidable(x):
-                return self._solution(u, violation, threshold, second, primary, True, attempts)
-            attempts.append((2, second, f"exact plan off by {violation:.3g}: least squares"))
-        # Level 1: the least violation within D; level 2 with that residual held.
-        q1 = self._c1 @ x + self._d1
-        u1, first = self._level(1, self.chain, "H1", q1, False, None, attempts, start)
-        if u1 is None:
-            detail = "; ".join(f"{s}: {w}" for _, s, w in attempts)
-            raise SolverError(f"lookahead: level 1 failed on every backend ({detail})")
-        held = self._V @ u1 if has_rows else None
-        u2, second = self._level(2, self.chain, "H2", q2.copy(), has_rows, held, attempts, u1)
-        found2 = u2 is not None
-        u = u2 if u2 is not None else u1
-        violation = float(np.linalg.norm(self.residual(x, u)))
-        return self._solution(u, violation, threshold, second or first, primary, found2, attempts)
-
-    def _unavoidable(self, x: FloatArray) -> float:
-        """`||r||` that no moves can remove, even unbounded (rows that contradict each other)."""
-        b = self.B @ x + self.e
-        inside = self._V.shape[0]
-        if inside == 0:
-            return float(np.linalg.norm(b))
-        # b minus its part in the range of A: A pinv(A) b = -A V^T (exact), exact = V u*.
-        proj = self.A @ (self._V.T @ (self._exact_x @ x + self._exact_1))
-        return float(np.linalg.norm(b + proj))
-
-    def _solution(
-        self, u: FloatArray, violation: float, threshold: float, solver: str, primary: str,
-        found2: bool, attempts: list[tuple[int, str, str]],
-    ) -> LookaheadSolution:  # fmt: skip
-        actions = u.reshape(self.moves, self.nu)
-        used = {backend for _, backend, why in attempts if why == "ok"}
+        try:
+            sol = self._qp.solve(self.B @ x + self.e, a, threshold, start)
+        except SolverError as exc:
+            raise SolverError(f"lookahead: {exc}") from exc
+        actions = sol.moves.reshape(self.moves, self.nu)
         return LookaheadSolution(
             action=actions[0].copy(),
             actions=actions,
-            violation_to_go=violation,
-            missed=violation > threshold,
-            solver=solver,
-            fell_back=not found2 or bool(used - {primary}),
-            level2_found=found2,
-            attempts=tuple(attempts),
+            violation_to_go=sol.violation,
+            missed=sol.violation > threshold,
+            solver=sol.solver,
+            fell_back=sol.fell_back,
+            level2_found=sol.level2_found,
+            attempts=sol.attempts,
         )
 
 
@@ -478,4 +568,11 @@ def check_positive(name: str, value: Any) -> float:
     return out
 
 
-__all__ = ["FUTURE_WEIGHT", "Lookahead", "LookaheadSolution"]
+__all__ = [
+    "DAQP_PSD",
+    "FUTURE_WEIGHT",
+    "Lookahead",
+    "LookaheadSolution",
+    "TwoLevelQP",
+    "TwoLevelSolution",
+]

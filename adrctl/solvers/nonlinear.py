@@ -58,13 +58,14 @@ import numpy as np
 from scipy.linalg import cho_solve
 
 from adrctl._validation import FloatArray, check_array, check_time
-from adrctl.errors import ConfigError, DimensionError, ModelError
+from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.horizon import Evaluator, HorizonFunctions
 from adrctl.models.symbolic import SymbolicModel
-from adrctl.solvers._backends import backend_chain, backend_options, solve_qp
+from adrctl.solvers._backends import backend_chain, backend_options
 from adrctl.solvers.action_sets import ActionSet
-from adrctl.solvers.lookahead import _DAQP_PSD, FUTURE_WEIGHT
+from adrctl.solvers.lookahead import TwoLevelQP
+from adrctl.solvers.safety import Correction, NonlinearDetails
 
 DEFAULT_SPREAD = 1.0
 DEFAULT_ITERATIONS = 20
@@ -75,46 +76,8 @@ class NonlinearityWarning(UserWarning):
     """A corrected action lies where the linear prediction no longer matches the model."""
 
 
-@dataclass(frozen=True)
-class NonlinearCorrection:
-    """The result of one nonlinear correction.
-
-    Attributes:
-        action: the corrected action a_t, shape (nu,), a new float64 array.
-        status: "pass", "exact", "infeasible", "not converged" or "failed" (see module doc).
-        violation: the predicted nonlinear residual of the remaining horizon after this action
-            (the rest of the prediction applied), as `nonlinear_residual`.
-        violation_to_go: the smallest residual reachable on the last linearisation (level 1).
-        solver: the QP backend of the last step, or None (closed form / pass).
-        fell_back: whether a step needed the fallback backend.
-        attempts: (backend, status) of every failed QP attempt.
-        nonlinear_residual: `||c(x, U)||` on the CasADi model for the final prediction U.
-        iterations: Gauss-Newton steps taken (the first one is the re-plan).
-        linearization_error: `||c(U_0 + dU_0) - (c_0 + J_0 dU_0)||`, the gap between the
-            re-plan's linear prediction of the residual and the model.
-        outside_linear_region: whether that gap exceeded `trust` times the first-order size of
-            the step, `||J_0||_F ||dU_0||` (the second-order terms rival the first-order ones).
-        planned: the planned remaining moves, shape (T - k, nu) (row 0 is `action`), as in
-            `Correction.planned`.
-    """
-
-    action: FloatArray
-    status: str
-    violation: float
-    violation_to_go: float
-    solver: str | None
-    fell_back: bool
-    attempts: tuple[tuple[str, str], ...]
-    nonlinear_residual: float
-    iterations: int
-    linearization_error: float
-    outside_linear_region: bool
-    planned: FloatArray
-
-    @property
-    def missed(self) -> bool:
-        """Whether the constraints will be missed (not "pass" or "exact")."""
-        return self.status not in ("pass", "exact")
+NonlinearCorrection = Correction
+"""Deprecated alias: the nonlinear layer returns a `Correction` (with `Correction.nonlinear`)."""
 
 
 @dataclass(frozen=True)
@@ -198,38 +161,50 @@ def plan_step(
     weights: FloatArray,
     *,
     curvature: FloatArray | None = None,
-    lower: FloatArray | None = None,
-    upper: FloatArray | None = None,
-    C: FloatArray | None = None,
-    d: FloatArray | None = None,
+    action_set: ActionSet | None = None,
     chain: tuple[str, ...] = ("daqp",),
     options: dict[str, dict[str, Any]] | None = None,
     rtol: float = 1e-10,
+    qp_tol: float = 1e-9,
 ) -> Step:
     """Lexicographic re-plan on the linear prediction `c + J dU` of the stacked actions `U`.
 
     Level 1: the smallest `||c + J dU||`; level 2: the smallest `sum_i weights_i (U + dU -
-    target)_i^2` among level 1's minimisers (the residual vector `J dU` held), with the optional
-    bounds `lower <= U + dU <= upper` and rows `C (U + dU) <= d` in both levels. Zero weights
-    leave variables free; among the level-2 minimisers the smallest step is returned.
-    `curvature` (the constraints' part of the Lagrangian's Hessian) turns the Gauss-Newton step
-    into a Newton step where it is positive definite on the null space of `J`. Without a set,
-    or when the unbounded step stays in it, the step is closed form; otherwise two QPs.
+    target)_i^2` among level 1's minimisers (the residual vector `J dU` held), every move of
+    `U + dU` in `action_set` (if any) in both levels. Zero weights leave variables free; among
+    the level-2 minimisers the smallest step is returned. `curvature` (the constraints' part of
+    the Lagrangian's Hessian) turns the Gauss-Newton step into a Newton step where it is
+    positive definite on the null space of `J`. Without a set, or when the unbounded step stays
+    in it, the step is closed form; otherwise the two QPs of `TwoLevelQP` on the condensed data
+    `r(V) = J V + (c - J U)` of the new actions `V = U + dU` (feasibility tolerance `qp_tol`),
+    polished in closed form on their active bounds.
     """
     step = _null_space_step(c, J, U - target, weights, curvature, rtol)
-    if lower is None and upper is None and C is None:
+    if action_set is None:
         return step
-    V_new = U + step.dU
-    inside = (lower is None or bool(np.all(V_new >= lower))) and (
-        upper is None or bool(np.all(V_new <= upper))
-    )
-    if inside and (C is None or d is None or bool(np.all(C @ V_new <= d))):
+    nu = action_set.nu
+    C, d = action_set.rows
+    if not d.size or float(np.max((U + step.dU).reshape(-1, nu) @ C.T - d)) <= 0.0:
         return step
-    _, s, V = _range_basis(J, rtol)
-    step = _bounded_step(
-        c, J, U, target, weights, V[:, : s.size], lower, upper, C, d, chain, options or {}
+    qp = TwoLevelQP(
+        J, action_set, weights, chain=chain, options=options or {}, tol=qp_tol, rank_rtol=rtol
     )
-    if step.found and C is None:
+    b = c - J @ U
+    try:
+        sol = qp.solve(b, target, qp_tol * (1.0 + float(np.linalg.norm(b))), U)
+    except SolverError as exc:
+        failed = (("two-level QP", str(exc)),)
+        return Step(
+            np.zeros(U.shape[0]), float(np.linalg.norm(c)), None, False, None, False, failed
+        )
+    attempts = tuple((f"{backend} (level {level})", why) for level, backend, why in sol.attempts)
+    dU = sol.moves - U
+    step = Step(
+        dU, float(np.linalg.norm(c + J @ dU)), None, True, sol.solver, sol.fell_back, attempts
+    )
+    if action_set.is_box:
+        n = U.shape[0] // nu
+        lower, upper = np.tile(action_set.lower, n), np.tile(action_set.upper, n)
         step = _polish(step, c, J, U, target, weights, lower, upper, rtol)
     return step
 
@@ -241,8 +216,8 @@ def _polish(
     U: FloatArray,
     target: FloatArray,
     weights: FloatArray,
-    lower: FloatArray | None,
-    upper: FloatArray | None,
+    lower: FloatArray,
+    upper: FloatArray,
     rtol: float,
 ) -> Step:
     """Re-solve the QPs' step in closed form on their active set (the bounds they hit).
@@ -253,86 +228,23 @@ def _polish(
     """
     V = U + step.dU
     scale = 1e-9 * (1.0 + np.abs(V))
-    lo = np.full(V.shape, -np.inf) if lower is None else lower
-    hi = np.full(V.shape, np.inf) if upper is None else upper
-    active = (lo + scale >= V) | (hi - scale <= V)
+    active = (lower + scale >= V) | (upper - scale <= V)
     free = ~active
     if not free.any():
         return step
     dU = step.dU.copy()
     # The moves at a bound sit on it exactly (a QP returns them within its tolerance).
-    dU[active] = np.clip(V[active], lo[active], hi[active]) - U[active]
+    dU[active] = np.clip(V[active], lower[active], upper[active]) - U[active]
     rest = c + J[:, active] @ dU[active]
     sub = _null_space_step(rest, J[:, free], (U - target)[free], weights[free], None, rtol)
     dU[free] = sub.dU
     V = U + dU
-    if not (np.all(lo <= V) and np.all(hi >= V)) or sub.residual > step.residual:
+    if not (np.all(lower <= V) and np.all(upper >= V)) or sub.residual > step.residual:
         return step
     return Step(
         dU, float(np.linalg.norm(c + J @ dU)), None, True, step.solver, step.fell_back,
         step.attempts,
     )  # fmt: skip
-
-
-def _solve_qp(
-    P: FloatArray,
-    q: FloatArray,
-    bounds: dict[str, Any],
-    chain: tuple[str, ...],
-    options: dict[str, dict[str, Any]],
-    *,
-    psd: bool = False,
-) -> tuple[FloatArray | None, str | None, tuple[tuple[str, str], ...]]:
-    """The first backend of `chain` that solves the QP: (point, backend, failed attempts)."""
-    attempts: list[tuple[str, str]] = []
-    for name in chain:
-        opts = dict(options.get(name, {}))
-        if psd and name == "daqp":  # daqp's proximal-point iterations solve the PSD level 1
-            opts = {**_DAQP_PSD, **opts}
-        out = solve_qp(name, P, q, options=opts, **bounds)
-        if out.x is not None:
-            return out.x, name, tuple(attempts)
-        attempts.append((name, out.why))
-    return None, None, tuple(attempts)
-
-
-def _bounded_step(
-    c: FloatArray,
-    J: FloatArray,
-    U: FloatArray,
-    target: FloatArray,
-    weights: FloatArray,
-    Vr: FloatArray,
-    lower: FloatArray | None,
-    upper: FloatArray | None,
-    C: FloatArray | None,
-    d: FloatArray | None,
-    chain: tuple[str, ...],
-    options: dict[str, dict[str, Any]],
-) -> Step:
-    N = U.shape[0]
-    bounds: dict[str, Any] = {}
-    if lower is not None:
-        bounds["lb"] = np.array(lower - U)
-    if upper is not None:
-        bounds["ub"] = np.array(upper - U)
-    if C is not None and d is not None and C.shape[0]:
-        bounds["G"], bounds["h"] = np.array(C), np.array(d - C @ U)
-    # Level 1 is only positive semi-definite: its Hessian is scaled to norm 2 for daqp's
-    # proximal-point iterations (no regularisation that would move the least-squares point).
-    scale = max(float(np.linalg.norm(J, 2)) ** 2, 1e-300) / 2.0
-    d1, name1, att1 = _solve_qp(J.T @ J / scale, J.T @ c / scale, bounds, chain, options, psd=True)
-    if d1 is None:
-        return Step(np.zeros(N), float(np.linalg.norm(c)), None, False, None, False, att1)
-    held = dict(bounds)
-    held["A"], held["b"] = np.array(Vr.T), np.array(Vr.T @ d1)
-    w = np.maximum(weights, FUTURE_WEIGHT)  # free moves: the lookahead's tiny weight
-    d2, name2, att2 = _solve_qp(np.diag(w), w * (U - target), held, chain, options)
-    attempts = att1 + att2
-    if d2 is None:  # level 2 failed: level 1's step still removes the most residual
-        d2, name2 = d1, name1
-    fell_back = any(n != chain[0] for n in (name1, name2) if n is not None)
-    return Step(d2, float(np.linalg.norm(c + J @ d2)), None, True, name2, fell_back, attempts)
 
 
 class NonlinearSafetyLayer:
@@ -444,21 +356,7 @@ class NonlinearSafetyLayer:
         """Forget the prediction (the next call starts from the policy action repeated)."""
         self._prediction, self._predicted_t, self._last = None, -1, None
 
-    def _set_data(self, n: int) -> dict[str, Any]:
-        s = self.action_set
-        if s is None:
-            return {}
-        lower, upper = np.tile(s.lower, n), np.tile(s.upper, n)
-        data: dict[str, Any] = {
-            "lower": lower if np.isfinite(lower).any() else None,
-            "upper": upper if np.isfinite(upper).any() else None,
-        }
-        if s.A.shape[0]:
-            data["C"] = np.kron(np.eye(n), s.A)
-            data["d"] = np.tile(s.b, n)
-        return data
-
-    def correct(self, t: int, x: Any, a: Any) -> NonlinearCorrection:
+    def correct(self, t: int, x: Any, a: Any) -> Correction:
         """Correct the policy action `a` at absolute time `t` and state `x` (see module doc).
 
         Raises:
@@ -485,7 +383,6 @@ class NonlinearSafetyLayer:
         target = np.tile(a, n)
         weights = np.full(n * nu, self.spread)
         weights[:nu] = 1.0
-        set_data = self._set_data(n)
         if (
             warm
             and last is not None
@@ -552,7 +449,8 @@ class NonlinearSafetyLayer:
             step = plan_step(
                 c, J, U, U if restoring else target, weights,
                 curvature=None if restoring else curvature,
-                chain=self._chain, options=self._options, rtol=self.rtol, **set_data,
+                action_set=self.action_set, chain=self._chain, options=self._options,
+                rtol=self.rtol,
             )  # fmt: skip
             size = float(np.linalg.norm(step.dU))
             if it == 0:
@@ -569,8 +467,8 @@ class NonlinearSafetyLayer:
                     weights,
                     chain=self._chain,
                     options=self._options,
+                    action_set=self.action_set,
                     rtol=self.rtol,
-                    **set_data,
                 )
                 size = float(np.linalg.norm(step.dU))
             attempts += step.attempts
@@ -642,7 +540,7 @@ class NonlinearSafetyLayer:
         self._prediction, self._predicted_t = prediction[1:].copy(), t + 1
         if n == 1:
             self._prediction = None
-        return NonlinearCorrection(
+        return Correction(
             action=prediction[0].copy(),
             status=status,
             violation=res,
@@ -650,11 +548,8 @@ class NonlinearSafetyLayer:
             solver=solver,
             fell_back=fell_back,
             attempts=attempts,
-            nonlinear_residual=res,
-            iterations=it,
-            linearization_error=lin_error,
-            outside_linear_region=outside,
             planned=prediction.copy(),
+            nonlinear=NonlinearDetails(res, it, lin_error, outside),
         )
 
     def __repr__(self) -> str:
@@ -686,22 +581,14 @@ def _evaluate(fun: Evaluator, x: FloatArray, U: FloatArray, lam: FloatArray | No
     return _Evaluation(c, J, out[2][:, 1].copy(), L)
 
 
-def _passed(
-    a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0
-) -> NonlinearCorrection:
-    return NonlinearCorrection(
+def _passed(a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0) -> Correction:
+    return Correction(
         action=a,
         status=status,
         violation=res,
         violation_to_go=res,
-        solver=None,
-        fell_back=False,
-        attempts=(),
-        nonlinear_residual=res,
-        iterations=0,
-        linearization_error=0.0,
-        outside_linear_region=False,
         planned=np.tile(a, (n, 1)),
+        nonlinear=NonlinearDetails(res, 0, 0.0, False),
     )
 
 
