@@ -104,11 +104,54 @@ class Step:
     attempts: tuple[tuple[str, str], ...] = ()
 
 
+def _norm(v: FloatArray) -> float:
+    """The 2-norm of a vector (a dot product: a third of `np.linalg.norm`'s cost here)."""
+    return math.sqrt(float(v @ v))
+
+
 def _range_basis(J: FloatArray, rtol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Left and right singular vectors and values of the numerical range of `J`."""
     Uj, s, Vt = np.linalg.svd(J, full_matrices=True)
     r = int(np.count_nonzero(s > max(rtol * (float(s[0]) if s.size else 0.0), 1e-300)))
     return Uj[:, :r], s[:r], Vt.T
+
+
+#: `_range_space_step` hands over to the SVD when S's Cholesky diagonal spreads more than this.
+_RANGE_SPACE_RTOL = 1e-6
+
+
+def _range_space_step(
+    c: FloatArray,
+    J: FloatArray,
+    e: FloatArray,
+    weights: FloatArray,
+    curvature: FloatArray | None,
+) -> Step | None:
+    """The Gauss-Newton `_null_space_step` by the range-space equations, or None.
+
+    With `W = diag(weights)` positive definite the step is `dU = -e - W^-1 J' lam` with
+    `S lam = c - J e`, `S = J W^-1 J'` (7 x 7 on the quadrotor, against an SVD of `J` and a
+    null-space basis of 33 columns: about half the time). None with curvature (measured: a
+    40 x 40 solve with `W + curvature` costs more than the SVD), a zero weight, `S` not
+    positive definite or badly conditioned (its Cholesky diagonal spreads by more than
+    1 / `_RANGE_SPACE_RTOL`), or a residual left: those need the null-space method.
+    """
+    if curvature is not None or weights.min() <= 0.0:
+        return None
+    Hg, HJt = e, J.T / weights[:, None]  # W^-1 W e and W^-1 J'
+    S = J @ HJt
+    try:
+        diag = np.diag(np.linalg.cholesky(S))
+    except np.linalg.LinAlgError:
+        return None
+    if not diag.size or diag.min() <= _RANGE_SPACE_RTOL * diag.max():
+        return None
+    lam: FloatArray = np.linalg.solve(S, c - J @ Hg)
+    dU = -(Hg + HJt @ lam)
+    residual = _norm(c + J @ dU)
+    if not residual <= 1e-9 * (1.0 + _norm(c)):
+        return None  # round-off the SVD handles better
+    return Step(dU, residual, lam, True)
 
 
 def _null_space_step(
@@ -126,31 +169,39 @@ def _null_space_step(
     `Z` a basis of the null space of `J`. When `Z' Hm Z` is not positive definite the curvature
     is dropped (Gauss-Newton); when `Z' W Z` is singular too (zero weights: free moves), `z` is
     the smallest least-squares solution. The multipliers solve `J' lam = -(W e + Hm dU)`.
+    Gauss-Newton steps of positive weights take `_range_space_step` (the same step).
     """
+    fast = _range_space_step(c, J, e, weights, curvature)
+    if fast is not None:
+        return fast
     Ur, s, V = _range_basis(J, rtol)
     r = s.size
     Vr, Z = V[:, :r], V[:, r:]
     dp = -(Vr @ ((Ur.T @ c) / s))
     We = weights * e
-    W = np.diag(weights)
-    Hm = W
+    curved = False  # whether the step used the curvature (Hm = W + curvature) or Hm = W
     dU = dp
     if Z.shape[1]:
         z = None
-        for H in ([W + curvature] if curvature is not None else []) + [W]:
+        WZ = weights[:, None] * Z
+        ZWZ = Z.T @ WZ
+        for use in (True, False) if curvature is not None else (False,):
+            H = ZWZ + Z.T @ (curvature @ Z) if use and curvature is not None else ZWZ
             try:
-                chol = np.linalg.cholesky(Z.T @ H @ Z)
+                chol = np.linalg.cholesky(H)
             except np.linalg.LinAlgError:
                 continue
-            z = -cho_solve((chol, True), Z.T @ (We + H @ dp))
-            Hm = H
+            Hdp = weights * dp + (curvature @ dp if use and curvature is not None else 0.0)
+            z = -cho_solve((chol, True), Z.T @ (We + Hdp))
+            curved = use
             break
         if z is None:  # free moves without weight: the smallest step among the minimisers
             sw = np.sqrt(weights)
             z = np.linalg.lstsq(sw[:, None] * Z, -sw * (e + dp), rcond=None)[0]
         dU = dp + Z @ z
-    lam = -(Ur @ ((Vr.T @ (We + Hm @ dU)) / s)) if r else np.zeros(c.size)
-    return Step(dU, float(np.linalg.norm(c + J @ dU)), lam, True)
+    HdU = weights * dU + (curvature @ dU if curved and curvature is not None else 0.0)
+    lam = -(Ur @ ((Vr.T @ (We + HdU)) / s)) if r else np.zeros(c.size)
+    return Step(dU, _norm(c + J @ dU), lam, True)
 
 
 def plan_step(
@@ -191,17 +242,13 @@ def plan_step(
     )
     b = c - J @ U
     try:
-        sol = qp.solve(b, target, qp_tol * (1.0 + float(np.linalg.norm(b))), U)
+        sol = qp.solve(b, target, qp_tol * (1.0 + _norm(b)), U)
     except SolverError as exc:
         failed = (("two-level QP", str(exc)),)
-        return Step(
-            np.zeros(U.shape[0]), float(np.linalg.norm(c)), None, False, None, False, failed
-        )
+        return Step(np.zeros(U.shape[0]), _norm(c), None, False, None, False, failed)
     attempts = tuple((f"{backend} (level {level})", why) for level, backend, why in sol.attempts)
     dU = sol.moves - U
-    step = Step(
-        dU, float(np.linalg.norm(c + J @ dU)), None, True, sol.solver, sol.fell_back, attempts
-    )
+    step = Step(dU, _norm(c + J @ dU), None, True, sol.solver, sol.fell_back, attempts)
     if action_set.is_box:
         n = U.shape[0] // nu
         lower, upper = np.tile(action_set.lower, n), np.tile(action_set.upper, n)
@@ -242,7 +289,7 @@ def _polish(
     if not (np.all(lower <= V) and np.all(upper >= V)) or sub.residual > step.residual:
         return step
     return Step(
-        dU, float(np.linalg.norm(c + J @ dU)), None, True, step.solver, step.fell_back,
+        dU, _norm(c + J @ dU), None, True, step.solver, step.fell_back,
         step.attempts,
     )  # fmt: skip
 
@@ -398,7 +445,7 @@ class NonlinearSafetyLayer:
             c, J = first_eval.c, first_eval.J
         if not np.any(J):  # no remaining constraint depends on the actions
             self.reset()
-            res = float(np.linalg.norm(c))
+            res = _norm(c)
             status = "pass" if res <= self.tol else "infeasible"
             return _passed(a, status, res, n)
         newton = self._evaluator(k, kind="newton")
@@ -429,10 +476,10 @@ class NonlinearSafetyLayer:
                 out = values.evaluate(x, V)
                 c_new = out[0].ravel().copy()
                 it += 1
-                if math.isfinite(float(c_new @ c_new)) and np.linalg.norm(c_new) <= 0.5 * res:
+                if math.isfinite(float(c_new @ c_new)) and _norm(c_new) <= 0.5 * res:
                     U, c = V, c_new
                     self._last = _Evaluation(c, J, out[1][:, 1].copy(), None)
-                    res = float(np.linalg.norm(c))
+                    res = _norm(c)
                     if res <= self.tol:
                         status = "exact"
                         break
@@ -452,7 +499,7 @@ class NonlinearSafetyLayer:
                 action_set=self.action_set, chain=self._chain, options=self._options,
                 rtol=self.rtol,
             )  # fmt: skip
-            size = float(np.linalg.norm(step.dU))
+            size = _norm(step.dU)
             if it == 0:
                 first = size
             elif not restoring and size > first:
@@ -470,7 +517,7 @@ class NonlinearSafetyLayer:
                     action_set=self.action_set,
                     rtol=self.rtol,
                 )
-                size = float(np.linalg.norm(step.dU))
+                size = _norm(step.dU)
             attempts += step.attempts
             fell_back = fell_back or step.fell_back
             if not step.found:
@@ -491,28 +538,32 @@ class NonlinearSafetyLayer:
             alpha = 1.0
             # In Newton's quadratic regime (a step below sqrt(step_tol)) the next step would be
             # below step_tol: no curvature is needed any more, chord steps finish the job.
-            scale_U = 1.0 + float(np.linalg.norm(U))
+            scale_U = 1.0 + _norm(U)
             near = size <= math.sqrt(self.step_tol) * scale_U and it > 1
+            use_curvature = lam is not None and not restoring and not near
+            full_fun = newton if use_curvature else fun
+            full_lam = lam if use_curvature else None
             for trial in range(_BACKTRACKS + 1):
                 V = U + alpha * step.dU
-                use_curvature = lam is not None and not restoring and not near
-                evaluation = _evaluate(
-                    newton if use_curvature else fun, x, V, lam if use_curvature else None
-                )
+                if trial == 0 or values is None:
+                    evaluation = _evaluate(full_fun, x, V, full_lam)
+                    r = evaluation.c
+                else:  # a shorter trial: the residual alone decides (Jacobian once accepted)
+                    r = values.evaluate(x, V)[0].ravel().copy()
                 if it == 1 and trial == 0:
-                    lin_error = float(np.linalg.norm(evaluation.c - (c + J @ step.dU)))
+                    lin_error = _norm(r - (c + J @ step.dU))
                     first_order = float(np.linalg.norm(J)) * size  # Frobenius: cheap bound
                     outside = lin_error > self.trust * max(first_order, self.tol)
-                if merit(V, evaluation.c, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
+                if merit(V, r, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
                     break
                 alpha *= 0.5
+            if alpha < 1.0 and values is not None:
+                evaluation = _evaluate(full_fun, x, V, full_lam)
             U, c, J, curvature = V, evaluation.c, evaluation.J, evaluation.curvature
             self._last = evaluation
             size *= alpha
-            res = float(np.linalg.norm(c))
-            small = size <= self.step_tol * (1.0 + float(np.linalg.norm(U))) or (
-                near and alpha == 1.0
-            )
+            res = _norm(c)
+            small = size <= self.step_tol * (1.0 + _norm(U)) or (near and alpha == 1.0)
             if res <= self.tol and (small or restoring):
                 status = "exact"
                 break
@@ -525,7 +576,7 @@ class NonlinearSafetyLayer:
                 # Optimal to step_tol: the chord steps only remove the residual left.
                 JW = J / weights
                 chord = JW.T @ np.linalg.pinv(JW @ J.T, rcond=self.rtol)
-        res = float(np.linalg.norm(c))
+        res = _norm(c)
         if status == "not converged" and res <= self.tol:
             status = "exact"
         if outside and status != "failed":
