@@ -146,7 +146,7 @@ def _range_space_step(
         return None
     if not diag.size or diag.min() <= _RANGE_SPACE_RTOL * diag.max():
         return None
-    lam: FloatArray = np.linalg.solve(S, c - J @ Hg)
+    lam = np.asarray(np.linalg.solve(S, c - J @ Hg), dtype=np.float64)
     dU = -(Hg + HJt @ lam)
     residual = _norm(c + J @ dU)
     if not residual <= 1e-9 * (1.0 + _norm(c)):
