@@ -55,7 +55,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.linalg import cho_solve
+from scipy.linalg import cho_solve, lapack
 
 from adrctl._validation import FloatArray, check_array, check_time
 from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
@@ -116,38 +116,73 @@ def _range_basis(J: FloatArray, rtol: float) -> tuple[FloatArray, FloatArray, Fl
     return Uj[:, :r], s[:r], Vt.T
 
 
-#: `_range_space_step` hands over to the SVD when S's Cholesky diagonal spreads more than this.
-_RANGE_SPACE_RTOL = 1e-6
+#: `_direct_step` hands over to the SVD when J J' (or S)'s Cholesky diagonal spreads more.
+_DIRECT_RTOL = 1e-6
 
 
-def _range_space_step(
+def _direct_step(
     c: FloatArray,
     J: FloatArray,
     e: FloatArray,
     weights: FloatArray,
     curvature: FloatArray | None,
 ) -> Step | None:
-    """The Gauss-Newton `_null_space_step` by the range-space equations, or None.
+    """`_null_space_step` without the SVD in the common case, or None where it does not apply.
 
-    With `W = diag(weights)` positive definite the step is `dU = -e - W^-1 J' lam` with
-    `S lam = c - J e`, `S = J W^-1 J'` (7 x 7 on the quadrotor, against an SVD of `J` and a
-    null-space basis of 33 columns: about half the time). None with curvature (measured: a
-    40 x 40 solve with `W + curvature` costs more than the SVD), a zero weight, `S` not
-    positive definite or badly conditioned (its Cholesky diagonal spreads by more than
-    1 / `_RANGE_SPACE_RTOL`), or a residual left: those need the null-space method.
+    Gauss-Newton (`curvature=None`, positive weights): the range-space equations, `dU = -e -
+    W^-1 J' lam` with `S lam = c - J e`, `S = J W^-1 J'` (7 x 7 on the quadrotor). Newton: the
+    KKT system `[[Hm, J'], [J, 0]] [dU; lam] = [-W e; -c]` in one LU solve, accepted when the
+    curvature along the step's tangential part `t` (its projection on the null space of `J`)
+    is positive, `t' Hm t > 0` (an inertia-free test, as in IPOPT's; the null-space method
+    tests `Z' Hm Z` whole). None when a weight is 0, `J` has (nearly) dependent rows (the
+    Cholesky diagonal of `S` or `J J'` spreads by more than 1 / `_DIRECT_RTOL`), the curvature
+    test fails or a residual is left: those cases need the null-space method's least squares
+    or its Gauss-Newton fallback. Rows that no remaining action affects (zero rows of `J`,
+    e.g. a state constraint of the current stage) are left out: their residual stays.
     """
-    if curvature is not None or weights.min() <= 0.0:
+    if weights.min() <= 0.0 and curvature is None:
         return None
-    Hg, HJt = e, J.T / weights[:, None]  # W^-1 W e and W^-1 J'
-    S = J @ HJt
-    try:
-        diag = np.diag(np.linalg.cholesky(S))
-    except np.linalg.LinAlgError:
+    live = np.abs(J).max(axis=1) > 0.0
+    if not live.all():  # rows no remaining action affects: their residual stays, lam_i = 0
+        if not live.any():
+            return None
+        step = _direct_step(c[live], J[live], e, weights, curvature)
+        if step is None or step.multipliers is None:
+            return None
+        lam_all = np.zeros(c.size)
+        lam_all[live] = step.multipliers
+        return Step(step.dU, _norm(c + J @ step.dU), lam_all, True)
+    N = J.shape[1]
+    # LAPACK directly: numpy.linalg's per-call work costs more than these small solves.
+    if curvature is None:
+        Hg, HJt = e, J.T / weights[:, None]  # W^-1 W e and W^-1 J'
+        factor, lam, info = lapack.dposv(J @ HJt, c - J @ Hg, lower=1)
+    else:
+        factor, y, info = lapack.dposv(J @ J.T, c, lower=1)
+    diag = np.diag(factor)
+    if info != 0 or not diag.size or diag.min() <= _DIRECT_RTOL * diag.max():
         return None
-    if not diag.size or diag.min() <= _RANGE_SPACE_RTOL * diag.max():
+    if curvature is None:
+        dU = -(Hg + HJt @ lam)
+    else:
+        rows = J.shape[0]
+        K = np.zeros((N + rows, N + rows))
+        K[:N, :N] = curvature
+        K.ravel()[: N * (N + rows) : N + rows + 1] += weights  # Hm = W + curvature
+        K[:N, N:] = J.T
+        K[N:, :N] = J
+        _, _, sol, info = lapack.dgesv(K, np.concatenate((-(weights * e), -c)))
+        if info != 0:
+            return None
+        dU, lam = sol[:N], sol[N:]
+        t = dU + J.T @ y  # the part of dU in the null space of J
+        tt = float(t @ t)
+        if not tt <= 0.0:
+            curv = float(t @ (curvature @ t)) + float(weights @ (t * t))
+            if not curv > 1e-12 * float(weights.max()) * tt:
+                return None
+    if not np.isfinite(dU).all():
         return None
-    lam = np.asarray(np.linalg.solve(S, c - J @ Hg), dtype=np.float64)
-    dU = -(Hg + HJt @ lam)
     residual = _norm(c + J @ dU)
     if not residual <= 1e-9 * (1.0 + _norm(c)):
         return None  # round-off the SVD handles better
@@ -169,9 +204,9 @@ def _null_space_step(
     `Z` a basis of the null space of `J`. When `Z' Hm Z` is not positive definite the curvature
     is dropped (Gauss-Newton); when `Z' W Z` is singular too (zero weights: free moves), `z` is
     the smallest least-squares solution. The multipliers solve `J' lam = -(W e + Hm dU)`.
-    Gauss-Newton steps of positive weights take `_range_space_step` (the same step).
+    The common case takes `_direct_step` (the same step, without the SVD).
     """
-    fast = _range_space_step(c, J, e, weights, curvature)
+    fast = _direct_step(c, J, e, weights, curvature)
     if fast is not None:
         return fast
     Ur, s, V = _range_basis(J, rtol)
