@@ -14,10 +14,14 @@ part of the Lagrangian's Hessian, for Newton steps.
 
 One call evaluates the rollout, the constraints and their Jacobians along the whole remaining
 horizon, so the per-step cost of a Gauss-Newton iteration is one CasADi call however long the
-horizon. The functions are built once per start stage, on first use, and cached; nothing is
-built on the hot path afterwards. Their outputs are dense, so that `Evaluator` can evaluate them
-through CasADi's buffer interface into preallocated numpy arrays (about 10 us a call, against
-35-80 us for a call with numpy arguments).
+horizon. `casadi.Function.map` is not used: a map of the stage functions would return the
+per-stage Jacobian blocks, which the condensing (the products along the rollout) and the
+curvature would then chain in numpy at every iteration, the Python work this path avoids;
+here CasADi does the chaining inside one SX function. The functions are built once per start
+stage, on first use, and cached; nothing is built on the hot path afterwards. Their outputs
+are dense, so that `Evaluator` can evaluate them through CasADi's buffer interface into
+preallocated numpy arrays (about 10 us a call, against 35-80 us for a call with numpy
+arguments).
 """
 
 from __future__ import annotations

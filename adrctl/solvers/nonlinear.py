@@ -23,7 +23,12 @@ Each step, real-time-iteration style:
    through qpsolvers, polished in closed form on their active set. With `spread = 0` the
    future actions are free and a_k is the projection of `a` on the actions after which the
    linearised constraints can still be met: ADR's correction on the time-varying
-   linearisation (the tests check it equals `ADRPlan.correct` on linear models).
+   linearisation (the tests check it equals `ADRPlan.correct` on linear models). The two
+   QPs are `adrctl.solvers.lookahead.TwoLevelQP`, the one home of that solve, fed here with
+   the condensed data `r(V) = J V + (c - J U)` of this iteration's linearisation. The
+   closed-form steps solve the KKT (Newton) or range-space (Gauss-Newton) equations through
+   LAPACK directly; the SVD null-space method handles dependent rows, zero weights and
+   negative curvature.
 3. Refine: Newton steps (the constraints' curvature `sum lam_i d^2 c_i / dU^2` with the previous
    step's multipliers, where it is positive definite on the null space of `J`; Gauss-Newton
    otherwise), each damped until an exact penalty function decreases, until the step is
