@@ -16,6 +16,7 @@ from adrctl.rl.experiment import run_experiment, run_many, run_spec, run_specs
 from adrctl.rl.reproduce import reproduce
 from adrctl.rl.shaping import RewardShapingWrapper
 from adrctl.rl.spec import RunSpec, load_spec
+from adrctl.rl.vector import ADRVectorSafetyWrapper
 from adrctl.rl.wrappers import ADRSafetyWrapper, WrapperOrderError
 
 ENV_IDS = {
@@ -42,6 +43,7 @@ __all__ = [
     "ENV_IDS",
     "NONLINEAR_ENV_IDS",
     "ADRSafetyWrapper",
+    "ADRVectorSafetyWrapper",
     "DDPGConfig",
     "EpisodeStats",
     "IntermediateStationEnv",
