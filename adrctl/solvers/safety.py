@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_time
+from adrctl._validation import FloatArray, check_array, check_array_fast, check_time
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import readonly
@@ -345,15 +345,10 @@ class SafetyLayer:
         """`t`, `x`, `a` checked; float64 arrays of the right shape and finite take no copy."""
         if type(t) is not int:
             t = check_time("t", t, -(2**62), 2**62)
-        if not (type(x) is np.ndarray and x.dtype is _F64 and x.shape == self._xshape):
-            x = check_array("x", x, self._xshape)
+        x = check_array_fast("x", x, self._xshape)
         if type(a) is np.ndarray and a.dtype.kind not in "fiub":
             raise DimensionError(f"a: expected a real array, got dtype {a.dtype}")
-        if not (type(a) is np.ndarray and a.dtype is _F64 and a.shape == self._shape):
-            a = check_array("a", a, self._shape)
-        if not math.isfinite(float(x.dot(x)) + float(a.dot(a))):
-            x = check_array("x", x, self._xshape)
-            a = check_array("a", a, self._shape)  # raises unless the squares overflowed
+        a = check_array_fast("a", a, self._shape)
         return t, x, a
 
     # -- the correction -----------------------------------------------------------------------
