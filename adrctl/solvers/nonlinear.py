@@ -194,6 +194,25 @@ def _direct_step(
     return Step(dU, residual, lam, True)
 
 
+def _chord(J: FloatArray, weights: FloatArray, rtol: float) -> FloatArray:
+    """`W^-1 J' (J W^-1 J')^+`, the chord steps' map from residual to step (positive weights).
+
+    Rows no action affects are left out (their columns are 0, as in the pseudo-inverse); the
+    rest goes through one LAPACK Cholesky solve, or `np.linalg.pinv` when it is (nearly)
+    singular.
+    """
+    JW = J / weights
+    live = np.abs(J).max(axis=1) > 0.0
+    S = JW[live] @ J[live].T
+    factor, inverse, info = lapack.dposv(S, np.eye(S.shape[0]), lower=1)
+    diag = np.diag(factor)
+    if info != 0 or not diag.size or diag.min() <= _DIRECT_RTOL * diag.max():
+        return JW.T @ np.linalg.pinv(JW @ J.T, rcond=rtol)
+    out = np.zeros((J.shape[1], J.shape[0]))
+    out[:, live] = JW[live].T @ inverse
+    return out
+
+
 def _null_space_step(
     c: FloatArray,
     J: FloatArray,
@@ -614,8 +633,7 @@ class NonlinearSafetyLayer:
                 restoring = True  # the last quarter of the steps only restores the constraints
             if values is not None and small and alpha == 1.0 and np.all(weights > 0):
                 # Optimal to step_tol: the chord steps only remove the residual left.
-                JW = J / weights
-                chord = JW.T @ np.linalg.pinv(JW @ J.T, rcond=self.rtol)
+                chord = _chord(J, weights, self.rtol)
         res = _norm(c)
         if status == "not converged" and res <= self.tol:
             status = "exact"
