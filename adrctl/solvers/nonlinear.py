@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import cho_solve, lapack
 
-from adrctl._validation import FloatArray, check_array, check_time
+from adrctl._validation import FloatArray, check_array, check_array_fast, check_time
 from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.horizon import Evaluator, HorizonFunctions
@@ -469,8 +469,8 @@ class NonlinearSafetyLayer:
             DimensionError: a non-integer `t`, wrong shapes or non-finite `x` or `a`.
         """
         t = check_time("t", t, 0, 2**62)
-        x = check_array("x", x, (self.nx,))
-        a = check_array("a", a, (self.nu,), copy=True)
+        x = check_array_fast("x", x, (self.nx,))
+        a = check_array_fast("a", a, (self.nu,)).copy()  # returned as the action when passing
         k = t - self.t0
         T, nu = self.horizon, self.nu
         if not 0 <= k < T or self.functions.remaining_rows(k) == 0:
