@@ -31,8 +31,13 @@ class SolverError(AdrctlError, ValueError):
     """A numerical backend is unknown, missing or failed."""
 
 
+class CheckpointError(AdrctlError, ValueError):
+    """A run's checkpoint or progress log is damaged, truncated, foreign or of another format."""
+
+
 __all__ = [
     "AdrctlError",
+    "CheckpointError",
     "ConfigError",
     "DimensionError",
     "InfeasibleError",

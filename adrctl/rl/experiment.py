@@ -20,12 +20,12 @@ imported in the worker before anything else.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import csv
 import json
 import multiprocessing as mp
 import os
 import pickle
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,17 +35,34 @@ import gymnasium as gym
 import torch
 from tqdm import tqdm
 
-from adrctl.errors import ConfigError
+from adrctl.errors import CheckpointError, ConfigError
+from adrctl.rl._procs import (
+    RunInterrupted,
+    RunLockedError,
+    check_unlocked,
+    die_with_parent,
+    run_lock,
+    stop_on_signals,
+    stop_requested,
+)
+from adrctl.rl.checkpoint import Checkpoint, read_checkpoint, read_header, write_checkpoint
 from adrctl.rl.ddpg import DDPGConfig, EpisodeStats
 from adrctl.rl.methods import (
     METHODS,
+    Learner,
     cleanup_side_files,
     get_method,
     make_learner,
     warn_if_no_updates,
 )
 from adrctl.rl.methods import make_env as make_spec_env
-from adrctl.rl.runs import CSV_COLUMNS, run_dir, truncate_progress
+from adrctl.rl.runs import (
+    PROGRESS_HEADER,
+    ProgressRepairedWarning,
+    progress_line,
+    restore_progress,
+    run_dir,
+)
 from adrctl.rl.spec import (
     DEFAULT_CHECKPOINT_EVERY,
     TASKS,
@@ -55,8 +72,6 @@ from adrctl.rl.spec import (
     import_modules,
     parse_seeds,
 )
-
-_CHECKPOINT_FORMAT = 2
 
 
 def check_method(method: str) -> None:
@@ -104,12 +119,6 @@ def _write_config(directory: Path, meta: dict[str, Any]) -> None:
     os.replace(tmp, directory / "config.json")
 
 
-def _save_atomic(obj: dict[str, Any], path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def _existing_run_error(directory: Path) -> FileExistsError:
     return FileExistsError(
         f"{directory} already holds a run; pass resume=True (--resume) to continue it "
@@ -131,12 +140,17 @@ def run_spec(
 ) -> Path:
     """Train the spec's method for `spec.episodes` episodes with one seed, logging every episode.
 
+    The run folder is locked (`run_lock`) while the run writes. SIGINT or SIGTERM stop
+    the run after the current episode, at a fresh checkpoint, with `RunInterrupted`.
+
     Args:
         spec: the experiment (env, method, episodes, settings); its `seeds` are not used.
         seed: seeds the agent and the environment's first reset.
         out_dir: root of the run layout (see `adrctl.rl.runs`).
         resume: continue from ``checkpoint.pt`` when there is one; without a checkpoint
             the run starts over. Without `resume`, an existing run directory is an error.
+            Rows of progress.csv that differ from the checkpoint's record of them are
+            rewritten from it, with a `ProgressRepairedWarning`.
         progress: show a tqdm progress bar.
         torch_threads: torch threads during the run (restored after); None leaves them.
         fsync: also `os.fsync` the CSV after every episode (survives an OS crash).
@@ -145,16 +159,18 @@ def run_spec(
 
     Returns:
         The run directory.
+
+    Raises:
+        RunLockedError: another live process writes this run folder.
+        CheckpointError: the checkpoint to resume from is damaged, truncated or foreign.
+        RunInterrupted: stopped by a signal (resumable).
     """
     seed = int(seed)
-    episodes, checkpoint_every = spec.episodes, spec.checkpoint_every
     import_modules(spec.imports)
     meta = run_config(spec, seed)
     directory = run_dir(out_dir, spec.env, spec.method, seed)
-    csv_path = directory / "progress.csv"
-    ckpt_path = directory / "checkpoint.pt"
-    if not resume and (csv_path.exists() or ckpt_path.exists()):
-        raise _existing_run_error(directory)
+    check_unlocked(directory)
+    _check_existing(directory, resume)
 
     old_threads = torch.get_num_threads()
     if torch_threads is not None:
@@ -162,79 +178,126 @@ def run_spec(
     env = make_spec_env(spec, gym_spec)
     try:
         learner = make_learner(spec, env, seed)
-        done, wall_before = 0, 0.0
-        if resume and ckpt_path.exists():
-            ckpt = torch.load(ckpt_path, weights_only=True)
-            found = ckpt.get("meta")
-            if not isinstance(found, dict) or same_setup(found) != same_setup(meta):
-                raise ConfigError(
-                    f"{ckpt_path}: the checkpoint was written by another setup; "
-                    f"expected {meta}, found {found}"
-                )
-            learner.restore(directory, ckpt["learner"])
-            done, wall_before = int(ckpt["episodes"]), float(ckpt["wall_time"])
-            truncate_progress(csv_path, done)
-            _write_config(directory, meta)  # the episode count may have grown
-        else:
-            directory.mkdir(parents=True, exist_ok=True)
-            _write_config(directory, meta)
-            with open(csv_path, "w", newline="") as f:
-                csv.writer(f).writerow(CSV_COLUMNS)
-        if done >= episodes:
-            return directory
-        warn_if_no_updates(spec, learner, env)
-
-        started = time.perf_counter()
-        bar = tqdm(
-            total=episodes,
-            initial=done,
-            desc=f"{spec.env}/{spec.method}/seed{seed}",
-            unit="ep",
-            disable=not progress,
-            dynamic_ncols=True,
-        )
-        with bar, open(csv_path, "a", newline="") as f:
-            writer = csv.writer(f)
-            for episode in range(done, episodes):
-                stats = learner.episode(seed if episode == 0 else None)
-                wall = wall_before + time.perf_counter() - started
-                writer.writerow(
-                    [
-                        episode,
-                        repr(stats.episode_return),
-                        repr(stats.violation_sum),
-                        repr(stats.max_violation),
-                        f"{wall:.3f}",
-                        repr(stats.train_return),
-                    ]
-                )
-                f.flush()
-                if fsync:
-                    os.fsync(f.fileno())
-                finished = episode + 1
-                if finished % checkpoint_every == 0 or finished == episodes:
-                    payload = learner.checkpoint(directory, finished)
-                    _save_atomic(
-                        {
-                            "format": _CHECKPOINT_FORMAT,
-                            "meta": meta,
-                            "episodes": finished,
-                            "wall_time": wall,
-                            "learner": payload,
-                        },
-                        ckpt_path,
-                    )
-                    cleanup_side_files(directory, payload)
-                bar.update(1)
-                bar.set_postfix(
-                    ret=f"{stats.episode_return:.3g}", viol=f"{stats.violation_sum:.2g}"
-                )
-                if on_episode is not None:
-                    on_episode(episode, stats)
+        with run_lock(directory), stop_on_signals():
+            _check_existing(directory, resume)  # again, now that no one else writes
+            _train(spec, seed, directory, meta, learner, env, resume, progress, fsync, on_episode)
     finally:
         env.close()
         torch.set_num_threads(old_threads)
     return directory
+
+
+def _check_existing(directory: Path, resume: bool) -> None:
+    if not resume and (
+        (directory / "progress.csv").exists() or (directory / "checkpoint.pt").exists()
+    ):
+        raise _existing_run_error(directory)
+
+
+def _checkpoint_for(path: Path, meta: dict[str, Any]) -> Checkpoint:
+    """The verified checkpoint at `path`, refused unless it was written by the same setup."""
+    ckpt = read_checkpoint(path)
+    if same_setup(ckpt.meta) != same_setup(meta):
+        raise ConfigError(
+            f"{path}: the checkpoint was written by another setup; "
+            f"expected {meta}, found {ckpt.meta}"
+        )
+    return ckpt
+
+
+def _train(
+    spec: RunSpec,
+    seed: int,
+    directory: Path,
+    meta: dict[str, Any],
+    learner: Learner,
+    env: gym.Env[Any, Any],
+    resume: bool,
+    progress: bool,
+    fsync: bool,
+    on_episode: Callable[[int, EpisodeStats], None] | None,
+) -> None:
+    """The body of `run_spec`, run while holding the run folder's lock."""
+    episodes, checkpoint_every = spec.episodes, spec.checkpoint_every
+    csv_path = directory / "progress.csv"
+    ckpt_path = directory / "checkpoint.pt"
+    done, wall_before, rows = 0, 0.0, []
+    if resume and ckpt_path.exists():
+        ckpt = _checkpoint_for(ckpt_path, meta)
+        rows = ckpt.progress.splitlines(keepends=True)
+        if len(rows) != ckpt.episodes:
+            raise CheckpointError(
+                f"{ckpt_path}: records {len(rows)} CSV rows for {ckpt.episodes} finished "
+                "episodes; refusing to resume from it"
+            )
+        learner.restore(directory, ckpt.learner)
+        done, wall_before = ckpt.episodes, ckpt.wall_time
+        repaired = restore_progress(csv_path, ckpt.progress)
+        if repaired is not None:
+            warnings.warn(repaired, ProgressRepairedWarning, stacklevel=3)
+        _write_config(directory, meta)  # the episode count may have grown
+    else:
+        _write_config(directory, meta)
+        with open(csv_path, "w", newline="") as f:
+            f.write(PROGRESS_HEADER)
+
+    def save(finished: int, wall: float) -> None:
+        payload = learner.checkpoint(directory, finished)
+        write_checkpoint(
+            ckpt_path,
+            episodes=finished,
+            wall_time=wall,
+            meta=meta,
+            learner=payload,
+            progress="".join(rows),
+            side_files=[str(v) for k, v in payload.items() if k.endswith("_file")],
+        )
+        cleanup_side_files(directory, payload)
+
+    if stop_requested():
+        raise RunInterrupted(stop_requested())
+    if done >= episodes:
+        return
+    warn_if_no_updates(spec, learner, env)
+
+    started = time.perf_counter()
+    bar = tqdm(
+        total=episodes,
+        initial=done,
+        desc=f"{spec.env}/{spec.method}/seed{seed}",
+        unit="ep",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    with bar, open(csv_path, "a", newline="") as f:
+        for episode in range(done, episodes):
+            stats = learner.episode(seed if episode == 0 else None)
+            wall = wall_before + time.perf_counter() - started
+            line = progress_line(
+                [
+                    episode,
+                    repr(stats.episode_return),
+                    repr(stats.violation_sum),
+                    repr(stats.max_violation),
+                    f"{wall:.3f}",
+                    repr(stats.train_return),
+                ]
+            )
+            f.write(line)
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+            rows.append(line)
+            finished = episode + 1
+            signum = stop_requested()
+            if signum or finished % checkpoint_every == 0 or finished == episodes:
+                save(finished, wall)
+            bar.update(1)
+            bar.set_postfix(ret=f"{stats.episode_return:.3g}", viol=f"{stats.violation_sum:.2g}")
+            if on_episode is not None:
+                on_episode(episode, stats)
+            if signum and finished < episodes:
+                raise RunInterrupted(signum)
 
 
 def run_experiment(
@@ -314,8 +377,9 @@ class RunJob:
 _PROGRESS_QUEUE: Any = None
 
 
-def _init_worker(queue: Any) -> None:
+def _init_worker(queue: Any, parent_pid: int, stop: Any) -> None:
     global _PROGRESS_QUEUE
+    die_with_parent(parent_pid, stop)
     _PROGRESS_QUEUE = queue
     torch.set_num_threads(1)
 
@@ -429,39 +493,73 @@ def _gym_spec(spec: RunSpec) -> gym.envs.registration.EnvSpec:
     return gym_spec
 
 
-def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Path]:
-    """Run every job, `workers` processes at a time ("spawn", one torch thread each).
+def _check_jobs(jobs: Sequence[RunJob]) -> list[RunJob]:
+    """Vet every job before any run starts; the jobs with their registered envs filled in.
 
-    Every job is checked first (names, options, existing runs: each env is built once),
-    before any process starts; ``workers=1`` (or one job) runs in this process. Results
-    do not depend on `workers`.
-
-    Raises:
-        RuntimeError: when a run failed (after the others finished), from its error.
+    First the setups (names, options, wrappers that refuse the env, the learner: each
+    spec is built once), then the folders: no duplicates, writable, not locked by a live
+    process, no existing run without `resume`, and a verified checkpoint of the same
+    setup to resume from.
     """
-    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise ConfigError(f"workers: expected an integer >= 1, got {workers!r}")
     built: dict[str, gym.envs.registration.EnvSpec] = {}
     checked: list[RunJob] = []
     for job in jobs:
         key = json.dumps(job.spec.replace(seeds=[0]).to_dict(), sort_keys=True, default=str)
-        if key not in built:  # names, options, wrappers that refuse the env
+        if key not in built:
             built[key] = _gym_spec(job.spec)
-            make_spec_env(job.spec, built[key]).close()
-        if not job.resume and (
-            (job.directory / "progress.csv").exists() or (job.directory / "checkpoint.pt").exists()
-        ):
-            raise _existing_run_error(job.directory)
+            env = make_spec_env(job.spec, built[key])
+            try:
+                make_learner(job.spec, env, job.seed)
+            finally:
+                env.close()
         checked.append(RunJob(job.spec, job.seed, job.out_dir, job.resume, built[key]))
-    jobs = checked
+    seen: set[Path] = set()
+    for job in checked:
+        directory = job.directory
+        if directory in seen:
+            raise ConfigError(f"{directory}: two runs of the same task, method and seed")
+        seen.add(directory)
+        with run_lock(directory):  # creates the folder: a bad --out fails here
+            _check_existing(directory, job.resume)
+            ckpt = directory / "checkpoint.pt"
+            if job.resume and ckpt.exists():
+                meta = run_config(job.spec, job.seed)
+                found = read_header(ckpt)["meta"]
+                if same_setup(found) != same_setup(meta):
+                    raise ConfigError(
+                        f"{ckpt}: the checkpoint was written by another setup; "
+                        f"expected {meta}, found {found}"
+                    )
+    return checked
+
+
+def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Path]:
+    """Run every job, `workers` processes at a time ("spawn", one torch thread each).
+
+    Every job is checked first (`_check_jobs`: setups, folders, locks, checkpoints)
+    before any process starts, so bad input fails the same way with one run or many;
+    ``workers=1`` (or one job) runs in this process. Results do not depend on `workers`.
+    Workers die with this process; the first SIGINT or SIGTERM stops every run after its
+    current episode at a checkpoint and raises `RunInterrupted`.
+
+    Raises:
+        RunInterrupted: stopped by a signal; every run can be resumed.
+        RuntimeError: when a run failed (after the others finished), from its error.
+    """
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise ConfigError(f"workers: expected an integer >= 1, got {workers!r}")
+    jobs = _check_jobs(jobs)
 
     if workers == 1 or len(jobs) <= 1:
-        return [
-            run_spec(j.spec, j.seed, j.out_dir, resume=j.resume, progress=progress) for j in jobs
-        ]
+        with stop_on_signals():
+            return [
+                run_spec(j.spec, j.seed, j.out_dir, resume=j.resume, progress=progress)
+                for j in jobs
+            ]
 
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
+    stop = ctx.Value("i", 0)
     total = sum(j.spec.episodes for j in jobs)
     initial = 0
     for j in jobs:  # episodes already logged (rows past the last checkpoint are redone)
@@ -471,34 +569,44 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
                 initial += min(j.spec.episodes, max(0, f.read().count(b"\n") - 1))
     errors: list[tuple[str, BaseException]] = []
     results: dict[int, Path] = {}
+    signum = 0
     bar = tqdm(
         total=total, initial=initial, desc=f"{len(jobs)} runs", unit="ep", disable=not progress
     )
     with (
+        stop_on_signals(stop),
         bar,
         cf.ProcessPoolExecutor(
             max_workers=min(int(workers), len(jobs)),
             mp_context=ctx,
             initializer=_init_worker,
-            initargs=(queue,),
+            initargs=(queue, os.getpid(), stop),
         ) as pool,
     ):
         futures = {pool.submit(_worker, job): i for i, job in enumerate(jobs)}
         pending: set[cf.Future[str]] = set(futures)
         while pending:
             finished, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+            if stop_requested() and not signum:  # the workers stop at their next episode end
+                signum = stop_requested()
+                for fut in pending:
+                    fut.cancel()
             n = _drain(queue)
             if n:
                 bar.update(min(n, total - bar.n))
             for fut in finished:
+                if fut.cancelled():
+                    continue
                 i = futures[fut]
                 exc = fut.exception()
                 if exc is None:
                     results[i] = Path(fut.result())
-                else:
+                elif not (signum and isinstance(exc, RunInterrupted)):
                     job = jobs[i]
                     errors.append((f"{job.spec.env}/{job.spec.method}/seed{job.seed}", exc))
         bar.update(min(_drain(queue), total - bar.n))
+    if signum:
+        raise RunInterrupted(signum)
     if errors:
         names = "; ".join(f"{name}: {exc!r}" for name, exc in errors)
         raise RuntimeError(f"run_many: {len(errors)} of {len(jobs)} runs failed: {names}") from (
@@ -521,7 +629,9 @@ __all__ = [
     "METHODS",
     "TASKS",
     "VARIANTS",
+    "RunInterrupted",
     "RunJob",
+    "RunLockedError",
     "RunSpec",
     "check_method",
     "env_id",

@@ -6,8 +6,10 @@ A run is one (task, method, seed). It lives in ``out_dir/<task>/<method>/seed<k>
 - ``progress.csv``: one row per episode, written and flushed as the episode ends, with
   columns ``episode, return, violation_sum, max_violation, wall_time, train_return``;
 - ``checkpoint.pt``: agent (networks, targets, optimisers, buffer, counters, RNGs), the
-  environment's RNG and the number of finished episodes, written every
-  ``checkpoint_every`` episodes and at the end, atomically (temporary file, `os.replace`).
+  environment's RNG, the number of finished episodes and the text of their CSV rows,
+  written every ``checkpoint_every`` episodes, at the end and when a run is stopped by a
+  signal, atomically and with a SHA-256 checksum (`adrctl.rl.checkpoint`);
+- ``run.lock``: locked (``fcntl.flock``) by the process writing the run, holding its PID.
 
 ``return`` is the sum of the environment's *original* reward: ``info["original_reward"]``
 when the environment reports it (the shaping wrapper does), else the step reward. So
@@ -23,6 +25,7 @@ This module reads and writes that layout; `adrctl.rl.experiment` produces the ru
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 from collections.abc import Sequence
@@ -32,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from adrctl.errors import ConfigError
+from adrctl.errors import CheckpointError, ConfigError
 
 CSV_COLUMNS: tuple[str, ...] = (
     "episode",
@@ -50,19 +53,59 @@ def run_dir(out_dir: str | os.PathLike[str], task: str, method: str, seed: int) 
     return Path(out_dir) / task.replace("/", "_").replace(":", "_") / method / f"seed{int(seed)}"
 
 
-def truncate_progress(path: Path, rows: int) -> None:
-    """Keep the header and the first `rows` data rows of a progress CSV (atomically)."""
-    with open(path, newline="") as f:
-        lines = f.readlines()
-    keep = lines[: 1 + rows]
-    if len(keep) < 1 + rows:
-        raise ConfigError(
-            f"{path}: expected at least {rows} episode rows to resume from, found {len(keep) - 1}"
-        )
+class ProgressRepairedWarning(UserWarning):
+    """On resume, progress.csv differed from the checkpoint's record and was rewritten from it."""
+
+
+def progress_line(values: Sequence[object]) -> str:
+    """One progress.csv line (header or row) as written, line terminator included."""
+    buffer = io.StringIO()
+    csv.writer(buffer).writerow(values)
+    return buffer.getvalue()
+
+
+PROGRESS_HEADER = progress_line(CSV_COLUMNS)
+"""The header line of progress.csv, as written."""
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        f.writelines(keep)
+    with open(tmp, "wb") as f:
+        f.write(data)
     os.replace(tmp, path)
+
+
+def restore_progress(path: str | os.PathLike[str], record: str) -> str | None:
+    """Make progress.csv hold exactly the header and the checkpoint's `record` of rows.
+
+    Rows after the record (episodes after the checkpoint, to be redone) are dropped. If
+    the file's first rows differ from the record (a torn, glued, garbage or missing row),
+    the file is rewritten from the record, never glued.
+
+    Returns:
+        None when the file agreed with the record, else a one-line account of the repair.
+    """
+    path = Path(path)
+    expected = (PROGRESS_HEADER + record).encode()
+    try:
+        found: bytes | None = path.read_bytes()
+    except FileNotFoundError:
+        found = None
+    if found is not None and found.startswith(expected):
+        if len(found) > len(expected):
+            _write_atomic(path, expected)
+        return None
+    _write_atomic(path, expected)
+    rows = record.count("\n")
+    if found is None:
+        return f"{path}: missing; rewrote its {rows} checkpointed rows from the checkpoint"
+    want, got = expected.splitlines(keepends=True), found.splitlines(keepends=True)
+    line = next((i for i, (a, b) in enumerate(zip(want, got, strict=False)) if a != b), len(got))
+    what = "the header" if line == 0 else f"the row of episode {line - 1} (line {line + 1})"
+    return (
+        f"{path}: {what} differed from the checkpoint's record (torn, malformed or missing "
+        f"rows); rewrote the {rows} checkpointed rows from the checkpoint"
+    )
 
 
 @dataclass(frozen=True)
@@ -80,14 +123,42 @@ class RunLog:
 
 
 def read_progress(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
-    """The columns of a progress.csv as float arrays (header names as keys)."""
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise ConfigError(f"{path}: expected a CSV header, found an empty file")
-        rows = [r for r in reader if len(r) == len(header)]
-    data = np.array(rows, dtype=np.float64).reshape(len(rows), len(header))
+    """The columns of a progress.csv as float arrays (header names as keys).
+
+    A last line without its line end (a row being written) is left out; any other row
+    that is not one number per column is refused.
+
+    Raises:
+        CheckpointError: the file is not a progress log (binary, no header, malformed rows).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise CheckpointError(f"{path}: not a progress log (binary content)") from exc
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith(("\n", "\r")):
+        lines = lines[:-1]  # torn last row: still being written, or the writer died
+    rows = list(csv.reader(lines))
+    if not rows:
+        raise CheckpointError(f"{path}: expected a CSV header, found an empty file")
+    header, body = rows[0], rows[1:]
+    missing = [c for c in CSV_COLUMNS if c not in header]
+    if missing:
+        raise CheckpointError(
+            f"{path}: not a progress log; header {header[:8]!r} lacks {', '.join(missing)}"
+        )
+    data = np.empty((len(body), len(header)))
+    for i, row in enumerate(body):
+        try:
+            if len(row) != len(header):
+                raise ValueError(f"{len(row)} fields")
+            data[i] = [float(v) for v in row]
+        except ValueError as exc:
+            raise CheckpointError(
+                f"{path}, line {i + 2}: malformed row {','.join(row)[:60]!r}; expected "
+                f"{len(header)} numbers ({exc})"
+            ) from exc
     return {name: data[:, j] for j, name in enumerate(header)}
 
 
@@ -198,12 +269,15 @@ def summary_table(summaries: Sequence[RunSummary]) -> str:
 __all__ = [
     "ADR_TOLERANCE",
     "CSV_COLUMNS",
+    "PROGRESS_HEADER",
+    "ProgressRepairedWarning",
     "RunLog",
     "RunSummary",
     "find_runs",
+    "progress_line",
     "read_progress",
+    "restore_progress",
     "run_dir",
     "summarize",
     "summary_table",
-    "truncate_progress",
 ]

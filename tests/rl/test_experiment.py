@@ -19,8 +19,9 @@ import torch
 import adrctl.rl  # noqa: F401  (registers the environments)
 from adrctl.commands import reproduce as reproduce_cmd
 from adrctl.commands import train as train_cmd
+from adrctl.rl.checkpoint import read_checkpoint
 from adrctl.rl.ddpg import DDPGConfig
-from adrctl.rl.experiment import parse_seeds, run_experiment, run_many
+from adrctl.rl.experiment import RunSpec, parse_seeds, run_experiment, run_many, run_specs
 from adrctl.rl.reproduce import QUICK_SETUP, ReproduceSetup, check_claims, reproduce
 from adrctl.rl.runs import CSV_COLUMNS, find_runs, run_dir, summarize
 
@@ -45,7 +46,7 @@ def _results(directory: Path) -> list[tuple[str, ...]]:
 
 
 def _checkpoint_tensors(directory: Path) -> dict[str, torch.Tensor]:
-    agent = torch.load(directory / "checkpoint.pt", weights_only=True)["learner"]["agent"]
+    agent = read_checkpoint(directory / "checkpoint.pt").learner["agent"]
     out = {}
     for net in ("actor", "critic", "actor_target", "critic_target"):
         for name, value in agent[net].items():
@@ -299,31 +300,19 @@ def test_killed_run_keeps_its_flushed_rows_and_resumes_to_the_same_result(
     assert _results(d) == reference
 
 
-def test_parallel_runs_match_sequential_ones_and_failures_are_reported(tmp_path: Path) -> None:
+def test_parallel_runs_match_sequential_ones(tmp_path: Path) -> None:
     par = tmp_path / "par"
-    # A file where one run's directory goes: that run fails in its worker, the others finish
-    # and the failure is reported after them.
-    blocked = run_dir(par, "keep-straight", "ddpg", 2)
-    blocked.parent.mkdir(parents=True)
-    blocked.write_text("not a directory")
-    with pytest.raises(RuntimeError, match=r"1 of 6 runs failed: keep-straight/ddpg/seed2"):
-        run_many(
-            "keep-straight",
-            ["ddpg", "ddpg+adr"],
-            [0, 1, 2],
-            6,
-            par,
-            workers=2,
-            config=FAST,
-            progress=False,
-        )
-    for method, seed in [
-        ("ddpg", 0),
-        ("ddpg", 1),
-        ("ddpg+adr", 0),
-        ("ddpg+adr", 1),
-        ("ddpg+adr", 2),
-    ]:
+    run_many(
+        "keep-straight",
+        ["ddpg", "ddpg+adr"],
+        [0, 1],
+        6,
+        par,
+        workers=2,
+        config=FAST,
+        progress=False,
+    )
+    for method, seed in [("ddpg", 0), ("ddpg", 1), ("ddpg+adr", 0), ("ddpg+adr", 1)]:
         d = run_dir(par, "keep-straight", method, seed)
         seq = run_experiment(
             "keep-straight", method, seed, 6, tmp_path / "seq", config=FAST, progress=False
@@ -332,6 +321,52 @@ def test_parallel_runs_match_sequential_ones_and_failures_are_reported(tmp_path:
         assert _results(d) == _results(seq)
     seeds = [run_dir(par, "keep-straight", "ddpg", s) for s in (0, 1)]
     assert _results(seeds[0]) != _results(seeds[1])
+
+
+def test_a_file_where_a_run_folder_goes_is_refused_before_any_run(tmp_path: Path) -> None:
+    blocked = run_dir(tmp_path, "keep-straight", "ddpg", 2)
+    blocked.parent.mkdir(parents=True)
+    blocked.write_text("not a directory")
+    with pytest.raises(FileExistsError, match=r"seed2: a file is where the run folder goes"):
+        run_many("keep-straight", "ddpg", [0, 1, 2, 3], 2, tmp_path, workers=2, progress=False)
+    assert not list(tmp_path.glob("**/progress.csv"))
+
+
+_FAILING_ENV = textwrap.dedent(
+    """
+    import gymnasium as gym
+    import numpy as np
+
+    class Failing(gym.Env):
+        observation_space = gym.spaces.Box(-1.0, 1.0, (2,))
+        action_space = gym.spaces.Box(-1.0, 1.0, (2,))
+
+        def reset(self, *, seed=None, options=None):
+            if seed == 2:
+                raise RuntimeError("seed 2 is broken")
+            super().reset(seed=seed)
+            return np.zeros(2, dtype=np.float32), {}
+
+        def step(self, action):
+            return np.zeros(2, dtype=np.float32), -1.0, False, False, {}
+
+    gym.register("Failing-v0", entry_point=f"{__name__}:Failing", max_episode_steps=5)
+    """
+)
+
+
+def test_a_failing_run_is_reported_after_the_others_finish(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (tmp_path / "failing_env_mod.py").write_text(_FAILING_ENV)
+    monkeypatch.syspath_prepend(str(tmp_path))  # spawned workers get the parent's sys.path
+    spec = RunSpec(
+        env="Failing-v0", method="ddpg", seeds=(0, 1, 2), episodes=3, imports=("failing_env_mod",)
+    )
+    with pytest.raises(RuntimeError, match=r"1 of 3 runs failed: Failing-v0/ddpg/seed2"):
+        run_specs(spec, tmp_path / "runs", workers=2, progress=False)
+    for seed in (0, 1):
+        assert len(_results(run_dir(tmp_path / "runs", "Failing-v0", "ddpg", seed))) == 3
 
 
 def test_shaping_without_a_station_is_rejected_before_anything_runs(tmp_path: Path) -> None:
