@@ -62,6 +62,7 @@ from adrctl.rl.runs import (
     progress_line,
     restore_progress,
     run_dir,
+    setup_of,
 )
 from adrctl.rl.spec import (
     DEFAULT_CHECKPOINT_EVERY,
@@ -104,11 +105,8 @@ def run_config(spec: RunSpec, seed: int) -> dict[str, Any]:
 
 
 def same_setup(config: dict[str, Any]) -> dict[str, Any]:
-    """A run config without what may change on resume (episodes, checkpoint interval)."""
-    spec = {
-        k: v for k, v in config.get("spec", {}).items() if k not in ("episodes", "checkpoint_every")
-    }
-    return {**config, "spec": spec}
+    """A run config without what may change on resume (`adrctl.rl.runs.setup_of`, and the seed)."""
+    return {"seed": config.get("seed"), **setup_of(config)}
 
 
 def _write_config(directory: Path, meta: dict[str, Any]) -> None:

@@ -29,7 +29,7 @@ import io
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -108,9 +108,25 @@ def restore_progress(path: str | os.PathLike[str], record: str) -> str | None:
     )
 
 
+VOLATILE_FIELDS: tuple[str, ...] = ("seeds", "episodes", "checkpoint_every")
+"""Spec fields that do not make a different setup (a run may be resumed to more episodes)."""
+
+
+def setup_of(config: dict[str, Any]) -> dict[str, Any]:
+    """The setup a run config.json records, without its seed and the `VOLATILE_FIELDS`.
+
+    Runs with the same setup differ only by seed: plots and summaries pool them. A
+    config.json written before specs existed (no "spec") gives its keys but "seed".
+    """
+    if "spec" in config:
+        spec = {k: v for k, v in config["spec"].items() if k not in VOLATILE_FIELDS}
+        return {"env_id": config.get("env_id"), **spec}
+    return {k: v for k, v in config.items() if k != "seed"}
+
+
 @dataclass(frozen=True)
 class RunLog:
-    """The per-episode columns of one run's progress.csv."""
+    """The per-episode columns of one run's progress.csv, and its setup."""
 
     task: str
     method: str
@@ -120,6 +136,17 @@ class RunLog:
     violation_sum: np.ndarray
     max_violation: np.ndarray
     wall_time: np.ndarray
+    setup: dict[str, Any] = field(default_factory=dict)
+    """`setup_of` the run's config.json (empty without one)."""
+    directory: Path | None = None
+    """The run directory."""
+
+    @property
+    def setup_key(self) -> str:
+        """A text that is equal for runs of the same setup (task and method included)."""
+        return json.dumps(
+            {"task": self.task, "method": self.method, **self.setup}, sort_keys=True, default=str
+        )
 
 
 def read_progress(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
@@ -193,6 +220,8 @@ def find_runs(runs_dir: str | os.PathLike[str]) -> list[RunLog]:
                 violation_sum=cols["violation_sum"],
                 max_violation=cols["max_violation"],
                 wall_time=cols["wall_time"],
+                setup=setup_of(meta) if meta else {},
+                directory=d,
             )
         )
     return logs
@@ -270,6 +299,7 @@ __all__ = [
     "ADR_TOLERANCE",
     "CSV_COLUMNS",
     "PROGRESS_HEADER",
+    "VOLATILE_FIELDS",
     "ProgressRepairedWarning",
     "RunLog",
     "RunSummary",
@@ -278,6 +308,7 @@ __all__ = [
     "read_progress",
     "restore_progress",
     "run_dir",
+    "setup_of",
     "summarize",
     "summary_table",
 ]
