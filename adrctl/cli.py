@@ -11,6 +11,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 # name: (module with add_arguments and command, help line)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -24,11 +25,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (with a pointer to --help), exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        """Print ``PROG: error: MESSAGE (see PROG --help)`` on stderr and exit with 2."""
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     """The argument parser; only the `selected` subcommand's module is imported."""
     from adrctl import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="adrctl",
         description="Action Decomposition Regular: safe RL under equality constraints.",
     )
@@ -42,13 +51,26 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the `adrctl` command line; returns the exit status."""
+    """Run the `adrctl` command line; returns the exit status.
+
+    Errors are one line on stderr with the exit status of `adrctl.commands.exit_status`
+    (2 for bad input, 1 for failed runs or a full disk, 130 for Ctrl-C, 143 for SIGTERM);
+    only unexpected exceptions (bugs) show a traceback.
+    """
+    from adrctl.commands import exit_status, report_error
+
     args_in = list(sys.argv[1:] if argv is None else argv)
     selected = next((a for a in args_in if not a.startswith("-")), None)
-    parser = build_parser(selected if selected in COMMANDS else None)
-    args = parser.parse_args(args_in)
-    module, _help = COMMANDS[args.command]
-    return int(importlib.import_module(module).command(args) or 0)
+    name = selected if selected in COMMANDS else None
+    try:
+        parser = build_parser(name)
+        args = parser.parse_args(args_in)
+        module, _help = COMMANDS[args.command]
+        return int(importlib.import_module(module).command(args) or 0)
+    except (Exception, KeyboardInterrupt) as exc:
+        if exit_status(exc) is None:
+            raise
+        return report_error(name or "", exc)
 
 
 if __name__ == "__main__":

@@ -3,16 +3,131 @@
 Each module has `add_arguments(parser)` and `command(args) -> int` (the exit status) and
 calls the library for everything else; `adrctl.cli` imports a module only when its command
 runs, so `adrctl --help` loads neither torch nor gymnasium.
+
+Errors are reported in one place: `report_error` prints one line and `exit_status` maps
+the exception to the exit status (`adrctl.cli.main` uses both for every command, and
+`reports_errors` lets a command module's `command` return that status itself):
+
+====  ===========================================================================
+0     success
+1     a run failed or a check failed; a full disk or an I/O error (`OSError` ENOSPC, EIO)
+2     bad input: `AdrctlError` (options, refused checkpoints, locked run folders),
+      `ValueError`, other `OSError` (missing or unwritable paths)
+130   Ctrl-C (SIGINT); 143: SIGTERM (128 + the signal number)
+====  ===========================================================================
+
+Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
+import errno
+import functools
+import os
+import signal
 import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+from adrctl.errors import AdrctlError, ConfigError
+
+_RUNTIME_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS}
+
+F = TypeVar("F", bound=Callable[..., int])
 
 
-def report_error(name: str, exc: BaseException) -> None:
-    """Print `exc` as one line on stderr, prefixed with the command name (``adrctl NAME: ...``)."""
-    print(f"adrctl {name}: {exc}", file=sys.stderr)
+def _chain(exc: BaseException) -> list[BaseException]:
+    """`exc` and its causes and contexts, outermost first."""
+    out: list[BaseException] = []
+    current: BaseException | None = exc
+    while current is not None and current not in out:
+        out.append(current)
+        current = current.__cause__ or current.__context__
+    return out
 
 
-__all__ = ["report_error"]
+def _disk_error(exc: BaseException) -> OSError | None:
+    """The full-disk or I/O `OSError` behind `exc`, if any."""
+    for e in _chain(exc):
+        if isinstance(e, OSError) and e.errno in _RUNTIME_ERRNOS:
+            return e
+    return None
+
+
+def exit_status(exc: BaseException) -> int | None:
+    """The exit status for `exc` (see the module docstring); None for a bug (re-raise it)."""
+    if isinstance(exc, KeyboardInterrupt):
+        return 128 + int(getattr(exc, "signum", signal.SIGINT))
+    if _disk_error(exc) is not None:
+        return 1
+    if isinstance(exc, AdrctlError | ValueError | OSError):
+        return 2
+    if isinstance(exc, RuntimeError):
+        return 1
+    return None
+
+
+def _message(exc: BaseException) -> str:
+    if isinstance(exc, KeyboardInterrupt):
+        return str(exc) if getattr(exc, "signum", None) else "interrupted"
+    disk = _disk_error(exc)
+    if disk is not None:
+        where = f" writing {disk.filename}" if disk.filename else ""
+        return f"{os.strerror(disk.errno or 0).lower()}{where} ({disk}); free space and resume"
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
+def report_error(name: str, exc: BaseException) -> int:
+    """Print `exc` as one line on stderr (``adrctl NAME: ...``); return its exit status."""
+    prefix = f"adrctl {name}" if name else "adrctl"
+    print(f"{prefix}: {_message(exc)}", file=sys.stderr)
+    status = exit_status(exc)
+    return 1 if status is None else status
+
+
+def reports_errors(name: str) -> Callable[[F], F]:
+    """Decorate a `command(args)`: expected errors become one line and their exit status."""
+
+    def wrap(command: F) -> F:
+        @functools.wraps(command)
+        def run(*args: Any, **kwargs: Any) -> int:
+            try:
+                return command(*args, **kwargs)
+            except (Exception, KeyboardInterrupt) as exc:
+                if exit_status(exc) is None:
+                    raise
+                return report_error(name, exc)
+
+        return run  # type: ignore[return-value]
+
+    return wrap
+
+
+def check_int(option: str, value: int, minimum: int) -> int:
+    """`value` if it is at least `minimum`, else a `ConfigError` naming the `option`."""
+    if value < minimum:
+        raise ConfigError(f"{option}: expected an integer >= {minimum}, got {value}")
+    return value
+
+
+def check_output_dir(option: str, path: str | os.PathLike[str]) -> Path:
+    """Create the output folder `path` and check that it takes files, before long work.
+
+    Raises:
+        ConfigError: naming `option`, when the folder cannot be made or written to.
+    """
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise ConfigError(f"{option}: cannot write into {folder}: {reason}") from exc
+    return folder
+
+
+__all__ = ["check_int", "check_output_dir", "exit_status", "report_error", "reports_errors"]

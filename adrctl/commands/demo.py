@@ -18,6 +18,7 @@ import argparse
 import time
 from pathlib import Path
 
+from adrctl.commands import check_int, check_output_dir, reports_errors
 from adrctl.demo import rollout_figures
 from adrctl.models import keep_straight, particle
 from adrctl.solvers.adr import ADRPlan
@@ -98,10 +99,14 @@ def _training(args: argparse.Namespace) -> tuple[str, Path, float]:
     return "\n".join(lines), png, worst_adr
 
 
+@reports_errors("demo")
 def command(args: argparse.Namespace) -> int:
     """Run the demo; exit status 1 when ADR leaves a violation above 1e-12 or validation fails."""
     from adrctl.solvers.validate import validate
 
+    check_int("--seed", args.seed, 0)
+    if not args.no_train:
+        check_output_dir("--out", args.out)
     start = time.perf_counter()
     model = particle(args.variant)
     dyn = model.linearize()

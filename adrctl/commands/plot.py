@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from adrctl.commands import report_error
+from adrctl.commands import reports_errors
 from adrctl.rl.plots import FORMATS, plot_runs
 
 
@@ -32,18 +32,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+@reports_errors("plot")
 def command(args: argparse.Namespace) -> int:
-    """Run `adrctl plot`; print the path written. Returns the exit code."""
-    try:
-        out = plot_runs(
-            args.runs,
-            args.output,
-            task=args.task,
-            smooth=args.smooth,
-            reward_scale=getattr(args, "reward_scale", "auto"),
-        )
-    except (ValueError, OSError) as exc:  # bad input: a missing directory, task, format
-        report_error("plot", exc)
-        return 2
+    """Run `adrctl plot`; print the path written. Returns the exit code (2: bad input)."""
+    out = plot_runs(
+        args.runs,
+        args.output,
+        task=args.task,
+        smooth=args.smooth,
+        reward_scale=getattr(args, "reward_scale", "auto"),
+    )
     print(out)
     return 0

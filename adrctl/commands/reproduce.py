@@ -6,7 +6,7 @@ import argparse
 import json
 from dataclasses import asdict
 
-from adrctl.commands import report_error
+from adrctl.commands import check_output_dir, reports_errors
 from adrctl.rl.experiment import VARIANTS
 from adrctl.rl.reproduce import reproduce
 
@@ -31,24 +31,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the claims as JSON")
 
 
+@reports_errors("reproduce")
 def command(args: argparse.Namespace) -> int:
     """Run `adrctl reproduce`; print the claims table and the elapsed time."""
     out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
-    try:
-        report = reproduce(
-            out,
-            quick=args.quick,
-            workers=args.workers,
-            resume=args.resume,
-            progress=not args.no_progress,
-            variant=args.variant,
-        )
-    except (ValueError, FileExistsError) as exc:
-        report_error("reproduce", exc)
-        return 2
-    except RuntimeError as exc:
-        report_error("reproduce", exc)
-        return 1
+    check_output_dir("--out", out)
+    report = reproduce(
+        out,
+        quick=args.quick,
+        workers=args.workers,
+        resume=args.resume,
+        progress=not args.no_progress,
+        variant=args.variant,
+    )
     if args.json:
         print(
             json.dumps(

@@ -14,7 +14,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from adrctl.commands import report_error
+from adrctl.commands import check_output_dir, reports_errors
 from adrctl.rl.experiment import RunSpec, run_specs
 from adrctl.rl.methods import METHODS
 from adrctl.rl.runs import find_runs, run_dir, summarize, summary_table
@@ -165,19 +165,19 @@ def specs_from_args(args: argparse.Namespace) -> list[RunSpec]:
     ]
 
 
+@reports_errors("train")
 def command(args: argparse.Namespace) -> int:
-    """Run `adrctl train`; print one summary row per run. Returns the exit code."""
-    try:
-        specs = specs_from_args(args)
-        dirs = run_specs(
-            specs, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress
-        )
-    except (ValueError, OSError) as exc:  # bad input (values, --out): nothing ran
-        report_error("train", exc)
-        return 2
-    except RuntimeError as exc:  # some runs failed; the others are complete
-        report_error("train", exc)
-        return 1
+    """Run `adrctl train`; print one summary row per run. Returns the exit code.
+
+    Every option is checked, and every run's folder and checkpoint vetted, before any
+    run starts (exit 2); 1 when a run failed (the others complete); 130/143 on Ctrl-C or
+    SIGTERM, with every run stopped at a checkpoint for ``--resume``.
+    """
+    specs = specs_from_args(args)
+    check_output_dir("--out", args.out)
+    dirs = run_specs(
+        specs, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress
+    )
     wanted = {str(d) for d in dirs}
     summaries = [
         summarize(log)

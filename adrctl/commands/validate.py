@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from adrctl.commands import report_error
-from adrctl.errors import DimensionError
+from adrctl.commands import check_int, reports_errors
 from adrctl.solvers.validate import INJECTIONS, MODELS, TASKS, validate
 
 
@@ -37,19 +36,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+@reports_errors("validate")
 def command(args: argparse.Namespace) -> int:
     """Run `adrctl validate`: exit status 0 when all figures pass, 1 otherwise, 2 on bad input."""
-    try:
-        report = validate(
-            model=args.model,
-            task=args.task,
-            seeds=args.seeds,
-            seed=args.seed,
-            inject_error=args.inject_error,
-        )
-    except DimensionError as exc:
-        report_error("validate", exc)
-        return 2
+    report = validate(
+        model=args.model,
+        task=args.task,
+        seeds=check_int("--seeds", args.seeds, 1),
+        seed=check_int("--seed", args.seed, 0),
+        inject_error=args.inject_error,
+    )
     if args.json:
         print(json.dumps(report.to_dict()))
     else:

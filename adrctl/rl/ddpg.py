@@ -146,10 +146,20 @@ class DDPGConfig:
             raise ConfigError(
                 f"DDPGConfig.grad_clip: expected a positive value or None, got {self.grad_clip!r}"
             )
-        if self.learning_starts is not None and self.learning_starts < 1:
+        if self.learning_starts is not None and (
+            isinstance(self.learning_starts, bool)
+            or not isinstance(self.learning_starts, int | np.integer)
+            or self.learning_starts < 1
+        ):
             raise ConfigError(
                 "DDPGConfig.learning_starts: expected an integer >= 1 or None, "
                 f"got {self.learning_starts!r}"
+            )
+        if self.buffer_size < self.warmup:
+            raise ConfigError(
+                f"DDPGConfig.buffer_size: expected at least the warm-up of {self.warmup} "
+                "transitions (learning_starts, else batch_size * episode_length), got "
+                f"{self.buffer_size}; no update would ever run"
             )
         if self.store not in ("executed", "policy"):
             raise ConfigError(

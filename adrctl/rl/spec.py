@@ -59,9 +59,20 @@ DEFAULT_CHECKPOINT_EVERY = 1000
 """Episodes between checkpoints unless told otherwise."""
 
 
+MAX_SEEDS = 10_000
+"""Most seeds one `parse_seeds` text may name (checked before the ranges are expanded)."""
+
+MAX_SEED = 2**32 - 1
+"""Largest seed (numpy's and torch's seeding take 32-bit values everywhere)."""
+
+
 def parse_seeds(text: str) -> list[int]:
-    """Parse "0-4", "0,2,5-7" or "3" into a sorted list of distinct non-negative seeds."""
+    """Parse "0-4", "0,2,5-7" or "3" into a sorted list of distinct non-negative seeds.
+
+    At most `MAX_SEEDS` seeds, each at most `MAX_SEED`, both checked before expanding.
+    """
     seeds: set[int] = set()
+    count = 0
     parts = [p.strip() for p in str(text).split(",")]
     if not any(parts):
         raise ConfigError(f"seeds: expected e.g. '0-4' or '0,2,5-7', got {text!r}")
@@ -78,6 +89,14 @@ def parse_seeds(text: str) -> list[int]:
             ) from exc
         if lo < 0 or hi < lo:
             raise ConfigError(f"seeds: expected a range 'a-b' with 0 <= a <= b, got {part!r}")
+        if hi > MAX_SEED:
+            raise ConfigError(f"seeds: expected seeds <= {MAX_SEED}, got {part!r}")
+        count += hi - lo + 1
+        if count > MAX_SEEDS:
+            raise ConfigError(
+                f"seeds: expected at most {MAX_SEEDS} seeds, got {text!r} "
+                f"(at least {count})"
+            )
         seeds.update(range(lo, hi + 1))
     return sorted(seeds)
 

@@ -210,7 +210,7 @@ class _HalvingSafetyLayer(gym.Wrapper[Any, Any, Any, Any]):
 @pytest.mark.parametrize("store", ["executed", "policy"])
 def test_run_episode_stores_the_executed_action_unless_told_otherwise(store: str) -> None:
     env = _HalvingSafetyLayer(gym.make("Pendulum-v1", max_episode_steps=30))
-    cfg = DDPGConfig(store=store, learning_starts=10_000, buffer_size=100)  # type: ignore[arg-type]
+    cfg = DDPGConfig(store=store, learning_starts=10_000, buffer_size=10_000)  # type: ignore[arg-type]
     agent = DDPG(env.observation_space, env.action_space, cfg, seed=0)
     stats = run_episode(env, agent, seed=0)
     assert stats.length == len(env.log) == 30 == len(agent.buffer)
