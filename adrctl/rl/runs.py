@@ -98,7 +98,7 @@ def restore_progress(path: str | os.PathLike[str], record: str) -> str | None:
     _write_atomic(path, expected)
     rows = record.count("\n")
     if found is None:
-        return f"{path}: missing; rewrote its {rows} checkpointed rows from the checkpoint"
+        return f"{path}: missing; rewrote the {rows} checkpointed rows from the checkpoint"
     want, got = expected.splitlines(keepends=True), found.splitlines(keepends=True)
     line = next((i for i, (a, b) in enumerate(zip(want, got, strict=False)) if a != b), len(got))
     what = "the header" if line == 0 else f"the row of episode {line - 1} (line {line + 1})"

@@ -94,8 +94,7 @@ def parse_seeds(text: str) -> list[int]:
         count += hi - lo + 1
         if count > MAX_SEEDS:
             raise ConfigError(
-                f"seeds: expected at most {MAX_SEEDS} seeds, got {text!r} "
-                f"(at least {count})"
+                f"seeds: expected at most {MAX_SEEDS} seeds, got {text!r} (at least {count})"
             )
         seeds.update(range(lo, hi + 1))
     return sorted(seeds)

@@ -1,0 +1,314 @@
+"""Runs are crash-safe: workers die with their parent, signals stop runs at a checkpoint,
+run folders are locked; every interruption resumes bit for bit to the uninterrupted run."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+
+import adrctl.rl  # noqa: F401  (registers the environments)
+from adrctl.rl._procs import check_unlocked
+from adrctl.rl.checkpoint import read_checkpoint
+from adrctl.rl.ddpg import DDPGConfig
+from adrctl.rl.experiment import RunInterrupted, RunLockedError, run_experiment, run_many
+from adrctl.rl.runs import CSV_COLUMNS, run_dir
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+FAST = DDPGConfig(batch_size=32, learning_starts=104, update_every=5, buffer_size=5000)
+TASK, METHOD = "keep-straight", "ddpg"
+EPISODES, EVERY, SEEDS = 60, 5, (0, 1, 2)
+
+TRAIN = [
+    sys.executable,
+    "-m",
+    "adrctl.cli",
+    "train",
+    "--env",
+    TASK,
+    "--method",
+    METHOD,
+    "--seeds",
+    "0-2",
+    "--episodes",
+    str(EPISODES),
+    "--workers",
+    "2",
+    "--checkpoint-every",
+    str(EVERY),
+    "--set",
+    f"ddpg.batch_size={FAST.batch_size}",
+    "--set",
+    f"ddpg.learning_starts={FAST.learning_starts}",
+    "--set",
+    f"ddpg.update_every={FAST.update_every}",
+    "--set",
+    f"ddpg.buffer_size={FAST.buffer_size}",
+    "--no-progress",
+]
+
+
+def _rows(directory: Path) -> list[dict[str, str]]:
+    path = directory / "progress.csv"
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _results(directory: Path) -> list[tuple[str, ...]]:
+    """Every column but wall_time, as written."""
+    return [tuple(r[c] for c in CSV_COLUMNS if c != "wall_time") for r in _rows(directory)]
+
+
+def _state(directory: Path) -> dict[str, torch.Tensor]:
+    """Networks, optimiser moments, replay buffer and RNG of the final checkpoint."""
+    agent = read_checkpoint(directory / "checkpoint.pt").learner["agent"]
+    out = {
+        f"{net}.{k}": v
+        for net in ("actor", "critic", "actor_target", "critic_target")
+        for k, v in agent[net].items()
+    }
+    for opt in ("actor_optimizer", "critic_optimizer"):
+        for k, st in agent[opt]["state"].items():
+            out[f"{opt}.{k}.exp_avg"] = st["exp_avg"]
+    for name in ("obs", "actions", "rewards", "next_obs", "dones"):
+        out[f"buffer.{name}"] = agent["buffer"][name]
+    out["torch_rng"] = agent["torch_rng"]
+    return out
+
+
+def _assert_same_runs(out: Path, reference: Path) -> None:
+    for seed in SEEDS:
+        a, b = run_dir(out, TASK, METHOD, seed), run_dir(reference, TASK, METHOD, seed)
+        assert len(_results(a)) == EPISODES
+        assert _results(a) == _results(b), seed
+        sa, sb = _state(a), _state(b)
+        assert sa.keys() == sb.keys()
+        for key in sa:
+            assert torch.equal(sa[key], sb[key]), (seed, key)
+
+
+def _children(pid: int) -> set[int]:
+    """Live descendants of `pid` (from /proc; zombies count as dead)."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        if fields[0] != "Z":
+            parents[int(entry.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, pp in parents.items() if pp in frontier} - found
+        found |= frontier
+    return found
+
+
+def _alive(pids: set[int]) -> set[int]:
+    alive = set()
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            continue
+        if state[state.rindex(")") + 2] != "Z":
+            alive.add(pid)
+    return alive
+
+
+def _unlocked(directory: Path) -> bool:
+    try:
+        check_unlocked(directory)
+    except RunLockedError:
+        return False
+    return True
+
+
+def _wait_until(condition, what: str, timeout: float = 120.0) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"gave up waiting for {what}")
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same runs uninterrupted, here, one after the other (one torch thread, as workers)."""
+    out = tmp_path_factory.mktemp("reference")
+    torch.set_num_threads(1)
+    run_many(
+        TASK, METHOD, SEEDS, EPISODES, out, workers=1, checkpoint_every=EVERY, config=FAST,
+        progress=False,
+    )  # fmt: skip
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_killing_the_parent_alone_leaves_no_worker_and_resumes_bit_for_bit(
+    tmp_path: Path, reference: Path, sig: signal.Signals
+) -> None:
+    out = tmp_path / "runs"
+    proc = subprocess.Popen(
+        [*TRAIN, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    first = run_dir(out, TASK, METHOD, 0)
+    try:
+        _wait_until(lambda: len(_rows(first)) >= EVERY + 5 or proc.poll() is not None, "rows")
+        assert proc.poll() is None, "the runs finished before they could be interrupted"
+        workers = _children(proc.pid)
+        assert len(workers) >= 2  # two pool workers (and multiprocessing's resource tracker)
+        proc.send_signal(sig)  # the parent alone, as `timeout` or `docker stop` do
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    _wait_until(lambda: not _alive(workers), f"workers {sorted(_alive(workers))} to exit")
+    for seed in SEEDS:  # and with them their locks
+        _wait_until(lambda s=seed: _unlocked(run_dir(out, TASK, METHOD, s)), "the locks")
+
+    if sig == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL
+    else:  # a clean stop: one line, exit 128 + 15, every started run at a fresh checkpoint
+        assert proc.returncode == 128 + signal.SIGTERM
+        lines = stderr.strip().splitlines()
+        assert lines == [
+            "adrctl train: interrupted by SIGTERM; every run stopped at a checkpoint, "
+            "continue with --resume"
+        ]
+        for seed in SEEDS:
+            d = run_dir(out, TASK, METHOD, seed)
+            if (d / "checkpoint.pt").exists():
+                assert read_checkpoint(d / "checkpoint.pt").episodes == len(_rows(d))
+    assert len(_rows(first)) < EPISODES
+
+    resumed = subprocess.run(
+        [*TRAIN, "--out", str(out), "--resume"], capture_output=True, text=True, check=False
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    _assert_same_runs(out, reference)
+
+
+# ---------------------------------------------------------------- in-process signals
+
+
+def _run(out: Path, episodes: int, **kwargs) -> Path:  # type: ignore[no-untyped-def]
+    return run_experiment(
+        TASK,
+        METHOD,
+        5,
+        episodes,
+        out,
+        checkpoint_every=EVERY,
+        config=FAST,
+        progress=False,
+        **kwargs,
+    )
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_run_after_its_episode_at_a_checkpoint(
+    tmp_path: Path, sig: signal.Signals
+) -> None:
+    before = signal.getsignal(sig)
+
+    def send(episode: int, stats: object) -> None:
+        if episode == 2:
+            os.kill(os.getpid(), sig)
+
+    with pytest.raises(RunInterrupted) as info:
+        _run(tmp_path / "stopped", 12, on_episode=send)
+    assert info.value.signum == sig and "continue with --resume" in str(info.value)
+    assert signal.getsignal(sig) == before  # the handlers are put back
+    d = run_dir(tmp_path / "stopped", TASK, METHOD, 5)
+    # The signal came during episode 2's report; episode 3 was the next to end.
+    assert read_checkpoint(d / "checkpoint.pt").episodes == len(_rows(d)) == 4
+
+    _run(tmp_path / "stopped", 12, resume=True)
+    whole = _run(tmp_path / "whole", 12)
+    assert _results(d) == _results(whole)
+    sa, sb = _state(d), _state(whole)
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+# --------------------------------------------------------------------------- locks
+
+_HOLDER = textwrap.dedent(
+    """
+    import sys, time
+    from adrctl.rl._procs import run_lock
+    with run_lock(sys.argv[1]):
+        print("locked", flush=True)
+        time.sleep(120)
+    """
+)
+
+
+@pytest.fixture
+def held(tmp_path: Path) -> Iterator[tuple[Path, int]]:
+    """A run folder whose lock another live process holds: (out dir, its PID)."""
+    out = tmp_path / "runs"
+    _run(out, 2)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HOLDER, str(run_dir(out, TASK, METHOD, 5))],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None and proc.stdout.readline() == "locked\n"
+        yield out, proc.pid
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_a_second_writer_is_refused_naming_the_holders_pid(held: tuple[Path, int]) -> None:
+    out, pid = held
+    before = _rows(run_dir(out, TASK, METHOD, 5))
+    with pytest.raises(RunLockedError, match=rf"another process \(PID {pid}\) is writing"):
+        _run(out, 4, resume=True)
+    with pytest.raises(RunLockedError, match=rf"PID {pid}"):  # checked before any worker
+        run_many(TASK, METHOD, [4, 5], 4, out, resume=True, workers=2, config=FAST, progress=False)
+    assert not run_dir(out, TASK, METHOD, 4).joinpath("progress.csv").exists()
+    assert _rows(run_dir(out, TASK, METHOD, 5)) == before
+
+
+def test_the_cli_refuses_a_locked_run_in_one_line_with_exit_2(held: tuple[Path, int]) -> None:
+    out, pid = held
+    argv = [*TRAIN[:4], "--env", TASK, "--method", METHOD, "--seeds", "5", "--episodes", "4"]
+    done = subprocess.run(
+        [*argv, "--out", str(out), "--resume", "--no-progress"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"(PID {pid}) is writing this run" in lines[0], done.stderr
+
+
+def test_the_lock_is_free_again_when_its_holder_dies(held: tuple[Path, int]) -> None:
+    out, pid = held
+    os.kill(pid, signal.SIGKILL)
+    directory = run_dir(out, TASK, METHOD, 5)
+
+    # the kernel drops a dead process's flock shortly after it exits
+    _wait_until(lambda: _unlocked(directory), "the lock to be released")
+    _run(out, 4, resume=True)
+    assert len(_rows(run_dir(out, TASK, METHOD, 5))) == 4
