@@ -57,16 +57,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     (2 for bad input, 1 for failed runs or a full disk, 130 for Ctrl-C, 143 for SIGTERM);
     only unexpected exceptions (bugs) show a traceback.
     """
-    from adrctl.commands import exit_status, report_error
+    from adrctl.commands import exit_status, report_error, sigterm_interrupts
 
     args_in = list(sys.argv[1:] if argv is None else argv)
     selected = next((a for a in args_in if not a.startswith("-")), None)
     name = selected if selected in COMMANDS else None
     try:
-        parser = build_parser(name)
-        args = parser.parse_args(args_in)
-        module, _help = COMMANDS[args.command]
-        return int(importlib.import_module(module).command(args) or 0)
+        with sigterm_interrupts():
+            parser = build_parser(name)
+            args = parser.parse_args(args_in)
+            module, _help = COMMANDS[args.command]
+            return int(importlib.import_module(module).command(args) or 0)
     except (Exception, KeyboardInterrupt) as exc:
         if exit_status(exc) is None:
             raise

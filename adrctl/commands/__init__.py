@@ -21,13 +21,15 @@ Any other exception is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import functools
 import os
 import signal
 import sys
 import tempfile
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -36,6 +38,34 @@ from adrctl.errors import AdrctlError, ConfigError
 _RUNTIME_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS}
 
 F = TypeVar("F", bound=Callable[..., int])
+
+
+class Interrupted(KeyboardInterrupt):
+    """A command stopped by a signal (`adrctl.cli.main` turns SIGTERM into this)."""
+
+    def __init__(self, signum: int = signal.SIGINT) -> None:
+        super().__init__(int(signum))
+        self.signum = int(signum)
+
+    def __str__(self) -> str:
+        return f"interrupted by {signal.Signals(self.signum).name}"
+
+
+@contextlib.contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """While the block runs (main thread only), SIGTERM raises `Interrupted` like Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Interrupted(signum)
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def _chain(exc: BaseException) -> list[BaseException]:
@@ -75,7 +105,7 @@ def _message(exc: BaseException) -> str:
     disk = _disk_error(exc)
     if disk is not None:
         where = f" writing {disk.filename}" if disk.filename else ""
-        return f"{os.strerror(disk.errno or 0).lower()}{where} ({disk}); free space and resume"
+        return f"{os.strerror(disk.errno or 0).lower()}{where}; free space and run again"
     text = " ".join(str(exc).split())
     return text or type(exc).__name__
 
@@ -130,4 +160,12 @@ def check_output_dir(option: str, path: str | os.PathLike[str]) -> Path:
     return folder
 
 
-__all__ = ["check_int", "check_output_dir", "exit_status", "report_error", "reports_errors"]
+__all__ = [
+    "Interrupted",
+    "check_int",
+    "check_output_dir",
+    "exit_status",
+    "report_error",
+    "reports_errors",
+    "sigterm_interrupts",
+]

@@ -42,7 +42,7 @@ def command(args: argparse.Namespace) -> int:
     report = validate(
         model=args.model,
         task=args.task,
-        seeds=check_int("--seeds", args.seeds, 1),
+        seeds=args.seeds,
         seed=check_int("--seed", args.seed, 0),
         inject_error=args.inject_error,
     )

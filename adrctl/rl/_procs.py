@@ -139,6 +139,24 @@ def die_with_parent(parent_pid: int, shared_stop: Any = None) -> None:
     signal.signal(signal.SIGTERM, on_term)
 
 
+@contextlib.contextmanager
+def children_ignore_sigint() -> Iterator[None]:
+    """Start processes inside this block: they begin with SIGINT ignored (main thread only).
+
+    An ignored signal stays ignored across ``exec``, and Python then installs no
+    KeyboardInterrupt handler, so a Ctrl-C to the process group while a worker is still
+    importing does not kill it; the parent alone decides how to stop.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def _exit_when_ready(sentinel: Any) -> None:
     multiprocessing.connection.wait([sentinel])  # ready: the parent's end of the pipe closed
     os._exit(1)
@@ -209,6 +227,7 @@ __all__ = [
     "RunInterrupted",
     "RunLockedError",
     "check_unlocked",
+    "children_ignore_sigint",
     "die_with_parent",
     "run_lock",
     "stop_on_signals",

@@ -40,6 +40,7 @@ from adrctl.rl._procs import (
     RunInterrupted,
     RunLockedError,
     check_unlocked,
+    children_ignore_sigint,
     die_with_parent,
     run_lock,
     stop_on_signals,
@@ -581,7 +582,8 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
             initargs=(queue, os.getpid(), stop),
         ) as pool,
     ):
-        futures = {pool.submit(_worker, job): i for i, job in enumerate(jobs)}
+        with children_ignore_sigint():  # submit starts the workers
+            futures = {pool.submit(_worker, job): i for i, job in enumerate(jobs)}
         pending: set[cf.Future[str]] = set(futures)
         while pending:
             finished, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)

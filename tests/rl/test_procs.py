@@ -153,9 +153,16 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("reference")
     torch.set_num_threads(1)
     run_many(
-        TASK, METHOD, SEEDS, EPISODES, out, workers=1, checkpoint_every=EVERY, config=FAST,
+        TASK,
+        METHOD,
+        SEEDS,
+        EPISODES,
+        out,
+        workers=1,
+        checkpoint_every=EVERY,
+        config=FAST,
         progress=False,
-    )  # fmt: skip
+    )
     return out
 
 

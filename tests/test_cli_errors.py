@@ -1,0 +1,255 @@
+"""Every bad command line is one line on stderr, naming the option, with its exact exit status.
+
+One row per case: the arguments, the exit status, and a pattern the single stderr line
+must match. Bad options with several seeds are refused in the parent before any worker
+starts (exit 2, not 1 "runs failed"); a full disk (ENOSPC, from /dev/full) is exit 1;
+Ctrl-C is exit 130 and SIGTERM 143, each with one line.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from adrctl.cli import main
+from adrctl.rl.runs import CSV_COLUMNS
+
+TRAIN = ["train", "--env", "keep-straight", "--method", "ddpg", "--episodes", "2", "--no-progress"]
+
+
+def _setup(tmp: Path) -> dict[str, str]:
+    """Files the rows refer to: {FILE} a plain file, {BINARY}/{GARBAGE} runs dirs, {RUNS}."""
+    (tmp / "file").write_text("not a folder")
+    binary = tmp / "binary" / "t" / "m" / "seed0"
+    binary.mkdir(parents=True)
+    (binary / "progress.csv").write_bytes(bytes(range(256)) * 4)
+    garbage = tmp / "garbage" / "t" / "m" / "seed0"
+    garbage.mkdir(parents=True)
+    header = ",".join(CSV_COLUMNS)
+    (garbage / "progress.csv").write_text(f"{header}\n0,1,0,0,0.1,1\n\x00garbage\n1,2,0,0,0.2,2\n")
+    return {
+        "FILE": str(tmp / "file"),
+        "BINARY": str(tmp / "binary"),
+        "GARBAGE": str(tmp / "garbage"),
+        "RUNS": str(tmp / "runs"),
+        "PNG": str(tmp / "fig.png"),
+    }
+
+
+CASES: list[tuple[str, list[str], int, str]] = [
+    (
+        "validate negative seed",
+        ["validate", "--seed", "-1"],
+        2,
+        r"--seed: expected an integer >= 0, got -1",
+    ),
+    (
+        "demo negative seed",
+        ["demo", "--seed", "-1", "--no-train"],
+        2,
+        r"--seed: expected an integer >= 0, got -1",
+    ),
+    (
+        "demo unwritable out",
+        ["demo", "--out", "{FILE}/demo"],
+        2,
+        r"--out: cannot write into .*file/demo: Not a directory",
+    ),
+    (
+        "plot binary csv",
+        ["plot", "{BINARY}", "-o", "{PNG}"],
+        2,
+        r"binary/t/m/seed0/progress\.csv: not a progress log \(binary content\)",
+    ),
+    (
+        "plot garbage row",
+        ["plot", "{GARBAGE}", "-o", "{PNG}"],
+        2,
+        r"progress\.csv, line 3: malformed row",
+    ),
+    (
+        "train huge seed range",
+        [*TRAIN, "--seeds", "0-99999999"],
+        2,
+        r"--seeds: seeds: expected at most 10000 seeds",
+    ),
+    (
+        "train seed too large",
+        [*TRAIN, "--seeds", "4294967296"],
+        2,
+        r"--seeds: seeds: expected seeds <= 4294967295",
+    ),
+    (
+        "train buffer below warm-up, several seeds",
+        [*TRAIN, "--seeds", "0-2", "--set", "ddpg.buffer_size=10", "--out", "{RUNS}"],
+        2,
+        r"DDPGConfig\.buffer_size: expected at least the warm-up of 26624",
+    ),
+    (
+        "train bad checkpoint interval, several seeds",
+        [*TRAIN, "--seeds", "0-2", "--checkpoint-every", "0", "--out", "{RUNS}"],
+        2,
+        r"checkpoint_every: expected an integer >= 1, got 0",
+    ),
+    (
+        "train no workers, several seeds",
+        [*TRAIN, "--seeds", "0-2", "--workers", "0", "--out", "{RUNS}"],
+        2,
+        r"workers: expected an integer >= 1, got 0",
+    ),
+    (
+        "train bad gamma, several seeds",
+        [*TRAIN, "--seeds", "0-2", "--set", "ddpg.gamma=2.0", "--out", "{RUNS}"],
+        2,
+        r"DDPGConfig\.gamma: expected a value in \[0, 1\]",
+    ),
+    (
+        "train unknown safety option, several seeds",
+        [
+            "train",
+            "--env",
+            "keep-straight",
+            "--method",
+            "ddpg+adr",
+            "--episodes",
+            "2",
+            "--seeds",
+            "0-2",
+            "--safety-option",
+            "nope=1",
+            "--out",
+            "{RUNS}",
+        ],
+        2,
+        r"safety: unknown option 'nope'",
+    ),
+    (
+        "train unknown env",
+        [*TRAIN, "--env", "keep-curvy", "--out", "{RUNS}"],
+        2,
+        r"env: expected one of keep-straight",
+    ),
+    (
+        "train unwritable out",
+        [*TRAIN, "--seeds", "0-2", "--out", "{FILE}/runs"],
+        2,
+        r"--out: cannot write into .*file/runs: Not a directory",
+    ),
+    (
+        "train missing episodes",
+        ["train", "--env", "keep-straight", "--method", "ddpg"],
+        2,
+        r"expected --episodes",
+    ),
+    (
+        "train bad episodes",
+        [*TRAIN, "--episodes", "zero"],
+        2,
+        r"argument --episodes: invalid int value: 'zero'",
+    ),
+    (
+        "reproduce unwritable out",
+        ["reproduce", "--quick", "--out", "{FILE}/r"],
+        2,
+        r"--out: cannot write into .*file/r: Not a directory",
+    ),
+    ("unknown command", ["frobnicate"], 2, r"argument COMMAND: invalid choice: 'frobnicate'"),
+]
+
+
+def _run_main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    try:
+        status = main(argv)
+    except SystemExit as exc:  # argparse's own errors
+        status = int(exc.code or 0)
+    captured = capsys.readouterr()
+    return status, captured.out, captured.err
+
+
+@pytest.mark.parametrize(
+    ("argv", "status", "pattern"), [c[1:] for c in CASES], ids=[c[0] for c in CASES]
+)
+def test_a_bad_command_line_is_one_line_with_its_exit_status(
+    argv: list[str], status: int, pattern: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    paths = _setup(tmp_path)
+    argv = [a.format(**paths) for a in argv]
+    found, out, err = _run_main(argv, capsys)
+    lines = err.strip().splitlines()
+    assert (found, len(lines)) == (status, 1), err
+    assert lines[0].startswith("adrctl"), lines[0]
+    assert re.search(pattern, lines[0]), lines[0]
+    assert out == ""
+    assert not list(tmp_path.glob("runs/**/progress.csv"))  # nothing ran
+
+
+def test_an_existing_run_without_resume_is_refused_before_any_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [*TRAIN, "--seeds", "0-1", "--workers", "1", "--out", str(tmp_path)]
+    assert _run_main(argv, capsys)[0] == 0
+    status, out, err = _run_main([*TRAIN, "--seeds", "0-2", "--out", str(tmp_path)], capsys)
+    assert status == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert re.search(r"seed0 already holds a run; pass resume=True \(--resume\)", err)
+    assert not (tmp_path / "keep-straight" / "ddpg" / "seed2" / "progress.csv").exists()
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_full_disk_is_one_line_with_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """/dev/full answers every write with ENOSPC: a real full disk for one file."""
+    run = tmp_path / "keep-straight" / "ddpg" / "seed0"
+    run.mkdir(parents=True)
+    (run / "progress.csv").symlink_to("/dev/full")
+    status, _, err = _run_main([*TRAIN, "--out", str(tmp_path), "--resume"], capsys)
+    lines = err.strip().splitlines()
+    assert (status, len(lines)) == (1, 1), err
+    assert re.search(r"adrctl train: no space left on device.*; free space and run again", lines[0])
+
+
+def _rows(path: Path) -> int:
+    return max(0, len(path.read_text().splitlines()) - 1) if path.exists() else 0
+
+
+@pytest.mark.parametrize(("sig", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_or_sigterm_during_training_is_one_line(
+    tmp_path: Path, sig: signal.Signals, status: int
+) -> None:
+    """The signal goes to the whole process group, as a terminal's Ctrl-C does."""
+    argv = ["demo", "--episodes", "10", "--train-episodes", "5000", "--out", str(tmp_path)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "adrctl.cli", *argv],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own process group
+    )
+    log = tmp_path / "runs" / "keep-straight" / "ddpg" / "seed0" / "progress.csv"
+    try:
+        deadline = time.monotonic() + 300
+        while _rows(log) < 2:  # the workers are training
+            assert proc.poll() is None, proc.communicate()[1]
+            assert time.monotonic() < deadline, "gave up waiting for the training to start"
+            time.sleep(0.05)
+        os.killpg(proc.pid, sig)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == status, err
+    *bar, last = err.replace("\r", "\n").strip().splitlines()
+    assert all(line.startswith("2 runs:") for line in bar), err  # the progress bar only
+    name = signal.Signals(sig).name
+    assert last == (
+        f"adrctl demo: interrupted by {name}; every run stopped at a checkpoint, "
+        "continue with --resume"
+    )
