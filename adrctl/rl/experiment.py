@@ -15,6 +15,12 @@ is only continued with ``resume``; otherwise `run_spec` raises `FileExistsError`
 Worker processes ("spawn") do not inherit environments registered at run time: each job
 carries the parent's `gymnasium.envs.registration.EnvSpec`, and a spec's ``imports`` are
 imported in the worker before anything else.
+
+Crash safety (`adrctl.rl._procs`, `adrctl.rl.checkpoint`): a run holds its folder's lock
+while it writes; checkpoints are verified (SHA-256, format version) before they are
+loaded, and the CSV rows they cover are checked against their record (and rewritten from
+it when they differ); pool workers die with the parent; a first SIGINT or SIGTERM stops
+each run after its episode at a fresh checkpoint (`RunInterrupted`), a second one at once.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from adrctl.errors import DimensionError
+from adrctl.errors import ConfigError, DimensionError
 from adrctl.rl.ddpg import DDPG, DDPGConfig, ReplayBuffer, run_episode
 
 OBS = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
@@ -277,3 +277,15 @@ def test_short_seeded_run_learns_pendulum() -> None:
     assert late > early + 500, (early, late)
     greedy = [run_episode(env, agent, explore=False, learn=False).episode_return for _ in range(3)]
     assert np.mean(greedy) > early + 500
+
+
+@pytest.mark.parametrize(
+    ("options", "warmup"),
+    [({"buffer_size": 10_000}, 26_624), ({"learning_starts": 501, "buffer_size": 500}, 501)],
+)
+def test_a_buffer_smaller_than_the_warm_up_is_refused(options: dict, warmup: int) -> None:
+    with pytest.raises(
+        ConfigError, match=rf"buffer_size: expected at least the warm-up of {warmup}"
+    ):
+        DDPGConfig(**options)
+    assert DDPGConfig(**{**options, "buffer_size": warmup}).warmup == warmup  # equal is fine

@@ -10,11 +10,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 
 import adrctl.rl  # noqa: F401  (registers the environments)
 from adrctl.cli import main
 from adrctl.errors import ConfigError
+from adrctl.rl.checkpoint import read_checkpoint
 from adrctl.rl.ddpg import DDPGConfig
 from adrctl.rl.experiment import RunSpec, run_spec, run_specs
 from adrctl.rl.methods import METHODS, NoUpdatesWarning, make_env, safety_options
@@ -106,7 +106,7 @@ def test_adr_onestep_is_the_wrapper_without_lookahead_and_options_override_it() 
 
 @pytest.mark.parametrize(
     ("warmup", "every", "buffer", "transitions"),
-    [(52, 5, 5000, 260), (1, 1, 10, 7), (100, 7, 50, 500), (26624, 100, 10**6, 7800), (5, 5, 5, 5)],
+    [(52, 5, 5000, 260), (1, 1, 10, 7), (50, 7, 50, 500), (26624, 100, 10**6, 7800), (5, 5, 5, 5)],
 )
 def test_expected_updates_counts_what_the_update_rule_does(warmup, every, buffer, transitions):
     config = DDPGConfig(learning_starts=warmup, update_every=every, buffer_size=buffer)
@@ -117,7 +117,7 @@ def test_expected_updates_counts_what_the_update_rule_does(warmup, every, buffer
 def test_expected_updates_match_the_agent_after_a_run(tmp_path: Path) -> None:
     spec = RunSpec(episodes=6, ddpg=DDPGConfig(**FAST))
     d = run_spec(spec, 0, tmp_path, progress=False)
-    agent = torch.load(d / "checkpoint.pt", weights_only=True)["learner"]["agent"]
+    agent = read_checkpoint(d / "checkpoint.pt").learner["agent"]
     assert agent["updates"] == spec.ddpg.expected_updates(6 * 26) > 0
 
 
@@ -184,6 +184,7 @@ def test_sb3_methods_write_the_run_layout_and_resume_exactly(tmp_path: Path, met
         "checkpoint.pt",
         "config.json",
         "progress.csv",
+        "run.lock",
         "sb3-buffer-6.pkl",
         "sb3-model-6.zip",
     ]
