@@ -259,10 +259,10 @@ def _train(
         )
         cleanup_side_files(directory, payload)
 
-    if stop_requested():
-        raise RunInterrupted(stop_requested())
     if done >= episodes:
         return
+    if stop_requested():
+        raise RunInterrupted(stop_requested())
     warn_if_no_updates(spec, learner, env)
 
     started = time.perf_counter()
