@@ -69,8 +69,8 @@ from adrctl.models.horizon import Evaluator, HorizonFunctions
 from adrctl.models.symbolic import SymbolicModel
 from adrctl.solvers._backends import backend_chain, backend_options
 from adrctl.solvers.action_sets import ActionSet
+from adrctl.solvers.correction import Correction, NonlinearDetails
 from adrctl.solvers.lookahead import TwoLevelQP
-from adrctl.solvers.safety import Correction, NonlinearDetails
 
 DEFAULT_SPREAD = 1.0
 DEFAULT_ITERATIONS = 20
