@@ -33,6 +33,10 @@ class SolverError(AdrctlError, ValueError):
     """A numerical backend is unknown, missing or failed."""
 
 
+class CheckpointError(AdrctlError, ValueError):
+    """A run's checkpoint or progress log is damaged, truncated, foreign or of another format."""
+
+
 class WrapperOrderError(ModelError):
     """An action-transforming wrapper sits between `ADRSafetyWrapper` and the base environment."""
 
@@ -83,6 +87,7 @@ def __getattr__(name: str) -> Any:
 
 __all__ = [
     "AdrctlError",
+    "CheckpointError",
     "ConfigError",
     "ConstraintMissWarning",
     "DimensionError",

@@ -23,7 +23,12 @@ Each step, real-time-iteration style:
    through qpsolvers, polished in closed form on their active set. With `spread = 0` the
    future actions are free and a_k is the projection of `a` on the actions after which the
    linearised constraints can still be met: ADR's correction on the time-varying
-   linearisation (the tests check it equals `ADRPlan.correct` on linear models).
+   linearisation (the tests check it equals `ADRPlan.correct` on linear models). The two
+   QPs are `adrctl.solvers.lookahead.TwoLevelQP`, the one home of that solve, fed here with
+   the condensed data `r(V) = J V + (c - J U)` of this iteration's linearisation. The
+   closed-form steps solve the KKT (Newton) or range-space (Gauss-Newton) equations through
+   LAPACK directly; the SVD null-space method handles dependent rows, zero weights and
+   negative curvature.
 3. Refine: Newton steps (the constraints' curvature `sum lam_i d^2 c_i / dU^2` with the previous
    step's multipliers, where it is positive definite on the null space of `J`; Gauss-Newton
    otherwise), each damped until an exact penalty function decreases, until the step is
@@ -55,16 +60,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.linalg import cho_solve
+from scipy.linalg import cho_solve, lapack
 
-from adrctl._validation import FloatArray, check_array, check_time
-from adrctl.errors import ConfigError, DimensionError, ModelError
+from adrctl._validation import FloatArray, check_array, check_array_fast, check_time
+from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.horizon import Evaluator, HorizonFunctions
 from adrctl.models.symbolic import SymbolicModel
-from adrctl.solvers._backends import backend_chain, backend_options, solve_qp
+from adrctl.solvers._backends import backend_chain, backend_options
 from adrctl.solvers.action_sets import ActionSet
-from adrctl.solvers.lookahead import _DAQP_PSD, FUTURE_WEIGHT
+from adrctl.solvers.correction import Correction, NonlinearDetails
+from adrctl.solvers.lookahead import TwoLevelQP
 
 DEFAULT_SPREAD = 1.0
 DEFAULT_ITERATIONS = 20
@@ -75,46 +81,8 @@ class NonlinearityWarning(UserWarning):
     """A corrected action lies where the linear prediction no longer matches the model."""
 
 
-@dataclass(frozen=True)
-class NonlinearCorrection:
-    """The result of one nonlinear correction.
-
-    Attributes:
-        action: the corrected action a_t, shape (nu,), a new float64 array.
-        status: "pass", "exact", "infeasible", "not converged" or "failed" (see module doc).
-        violation: the predicted nonlinear residual of the remaining horizon after this action
-            (the rest of the prediction applied), as `nonlinear_residual`.
-        violation_to_go: the smallest residual reachable on the last linearisation (level 1).
-        solver: the QP backend of the last step, or None (closed form / pass).
-        fell_back: whether a step needed the fallback backend.
-        attempts: (backend, status) of every failed QP attempt.
-        nonlinear_residual: `||c(x, U)||` on the CasADi model for the final prediction U.
-        iterations: Gauss-Newton steps taken (the first one is the re-plan).
-        linearization_error: `||c(U_0 + dU_0) - (c_0 + J_0 dU_0)||`, the gap between the
-            re-plan's linear prediction of the residual and the model.
-        outside_linear_region: whether that gap exceeded `trust` times the first-order size of
-            the step, `||J_0||_F ||dU_0||` (the second-order terms rival the first-order ones).
-        planned: the planned remaining moves, shape (T - k, nu) (row 0 is `action`), as in
-            `Correction.planned`.
-    """
-
-    action: FloatArray
-    status: str
-    violation: float
-    violation_to_go: float
-    solver: str | None
-    fell_back: bool
-    attempts: tuple[tuple[str, str], ...]
-    nonlinear_residual: float
-    iterations: int
-    linearization_error: float
-    outside_linear_region: bool
-    planned: FloatArray
-
-    @property
-    def missed(self) -> bool:
-        """Whether the constraints will be missed (not "pass" or "exact")."""
-        return self.status not in ("pass", "exact")
+NonlinearCorrection = Correction
+"""Deprecated alias: the nonlinear layer returns a `Correction` (with `Correction.nonlinear`)."""
 
 
 @dataclass(frozen=True)
@@ -141,11 +109,108 @@ class Step:
     attempts: tuple[tuple[str, str], ...] = ()
 
 
+def _norm(v: FloatArray) -> float:
+    """The 2-norm of a vector (a dot product: a third of `np.linalg.norm`'s cost here)."""
+    return math.sqrt(float(v @ v))
+
+
 def _range_basis(J: FloatArray, rtol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Left and right singular vectors and values of the numerical range of `J`."""
     Uj, s, Vt = np.linalg.svd(J, full_matrices=True)
     r = int(np.count_nonzero(s > max(rtol * (float(s[0]) if s.size else 0.0), 1e-300)))
     return Uj[:, :r], s[:r], Vt.T
+
+
+#: `_direct_step` hands over to the SVD when J J' (or S)'s Cholesky diagonal spreads more.
+_DIRECT_RTOL = 1e-6
+
+
+def _direct_step(
+    c: FloatArray,
+    J: FloatArray,
+    e: FloatArray,
+    weights: FloatArray,
+    curvature: FloatArray | None,
+) -> Step | None:
+    """`_null_space_step` without the SVD in the common case, or None where it does not apply.
+
+    Gauss-Newton (`curvature=None`, positive weights): the range-space equations, `dU = -e -
+    W^-1 J' lam` with `S lam = c - J e`, `S = J W^-1 J'` (7 x 7 on the quadrotor). Newton: the
+    KKT system `[[Hm, J'], [J, 0]] [dU; lam] = [-W e; -c]` in one LU solve, accepted when the
+    curvature along the step's tangential part `t` (its projection on the null space of `J`)
+    is positive, `t' Hm t > 0` (an inertia-free test, as in IPOPT's; the null-space method
+    tests `Z' Hm Z` whole). None when a weight is 0, `J` has (nearly) dependent rows (the
+    Cholesky diagonal of `S` or `J J'` spreads by more than 1 / `_DIRECT_RTOL`), the curvature
+    test fails or a residual is left: those cases need the null-space method's least squares
+    or its Gauss-Newton fallback. Rows that no remaining action affects (zero rows of `J`,
+    e.g. a state constraint of the current stage) are left out: their residual stays.
+    """
+    if weights.min() <= 0.0 and curvature is None:
+        return None
+    live = np.abs(J).max(axis=1) > 0.0
+    if not live.all():  # rows no remaining action affects: their residual stays, lam_i = 0
+        if not live.any():
+            return None
+        step = _direct_step(c[live], J[live], e, weights, curvature)
+        if step is None or step.multipliers is None:
+            return None
+        lam_all = np.zeros(c.size)
+        lam_all[live] = step.multipliers
+        return Step(step.dU, _norm(c + J @ step.dU), lam_all, True)
+    N = J.shape[1]
+    # LAPACK directly: numpy.linalg's per-call work costs more than these small solves.
+    if curvature is None:
+        Hg, HJt = e, J.T / weights[:, None]  # W^-1 W e and W^-1 J'
+        factor, lam, info = lapack.dposv(J @ HJt, c - J @ Hg, lower=1)
+    else:
+        factor, y, info = lapack.dposv(J @ J.T, c, lower=1)
+    diag = np.diag(factor)
+    if info != 0 or not diag.size or diag.min() <= _DIRECT_RTOL * diag.max():
+        return None
+    if curvature is None:
+        dU = -(Hg + HJt @ lam)
+    else:
+        rows = J.shape[0]
+        K = np.zeros((N + rows, N + rows))
+        K[:N, :N] = curvature
+        K.ravel()[: N * (N + rows) : N + rows + 1] += weights  # Hm = W + curvature
+        K[:N, N:] = J.T
+        K[N:, :N] = J
+        _, _, sol, info = lapack.dgesv(K, np.concatenate((-(weights * e), -c)))
+        if info != 0:
+            return None
+        dU, lam = sol[:N], sol[N:]
+        t = dU + J.T @ y  # the part of dU in the null space of J
+        tt = float(t @ t)
+        if not tt <= 0.0:
+            curv = float(t @ (curvature @ t)) + float(weights @ (t * t))
+            if not curv > 1e-12 * float(weights.max()) * tt:
+                return None
+    if not np.isfinite(dU).all():
+        return None
+    residual = _norm(c + J @ dU)
+    if not residual <= 1e-9 * (1.0 + _norm(c)):
+        return None  # round-off the SVD handles better
+    return Step(dU, residual, lam, True)
+
+
+def _chord(J: FloatArray, weights: FloatArray, rtol: float) -> FloatArray:
+    """`W^-1 J' (J W^-1 J')^+`, the chord steps' map from residual to step (positive weights).
+
+    Rows no action affects are left out (their columns are 0, as in the pseudo-inverse); the
+    rest goes through one LAPACK Cholesky solve, or `np.linalg.pinv` when it is (nearly)
+    singular.
+    """
+    JW = J / weights
+    live = np.abs(J).max(axis=1) > 0.0
+    S = JW[live] @ J[live].T
+    factor, inverse, info = lapack.dposv(S, np.eye(S.shape[0]), lower=1)
+    diag = np.diag(factor)
+    if info != 0 or not diag.size or diag.min() <= _DIRECT_RTOL * diag.max():
+        return JW.T @ np.linalg.pinv(JW @ J.T, rcond=rtol)
+    out = np.zeros((J.shape[1], J.shape[0]))
+    out[:, live] = JW[live].T @ inverse
+    return out
 
 
 def _null_space_step(
@@ -163,31 +228,39 @@ def _null_space_step(
     `Z` a basis of the null space of `J`. When `Z' Hm Z` is not positive definite the curvature
     is dropped (Gauss-Newton); when `Z' W Z` is singular too (zero weights: free moves), `z` is
     the smallest least-squares solution. The multipliers solve `J' lam = -(W e + Hm dU)`.
+    The common case takes `_direct_step` (the same step, without the SVD).
     """
+    fast = _direct_step(c, J, e, weights, curvature)
+    if fast is not None:
+        return fast
     Ur, s, V = _range_basis(J, rtol)
     r = s.size
     Vr, Z = V[:, :r], V[:, r:]
     dp = -(Vr @ ((Ur.T @ c) / s))
     We = weights * e
-    W = np.diag(weights)
-    Hm = W
+    curved = False  # whether the step used the curvature (Hm = W + curvature) or Hm = W
     dU = dp
     if Z.shape[1]:
         z = None
-        for H in ([W + curvature] if curvature is not None else []) + [W]:
+        WZ = weights[:, None] * Z
+        ZWZ = Z.T @ WZ
+        for use in (True, False) if curvature is not None else (False,):
+            H = ZWZ + Z.T @ (curvature @ Z) if use and curvature is not None else ZWZ
             try:
-                chol = np.linalg.cholesky(Z.T @ H @ Z)
+                chol = np.linalg.cholesky(H)
             except np.linalg.LinAlgError:
                 continue
-            z = -cho_solve((chol, True), Z.T @ (We + H @ dp))
-            Hm = H
+            Hdp = weights * dp + (curvature @ dp if use and curvature is not None else 0.0)
+            z = -cho_solve((chol, True), Z.T @ (We + Hdp))
+            curved = use
             break
         if z is None:  # free moves without weight: the smallest step among the minimisers
             sw = np.sqrt(weights)
             z = np.linalg.lstsq(sw[:, None] * Z, -sw * (e + dp), rcond=None)[0]
         dU = dp + Z @ z
-    lam = -(Ur @ ((Vr.T @ (We + Hm @ dU)) / s)) if r else np.zeros(c.size)
-    return Step(dU, float(np.linalg.norm(c + J @ dU)), lam, True)
+    HdU = weights * dU + (curvature @ dU if curved and curvature is not None else 0.0)
+    lam = -(Ur @ ((Vr.T @ (We + HdU)) / s)) if r else np.zeros(c.size)
+    return Step(dU, _norm(c + J @ dU), lam, True)
 
 
 def plan_step(
@@ -198,38 +271,46 @@ def plan_step(
     weights: FloatArray,
     *,
     curvature: FloatArray | None = None,
-    lower: FloatArray | None = None,
-    upper: FloatArray | None = None,
-    C: FloatArray | None = None,
-    d: FloatArray | None = None,
+    action_set: ActionSet | None = None,
     chain: tuple[str, ...] = ("daqp",),
     options: dict[str, dict[str, Any]] | None = None,
     rtol: float = 1e-10,
+    qp_tol: float = 1e-9,
 ) -> Step:
     """Lexicographic re-plan on the linear prediction `c + J dU` of the stacked actions `U`.
 
     Level 1: the smallest `||c + J dU||`; level 2: the smallest `sum_i weights_i (U + dU -
-    target)_i^2` among level 1's minimisers (the residual vector `J dU` held), with the optional
-    bounds `lower <= U + dU <= upper` and rows `C (U + dU) <= d` in both levels. Zero weights
-    leave variables free; among the level-2 minimisers the smallest step is returned.
-    `curvature` (the constraints' part of the Lagrangian's Hessian) turns the Gauss-Newton step
-    into a Newton step where it is positive definite on the null space of `J`. Without a set,
-    or when the unbounded step stays in it, the step is closed form; otherwise two QPs.
+    target)_i^2` among level 1's minimisers (the residual vector `J dU` held), every move of
+    `U + dU` in `action_set` (if any) in both levels. Zero weights leave variables free; among
+    the level-2 minimisers the smallest step is returned. `curvature` (the constraints' part of
+    the Lagrangian's Hessian) turns the Gauss-Newton step into a Newton step where it is
+    positive definite on the null space of `J`. Without a set, or when the unbounded step stays
+    in it, the step is closed form; otherwise the two QPs of `TwoLevelQP` on the condensed data
+    `r(V) = J V + (c - J U)` of the new actions `V = U + dU` (feasibility tolerance `qp_tol`),
+    polished in closed form on their active bounds.
     """
     step = _null_space_step(c, J, U - target, weights, curvature, rtol)
-    if lower is None and upper is None and C is None:
+    if action_set is None:
         return step
-    V_new = U + step.dU
-    inside = (lower is None or bool(np.all(V_new >= lower))) and (
-        upper is None or bool(np.all(V_new <= upper))
-    )
-    if inside and (C is None or d is None or bool(np.all(C @ V_new <= d))):
+    nu = action_set.nu
+    C, d = action_set.rows
+    if not d.size or float(np.max((U + step.dU).reshape(-1, nu) @ C.T - d)) <= 0.0:
         return step
-    _, s, V = _range_basis(J, rtol)
-    step = _bounded_step(
-        c, J, U, target, weights, V[:, : s.size], lower, upper, C, d, chain, options or {}
+    qp = TwoLevelQP(
+        J, action_set, weights, chain=chain, options=options or {}, tol=qp_tol, rank_rtol=rtol
     )
-    if step.found and C is None:
+    b = c - J @ U
+    try:
+        sol = qp.solve(b, target, qp_tol * (1.0 + _norm(b)), U)
+    except SolverError as exc:
+        failed = (("two-level QP", str(exc)),)
+        return Step(np.zeros(U.shape[0]), _norm(c), None, False, None, False, failed)
+    attempts = tuple((f"{backend} (level {level})", why) for level, backend, why in sol.attempts)
+    dU = sol.moves - U
+    step = Step(dU, _norm(c + J @ dU), None, True, sol.solver, sol.fell_back, attempts)
+    if action_set.is_box:
+        n = U.shape[0] // nu
+        lower, upper = np.tile(action_set.lower, n), np.tile(action_set.upper, n)
         step = _polish(step, c, J, U, target, weights, lower, upper, rtol)
     return step
 
@@ -241,8 +322,8 @@ def _polish(
     U: FloatArray,
     target: FloatArray,
     weights: FloatArray,
-    lower: FloatArray | None,
-    upper: FloatArray | None,
+    lower: FloatArray,
+    upper: FloatArray,
     rtol: float,
 ) -> Step:
     """Re-solve the QPs' step in closed form on their active set (the bounds they hit).
@@ -253,86 +334,23 @@ def _polish(
     """
     V = U + step.dU
     scale = 1e-9 * (1.0 + np.abs(V))
-    lo = np.full(V.shape, -np.inf) if lower is None else lower
-    hi = np.full(V.shape, np.inf) if upper is None else upper
-    active = (lo + scale >= V) | (hi - scale <= V)
+    active = (lower + scale >= V) | (upper - scale <= V)
     free = ~active
     if not free.any():
         return step
     dU = step.dU.copy()
     # The moves at a bound sit on it exactly (a QP returns them within its tolerance).
-    dU[active] = np.clip(V[active], lo[active], hi[active]) - U[active]
+    dU[active] = np.clip(V[active], lower[active], upper[active]) - U[active]
     rest = c + J[:, active] @ dU[active]
     sub = _null_space_step(rest, J[:, free], (U - target)[free], weights[free], None, rtol)
     dU[free] = sub.dU
     V = U + dU
-    if not (np.all(lo <= V) and np.all(hi >= V)) or sub.residual > step.residual:
+    if not (np.all(lower <= V) and np.all(upper >= V)) or sub.residual > step.residual:
         return step
     return Step(
-        dU, float(np.linalg.norm(c + J @ dU)), None, True, step.solver, step.fell_back,
+        dU, _norm(c + J @ dU), None, True, step.solver, step.fell_back,
         step.attempts,
     )  # fmt: skip
-
-
-def _solve_qp(
-    P: FloatArray,
-    q: FloatArray,
-    bounds: dict[str, Any],
-    chain: tuple[str, ...],
-    options: dict[str, dict[str, Any]],
-    *,
-    psd: bool = False,
-) -> tuple[FloatArray | None, str | None, tuple[tuple[str, str], ...]]:
-    """The first backend of `chain` that solves the QP: (point, backend, failed attempts)."""
-    attempts: list[tuple[str, str]] = []
-    for name in chain:
-        opts = dict(options.get(name, {}))
-        if psd and name == "daqp":  # daqp's proximal-point iterations solve the PSD level 1
-            opts = {**_DAQP_PSD, **opts}
-        out = solve_qp(name, P, q, options=opts, **bounds)
-        if out.x is not None:
-            return out.x, name, tuple(attempts)
-        attempts.append((name, out.why))
-    return None, None, tuple(attempts)
-
-
-def _bounded_step(
-    c: FloatArray,
-    J: FloatArray,
-    U: FloatArray,
-    target: FloatArray,
-    weights: FloatArray,
-    Vr: FloatArray,
-    lower: FloatArray | None,
-    upper: FloatArray | None,
-    C: FloatArray | None,
-    d: FloatArray | None,
-    chain: tuple[str, ...],
-    options: dict[str, dict[str, Any]],
-) -> Step:
-    N = U.shape[0]
-    bounds: dict[str, Any] = {}
-    if lower is not None:
-        bounds["lb"] = np.array(lower - U)
-    if upper is not None:
-        bounds["ub"] = np.array(upper - U)
-    if C is not None and d is not None and C.shape[0]:
-        bounds["G"], bounds["h"] = np.array(C), np.array(d - C @ U)
-    # Level 1 is only positive semi-definite: its Hessian is scaled to norm 2 for daqp's
-    # proximal-point iterations (no regularisation that would move the least-squares point).
-    scale = max(float(np.linalg.norm(J, 2)) ** 2, 1e-300) / 2.0
-    d1, name1, att1 = _solve_qp(J.T @ J / scale, J.T @ c / scale, bounds, chain, options, psd=True)
-    if d1 is None:
-        return Step(np.zeros(N), float(np.linalg.norm(c)), None, False, None, False, att1)
-    held = dict(bounds)
-    held["A"], held["b"] = np.array(Vr.T), np.array(Vr.T @ d1)
-    w = np.maximum(weights, FUTURE_WEIGHT)  # free moves: the lookahead's tiny weight
-    d2, name2, att2 = _solve_qp(np.diag(w), w * (U - target), held, chain, options)
-    attempts = att1 + att2
-    if d2 is None:  # level 2 failed: level 1's step still removes the most residual
-        d2, name2 = d1, name1
-    fell_back = any(n != chain[0] for n in (name1, name2) if n is not None)
-    return Step(d2, float(np.linalg.norm(c + J @ d2)), None, True, name2, fell_back, attempts)
 
 
 class NonlinearSafetyLayer:
@@ -444,29 +462,15 @@ class NonlinearSafetyLayer:
         """Forget the prediction (the next call starts from the policy action repeated)."""
         self._prediction, self._predicted_t, self._last = None, -1, None
 
-    def _set_data(self, n: int) -> dict[str, Any]:
-        s = self.action_set
-        if s is None:
-            return {}
-        lower, upper = np.tile(s.lower, n), np.tile(s.upper, n)
-        data: dict[str, Any] = {
-            "lower": lower if np.isfinite(lower).any() else None,
-            "upper": upper if np.isfinite(upper).any() else None,
-        }
-        if s.A.shape[0]:
-            data["C"] = np.kron(np.eye(n), s.A)
-            data["d"] = np.tile(s.b, n)
-        return data
-
-    def correct(self, t: int, x: Any, a: Any) -> NonlinearCorrection:
+    def correct(self, t: int, x: Any, a: Any) -> Correction:
         """Correct the policy action `a` at absolute time `t` and state `x` (see module doc).
 
         Raises:
             DimensionError: a non-integer `t`, wrong shapes or non-finite `x` or `a`.
         """
         t = check_time("t", t, 0, 2**62)
-        x = check_array("x", x, (self.nx,))
-        a = check_array("a", a, (self.nu,), copy=True)
+        x = check_array_fast("x", x, (self.nx,))
+        a = check_array_fast("a", a, (self.nu,)).copy()  # returned as the action when passing
         k = t - self.t0
         T, nu = self.horizon, self.nu
         if not 0 <= k < T or self.functions.remaining_rows(k) == 0:
@@ -485,7 +489,6 @@ class NonlinearSafetyLayer:
         target = np.tile(a, n)
         weights = np.full(n * nu, self.spread)
         weights[:nu] = 1.0
-        set_data = self._set_data(n)
         if (
             warm
             and last is not None
@@ -501,7 +504,7 @@ class NonlinearSafetyLayer:
             c, J = first_eval.c, first_eval.J
         if not np.any(J):  # no remaining constraint depends on the actions
             self.reset()
-            res = float(np.linalg.norm(c))
+            res = _norm(c)
             status = "pass" if res <= self.tol else "infeasible"
             return _passed(a, status, res, n)
         newton = self._evaluator(k, kind="newton")
@@ -532,10 +535,10 @@ class NonlinearSafetyLayer:
                 out = values.evaluate(x, V)
                 c_new = out[0].ravel().copy()
                 it += 1
-                if math.isfinite(float(c_new @ c_new)) and np.linalg.norm(c_new) <= 0.5 * res:
+                if math.isfinite(float(c_new @ c_new)) and _norm(c_new) <= 0.5 * res:
                     U, c = V, c_new
                     self._last = _Evaluation(c, J, out[1][:, 1].copy(), None)
-                    res = float(np.linalg.norm(c))
+                    res = _norm(c)
                     if res <= self.tol:
                         status = "exact"
                         break
@@ -552,9 +555,10 @@ class NonlinearSafetyLayer:
             step = plan_step(
                 c, J, U, U if restoring else target, weights,
                 curvature=None if restoring else curvature,
-                chain=self._chain, options=self._options, rtol=self.rtol, **set_data,
+                action_set=self.action_set, chain=self._chain, options=self._options,
+                rtol=self.rtol,
             )  # fmt: skip
-            size = float(np.linalg.norm(step.dU))
+            size = _norm(step.dU)
             if it == 0:
                 first = size
             elif not restoring and size > first:
@@ -569,10 +573,10 @@ class NonlinearSafetyLayer:
                     weights,
                     chain=self._chain,
                     options=self._options,
+                    action_set=self.action_set,
                     rtol=self.rtol,
-                    **set_data,
                 )
-                size = float(np.linalg.norm(step.dU))
+                size = _norm(step.dU)
             attempts += step.attempts
             fell_back = fell_back or step.fell_back
             if not step.found:
@@ -593,28 +597,32 @@ class NonlinearSafetyLayer:
             alpha = 1.0
             # In Newton's quadratic regime (a step below sqrt(step_tol)) the next step would be
             # below step_tol: no curvature is needed any more, chord steps finish the job.
-            scale_U = 1.0 + float(np.linalg.norm(U))
+            scale_U = 1.0 + _norm(U)
             near = size <= math.sqrt(self.step_tol) * scale_U and it > 1
+            use_curvature = lam is not None and not restoring and not near
+            full_fun = newton if use_curvature else fun
+            full_lam = lam if use_curvature else None
             for trial in range(_BACKTRACKS + 1):
                 V = U + alpha * step.dU
-                use_curvature = lam is not None and not restoring and not near
-                evaluation = _evaluate(
-                    newton if use_curvature else fun, x, V, lam if use_curvature else None
-                )
+                if trial == 0 or values is None:
+                    evaluation = _evaluate(full_fun, x, V, full_lam)
+                    r = evaluation.c
+                else:  # a shorter trial: the residual alone decides (Jacobian once accepted)
+                    r = values.evaluate(x, V)[0].ravel().copy()
                 if it == 1 and trial == 0:
-                    lin_error = float(np.linalg.norm(evaluation.c - (c + J @ step.dU)))
+                    lin_error = _norm(r - (c + J @ step.dU))
                     first_order = float(np.linalg.norm(J)) * size  # Frobenius: cheap bound
                     outside = lin_error > self.trust * max(first_order, self.tol)
-                if merit(V, evaluation.c, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
+                if merit(V, r, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
                     break
                 alpha *= 0.5
+            if alpha < 1.0 and values is not None:
+                evaluation = _evaluate(full_fun, x, V, full_lam)
             U, c, J, curvature = V, evaluation.c, evaluation.J, evaluation.curvature
             self._last = evaluation
             size *= alpha
-            res = float(np.linalg.norm(c))
-            small = size <= self.step_tol * (1.0 + float(np.linalg.norm(U))) or (
-                near and alpha == 1.0
-            )
+            res = _norm(c)
+            small = size <= self.step_tol * (1.0 + _norm(U)) or (near and alpha == 1.0)
             if res <= self.tol and (small or restoring):
                 status = "exact"
                 break
@@ -625,9 +633,8 @@ class NonlinearSafetyLayer:
                 restoring = True  # the last quarter of the steps only restores the constraints
             if values is not None and small and alpha == 1.0 and np.all(weights > 0):
                 # Optimal to step_tol: the chord steps only remove the residual left.
-                JW = J / weights
-                chord = JW.T @ np.linalg.pinv(JW @ J.T, rcond=self.rtol)
-        res = float(np.linalg.norm(c))
+                chord = _chord(J, weights, self.rtol)
+        res = _norm(c)
         if status == "not converged" and res <= self.tol:
             status = "exact"
         if outside and status != "failed":
@@ -642,7 +649,7 @@ class NonlinearSafetyLayer:
         self._prediction, self._predicted_t = prediction[1:].copy(), t + 1
         if n == 1:
             self._prediction = None
-        return NonlinearCorrection(
+        return Correction(
             action=prediction[0].copy(),
             status=status,
             violation=res,
@@ -650,11 +657,8 @@ class NonlinearSafetyLayer:
             solver=solver,
             fell_back=fell_back,
             attempts=attempts,
-            nonlinear_residual=res,
-            iterations=it,
-            linearization_error=lin_error,
-            outside_linear_region=outside,
             planned=prediction.copy(),
+            nonlinear=NonlinearDetails(res, it, lin_error, outside),
         )
 
     def __repr__(self) -> str:
@@ -686,22 +690,14 @@ def _evaluate(fun: Evaluator, x: FloatArray, U: FloatArray, lam: FloatArray | No
     return _Evaluation(c, J, out[2][:, 1].copy(), L)
 
 
-def _passed(
-    a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0
-) -> NonlinearCorrection:
-    return NonlinearCorrection(
+def _passed(a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0) -> Correction:
+    return Correction(
         action=a,
         status=status,
         violation=res,
         violation_to_go=res,
-        solver=None,
-        fell_back=False,
-        attempts=(),
-        nonlinear_residual=res,
-        iterations=0,
-        linearization_error=0.0,
-        outside_linear_region=False,
         planned=np.tile(a, (n, 1)),
+        nonlinear=NonlinearDetails(res, 0, 0.0, False),
     )
 
 

@@ -20,7 +20,7 @@ import math
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,6 +30,12 @@ from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import readonly
 from adrctl.solvers.action_sets import FAR, ActionSet
 from adrctl.solvers.adr import ADRPlan
+from adrctl.solvers.correction import (
+    NO_ATTEMPTS,
+    STATUSES,
+    Correction,
+    NonlinearDetails,
+)
 from adrctl.solvers.lexqp import _INSIDE, LexicographicProjector, Metric, Projection
 from adrctl.solvers.lookahead import (
     Lookahead,
@@ -42,19 +48,6 @@ from adrctl.solvers.lookahead import (
 if TYPE_CHECKING:
     from adrctl.solvers.nonlinear import NonlinearSafetyLayer
 
-Status = Literal["pass", "exact", "inside", "projected", "lookahead", "infeasible", "failed"]
-
-#: Every status a `Correction` can carry.
-STATUSES: tuple[str, ...] = (
-    "pass",
-    "exact",
-    "inside",
-    "projected",
-    "lookahead",
-    "infeasible",
-    "failed",
-)
-
 _F64 = np.dtype(np.float64)
 
 
@@ -66,47 +59,6 @@ class _Unbuilt:
 
 
 _UNBUILT: Any = _Unbuilt()
-_NO_ATTEMPTS: tuple[tuple[str, str], ...] = ()
-
-
-@dataclass(frozen=True, slots=True)
-class Correction:
-    """What `SafetyLayer.correct` did at one step.
-
-    Attributes:
-        action: the action to execute, float64, shape (nu,) (a new array).
-        status: "pass" (nothing acts on this step and the action lies in the set: returned
-            unchanged), "exact" (ADR corrected it, no set), "inside" (one-step mode: the ADR
-            action lies in the set), "projected" (one-step mode: projected onto the set),
-            "lookahead" (lookahead mode: the two QPs over the remaining moves), "infeasible"
-            (`violation_to_go` exceeds the tolerance: the action is still the least-violation
-            one, but the constraints will be missed), "failed" (a QP failed on every backend:
-            the action is the best point found, see `attempts`).
-        violation: the plan's stacked residual `||Na a + Ns x + n1||` at `action` (0 outside
-            the plan): what is left at this stage and ahead if later actions were unbounded.
-        violation_to_go: the smallest total violation of the remaining constraints reachable
-            from `x`: the plan's `||H x + h||` without a set; the lookahead's level-1 optimum
-            within the set; in one-step mode `violation` (the one-step mode plans nothing).
-        solver: the backend whose answer was used (None when no QP ran).
-        fell_back: whether a backend other than the primary one (or a fallback point) was used.
-        attempts: (backend, outcome) of every QP backend tried, in order.
-        planned: lookahead mode only, the planned moves from this step on, shape (m, nu)
-            (row 0 is `action`); None otherwise.
-    """
-
-    action: FloatArray
-    status: str
-    violation: float
-    violation_to_go: float
-    solver: str | None = None
-    fell_back: bool = False
-    attempts: tuple[tuple[str, str], ...] = _NO_ATTEMPTS
-    planned: FloatArray | None = None
-
-    @property
-    def missed(self) -> bool:
-        """Whether the constraints will be missed (status "infeasible" or "failed")."""
-        return self.status in ("infeasible", "failed")
 
 
 class SafetyLayer:
@@ -246,8 +198,8 @@ class SafetyLayer:
         """The safety layer of a nonlinear `SymbolicModel` and `ConstraintSchedule`.
 
         Returns a `NonlinearSafetyLayer` (`adrctl.solvers.nonlinear`): the same
-        `correct(t, x, a)` contract, its `NonlinearCorrection` adding `nonlinear_residual`,
-        `iterations` and status "not converged". `options` are its keyword arguments
+        `correct(t, x, a) -> Correction` contract, with `nonlinear_residual`, `iterations` and
+        status "not converged" (`Correction.nonlinear`). `options` are its keyword arguments
         (`spread`, `iterations`, `tol`, `solver`, ...); `lookahead` is accepted and ignored
         (the nonlinear layer always plans the remaining moves).
         """
@@ -368,7 +320,7 @@ class SafetyLayer:
         if gap <= projector.tol:
             violation = plan.residual_to_go(t, x)
             status = "inside" if ranked else "pass"
-            solver, fell_back, attempts = None, False, _NO_ATTEMPTS
+            solver, fell_back, attempts = None, False, NO_ATTEMPTS
             action = a_hat
         else:
             P = plan.P[k] if ranked else self._no_p
@@ -683,6 +635,7 @@ __all__ = [
     "BoundedCorrection",
     "Correction",
     "LookaheadSolution",
+    "NonlinearDetails",
     "SafetyLayer",
     "correct_bounded",
 ]
