@@ -244,6 +244,7 @@ class VectorSafety:
         self._all.flags.writeable = False
         self._rows = np.arange(n)
         self._rows.flags.writeable = False
+        self._unbounded = np.array(["unbounded"] * n, dtype=object)  # copied per step
 
     # -- model data ----------------------------------------------------------------------------
 
@@ -400,7 +401,7 @@ class VectorSafety:
             executed, violation, togo = batch.actions, batch.violation, batch.violation_to_go
             status = np.empty(n, dtype=object)
             status[:] = batch.status
-            qp = np.full(n, "unbounded", dtype=object)
+            qp = self._unbounded.copy()
             if self.bounded:
                 self._qp_status(batch, rows, qp)
             self._check_missed(batch, rows, layer, t)
@@ -469,9 +470,9 @@ class VectorSafety:
         whole = group.size == self.num_envs  # then group is 0..N-1, in order
         X = self.X if whole else self.X[group]
         A = A if whole else A[group]
-        codes = self._codes if whole else self._codes[group]
         layers: list[SafetyLayer] | None = None
-        if codes.size and not bool((codes == codes[0]).all()):  # same matrices, other offsets
+        codes = None if self._one_layer else self._codes[group]
+        if codes is not None and not bool((codes == codes[0]).all()):  # other offsets
             layers = [own for i in group.tolist() if (own := self.layers[i]) is not None]
         if group.size >= _SMALL:
             try:

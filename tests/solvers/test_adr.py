@@ -689,7 +689,10 @@ def assert_plans_equal(got, fresh, tol=1e-12):
         size = 1.0 + np.linalg.norm(fresh.n1[k]) + np.linalg.norm(fresh.Ns[k])
         np.testing.assert_allclose(got.n1[k], fresh.n1[k], rtol=0, atol=tol * size)
         mine, theirs = got.affine_map(fresh.t0 + k), fresh.affine_map(fresh.t0 + k)
+        # k = -P (Na P)^+ n1: an n1 round-off of tol * |n1| moves k by up to that / sigma_min.
+        gain = 1.0 / fresh.S[k][-1] if fresh.rank[k] else 0.0
         size = 1.0 + np.linalg.norm(theirs.k) + np.linalg.norm(theirs.K)
+        size += gain * (np.linalg.norm(fresh.n1[k]) + np.linalg.norm(fresh.Ns[k]))
         np.testing.assert_allclose(mine.M, theirs.M, rtol=0, atol=tol * size)
         np.testing.assert_allclose(mine.K, theirs.K, rtol=0, atol=tol * size)
         np.testing.assert_allclose(mine.k, theirs.k, rtol=0, atol=tol * size)
@@ -726,9 +729,11 @@ def test_retarget_equals_a_fresh_plan_of_the_new_offsets(data, scale, linear_pro
         for k in range(lc.horizon):
             a = rng.standard_normal(problem.nu)
             want = fresh.correct(t0 + k, x, a)
-            np.testing.assert_allclose(
-                got.correct(t0 + k, x, a), want, rtol=0, atol=1e-11 * (1 + np.abs(want).max())
-            )
+            m = fresh.affine_map(t0 + k)  # the affine terms' sizes, as in assert_plans_equal
+            gain = 1.0 / fresh.S[k][-1] if fresh.rank[k] else 0.0
+            size = 1.0 + np.abs(want).max() + np.linalg.norm(m.K) * np.linalg.norm(x)
+            size += gain * (np.linalg.norm(fresh.n1[k]) + np.linalg.norm(fresh.Ns[k]))
+            np.testing.assert_allclose(got.correct(t0 + k, x, a), want, rtol=0, atol=1e-11 * size)
         assert abs(got.infeasibility(x) - fresh.infeasibility(x)) <= 1e-11 * (
             1 + fresh.infeasibility(x)
         )
