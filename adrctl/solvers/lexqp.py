@@ -26,7 +26,7 @@ from typing import Any, Literal
 import numpy as np
 import scipy.sparse as spa
 
-from adrctl._validation import FloatArray, check_array
+from adrctl._validation import FloatArray, check_array, check_array_fast
 from adrctl.errors import DimensionError, SolverError
 from adrctl.solvers._backends import (
     DEFAULT_FALLBACK,
@@ -130,26 +130,6 @@ def _as_float(name: str, value: Any) -> FloatArray:
         return np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         return check_array(name, value)
-
-
-def _real_vector(name: str, value: Any, shape: tuple[int, ...]) -> FloatArray:
-    """`value` as a finite float64 vector of `shape`; complex, string and object input refused.
-
-    A float64 array of the right shape is returned as is (the fast path); anything else goes
-    through `check_array`, after refusing dtypes whose conversion would lose information.
-    """
-    if type(value) is np.ndarray:
-        kind = value.dtype.kind
-        if kind not in "fiub":
-            raise DimensionError(f"{name}: expected a real array, got dtype {value.dtype}")
-        if (
-            kind == "f"
-            and value.dtype.itemsize == 8
-            and value.shape == shape
-            and (value.size == 0 or math.isfinite(float(np.abs(value).max())))
-        ):
-            return value
-    return check_array(name, value, shape)
 
 
 @dataclass(slots=True)
@@ -538,7 +518,7 @@ class LexicographicProjector:
                 orthonormal, bad weights.
             SolverError: level 1 (or, for r = 0, the projection) failed on every backend.
         """
-        a = _real_vector("a_hat", a_hat, self._shape)
+        a = check_array_fast("a_hat", a_hat, self._shape)
         stage = self._stage(P, weights)
         # Fast path: already in D (up to tol).
         gap = self.gap(a)
