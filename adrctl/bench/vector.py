@@ -265,7 +265,7 @@ def _run(config: VectorConfig) -> FigureResult:
         ),
     )
     return FigureResult(
-        heading=f"7. Vector safety wrapper: share of a vectorised training step ({n} envs)",
+        heading=f"Vector safety wrapper: share of a vectorised training step ({n} envs)",
         ratios=ratios,
         targets=(target,),
         tables=(table,),

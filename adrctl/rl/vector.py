@@ -65,7 +65,7 @@ from adrctl.errors import (
 )
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.timeline import constraints_tail
-from adrctl.rl.wrappers import _QP_STATUS, ADRSafetyWrapper, _check_no_action_wrapper_below
+from adrctl.rl.wrappers import QP_STATUS, ADRSafetyWrapper, check_no_action_wrapper_below
 from adrctl.solvers.action_sets import Box
 from adrctl.solvers.safety import BatchCorrection, Correction, SafetyLayer
 
@@ -440,7 +440,7 @@ class VectorSafety:
         if not self.bounded:
             qp[group] = "unbounded"
             return qp
-        qp[group] = [_QP_STATUS[s] for s in batch.status]
+        qp[group] = [QP_STATUS[s] for s in batch.status]
         for j, c in batch.corrections.items():
             if qp[group[j]] == "optimal" and c.fell_back and c.solver is not None:
                 qp[group[j]] = f"fallback:{c.solver}"
@@ -554,7 +554,7 @@ def check_sub_env(env: gym.Env[Any, Any]) -> None:
         WrapperOrderError: an action wrapper in its chain (it would re-break the constraints).
         ConfigError: an `ADRSafetyWrapper` in its chain (every action would be corrected twice).
     """
-    _check_no_action_wrapper_below(env)
+    check_no_action_wrapper_below(env)
     current: Any = env
     while isinstance(current, gym.Wrapper):
         if isinstance(current, ADRSafetyWrapper):

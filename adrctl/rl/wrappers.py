@@ -60,7 +60,7 @@ _F64 = np.dtype(np.float64)
 _PROJECTOR_KEYS = frozenset({"fallback", "tol", "metric", "solver_options"})
 
 #: Deprecated `qp_status` values per `safety_status` (the QP's outcome, as in 0.1).
-_QP_STATUS = {
+QP_STATUS = {
     "pass": "inside",
     "exact": "unbounded",
     "inside": "inside",
@@ -163,7 +163,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             warn_on_miss=warn_on_miss,
         )
         gym.Wrapper.__init__(self, env)
-        _check_no_action_wrapper_below(env)
+        check_no_action_wrapper_below(env)
         base = env.unwrapped
         self._base = base  # read at every step: cached, not looked up through the chain
         model_data = _nonlinear_model(base)
@@ -369,7 +369,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         info["violation_to_go"] = c.violation_to_go
         info["safety_status"] = c.status
         info["adr_residual"] = c.violation
-        qp = _QP_STATUS[c.status]
+        qp = QP_STATUS[c.status]
         if qp == "optimal" and c.fell_back and c.solver is not None:
             qp = f"fallback:{c.solver}"
         info["qp_status"] = qp if self.bounded else "unbounded"
@@ -416,7 +416,7 @@ def _nonlinear_model(base: Any) -> tuple[Any, Any] | None:
     return base.model, base.schedule
 
 
-def _check_no_action_wrapper_below(env: gym.Env[Any, Any]) -> None:
+def check_no_action_wrapper_below(env: gym.Env[Any, Any]) -> None:
     """Raise `WrapperOrderError` if an action wrapper sits between here and the base env."""
     chain: list[str] = []
     current: Any = env
@@ -433,4 +433,4 @@ def _check_no_action_wrapper_below(env: gym.Env[Any, Any]) -> None:
         current = current.env
 
 
-__all__ = ["ADRSafetyWrapper", "WrapperOrderError"]
+__all__ = ["QP_STATUS", "ADRSafetyWrapper", "WrapperOrderError", "check_no_action_wrapper_below"]
