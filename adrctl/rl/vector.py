@@ -65,7 +65,12 @@ from adrctl.errors import (
 )
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.timeline import constraints_tail
-from adrctl.rl.wrappers import QP_STATUS, ADRSafetyWrapper, check_no_action_wrapper_below
+from adrctl.rl.wrappers import (
+    QP_STATUS,
+    ADRSafetyWrapper,
+    check_no_action_wrapper_below,
+    safety_settings,
+)
 from adrctl.solvers.action_sets import Box
 from adrctl.solvers.safety import BatchCorrection, Correction, SafetyLayer
 
@@ -165,33 +170,21 @@ class VectorSafety:
         solver_options: Mapping[str, Mapping[str, Any]] | None = None,
         warn_on_miss: bool = True,
     ) -> None:
-        if not isinstance(warn_on_miss, (bool, np.bool_)):
-            raise ConfigError(f"warn_on_miss: expected True or False, got {warn_on_miss!r}")
-        self.warn_on_miss = bool(warn_on_miss)
         if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
             raise ModelError(f"env: expected a 1-D Box action space per env, got {action_space}")
-        if on_failure not in ("raise", "unbounded"):
-            raise ConfigError(f"on_failure: expected 'raise' or 'unbounded', got {on_failure!r}")
-        if bounded is not None and not isinstance(bounded, (bool, np.bool_)):
-            raise ConfigError(f"bounded: expected None, True or False, got {bounded!r}")
+        settings = safety_settings(
+            action_space, lookahead=lookahead, spread=spread, solver=solver,
+            on_failure=on_failure, bounded=bounded, rtol=rtol, tol=tol, fallback=fallback,
+            solver_options=solver_options, warn_on_miss=warn_on_miss,
+        )  # fmt: skip
+        self.warn_on_miss = settings.warn_on_miss
         self.num_envs = int(num_envs)
         self.read = read
-        self.on_failure = on_failure
+        self.on_failure = settings.on_failure
         self.nu = int(action_space.shape[0])
-        low = np.asarray(action_space.low, dtype=_F64)
-        high = np.asarray(action_space.high, dtype=_F64)
-        finite = bool(np.isfinite(low).any() or np.isfinite(high).any())
-        self.bounded = finite if bounded is None else bool(bounded)
-        if self.bounded and not finite:
-            raise ConfigError(f"bounded: True, but the action space {action_space} has no bound")
-        self.action_set: Box | None = Box(low, high) if self.bounded else None
-        self._options: dict[str, Any] = {
-            "lookahead": lookahead, "spread": 0.0 if spread is None else spread,
-            "solver": solver, "rtol": rtol,
-            "tol": tol, "fallback": fallback,
-        }  # fmt: skip
-        if solver_options is not None:
-            self._options["solver_options"] = solver_options
+        self.bounded = settings.bounded
+        self.action_set: Box | None = settings.action_set
+        self._options: dict[str, Any] = dict(settings.layer_options)
         try:
             names = [n for n in _REQUIRED if not all(v is not None for v in read(n, None))]
         except AttributeError as exc:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from time import perf_counter
 from typing import Any, Literal
 
@@ -71,6 +72,80 @@ QP_STATUS = {
     "not converged": "failed",
     "reset": "inside",
 }
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    """A safety wrapper's checked options (`safety_settings`), shared by the single and vector ones.
+
+    Attributes:
+        bounded: whether actions are bounded (projected onto the action space's Box).
+        action_set: that Box, None when unbounded.
+        on_failure: "raise" or "unbounded" (see `ADRSafetyWrapper`).
+        warn_on_miss: warn once per episode when the constraints will be missed.
+        layer_options: keyword arguments of `SafetyLayer` (lookahead, spread, solver, rtol,
+            tol, fallback and, when given, solver_options).
+    """
+
+    bounded: bool
+    action_set: Box | None
+    on_failure: Literal["raise", "unbounded"]
+    warn_on_miss: bool
+    layer_options: Mapping[str, Any]
+
+
+def safety_settings(
+    space: gym.spaces.Box,
+    *,
+    lookahead: bool,
+    spread: float | None,
+    solver: str,
+    on_failure: Literal["raise", "unbounded"],
+    bounded: bool | None,
+    rtol: float,
+    tol: float,
+    fallback: Sequence[str] | None,
+    solver_options: Mapping[str, Mapping[str, Any]] | None,
+    warn_on_miss: bool,
+) -> SafetySettings:
+    """Check a safety wrapper's options against its (1-D Box) action space, the one home.
+
+    `spread=None` becomes 0 here (the linear layers' default; the nonlinear layer picks its
+    own). The `SafetyLayer` options themselves are checked when the first layer is built.
+
+    Raises:
+        ConfigError: a bad `on_failure`, `bounded` or `warn_on_miss`, or `bounded=True` for
+            an action space without a finite bound.
+    """
+    if on_failure not in ("raise", "unbounded"):
+        raise ConfigError(f"on_failure: expected 'raise' or 'unbounded', got {on_failure!r}")
+    if bounded is not None and not isinstance(bounded, (bool, np.bool_)):
+        raise ConfigError(f"bounded: expected None, True or False, got {bounded!r}")
+    if not isinstance(warn_on_miss, (bool, np.bool_)):
+        raise ConfigError(f"warn_on_miss: expected True or False, got {warn_on_miss!r}")
+    low = np.asarray(space.low, dtype=np.float64)
+    high = np.asarray(space.high, dtype=np.float64)
+    finite = bool(np.isfinite(low).any() or np.isfinite(high).any())
+    is_bounded = finite if bounded is None else bool(bounded)
+    if is_bounded and not finite:
+        raise ConfigError(f"bounded: True, but the action space {space} has no bound")
+    options: dict[str, Any] = {
+        "lookahead": lookahead,
+        "spread": 0.0 if spread is None else spread,
+        "solver": solver,
+        "rtol": rtol,
+        "tol": tol,
+        "fallback": fallback,
+    }
+    if solver_options is not None:
+        options["solver_options"] = solver_options
+    return SafetySettings(
+        is_bounded,
+        Box(low, high) if is_bounded else None,
+        on_failure,
+        bool(warn_on_miss),
+        options,
+    )
 
 
 class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
@@ -177,26 +252,18 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         space = env.action_space
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise ModelError(f"env: expected a 1-D Box action space, got {space}")
-        if on_failure not in ("raise", "unbounded"):
-            raise ConfigError(f"on_failure: expected 'raise' or 'unbounded', got {on_failure!r}")
-        if bounded is not None and not isinstance(bounded, (bool, np.bool_)):
-            raise ConfigError(f"bounded: expected None, True or False, got {bounded!r}")
-        if not isinstance(warn_on_miss, (bool, np.bool_)):
-            raise ConfigError(f"warn_on_miss: expected True or False, got {warn_on_miss!r}")
-        self.warn_on_miss = bool(warn_on_miss)
-        self.on_failure = on_failure
+        settings = safety_settings(
+            space, lookahead=lookahead, spread=spread, solver=solver, on_failure=on_failure,
+            bounded=bounded, rtol=rtol, tol=tol, fallback=fallback,
+            solver_options=solver_options, warn_on_miss=warn_on_miss,
+        )  # fmt: skip
+        self.warn_on_miss = settings.warn_on_miss
+        self.on_failure = settings.on_failure
         self.nu = int(space.shape[0])
         self._shape: tuple[int, ...] = (self.nu,)
-        low = np.asarray(space.low, dtype=np.float64)
-        high = np.asarray(space.high, dtype=np.float64)
-        finite = bool(np.isfinite(low).any() or np.isfinite(high).any())
-        self.bounded = finite if bounded is None else bool(bounded)
-        if self.bounded and not finite:
-            raise ConfigError(f"bounded: True, but the action space {space} has no bound")
-        self.action_set: Box | None = Box(low, high) if self.bounded else None
-        options: dict[str, Any] = {"fallback": fallback, "tol": tol}
-        if solver_options is not None:
-            options["solver_options"] = solver_options
+        self.bounded = settings.bounded
+        self.action_set: Box | None = settings.action_set
+        options: dict[str, Any] = dict(settings.layer_options)
         if projector_options is not None:
             if not isinstance(projector_options, Mapping):
                 raise ConfigError(
@@ -211,13 +278,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             if not self.bounded:
                 raise ConfigError("projector_options: given, but the wrapper is not bounded")
             options.update(projector_options)
-        self._options: dict[str, Any] = {
-            "lookahead": lookahead,
-            "spread": 0.0 if spread is None else spread,
-            "solver": solver,
-            "rtol": rtol,
-            **options,
-        }
+        self._options: dict[str, Any] = options
         self.layer: SafetyLayer | NonlinearSafetyLayer | None = None
         self.nonlinear: NonlinearSafetyLayer | None = None
         self.safety_seconds = 0.0  # cumulative wall time inside the correction [s]
@@ -433,4 +494,11 @@ def check_no_action_wrapper_below(env: gym.Env[Any, Any]) -> None:
         current = current.env
 
 
-__all__ = ["QP_STATUS", "ADRSafetyWrapper", "WrapperOrderError", "check_no_action_wrapper_below"]
+__all__ = [
+    "QP_STATUS",
+    "ADRSafetyWrapper",
+    "SafetySettings",
+    "WrapperOrderError",
+    "check_no_action_wrapper_below",
+    "safety_settings",
+]
