@@ -58,6 +58,7 @@ from adrctl._validation import FloatArray, check_array
 from adrctl.errors import (
     ConfigError,
     ConstraintMissWarning,
+    DimensionError,
     ModelError,
     ResetNeededError,
     SolverError,
@@ -124,6 +125,27 @@ def _digest(dynamics: Any, constraints: LinearConstraints, t: int) -> tuple[byte
     matrices = h.digest()
     _update(h, [*constraints.g1, constraints.g1T])
     return matrices, h.digest()
+
+
+def _check_actions(A: FloatArray) -> None:
+    """Raise the `DimensionError` naming `actions` if an action is not finite."""
+    flat = A.ravel()
+    if not math.isfinite(flat.dot(flat)):  # NaN, inf (or squares that overflow)
+        check_array("actions", A, A.shape)
+
+
+def _state_matrix(states: list[Any], n: int, nx: int) -> FloatArray:
+    """The states as a float64 (n, nx) array, or a `ModelError` naming what is wrong."""
+    try:
+        X = np.array(states, dtype=_F64)
+    except (TypeError, ValueError) as exc:
+        raise ModelError(f"env: expected every state to be a real array of {nx} entries") from exc
+    if X.shape != (n, nx):
+        raise ModelError(
+            f"env: expected every state to be a real array of {nx} entries, got the states "
+            f"of {n} envs as shape {X.shape}"
+        )
+    return X
 
 
 def _update(h: Any, arrays: list[Any]) -> None:
@@ -225,7 +247,8 @@ class VectorSafety:
         self._versions: list[Any] = [None] * n
         self._warned = [False] * n
         self.X = np.zeros((n, self.nx))
-        self.T = np.zeros(n, dtype=np.int64)
+        self._times: list[Any] = [0] * n
+        self._T: NDArray[np.int64] | None = None
         self.safety_seconds = 0.0
         self.read_seconds = 0.0
         self.build_seconds = 0.0
@@ -238,6 +261,7 @@ class VectorSafety:
         self._rows = np.arange(n)
         self._rows.flags.writeable = False
         self._unbounded = np.array(["unbounded"] * n, dtype=object)  # copied per step
+        self._same_status: dict[str, NDArray[np.object_]] = {}  # all-equal statuses, copied
 
     # -- model data ----------------------------------------------------------------------------
 
@@ -245,40 +269,52 @@ class VectorSafety:
         """Read every env's state, time and constraints version; rebuild the stale layers."""
         start = perf_counter()
         read = self.read
-        if isinstance(read, LocalReader):  # one pass over the envs' objects
-            if self._versioned:
-                rows = read.rows("state", "t", "constraints_version")
-                states, times, got = zip(*rows, strict=True)
-                versions = list(got)
-            else:
-                states, times = zip(*read.rows("state", "t"), strict=True)
-                versions = self._versions
-            self._store_state(list(states), list(times))
+        if isinstance(read, LocalReader):  # the objects themselves: one list per attribute
+            bases = read.bases
+            states = [b.state for b in bases]
+            times = [b.t for b in bases]
+            versions = [b.constraints_version for b in bases] if self._versioned else None
         else:
-            versions = read("constraints_version", None) if self._versioned else self._versions
-            self._store_state(read("state", None), read("t", None))
+            versions = read("constraints_version", None) if self._versioned else None
+            states, times = read("state", None), read("t", None)
+        self._store_state(states, times)
         self.read_seconds += perf_counter() - start
-        if versions != self._versions:
+        if versions is not None and versions != self._versions:
             stale = [i for i, (v, w) in enumerate(zip(versions, self._versions, strict=True))
                      if v != w]  # fmt: skip
             self._build(stale)
 
     def _store_state(self, states: list[Any], times: list[Any]) -> None:
-        """`X` (N, nx) float64 and `T` (N,) int64 from the envs' `state` and `t`."""
+        """`X` (N, nx) float64 and the times (`T`) from the envs' `state` and `t`."""
         n, nx = self.num_envs, self.nx
-        try:
-            X = np.concatenate(states, dtype=_F64) if len(states) == n else None
-            if X is None or X.shape != (n * nx,):
-                X = np.array(states, dtype=_F64)
-        except (TypeError, ValueError) as exc:
-            raise ModelError(
-                f"env: expected every state to be a real array of {nx} entries"
-            ) from exc
-        if X.size != n * nx:
-            raise ModelError(f"env: expected every state to be a real array of {nx} entries")
+        X: Any = None
+        if len(states) == n:
+            try:  # one call for N arrays; every state (nx,) is checked by its length
+                X = np.concatenate(states)
+            except (TypeError, ValueError):
+                X = None
+        if X is None or X.shape != (n * nx,) or max(map(len, states)) != nx:
+            X = _state_matrix(states, n, nx)
+        elif X.dtype is not _F64:
+            if X.dtype.kind not in "fiu":
+                raise ModelError(
+                    f"env: expected every state to be a real array of {nx} entries, "
+                    f"got dtype {X.dtype}"
+                )
+            X = X.astype(_F64)
         self.X = X.reshape(n, nx)
-        self.T = np.fromiter(times, dtype=np.int64, count=n)
+        if len(times) != n:
+            raise ModelError(f"env: expected {n} times t, got {len(times)}")
+        self._times = times
+        self._T = None
         self._one_time = times.count(times[0]) == n
+
+    @property
+    def T(self) -> NDArray[np.int64]:
+        """Every env's current time step `t`, int64 (N,) (as last read)."""
+        if self._T is None:
+            self._T = np.fromiter(self._times, dtype=np.int64, count=self.num_envs)
+        return self._T
 
     def _canonical(self, dynamics: Any) -> Any:
         """The same dynamics object for equal values (layers then share lookahead matrices)."""
@@ -299,6 +335,7 @@ class VectorSafety:
         dynamics = read("dynamics", idx)
         versions = read("constraints_version", idx) if self._versioned else [None] * len(idx)
         self.read_seconds += perf_counter() - start
+        changed = False
         for i, lc, dyn, version in zip(idx, constraints, dynamics, versions, strict=True):
             t = int(self.T[i])
             self._versions[i] = version
@@ -306,6 +343,7 @@ class VectorSafety:
             if planned is not None and planned[0] is lc and planned[1] is dyn and planned[2] == t:
                 continue  # the same constraints from the same step (a new episode of a fixed task)
             self._planned[i] = (lc, dyn, t)
+            changed = True
             if not isinstance(lc, LinearConstraints):
                 raise ModelError(f"env: expected constraints to be LinearConstraints, got {lc!r}")
             steps = self._canonical(dyn if isinstance(dyn, LinearDynamics) else list(dyn)[t:])
@@ -321,6 +359,12 @@ class VectorSafety:
                 self._cache[key] = layer
             self._families[matrices] = layer
             self.layers[i], self._keys[i] = layer, key
+        if changed:
+            self._regroup()
+        self.build_seconds += perf_counter() - start
+
+    def _regroup(self) -> None:
+        """Drop the unused layers; the layer codes and plan-matrices tokens used for grouping."""
         used = set(self._keys)
         self._cache = {k: v for k, v in self._cache.items() if k in used}
         alive = {id(layer) for layer in self.layers}
@@ -337,7 +381,6 @@ class VectorSafety:
             np.int64,
         )
         self._one_family = bool((self._fams == self._fams[0]).all())
-        self.build_seconds += perf_counter() - start
 
     def after_reset(self, indices: Sequence[int]) -> tuple[FloatArray, list[float]]:
         """Envs `indices` were reset: read them, rebuild their layers, and their reset values.
@@ -352,12 +395,32 @@ class VectorSafety:
             self._warned[i] = False
         self._build(list(indices))
         self._ready = all(layer is not None for layer in self.layers)
-        togo = []
-        for i in indices:
-            layer = self.layers[i]
-            togo.append(0.0 if layer is None else layer.violation_to_go(int(self.T[i]), self.X[i]))
+        togo = self._reset_togo(list(indices))
         self.safety_seconds += perf_counter() - start
         return self.X, togo
+
+    def _reset_togo(self, indices: list[int]) -> list[float]:
+        """`violation_to_go` of the envs `indices`: one batch per layer and t.
+
+        `SafetyLayer.violation_to_go_rows` per group; per row for groups of fewer than `_SMALL`.
+        """
+        groups: dict[tuple[int, Any], list[int]] = {}
+        for j, i in enumerate(indices):
+            groups.setdefault((id(self.layers[i]), self._times[i]), []).append(j)
+        togo = [0.0] * len(indices)
+        for rows in groups.values():
+            i0 = indices[rows[0]]
+            layer, t = self.layers[i0], int(self._times[i0])
+            if layer is None:
+                continue
+            if len(rows) < _SMALL:
+                for j in rows:
+                    togo[j] = layer.violation_to_go(t, self.X[indices[j]])
+                continue
+            values = layer.violation_to_go_rows(t, self.X[[indices[j] for j in rows]]).tolist()
+            for j, value in zip(rows, values, strict=True):
+                togo[j] = value
+        return togo
 
     # -- one step ------------------------------------------------------------------------------
 
@@ -374,26 +437,28 @@ class VectorSafety:
         n, nu = self.num_envs, self.nu
         if not self._ready:
             raise ResetNeededError("vector safety wrapper: call reset() before step()")
+        everyone = active is None or bool(np.all(active))
         if type(actions) is np.ndarray and actions.dtype.kind in "fiu" and actions.shape == (n, nu):
             A = actions.astype(_F64)  # always a copy
-            flat = A.ravel()
-            if not math.isfinite(flat.dot(flat)):  # NaN, inf (or squares that overflow)
-                check_array("actions", A, (n, nu))  # raises, naming the argument
+            if not everyone:  # the rows not corrected are checked too (the others below)
+                _check_actions(A)
         else:
             A = check_array("actions", actions, (n, nu), copy=True)
         self._read_state()
-        everyone = active is None or bool(np.all(active))
         act = self._all if everyone else np.asarray(active, dtype=bool)
         rows = self._rows if everyone else np.flatnonzero(act)
         groups: list[NDArray[np.intp]] = []
         if everyone and self._one_family and self._one_time:  # one group of all envs
-            layer, t = self.layers[0], int(self.T[0])
+            layer, t = self.layers[0], int(self._times[0])
             if layer is None:  # pragma: no cover - checked by _ready
                 raise ResetNeededError("no layer")
-            batch = self._correct_group(layer, t, rows, A)
+            try:  # every row of A and X is checked there (finite, real)
+                batch = self._correct_group(layer, t, rows, A)
+            except DimensionError:
+                _check_actions(A)  # a non-finite action: the error names `actions`
+                raise
             executed, violation, togo = batch.actions, batch.violation, batch.violation_to_go
-            status = np.empty(n, dtype=object)
-            status[:] = batch.status
+            status = self._status_array(batch.status)
             qp = self._unbounded.copy()
             if self.bounded:
                 self._qp_status(batch, rows, qp)
@@ -413,7 +478,11 @@ class VectorSafety:
             layer, t = self.layers[i0], int(self.T[i0])
             if layer is None:  # pragma: no cover - checked by _ready
                 raise ResetNeededError("no layer")
-            batch = self._correct_group(layer, t, group, A)
+            try:
+                batch = self._correct_group(layer, t, group, A)
+            except DimensionError:
+                _check_actions(A)
+                raise
             executed[group] = batch.actions
             violation[group] = batch.violation
             togo[group] = batch.violation_to_go
@@ -425,6 +494,18 @@ class VectorSafety:
         self.env_steps += int(rows.size)
         self.safety_seconds += perf_counter() - start
         return VectorCorrection(policy, executed, violation, togo, status, qp, act)
+
+    def _status_array(self, status: tuple[str, ...]) -> NDArray[np.object_]:
+        """`status` as a new (N,) object array (a copy of a cached one when all are equal)."""
+        first = status[0]
+        if status.count(first) == self.num_envs:
+            same = self._same_status.get(first)
+            if same is None:
+                same = self._same_status[first] = np.array([first] * self.num_envs, dtype=object)
+            return same.copy()
+        out = np.empty(self.num_envs, dtype=object)
+        out[:] = status
+        return out
 
     def _qp_status(
         self, batch: BatchCorrection, group: NDArray[np.intp], qp: NDArray[np.object_]
@@ -668,6 +749,8 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
         )  # fmt: skip
         self._autoreset = np.zeros(env.num_envs, dtype=bool)
         self._any_autoreset = False
+        self._masks = np.ones((len(_INFO_KEYS), env.num_envs), dtype=bool)  # one row per key
+        self._masks.flags.writeable = False
 
     @property
     def safety_seconds(self) -> float:
@@ -720,7 +803,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             togo[rows] = reset_togo
         start = perf_counter()
         info = dict(info)
-        masks = np.ones((len(_INFO_KEYS), self.num_envs), dtype=bool)  # one row per key
+        masks = self._masks  # read-only, all True: the same rows every step
         values = {
             "policy_action": c.policy_action,
             "corrected_action": (
@@ -731,7 +814,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             "constraint_violation": _own_or(info, "constraint_violation", c.violation, c.active),
             "violation_to_go": togo,
             "safety_status": c.status,
-            "adr_residual": c.violation.copy(),
+            "adr_residual": c.violation,  # a new array per step (constraint_violation is too)
             "qp_status": c.qp_status,
         }
         for j, (key, value) in enumerate(values.items()):
@@ -747,7 +830,9 @@ def _own_or(
 ) -> FloatArray:
     """The env's own `info[key]` where it reports one, else `ours` (0 where not `active`)."""
     own, mask = info.get(key), info.get(f"_{key}")
-    if own is not None and mask is not None and bool(np.all(mask)):
+    if own is not None and mask is not None and bool(np.asarray(mask).all()):
+        if type(own) is np.ndarray and own.dtype is _F64:
+            return own
         return np.asarray(own, dtype=_F64)
     out = np.where(active, ours, 0.0)
     if own is not None and mask is not None:

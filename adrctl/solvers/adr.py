@@ -632,6 +632,23 @@ class ADRPlan:
         r += self.h[k]
         return math.sqrt(r.dot(r))
 
+    def residual_to_go_rows(
+        self, t: int, X: FloatArray, h_rows: FloatArray | None = None
+    ) -> FloatArray | None:
+        """`residual_to_go(t, X[i])` for N rows (None: 0 for every row), unchecked.
+
+        `X` must be a finite float64 array (N, nx); `h_rows` (N, rows of `H_t`), optional,
+        replaces `h_t` row by row (plans retargeted from this one). Equal to the per-row
+        values up to the round-off of a matrix product against a mat-vec.
+        """
+        k = t - self.t0
+        if not 0 <= k <= self.horizon or self.H[k].shape[0] == 0:
+            return None
+        r = X.dot(self.H[k].T)
+        r += self.h[k] if h_rows is None else h_rows
+        out: FloatArray = np.sqrt(np.einsum("ij,ij->i", r, r))
+        return out
+
     def stage_violation(self, t: int, x: FloatArray, a: FloatArray) -> float:
         """`||Na a + Ns x + n1||` at absolute time `t`, unchecked: `stage_residual`'s norm.
 

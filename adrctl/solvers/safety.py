@@ -397,6 +397,23 @@ class SafetyLayer:
         a = np.zeros(self.nu) if centre is None else centre.copy()
         return look.solve(x, a).violation_to_go
 
+    def violation_to_go_rows(self, t: int, X: Any) -> FloatArray:
+        """`violation_to_go(t, X[i])` for N rows `X` (N, nx), float64 (N,).
+
+        One batched `||H X + h||` where the stage has no lookahead (equal up to the round-off
+        of a matrix product against a mat-vec), else per row.
+
+        Raises:
+            DimensionError: a non-integer `t`, or `X` not a finite real (N, nx) array.
+        """
+        t = check_time("t", t, -(2**62), 2**62)
+        X = check_array("X", X, (None, self.nx))
+        k = t - self.t0
+        if self.lookahead and 0 <= k < self.horizon and self._look(k) is not None:
+            return np.array([self.violation_to_go(t, x) for x in X], dtype=_F64)
+        out = self.plan.residual_to_go_rows(t, X)
+        return np.zeros(X.shape[0]) if out is None else out
+
     def __repr__(self) -> str:
         mode = "exact" if self.action_set is None else "lookahead" if self.lookahead else "one-step"
         return (
@@ -443,7 +460,10 @@ class SafetyLayer:
             offsets, h_rows, sizes = self._row_offsets(layers, k)
         if self.action_set is None:
             actions = plan.correct_batch(t, X, A, offsets)  # checks X and A
-            X, A = np.asarray(X, dtype=_F64), np.asarray(A, dtype=_F64)
+            if type(X) is not np.ndarray or X.dtype is not _F64:
+                X = np.asarray(X, dtype=_F64)
+            if type(A) is not np.ndarray or A.dtype is not _F64:
+                A = np.asarray(A, dtype=_F64)
         else:  # as `correct`: huge actions first come near the set (elementwise, else identity)
             X = check_array("X", X, (None, self.nx))
             A = self.action_set.bring_near(check_array("A", A, (X.shape[0], self.nu)))
@@ -459,29 +479,33 @@ class SafetyLayer:
             C, d = self.action_set.rows
             gap = (actions @ C.T - d).max(axis=1, initial=-math.inf)
             one_by_one = np.flatnonzero(gap > self.projector.tol).tolist()
-        violation = np.zeros(n)
-        if 0 <= k <= self.horizon and plan.H[k].shape[0]:
-            r = X @ plan.H[k].T
-            r += plan.h[k] if h_rows is None else h_rows
-            violation = np.sqrt(np.einsum("ij,ij->i", r, r))
         ranked = 0 <= k < self.horizon and plan.rank[k] > 0
         status = ("exact" if self.action_set is None else "inside") if ranked else "pass"
-        statuses = [status] * n
-        if n and violation.max() > self.tol:
+        residual = plan.residual_to_go_rows(t, X, h_rows)
+        violation = np.zeros(n) if residual is None else residual
+        statuses: tuple[str, ...] = (status,) * n
+        if residual is not None and n and violation.max() > self.tol:
             size: Any = self._size[k] if 0 <= k < self.horizon else 1.0
             if sizes is not None and 0 <= k < self.horizon:
                 size = sizes
             threshold = self.tol * size * np.maximum(1.0, np.abs(X).max(axis=1))
-            for i in np.flatnonzero((violation > self.tol) & (violation > threshold)).tolist():
-                statuses[i] = "infeasible"
+            missed = np.flatnonzero((violation > self.tol) & (violation > threshold)).tolist()
+            if missed:
+                marked = list(statuses)
+                for i in missed:
+                    marked[i] = "infeasible"
+                statuses = tuple(marked)
         singles: dict[int, Correction] = {}
         togo = violation.copy()
-        for i in one_by_one:
-            layer = self if layers is None else layers[i]
-            c = singles[i] = layer.correct(t, X[i], A[i])
-            actions[i], statuses[i] = c.action, c.status
-            violation[i], togo[i] = c.violation, c.violation_to_go
-        return BatchCorrection(actions, tuple(statuses), violation, togo, singles)
+        if one_by_one:
+            marked = list(statuses)
+            for i in one_by_one:
+                layer = self if layers is None else layers[i]
+                c = singles[i] = layer.correct(t, X[i], A[i])
+                actions[i], marked[i] = c.action, c.status
+                violation[i], togo[i] = c.violation, c.violation_to_go
+            statuses = tuple(marked)
+        return BatchCorrection(actions, statuses, violation, togo, singles)
 
     def _row_offsets(
         self, layers: Sequence[SafetyLayer], k: int

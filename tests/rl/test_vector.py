@@ -371,6 +371,125 @@ def test_correct_rows_is_correct_row_by_row(env_id, bounded, lookahead):
     assert seen & (expected if bounded else {"exact"})
 
 
+@pytest.mark.parametrize("bounds", BOUNDS.values(), ids=BOUNDS.keys())
+def test_the_one_group_path_and_the_grouped_path_agree_row_by_row(bounds):
+    """All envs at one t with one layer take one `correct_rows`; with env 0 left out the
+    others go through the grouping. Same state, same actions: the same rows."""
+    n = 6
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(TASKS[0], bounds, False) for _ in range(n)])
+    )
+    venv.reset(seed=5)
+    safety = venv.safety
+    rng = np.random.default_rng(2)
+    rest = np.ones(n, dtype=bool)
+    rest[0] = False
+    for step in range(12):  # the constrained stages 0..5 and free ones
+        a = _actions(rng, bounds, n)
+        one = safety.correct(a)
+        grouped = safety.correct(a, rest)
+        assert list(grouped.status[1:]) == list(one.status[1:]), step
+        assert list(grouped.qp_status[1:]) == list(one.qp_status[1:]), step
+        assert grouped.status[0] == "reset" and not grouped.active[0]
+        scale = 1.0 + np.abs(one.corrected_action[1:])
+        np.testing.assert_array_less(
+            np.abs(grouped.corrected_action[1:] - one.corrected_action[1:]), 1e-12 * scale
+        )
+        np.testing.assert_allclose(grouped.violation[1:], one.violation[1:], atol=1e-12)
+        np.testing.assert_allclose(grouped.violation_to_go[1:], one.violation_to_go[1:], atol=1e-12)
+        venv.step(a)
+    venv.close()
+
+
+def test_a_constraint_posted_to_every_env_is_read_on_the_one_group_path():
+    """A sudden constraint in all envs at once (every `constraints_version` changes, all
+    envs still share one layer and one t) gives the single wrapper's actions."""
+    n = 5
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False) for _ in range(n)])
+    )
+    oracle = gym.vector.SyncVectorEnv([_maker(TASKS[0], None, True) for _ in range(n)])
+    venv.reset(seed=11)
+    oracle.reset(seed=11)
+    rows = LinearConstraints(
+        [np.array([[0.0, 0.0, 1.0, 0.0]])] * 6, [np.zeros((1, 5))] * 6, [np.array([-0.3])] * 6
+    )
+    rng = np.random.default_rng(3)
+    for step in range(14):
+        if step == 7:
+            for sub, sub_o in zip(venv.unwrapped.envs, oracle.envs, strict=True):
+                sub.unwrapped.post_constraints(rows, t0=8)
+                sub_o.unwrapped.post_constraints(rows, t0=8)
+        a = _actions(rng, None, n)
+        _, _, _, _, info = venv.step(a)
+        _, _, _, _, info_o = oracle.step(a)
+        _assert_same_step(info, info_o, f"step {step}")
+        layers = venv.safety.layers
+        assert all(layer is layers[0] for layer in layers)  # one layer: the one-group path
+        if 7 <= step <= 12:  # x_8 ... x_13: vx = 0.3 in every env
+            vx = [sub.unwrapped.state[2] for sub in venv.unwrapped.envs]
+            np.testing.assert_allclose(vx, 0.3, atol=1e-10)
+    assert layers[0].t0 == 7  # planned again from the step the constraint was posted at
+    venv.close()
+    oracle.close()
+
+
+def test_info_arrays_of_a_step_are_not_changed_by_the_next_step():
+    """Every value array in `info` is new at each step; the `_key` masks are shared, all True
+    and read-only (so nothing written to them can leak into the next step)."""
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False) for _ in range(4)])
+    )
+    venv.reset(seed=0)
+    rng = np.random.default_rng(0)
+    _, _, _, _, first = venv.step(_actions(rng, None, 4))
+    kept = {key: value.copy() for key, value in first.items() if key != "reward_terms"}
+    for _ in range(3):
+        _, _, _, _, info = venv.step(_actions(rng, None, 4))
+        for key in ("policy_action", "corrected_action", "violation_to_go", "adr_residual"):
+            assert info[key] is not first[key]
+    for key, value in kept.items():
+        np.testing.assert_array_equal(first[key], value, err_msg=key)
+    mask = first["_corrected_action"]
+    assert mask.all() and not mask.flags.writeable
+    venv.close()
+
+
+def test_states_of_the_wrong_size_raise_a_model_error():
+    """States of 5 and 3 entries (8 = 2 x 4 in all) are not two states of 4."""
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False) for _ in range(2)])
+    )
+    venv.reset(seed=0)
+    base = [sub.unwrapped for sub in venv.unwrapped.envs]
+    base[0].state, base[1].state = np.zeros(5), np.zeros(3)
+    with pytest.raises(ModelError, match="4 entries"):
+        venv.step(np.zeros((2, 5), np.float32))
+    base[0].state, base[1].state = np.zeros(4), np.array(["a", "b", "c", "d"])
+    with pytest.raises(ModelError, match="4 entries"):
+        venv.step(np.zeros((2, 5), np.float32))
+    venv.close()
+
+
+@pytest.mark.parametrize("lookahead", [True, False], ids=["lookahead", "one-step"])
+@pytest.mark.parametrize("bounded", [True, False], ids=["bounded", "unbounded"])
+@pytest.mark.parametrize("env_id", TASKS)
+def test_violation_to_go_rows_is_violation_to_go_row_by_row(env_id, bounded, lookahead):
+    env = gym.make(env_id).unwrapped
+    env.reset(seed=1)
+    box = Box(np.zeros(5), np.ones(5)) if bounded else None
+    layer = SafetyLayer(env.dynamics, env.constraints, box, lookahead=lookahead)
+    rng = np.random.default_rng(6)
+    for t in range(-1, 28):
+        X = rng.standard_normal((5, 4))
+        got = layer.violation_to_go_rows(t, X)
+        assert got.shape == (5,) and got.dtype == np.float64
+        want = [layer.violation_to_go(t, x) for x in X]
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    with pytest.raises(DimensionError, match=r"X: expected shape"):
+        layer.violation_to_go_rows(0, np.zeros((2, 3)))
+
+
 def test_correct_rows_checks_its_inputs():
     env = gym.make(TASKS[0]).unwrapped
     env.reset(seed=0)
