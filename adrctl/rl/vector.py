@@ -21,14 +21,24 @@ exact actions equal its mat-vec results up to round-off (BLAS sums a matrix prod
 another order), so the two agree to about 1e-15 relative, not bit for bit.
 
 Reading the model data. In-process vector envs (`SyncVectorEnv`, SB3 `DummyVecEnv`) are
-read directly on the sub-envs' `unwrapped` objects, as the single wrapper reads its own
-(the three attributes of 64 envs: about 3 µs, plus 10 µs to stack them). Envs in other
-processes (`AsyncVectorEnv`, `SubprocVecEnv`) are read with `get_attr`: three round trips
-to every worker per step, and `constraints`/`dynamics` when a version changes. That is
-correct without any help from the env, but it costs about as much as the step itself
-(measured by `adrctl bench --only vector`); the alternative, states published in `info`,
-would need every env to publish them and would miss changes made between steps (a
+read directly on the sub-envs' `unwrapped` objects, as the single wrapper reads its own: one
+list per attribute and one `np.concatenate` of the states (every state checked to have nx
+entries). With warm caches that is about 7 µs for the three attributes of 64 envs plus 8 µs
+to stack them; inside a training loop, where the policy and the 64 env steps run between two
+reads, the same reads miss the caches and cost 40-100 µs (they touch each env's object, its
+state array and its data). Envs that pushed their state into a shared array at every step
+would save that read, but pay for the copy in their own step, for every env, so that is not
+done. Envs in other processes (`AsyncVectorEnv`, `SubprocVecEnv`) are read with `get_attr`:
+three round trips to every worker per step, and `constraints`/`dynamics` when a version
+changes. That is correct without any help from the env, but it costs about as much as the
+step itself (measured by `adrctl bench --only vector`); the alternative, states published in
+`info`, would need every env to publish them and would miss changes made between steps (a
 `call("post_constraints", ...)`), so it is not used.
+
+When all envs are corrected, share one plan's matrices and one `t` (the common case), the
+step is one `SafetyLayer.correct_rows` for all rows, whose `ADRPlan.correct_batch` checks
+every action and state (a non-finite action is then reported under the name `actions`).
+Reset values (`violation_to_go`) are batched the same way (`violation_to_go_rows`).
 
 Autoreset. gymnasium's default `NEXT_STEP` mode ignores the action sent right after an
 episode ended (the env resets instead): that row is not corrected, its action is sent
@@ -681,7 +691,9 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
     `info` holds the single wrapper's keys as vector-env arrays, each with its `_key` mask
     (all True): `policy_action` and `corrected_action` (N, nu) float64, `constraint_violation`
     (the env's own value where it reports one), `violation_to_go`, `adr_residual` (N,) float64,
-    `safety_status` and `qp_status` (N,) object arrays of strings.
+    `safety_status` and `qp_status` (N,) object arrays of strings. The value arrays are new at
+    every step (a replay buffer may keep them); the `_key` masks of `step` are rows of one
+    read-only all-True array shared by every step (nothing can be written to them).
 
     Args:
         env: a gymnasium `VectorEnv` (`SyncVectorEnv`, `AsyncVectorEnv`, ...) in the
