@@ -7,9 +7,17 @@ Compared side by side at each N (torch on the bench's thread count, float64):
   through the layer costs; the states are data, no gradient);
 - `layer_rows`: the same with one time per row (`t` an integer tensor of shape (N,), uniform
   over the plan's stages and two times outside it), which groups the rows by stage;
-- `gemm`: the floor, one bare torch product `Y @ WT` forward and its gradient in `Y`, with
+- `gemm`: one bare torch product `Y @ WT` forward and its gradient in `Y`, with
   `Y = [A X 1]` (N, nu + nx + 1) prepared in advance: the same multiply-adds as the layer's
-  forward, without its checks and its split into two products.
+  forward, without its checks and its split into two products;
+- `numpy_gemm`: the same two products (`y @ wt`, then `g @ wt.T`) in numpy on the same data,
+  without autograd: the floor of the layer's CPU path.
+
+The torch GEMM is no floor on the CPU: for a tall float64 matrix times a 10 x 5 or 5 x 5 one
+torch's product (MKL) is several times slower than numpy's (OpenBLAS), so the layer, which
+computes through numpy on zero-copy views of the tensors on the CPU, can beat it; what stays
+above the numpy floor is autograd's fixed cost per call (the graph, the engine), the input
+checks and the split into two products plus an addition.
 
 Reported as actions per second (N / time of forward + backward). The target (>= 50 M actions/s
 at 4,096 rows) is checked on the paper's keep-straight task (nu = 5, nx = 4); on the random
@@ -76,11 +84,13 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
             ts = torch.randint(-1, plan.horizon + 1, (n,), generator=generator)
             Y = torch.cat([A.detach(), X, torch.ones(n, 1, dtype=X.dtype)], 1).requires_grad_(True)
             env = {"torch": torch, "layer": layer, "t": t, "ts": ts, "X": X, "A": A, "G": G}
-            env.update({"Y": Y, "WT": WT})
+            env.update({"Y": Y, "WT": WT, "np": np, "y": Y.detach().numpy(), "g": G.numpy()})
+            env.update({"wt": WT.numpy(), "w": np.ascontiguousarray(WT.numpy().T)})
             methods = {
                 "layer": Method("torch.autograd.grad(layer(t, X, A), A, G)", env),
                 "layer_rows": Method("torch.autograd.grad(layer(ts, X, A), A, G)", env),
                 "gemm": Method("torch.autograd.grad(Y @ WT, Y, G)", env),
+                "numpy_gemm": Method("np.matmul(y, wt), np.matmul(g, w)", env),
             }
             tm = compare(methods, rounds=config.rounds, batch_seconds=config.batch_seconds)
             m = min(n, 64)
@@ -101,6 +111,7 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
                 "ratios": {
                     "layer_over_gemm": tm.ratio("layer", "gemm"),
                     "layer_rows_over_gemm": tm.ratio("layer_rows", "gemm"),
+                    "layer_over_numpy_gemm": tm.ratio("layer", "numpy_gemm"),
                 },
                 "agreement": float(
                     max(np.max(np.abs(got - ref)), np.max(np.abs(got_rows - ref_rows)))
@@ -130,9 +141,9 @@ def run(config: TorchLayerConfig) -> FigureResult:
             aps = row["actions_per_s"]
             ratios.update({f"{name}.N{size}.{key}": v for key, v in row["ratios"].items()})
             rows.append(
-                (name, size, aps["layer"], aps["layer_rows"], aps["gemm"],
+                (name, size, aps["layer"], aps["layer_rows"], aps["gemm"], aps["numpy_gemm"],
                  row["ratios"]["layer_over_gemm"], row["ratios"]["layer_rows_over_gemm"],
-                 row["agreement"])
+                 row["ratios"]["layer_over_numpy_gemm"], row["agreement"])
             )  # fmt: skip
         top = r["sizes"][n]
         summary.append(
@@ -140,7 +151,7 @@ def run(config: TorchLayerConfig) -> FigureResult:
                 f"ADRLayer forward + backward, {n} rows, {name}",
                 f"{top['actions_per_s']['layer'] / 1e6:.3g} M actions/s "
                 f"({top['actions_per_s']['layer_rows'] / 1e6:.3g} with a time per row)",
-                "bare torch GEMM forward + backward (floor)",
+                "bare torch GEMM forward + backward",
                 f"{top['actions_per_s']['gemm'] / 1e6:.3g} M actions/s",
                 f"ADR {top['ratios']['layer_over_gemm']:.3g}x",
             )
@@ -153,12 +164,13 @@ def run(config: TorchLayerConfig) -> FigureResult:
         top["actions_per_s"]["layer"],
         TARGET_ACTIONS_PER_S,
         ">=",
-        f"{top['ratios']['layer_over_gemm']:.2f}x the bare GEMM's time; with a time per row "
+        f"{top['ratios']['layer_over_gemm']:.2f}x the bare torch GEMM's time, "
+        f"{top['ratios']['layer_over_numpy_gemm']:.2f}x numpy's; with a time per row "
         f"{top['actions_per_s']['layer_rows'] / 1e6:.3g} M actions/s",
     )
     table = Table(
-        ("problem", "N", "layer", "layer, t per row", "bare GEMM", "layer / GEMM",
-         "rows / GEMM", "max diff"),
+        ("problem", "N", "layer", "layer, t per row", "torch GEMM", "numpy GEMM",
+         "layer / GEMM", "rows / GEMM", "layer / numpy", "max diff"),
         tuple(rows),
         caption="Forward + backward, actions/s (float64, gradient in the actions):",
     )  # fmt: skip
@@ -175,7 +187,7 @@ def run(config: TorchLayerConfig) -> FigureResult:
 FIGURE = Figure(
     name="torch_layer",
     order=60,
-    description="ADRLayer forward + backward on torch batches against a bare torch GEMM",
+    description="ADRLayer forward + backward on torch batches against bare torch and numpy GEMMs",
     sizes=Sizes(
         full=TorchLayerConfig(rounds=41, batch_seconds=5e-3),
         quick=TorchLayerConfig(rounds=15, batch_seconds=5e-3),

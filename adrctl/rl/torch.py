@@ -9,6 +9,12 @@ rows) is grouped by stage and each group is two products, rows at stages that pa
 unchanged (rank 0, or outside the plan) are copied; a small one gathers each row's maps and
 applies them with batched products (the identity for rows that pass).
 
+On the CPU (float32 and float64 layers) a shared time from `_NUMPY_ROWS` rows and the grouped
+rows compute forward and backward by numpy on zero-copy views of the tensors, inside custom
+autograd functions: torch's CPU product of a tall (N, 5) matrix by a small one is several
+times slower than numpy's. Other devices and dtypes, tensor subclasses and `torch.func`
+transforms use torch's operations; the results agree to round-off.
+
 Because the map is affine, the layer is differentiable in `a` and `x` (`d a_hat / d a = M_t`),
 so a policy can be trained through it: the gradient then moves only the free directions,
 those that the constraints leave to the policy.
@@ -35,6 +41,10 @@ _PLAN_ATTRIBUTES = ("affine_map", "horizon", "t0", "nx", "nu", "rank")
 #: Cached repeated biases (stage, rows) before the cache is emptied.
 _BIAS_CACHE = 256
 
+#: Rows from which a shared time is corrected by numpy on the CPU (`_NumpyShared`); below,
+#: by torch, whose fixed cost per call is lower (measured crossover near 256 rows).
+_NUMPY_ROWS = 256
+
 #: Rows from which a batch with a time per row is grouped by stage; below, each row's maps are
 #: gathered and applied by a batched product (grouping costs a sort and a few operations per
 #: stage, which small batches do not repay; measured crossover near 600 rows on the CPU).
@@ -54,6 +64,21 @@ def _plan_of(plan_or_layer: Any) -> Any:
     return plan
 
 
+class _Arrays(NamedTuple):
+    """One stage's maps as numpy arrays (float32 or float64 layers on the CPU)."""
+
+    MT: np.ndarray
+    """M_t transposed, (nu, nu): a view of the layer's buffer."""
+    M: np.ndarray
+    """M_t, (nu, nu), contiguous (`grad_a = g M`)."""
+    KT: np.ndarray
+    """K_t transposed, (nx, nu): a view of the layer's buffer."""
+    K: np.ndarray
+    """K_t, (nu, nx), contiguous (`grad_x = g K`)."""
+    bias: np.ndarray | None
+    """k_t repeated on the rows, (N, nu) (a view of `_Group.bias`); None where k_t = 0."""
+
+
 class _Group(NamedTuple):
     """One stage's maps and the rows they correct (or each row's own maps, gathered)."""
 
@@ -65,6 +90,8 @@ class _Group(NamedTuple):
     """k_t, (nu,), or one row per row of the batch, (N, nu), when the group holds all rows."""
     rows: slice
     """The stage's rows in `_Stages.order` (with no order: in the batch)."""
+    arrays: _Arrays | None = None
+    """The same maps as numpy views, for the CPU path (`_NumpyShared`); None: torch only."""
 
 
 class _Stages(NamedTuple):
@@ -115,13 +142,101 @@ def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
+def _array(value: torch.Tensor) -> np.ndarray:
+    """A CPU tensor as a numpy array sharing its memory (no copy)."""
+    return value.detach().numpy()
+
+
+def _numpy_correct(
+    arrays: _Arrays, a: np.ndarray | None, x: np.ndarray | None, offset: np.ndarray | None
+) -> np.ndarray:
+    """`_correct` in numpy: `M a + K x + k` on the rows of one stage, or its parts.
+
+    The same operations in the same order as the torch path (`(K x + k)` first, then `M a`
+    added to it), each pass writing into the result or one scratch array; the addition of
+    `k_t` is left out where it is zero (the result then differs at most in the sign of a zero).
+    """
+    if offset is None:
+        if x is None:
+            raise DimensionError("the correction needs `x` or an offset")  # internal misuse
+        offset = np.matmul(x, arrays.KT)
+        if arrays.bias is not None:
+            offset += arrays.bias
+    if a is None:
+        return offset
+    out = np.matmul(a, arrays.MT)
+    out += offset
+    return out
+
+
+def _numpy_ready(*values: torch.Tensor | None) -> bool:
+    """Whether plain strided tensors can go through numpy (no tensor subclass, no torch.func)."""
+    if torch._C._are_functorch_transforms_active():
+        return False
+    for v in values:
+        if v is not None and (type(v) is not torch.Tensor or v.layout is not torch.strided):
+            return False
+    return True
+
+
+def _group_arrays(stages: _Stages) -> list[_Arrays] | None:
+    """Each group's maps as numpy arrays (the CPU path); None if a group has none."""
+    arrays = [group.arrays for group in stages.groups]
+    return None if any(v is None for v in arrays) else arrays  # type: ignore[return-value]
+
+
+def _numpy_products(
+    rows: np.ndarray, slices: list[slice], matrices: list[np.ndarray]
+) -> np.ndarray:
+    """Each slice of `rows` times its matrix, in place in one array: `rows[r] @ W`."""
+    out = np.empty((len(rows), matrices[0].shape[1]), dtype=rows.dtype)
+    for r, W in zip(slices, matrices, strict=True):
+        np.matmul(rows[r], W, out=out[r])
+    return out
+
+
+def _numpy_rows(
+    stages: _Stages,
+    maps: list[_Arrays],
+    nu: int,
+    a: np.ndarray | None,
+    x: np.ndarray | None,
+    offset: np.ndarray | None,
+) -> np.ndarray:
+    """`_RowStages.forward` in numpy: each row through its stage's map, the others passed."""
+    if a is not None:
+        out = a.copy() if offset is None else a + offset
+    elif x is not None:
+        out = np.zeros((len(x), nu), dtype=x.dtype)
+    else:
+        raise DimensionError("the correction needs `a` or `x`")  # internal misuse
+    if stages.order is None:
+        raise DimensionError("_RowStages needs the rows' order")  # internal misuse
+    rows = _array(stages.order)
+    a, x, offset = (None if v is None else np.take(v, rows, axis=0) for v in (a, x, offset))
+    out[rows] = np.concatenate(
+        [
+            _numpy_correct(
+                arrays,
+                None if a is None else a[group.rows],
+                None if x is None else x[group.rows],
+                None if offset is None else offset[group.rows],
+            )
+            for group, arrays in zip(stages.groups, maps, strict=True)
+        ]
+    )
+    return out
+
+
 class _RowStages(torch.autograd.Function):
     """Each row through its stage's map (`_correct`), rows of no group passed (M = I, K = 0).
 
     Used with a time per row: the rows of the groups are gathered once, sorted by stage, so
     that each stage is two products on a slice; one autograd node for all of them. The
     backward is `grad_a = g M`, `grad_x = g K`, `grad_offset = g` row by row, each computed
-    only when its input needs it (`ctx.needs_input_grad`).
+    only when its input needs it (`ctx.needs_input_grad`). On the CPU (float32 or float64)
+    forward and backward run numpy on zero-copy views (see `_NumpyShared`), except a
+    backward under `create_graph`, which stays torch's so that it is differentiable itself.
     """
 
     @staticmethod
@@ -135,6 +250,10 @@ class _RowStages(torch.autograd.Function):
     ) -> torch.Tensor:
         ctx.stages = stages
         ctx.nx = None if x is None else x.shape[1]
+        maps = _group_arrays(stages)
+        if maps is not None and _numpy_ready(a, x, offset):
+            arrays = (None if v is None else _array(v) for v in (a, x, offset))
+            return torch.from_numpy(_numpy_rows(stages, maps, nu, *arrays))
         # The rows that pass: a, a + offset, or the zero offset of `layer.offset`.
         if a is not None:
             out = a.clone() if offset is None else a + offset
@@ -162,8 +281,24 @@ class _RowStages(torch.autograd.Function):
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         _, _, need_a, need_x, need_offset = ctx.needs_input_grad
         groups, order = ctx.stages
-        g = grad.index_select(0, order)
         grad_a = grad_x = None
+        maps = _group_arrays(ctx.stages)
+        if maps is not None and not torch.is_grad_enabled() and _numpy_ready(grad):
+            # numpy on the CPU; under `create_graph` torch's below, differentiable itself.
+            g_all = _array(grad)
+            rows = _array(order)
+            g_s = np.take(g_all, rows, axis=0)
+            slices = [group.rows for group in groups]
+            if need_a:
+                out = g_all.copy()
+                out[rows] = _numpy_products(g_s, slices, [m.M for m in maps])
+                grad_a = torch.from_numpy(out)
+            if need_x:
+                out = np.zeros((len(g_all), ctx.nx), dtype=g_all.dtype)
+                out[rows] = _numpy_products(g_s, slices, [m.K for m in maps])
+                grad_x = torch.from_numpy(out)
+            return None, None, grad_a, grad_x, (grad if need_offset else None)
+        g = grad.index_select(0, order)
         if need_a:
             grad_a = grad.clone()
             grad_a.index_copy_(0, order, _cat([g[gr.rows].mm(gr.MT.T) for gr in groups]))
@@ -171,6 +306,51 @@ class _RowStages(torch.autograd.Function):
             grad_x = grad.new_zeros(len(grad), ctx.nx)
             grad_x.index_copy_(0, order, _cat([g[gr.rows].mm(gr.KT.T) for gr in groups]))
         return None, None, grad_a, grad_x, (grad if need_offset else None)
+
+
+class _NumpyShared(torch.autograd.Function):
+    """One stage's correction of all rows computed by numpy on the CPU (a shared time).
+
+    torch's CPU product of a tall (N, 5) float64 matrix by a (5, 5) one is several times
+    slower than numpy's (measured 78 against 12 µs at 4,096 rows on one thread): forward and
+    backward run numpy on zero-copy views of the tensors. The backward is `grad_a = g M`,
+    `grad_x = g K`, `grad_offset = g`, each computed only when its input needs it; under
+    `create_graph` (double backward) it is torch's, so that it is differentiable itself.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        group: _Group,
+        a: torch.Tensor | None,
+        x: torch.Tensor | None,
+        offset: torch.Tensor | None,
+    ) -> torch.Tensor:
+        ctx.group = group
+        arrays = group.arrays
+        if arrays is None:
+            raise DimensionError("_NumpyShared needs the stage's arrays")  # internal misuse
+        a_, x_, o_ = (None if v is None else _array(v) for v in (a, x, offset))
+        return torch.from_numpy(_numpy_correct(arrays, a_, x_, o_))
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        _, need_a, need_x, need_offset = ctx.needs_input_grad
+        group: _Group = ctx.group
+        arrays = group.arrays
+        grad_a = grad_x = None
+        if torch.is_grad_enabled() or arrays is None or not _numpy_ready(grad):
+            if need_a:
+                grad_a = grad.mm(group.MT.T)
+            if need_x:
+                grad_x = grad.mm(group.KT.T)
+        else:
+            g = _array(grad)
+            if need_a:
+                grad_a = torch.from_numpy(np.matmul(g, arrays.M))
+            if need_x:
+                grad_x = torch.from_numpy(np.matmul(g, arrays.K))
+        return None, grad_a, grad_x, (grad if need_offset else None)
 
 
 def _correct_rows(
@@ -182,12 +362,21 @@ def _correct_rows(
 ) -> torch.Tensor:
     """The correction (or its parts, as `_correct`) of rows at `stages`.
 
-    One stage for all rows (a shared time) is plain torch operations, whose autograd is
-    cheaper than a custom function's; several groups go through `_RowStages`.
+    One stage for all rows (a shared time) goes through numpy on the CPU from `_NUMPY_ROWS`
+    rows (`_NumpyShared`; without a gradient to record, numpy directly), elsewhere through
+    plain torch operations; several groups go through `_RowStages` (numpy on the CPU).
     """
-    if stages.order is None:
-        return _correct(stages.groups[0], a, x, offset)
-    return _RowStages.apply(stages, nu, a, x, offset)
+    if stages.order is not None:
+        return _RowStages.apply(stages, nu, a, x, offset)
+    group = stages.groups[0]
+    arrays = group.arrays
+    rows = len(a) if a is not None else len(x) if x is not None else 0
+    if arrays is None or rows < _NUMPY_ROWS or not _numpy_ready(a, x, offset):
+        return _correct(group, a, x, offset)
+    if torch.is_grad_enabled() and any(v is not None and v.requires_grad for v in (a, x, offset)):
+        return _NumpyShared.apply(group, a, x, offset)
+    a_, x_, o_ = (None if v is None else _array(v) for v in (a, x, offset))
+    return torch.from_numpy(_numpy_correct(arrays, a_, x_, o_))
 
 
 class ADRLayer(nn.Module):
@@ -266,11 +455,45 @@ class ADRLayer(nn.Module):
         self._refresh()
 
     def _refresh(self) -> None:
-        """Cache the per-stage views, device and dtype (the hot path reads them per call)."""
+        """Cache the per-stage views, device and dtype (the hot path reads them per call).
+
+        On the CPU in float32 or float64 also each stage's maps as numpy arrays (views of the
+        buffers, and contiguous copies of M_t and K_t for the backward). The caches hold copies
+        (the repeated biases, M_t, K_t): `_check_buffers` rebuilds them when a buffer changed
+        in place (`load_state_dict`, `copy_`) or was replaced.
+        """
         self._stages = [(self.MT[j], self.KT[j], self.k[j]) for j in range(self.horizon + 1)]
         self._device = self.k.device
         self._dtype = self.k.dtype
         self._bias: dict[tuple[int, int], _Stages] = {}
+        self._arrays: list[_Arrays] | None = None
+        if self._device.type == "cpu" and self._dtype in (torch.float32, torch.float64):
+            MT, KT, k = _array(self.MT), _array(self.KT), _array(self.k)
+            self._arrays = [
+                _Arrays(
+                    MT[j],
+                    np.ascontiguousarray(MT[j].T),
+                    KT[j],
+                    np.ascontiguousarray(KT[j].T),
+                    k[j] if k[j].any() else None,
+                )
+                for j in range(self.horizon + 1)
+            ]
+            self._group_of = _array(self.group_of)
+        self._versions = self._buffer_versions()
+
+    def _buffer_versions(self) -> tuple[int, ...]:
+        """Identity and version counter of each map buffer (changes with any in-place write)."""
+        buffers = self._buffers
+        MT, KT, k = buffers["MT"], buffers["KT"], buffers["k"]
+        if MT is None or KT is None or k is None:
+            raise ModelError("ADRLayer: its buffers MT, KT and k must stay tensors")
+        return (id(MT), MT._version, id(KT), KT._version, id(k), k._version)
+
+    def _check_buffers(self) -> None:
+        """Rebuild the caches if a map buffer changed since they were built."""
+        if self._buffer_versions() != self._versions:
+            self._refresh()
 
     def _apply(self, fn: Any, recurse: bool = True) -> ADRLayer:
         """`nn.Module._apply` (behind `.to`, `.cuda`, `.double`), then the caches refreshed."""
@@ -321,13 +544,18 @@ class ADRLayer(nn.Module):
 
         Finite sums mean every entry is finite; an infinite one may also be an overflow of
         finite entries, hence the precise check of each input then. (One sum per input and
-        Python's addition of the results: on the CPU cheaper than one more torch addition.)
+        Python's addition of the results: on the CPU cheaper than one more torch addition; on
+        the CPU path the sums are numpy's, measured cheaper there than torch's.)
         """
         if not self.check_finite:
             return
         total = 0.0
+        numpy_sums = self._arrays is not None and _numpy_ready(*(value for _, value in named))
         for _, value in named:
-            total += float(value.detach().sum())
+            if numpy_sums:
+                total += float(np.add.reduce(_array(value), axis=None))
+            else:
+                total += float(value.detach().sum())
         if math.isfinite(total):
             return
         for name, value in named:
@@ -336,6 +564,7 @@ class ADRLayer(nn.Module):
 
     def _stages_at(self, t: Any, rows: int) -> _Stages | None:
         """The stages that correct the rows at times `t`, each with its rows; None: all pass."""
+        self._check_buffers()
         T = self.horizon
         if isinstance(t, torch.Tensor):
             if t.dtype.is_floating_point or t.dtype.is_complex or t.dtype == torch.bool:
@@ -359,6 +588,8 @@ class ADRLayer(nn.Module):
         rows that pass), one group of all rows with per-row maps.
         """
         T = self.horizon
+        if len(t) >= _GROUPED_ROWS and self._arrays is not None and _numpy_ready(t):
+            return self._sorted_stages_numpy(t)
         # Time -> slot: `group_of` covers t0 - 1 ... t0 + T; clamping sends the rest to its ends.
         shifted = t.to(device=self._device, dtype=torch.int64) - (self.t0 - 1)
         stage = self.group_of[shifted.clamp_(0, T + 1)]
@@ -380,6 +611,32 @@ class ADRLayer(nn.Module):
                 groups.append(_Group(MT, KT, k, slice(bounds[j], bounds[j + 1])))
         return _Stages(groups, corrected.index_select(0, order))
 
+    def _sorted_stages_numpy(self, t: torch.Tensor) -> _Stages | None:
+        """`_sorted_stages` of a large batch on the CPU, in numpy, with the stages' arrays."""
+        T = self.horizon
+        arrays = self._arrays
+        if arrays is None:
+            raise DimensionError("_sorted_stages_numpy needs the CPU arrays")  # internal misuse
+        shifted = _array(t.to(device=self._device, dtype=torch.int64)) - (self.t0 - 1)
+        np.maximum(shifted, 0, out=shifted)
+        np.minimum(shifted, T + 1, out=shifted)
+        stage = np.take(self._group_of, shifted)
+        corrected = np.flatnonzero(stage < T)
+        if not len(corrected):
+            return None
+        stage = np.take(stage, corrected)
+        counts = np.bincount(stage, minlength=T)
+        if len(corrected) == len(t) and counts.max() == len(t):
+            return self._all_rows(int(stage[0]), len(t))
+        order = np.argsort(stage, kind="stable")
+        bounds = [0, *np.cumsum(counts).tolist()]
+        groups = []
+        for j in range(T):
+            if bounds[j] < bounds[j + 1]:
+                MT, KT, k = self._stages[j]
+                groups.append(_Group(MT, KT, k, slice(bounds[j], bounds[j + 1]), arrays[j]))
+        return _Stages(groups, torch.from_numpy(corrected[order]))
+
     def _all_rows(self, j: int, rows: int) -> _Stages:
         """Stage `j` on all `rows` rows, its bias `k_j` repeated on them.
 
@@ -394,7 +651,13 @@ class ADRLayer(nn.Module):
                 self._bias.clear()
             MT, KT, k = self._stages[j]
             bias = k.expand(rows, self.nu).contiguous()
-            stages = self._bias[key] = _Stages([_Group(MT, KT, bias, slice(None))], None)
+            arrays = None
+            if self._arrays is not None:
+                arrays = self._arrays[j]
+                if arrays.bias is not None:  # the same-shape add is faster in numpy too
+                    arrays = arrays._replace(bias=_array(bias))
+            group = _Group(MT, KT, bias, slice(None), arrays)
+            stages = self._bias[key] = _Stages([group], None)
         return stages
 
     # -- the correction --------------------------------------------------------------------------

@@ -26,6 +26,18 @@ PROBLEMS = {
 }
 
 
+@pytest.fixture(autouse=True, params=["numpy", "torch"])
+def backend(request, monkeypatch) -> str:
+    """Both ways of computing on the CPU: numpy on views of the tensors (float32/float64 CPU
+    layers; `_NUMPY_ROWS` set to 1 so that small test batches take it) or torch's operations
+    (what other devices run; the numpy path switched off)."""
+    if request.param == "numpy":
+        monkeypatch.setattr(adrctl.rl.torch, "_NUMPY_ROWS", 1)
+    else:
+        monkeypatch.setattr(adrctl.rl.torch, "_numpy_ready", lambda *values: False)
+    return request.param
+
+
 @pytest.fixture(params=["gathered", "grouped"])
 def per_row(request, monkeypatch) -> str:
     """Both ways of a time per row: maps gathered per row (small batches) or rows grouped by
@@ -123,6 +135,79 @@ def test_gradcheck_of_offset_and_correct_with_offset_in_every_input(plan, per_ro
             lambda a, o, s=times: layer.correct_with_offset(s, a, o), (a, offset)
         )
     assert torch.autograd.gradgradcheck(lambda x, a: layer(ts, x, a), (x, a))
+    assert torch.autograd.gradgradcheck(lambda x, a: layer(t, x, a), (x, a))
+
+
+def _explicit(plan, ts, x, a):
+    """`M_t a + K_t x + k_t` row by row in plain torch (autograd), identity where the plan
+    passes: the reference of the layer's CPU paths."""
+    nu, nx = plan.nu, plan.nx
+    Ms, Ks, ks = [], [], []
+    for t in ts.tolist():
+        j = t - plan.t0
+        if 0 <= j < plan.horizon and plan.rank[j] > 0:
+            amap = plan.affine_map(t)
+            M, K, k = amap.M, amap.K, amap.k
+        else:
+            M, K, k = np.eye(nu), np.zeros((nu, nx)), np.zeros(nu)
+        Ms.append(M), Ks.append(K), ks.append(k)
+    M, K, k = (torch.from_numpy(np.stack(v)) for v in (Ms, Ks, ks))
+    return (M @ a.unsqueeze(2) + K @ x.unsqueeze(2)).squeeze(2) + k
+
+
+@pytest.mark.parametrize("rows", [300, 700])
+def test_the_layer_equals_the_explicit_expression_and_its_autograd(plan, rows):
+    # 300 rows: numpy for a shared time, per-row maps gathered; 700: rows grouped by stage.
+    X, A = _batch(plan, rows, seed=14)
+    G = torch.from_numpy(_batch(plan, rows, seed=15)[1])
+    layer = ADRLayer(plan)
+    t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    rng = np.random.default_rng(16)
+    for ts in (torch.full((rows,), t), torch.from_numpy(rng.integers(-2, plan.horizon + 3, rows))):
+        times = [t, ts] if bool((ts == t).all()) else [ts]
+        x = torch.from_numpy(X).requires_grad_(True)
+        a = torch.from_numpy(A).requires_grad_(True)
+        ref = _explicit(plan, ts, x, a)
+        ref_x, ref_a = torch.autograd.grad(ref, (x, a), G)
+        for s in times:
+            out = layer(s, x, a)
+            np.testing.assert_allclose(out.detach().numpy(), ref.detach().numpy(), atol=1e-12)
+            got_x, got_a = torch.autograd.grad(out, (x, a), G)
+            np.testing.assert_allclose(got_a.numpy(), ref_a.numpy(), atol=1e-12)
+            np.testing.assert_allclose(got_x.numpy(), ref_x.numpy(), atol=1e-12)
+            # Only the gradient asked for: the actions alone, as in training an actor.
+            (only_a,) = torch.autograd.grad(layer(s, x.detach(), a), a, G)
+            np.testing.assert_allclose(only_a.numpy(), ref_a.numpy(), atol=1e-12)
+            offset = layer.offset(s, x)
+            np.testing.assert_allclose(
+                layer.correct_with_offset(s, a, offset).detach().numpy(),
+                ref.detach().numpy(),
+                atol=1e-12,
+            )
+
+
+def test_loading_a_state_dict_replaces_the_cached_maps(plan):
+    # The layer caches copies of its maps (repeated biases, M_t and K_t for the backward):
+    # writing the buffers in place (load_state_dict) must not leave them stale.
+    other = random_problem(
+        "other", nx=plan.nx, nu=plan.nu, horizon=plan.horizon, state_rows=1, mixed_rows=1,
+        terminal_rows=1, seed=21,
+    )  # fmt: skip
+    source = ADRLayer(ADRPlan(other.dynamics, other.constraints))
+    source.t0 = plan.t0
+    layer = ADRLayer(plan)
+    X, A = _batch(plan, 40, seed=17)
+    x, a = torch.from_numpy(X), torch.from_numpy(A).requires_grad_(True)
+    t = plan.t0 + next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    before = layer(t, x, a)
+    layer.load_state_dict(source.state_dict())
+    after, want = layer(t, x, a), source(t, x, a)
+    assert not torch.allclose(before, after)
+    np.testing.assert_array_equal(after.detach().numpy(), want.detach().numpy())
+    g = torch.ones_like(after)
+    np.testing.assert_array_equal(
+        torch.autograd.grad(after, a, g)[0].numpy(), torch.autograd.grad(want, a, g)[0].numpy()
+    )
 
 
 def test_a_time_tensor_with_one_stage_equals_the_shared_time(plan, per_row):
