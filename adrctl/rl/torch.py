@@ -94,6 +94,10 @@ class _Group(NamedTuple):
     """The same maps as numpy views, for the CPU path (`_NumpyShared`); None: torch only."""
 
 
+#: numpy views of the inputs `(a, x, offset)` on the CPU path (None where the input is None).
+_Views = tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]
+
+
 class _Stages(NamedTuple):
     """Where the rows of a batch are corrected: the stages, each with its rows."""
 
@@ -247,13 +251,13 @@ class _RowStages(torch.autograd.Function):
         a: torch.Tensor | None,
         x: torch.Tensor | None,
         offset: torch.Tensor | None,
+        views: _Views | None,
     ) -> torch.Tensor:
         ctx.stages = stages
         ctx.nx = None if x is None else x.shape[1]
         maps = _group_arrays(stages)
-        if maps is not None and _numpy_ready(a, x, offset):
-            arrays = (None if v is None else _array(v) for v in (a, x, offset))
-            return torch.from_numpy(_numpy_rows(stages, maps, nu, *arrays))
+        if maps is not None and views is not None:
+            return torch.from_numpy(_numpy_rows(stages, maps, nu, *views))
         # The rows that pass: a, a + offset, or the zero offset of `layer.offset`.
         if a is not None:
             out = a.clone() if offset is None else a + offset
@@ -279,7 +283,7 @@ class _RowStages(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        _, _, need_a, need_x, need_offset = ctx.needs_input_grad
+        _, _, need_a, need_x, need_offset, _ = ctx.needs_input_grad
         groups, order = ctx.stages
         grad_a = grad_x = None
         maps = _group_arrays(ctx.stages)
@@ -289,15 +293,16 @@ class _RowStages(torch.autograd.Function):
             rows = _array(order)
             g_s = np.take(g_all, rows, axis=0)
             slices = [group.rows for group in groups]
-            if need_a:
-                out = g_all.copy()
-                out[rows] = _numpy_products(g_s, slices, [m.M for m in maps])
-                grad_a = torch.from_numpy(out)
-            if need_x:
-                out = np.zeros((len(g_all), ctx.nx), dtype=g_all.dtype)
-                out[rows] = _numpy_products(g_s, slices, [m.K for m in maps])
-                grad_x = torch.from_numpy(out)
-            return None, None, grad_a, grad_x, (grad if need_offset else None)
+            with np.errstate(over="ignore", invalid="ignore"):
+                if need_a:
+                    out = g_all.copy()
+                    out[rows] = _numpy_products(g_s, slices, [m.M for m in maps])
+                    grad_a = torch.from_numpy(out)
+                if need_x:
+                    out = np.zeros((len(g_all), ctx.nx), dtype=g_all.dtype)
+                    out[rows] = _numpy_products(g_s, slices, [m.K for m in maps])
+                    grad_x = torch.from_numpy(out)
+            return None, None, grad_a, grad_x, (grad if need_offset else None), None
         g = grad.index_select(0, order)
         if need_a:
             grad_a = grad.clone()
@@ -305,7 +310,7 @@ class _RowStages(torch.autograd.Function):
         if need_x:
             grad_x = grad.new_zeros(len(grad), ctx.nx)
             grad_x.index_copy_(0, order, _cat([g[gr.rows].mm(gr.KT.T) for gr in groups]))
-        return None, None, grad_a, grad_x, (grad if need_offset else None)
+        return None, None, grad_a, grad_x, (grad if need_offset else None), None
 
 
 class _NumpyShared(torch.autograd.Function):
@@ -325,17 +330,17 @@ class _NumpyShared(torch.autograd.Function):
         a: torch.Tensor | None,
         x: torch.Tensor | None,
         offset: torch.Tensor | None,
+        views: _Views,
     ) -> torch.Tensor:
         ctx.group = group
         arrays = group.arrays
         if arrays is None:
             raise DimensionError("_NumpyShared needs the stage's arrays")  # internal misuse
-        a_, x_, o_ = (None if v is None else _array(v) for v in (a, x, offset))
-        return torch.from_numpy(_numpy_correct(arrays, a_, x_, o_))
+        return torch.from_numpy(_numpy_correct(arrays, *views))
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        _, need_a, need_x, need_offset = ctx.needs_input_grad
+        _, need_a, need_x, need_offset, _ = ctx.needs_input_grad
         group: _Group = ctx.group
         arrays = group.arrays
         grad_a = grad_x = None
@@ -346,11 +351,12 @@ class _NumpyShared(torch.autograd.Function):
                 grad_x = grad.mm(group.KT.T)
         else:
             g = _array(grad)
-            if need_a:
-                grad_a = torch.from_numpy(np.matmul(g, arrays.M))
-            if need_x:
-                grad_x = torch.from_numpy(np.matmul(g, arrays.K))
-        return None, grad_a, grad_x, (grad if need_offset else None)
+            with np.errstate(over="ignore", invalid="ignore"):
+                if need_a:
+                    grad_a = torch.from_numpy(np.matmul(g, arrays.M))
+                if need_x:
+                    grad_x = torch.from_numpy(np.matmul(g, arrays.K))
+        return None, grad_a, grad_x, (grad if need_offset else None), None
 
 
 def _correct_rows(
@@ -359,24 +365,26 @@ def _correct_rows(
     a: torch.Tensor | None,
     x: torch.Tensor | None,
     offset: torch.Tensor | None,
+    views: _Views | None,
 ) -> torch.Tensor:
     """The correction (or its parts, as `_correct`) of rows at `stages`.
+
+    `views`: the inputs' numpy views (`ADRLayer._views`), None off the CPU path.
 
     One stage for all rows (a shared time) goes through numpy on the CPU from `_NUMPY_ROWS`
     rows (`_NumpyShared`; without a gradient to record, numpy directly), elsewhere through
     plain torch operations; several groups go through `_RowStages` (numpy on the CPU).
     """
     if stages.order is not None:
-        return _RowStages.apply(stages, nu, a, x, offset)
+        return _RowStages.apply(stages, nu, a, x, offset, views)
     group = stages.groups[0]
     arrays = group.arrays
     rows = len(a) if a is not None else len(x) if x is not None else 0
-    if arrays is None or rows < _NUMPY_ROWS or not _numpy_ready(a, x, offset):
+    if arrays is None or views is None or rows < _NUMPY_ROWS:
         return _correct(group, a, x, offset)
     if torch.is_grad_enabled() and any(v is not None and v.requires_grad for v in (a, x, offset)):
-        return _NumpyShared.apply(group, a, x, offset)
-    a_, x_, o_ = (None if v is None else _array(v) for v in (a, x, offset))
-    return torch.from_numpy(_numpy_correct(arrays, a_, x_, o_))
+        return _NumpyShared.apply(group, a, x, offset, views)
+    return torch.from_numpy(_numpy_correct(arrays, *views))
 
 
 class ADRLayer(nn.Module):
@@ -539,22 +547,39 @@ class ADRLayer(nn.Module):
             )
         return value if value.dtype == self._dtype else value.to(self._dtype)
 
-    def _check_finite(self, *named: tuple[str, torch.Tensor]) -> None:
+    def _views(
+        self, a: torch.Tensor | None, x: torch.Tensor | None, offset: torch.Tensor | None
+    ) -> _Views | None:
+        """The inputs as numpy views for the CPU path, or None: torch's operations."""
+        if self._arrays is None or not _numpy_ready(a, x, offset):
+            return None
+        return (
+            None if a is None else _array(a),
+            None if x is None else _array(x),
+            None if offset is None else _array(offset),
+        )
+
+    def _check_finite(self, *named: tuple[str, torch.Tensor], views: _Views | None = None) -> None:
         """Refuse NaN or infinite entries: one sum per input, the precise check only on a miss.
 
         Finite sums mean every entry is finite; an infinite one may also be an overflow of
         finite entries, hence the precise check of each input then. (One sum per input and
-        Python's addition of the results: on the CPU cheaper than one more torch addition; on
-        the CPU path the sums are numpy's, measured cheaper there than torch's.)
+        Python's addition of the results: on the CPU cheaper than one more torch addition.) On
+        the CPU path (`views`, the same inputs as numpy arrays) the sum is BLAS's dot product
+        of each input with itself, about 2x faster there than numpy's or torch's sum; its
+        squares overflow from entries of 1e154 (float64), which the precise check then lets
+        pass (`_corrected` calls it with numpy's warnings off).
         """
         if not self.check_finite:
             return
         total = 0.0
-        numpy_sums = self._arrays is not None and _numpy_ready(*(value for _, value in named))
-        for _, value in named:
-            if numpy_sums:
-                total += float(np.add.reduce(_array(value), axis=None))
-            else:
+        if views is not None:
+            for array in views:
+                if array is not None:
+                    flat = array.reshape(-1)
+                    total += float(np.dot(flat, flat))
+        else:
+            for _, value in named:
                 total += float(value.detach().sum())
         if math.isfinite(total):
             return
@@ -662,14 +687,35 @@ class ADRLayer(nn.Module):
 
     # -- the correction --------------------------------------------------------------------------
 
+    def _corrected(
+        self,
+        t: int | torch.Tensor,
+        a: torch.Tensor | None,
+        x: torch.Tensor | None,
+        offset: torch.Tensor | None,
+        named: tuple[tuple[str, torch.Tensor], ...],
+    ) -> torch.Tensor | None:
+        """The checks, then the correction (or its parts) of checked inputs; None: all pass.
+
+        On the CPU path numpy's floating-point warnings are off (an overflow of huge inputs
+        gives inf without a warning, as torch's operations do).
+        """
+        views = self._views(a, x, offset)
+        rows = len(named[0][1])
+        if views is None:
+            self._check_finite(*named)
+            stages = self._stages_at(t, rows)
+            return None if stages is None else _correct_rows(stages, self.nu, a, x, offset, None)
+        with np.errstate(over="ignore", invalid="ignore"):
+            self._check_finite(*named, views=views)
+            stages = self._stages_at(t, rows)
+            return None if stages is None else _correct_rows(stages, self.nu, a, x, offset, views)
+
     def offset(self, t: int | torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """The state part of the correction, `K_t x + k_t`, shape (N, nu)."""
         x = self._tensor("x", x, self.nx, None)
-        self._check_finite(("x", x))
-        stages = self._stages_at(t, len(x))
-        if stages is None:
-            return x.new_zeros(len(x), self.nu)
-        return _correct_rows(stages, self.nu, None, x, None)
+        out = self._corrected(t, None, x, None, (("x", x),))
+        return x.new_zeros(len(x), self.nu) if out is None else out
 
     def correct_with_offset(
         self, t: int | torch.Tensor, a: torch.Tensor, offset: torch.Tensor
@@ -681,11 +727,8 @@ class ADRLayer(nn.Module):
         """
         a = self._tensor("a", a, self.nu, None)
         offset = self._tensor("offset", offset, self.nu, len(a))
-        self._check_finite(("a", a), ("offset", offset))
-        stages = self._stages_at(t, len(a))
-        if stages is None:
-            return a + offset
-        return _correct_rows(stages, self.nu, a, None, offset)
+        out = self._corrected(t, a, None, offset, (("a", a), ("offset", offset)))
+        return a + offset if out is None else out
 
     def forward(self, t: int | torch.Tensor, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """The corrected actions, shape (N, nu): row i is `plan.correct(t_i, x[i], a[i])`.
@@ -701,11 +744,9 @@ class ADRLayer(nn.Module):
         """
         a = self._tensor("a", a, self.nu, None)
         x = self._tensor("x", x, self.nx, len(a))
-        self._check_finite(("a", a), ("x", x))
-        stages = self._stages_at(t, len(a))
-        if stages is None:
-            return a.clone()  # the plan passes actions unchanged here: bit for bit
-        return _correct_rows(stages, self.nu, a, x, None)
+        out = self._corrected(t, a, x, None, (("a", a), ("x", x)))
+        # None: the plan passes actions unchanged here, bit for bit.
+        return a.clone() if out is None else out
 
 
 __all__ = ["ADRLayer"]

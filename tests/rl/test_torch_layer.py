@@ -8,6 +8,8 @@ in pyproject.toml), never passed silently.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -305,6 +307,41 @@ def test_bad_inputs_are_typed_errors_naming_the_argument(call, error, message):
     a = torch.ones(7, 5, dtype=torch.float64)
     with pytest.raises(error, match=message):
         call(layer, x, a)
+
+
+@pytest.mark.parametrize("size", [1e200, 1e308])
+def test_huge_finite_entries_pass_the_finiteness_check(size):
+    # The finiteness sums (or squares) of such inputs overflow; the precise check lets them pass.
+    problem = keep_straight_problem()
+    plan = ADRPlan(problem.dynamics, problem.constraints)
+    layer = ADRLayer(plan)
+    a = torch.full((7, 5), size, dtype=torch.float64)
+    x = torch.zeros(7, 4, dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning of the layer's own check
+        out = layer(1, x, a)
+    with np.errstate(over="ignore"):  # plan.correct's own check warns of the overflow
+        ref = _reference(plan, [1] * 7, x.numpy(), a.numpy())
+    np.testing.assert_allclose(out.numpy(), ref, rtol=1e-12)
+
+
+def test_an_overflowing_correction_gives_inf_without_a_warning():
+    # Finite inputs near the float64 maximum: the correction overflows in some entries; both
+    # CPU paths give torch's result (inf there) and no numpy warning.
+    problem = keep_straight_problem()
+    plan = ADRPlan(problem.dynamics, problem.constraints)
+    layer = ADRLayer(plan)
+    a = torch.full((300, 5), 1.7e308, dtype=torch.float64, requires_grad=True)
+    x = torch.full((300, 4), 1.7e308, dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = layer(1, x, a)
+        (grad,) = torch.autograd.grad(out, a, torch.full_like(out, 1e308))
+    ref = _explicit(plan, torch.full((300,), 1), x, a)
+    assert bool(torch.isinf(ref).any())
+    np.testing.assert_array_equal(out.detach().numpy(), ref.detach().numpy())
+    (ref_grad,) = torch.autograd.grad(ref, a, torch.full_like(out, 1e308))
+    np.testing.assert_array_equal(grad.numpy(), ref_grad.numpy())
 
 
 def test_layer_on_the_meta_device_refuses_cpu_inputs():
