@@ -41,9 +41,10 @@ _PLAN_ATTRIBUTES = ("affine_map", "horizon", "t0", "nx", "nu", "rank")
 #: Cached repeated biases (stage, rows) before the cache is emptied.
 _BIAS_CACHE = 256
 
-#: Rows from which a shared time is corrected by numpy on the CPU (`_NumpyShared`); below,
-#: by torch, whose fixed cost per call is lower (measured crossover near 256 rows).
-_NUMPY_ROWS = 256
+#: Rows from which the CPU path computes by numpy (`_NumpyShared`, and grouped rows); below,
+#: torch's operations, whose fixed cost per call is lower (measured crossover of forward +
+#: backward with a shared time near 512 rows on one thread).
+_NUMPY_ROWS = 512
 
 #: Rows from which a batch with a time per row is grouped by stage; below, each row's maps are
 #: gathered and applied by a batched product (grouping costs a sort and a few operations per
@@ -697,11 +698,12 @@ class ADRLayer(nn.Module):
     ) -> torch.Tensor | None:
         """The checks, then the correction (or its parts) of checked inputs; None: all pass.
 
-        On the CPU path numpy's floating-point warnings are off (an overflow of huge inputs
+        The CPU path (numpy) starts at `_NUMPY_ROWS` rows; on it numpy's floating-point
+        warnings are off (an overflow of huge inputs
         gives inf without a warning, as torch's operations do).
         """
-        views = self._views(a, x, offset)
         rows = len(named[0][1])
+        views = self._views(a, x, offset) if rows >= _NUMPY_ROWS else None
         if views is None:
             self._check_finite(*named)
             stages = self._stages_at(t, rows)

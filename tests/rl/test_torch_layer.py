@@ -159,7 +159,7 @@ def _explicit(plan, ts, x, a):
 
 @pytest.mark.parametrize("rows", [300, 700])
 def test_the_layer_equals_the_explicit_expression_and_its_autograd(plan, rows):
-    # 300 rows: numpy for a shared time, per-row maps gathered; 700: rows grouped by stage.
+    # 300 rows: per-row maps gathered; 700: rows grouped by stage (numpy or torch by `backend`).
     X, A = _batch(plan, rows, seed=14)
     G = torch.from_numpy(_batch(plan, rows, seed=15)[1])
     layer = ADRLayer(plan)
