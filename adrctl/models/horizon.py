@@ -14,14 +14,20 @@ part of the Lagrangian's Hessian, for Newton steps.
 
 One call evaluates the rollout, the constraints and their Jacobians along the whole remaining
 horizon, so the per-step cost of a Gauss-Newton iteration is one CasADi call however long the
-horizon. `casadi.Function.map` is not used: a map of the stage functions would return the
-per-stage Jacobian blocks, which the condensing (the products along the rollout) and the
-curvature would then chain in numpy at every iteration, the Python work this path avoids;
-here CasADi does the chaining inside one SX function. The functions are built once per start
-stage, on first use, and cached; nothing is built on the hot path afterwards. Their outputs
-are dense, so that `Evaluator` can evaluate them through CasADi's buffer interface into
-preallocated numpy arrays (about 10 us a call, against 35-80 us for a call with numpy
-arguments).
+horizon. The functions are built once per start stage, on first use, and cached; nothing is
+built on the hot path afterwards. Their outputs are dense, so that `Evaluator` can evaluate them
+through CasADi's buffer interface into preallocated numpy arrays (about 10 us a call, against
+35-80 us for a call with numpy arguments). Common subexpressions are eliminated (`cse`), and
+`compile()` turns every stage's functions into C through `adrctl.models.codegen` (the same
+numbers, about ten times faster evaluations of the Newton functions, a one-time build).
+
+`casadi.Function.map` is not used, by measurement: `adrctl bench --only nonlinear` times the
+stage-0 linearisation of the quadrotor task both ways. The stage Jacobians `(A_j, B_j)` of a
+`Function.map` (after a `Function.mapaccum` rollout, in one MX function through the same buffer
+interface) take about three times the condensed function's single call, and chaining them into
+the condensed sensitivities in numpy, which every iteration would need, makes it about twelve
+times (14 against 181 us at load 1.5; the constraint rows not even applied). The condensed SX
+function does that chaining inside CasADi.
 """
 
 from __future__ import annotations
@@ -32,8 +38,13 @@ import casadi as cs
 import numpy as np
 
 from adrctl.errors import ModelError
+from adrctl.models.codegen import compile_functions
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.symbolic import SymbolicModel, function_name
+
+#: Options of the built functions: common subexpressions eliminated (about 13 % fewer
+#: instructions on the quadrotor's Newton functions, the same values).
+_OPTIONS = {"cse": True}
 
 
 class HorizonFunctions:
@@ -69,6 +80,7 @@ class HorizonFunctions:
         ]
         self._step = model.function()
         self._cache: dict[int, Any] = {}
+        self._live: dict[int, Any] = {}
         self._newton: dict[int, Any] = {}
         self._values: dict[int, Any] = {}
 
@@ -85,6 +97,15 @@ class HorizonFunctions:
             fun = self._cache[k] = self._build(k)
         return fun
 
+    def live_rows(self, k: int) -> Any:
+        """The rows of `residual(k)`'s `c` that some remaining action affects, or None: all.
+
+        Structural (from the Jacobian's sparsity), as an index array: the rows of stage k's
+        state constraints, for one, depend on no remaining action.
+        """
+        self.residual(k)
+        return self._live[k]
+
     def values(self, k: int) -> Any:
         """The function `(x, U) -> (c, X)` for start stage `k`: residual and states only."""
         fun = self._values.get(k)
@@ -97,6 +118,7 @@ class HorizonFunctions:
                 [c, X],
                 ["x", "U"],
                 ["c", "X"],
+                _OPTIONS,
             )
         return fun
 
@@ -115,6 +137,7 @@ class HorizonFunctions:
                 [c, J, X, cs.densify(L)],
                 ["x", "U", "lam"],
                 ["c", "J", "X", "L"],
+                _OPTIONS,
             )
         return fun
 
@@ -131,13 +154,32 @@ class HorizonFunctions:
             states.append(self._step(states[-1], u))
         rows.append(self._stage[T](states[-1], cs.SX.zeros(m.nu)))
         c = cs.vertcat(*rows)
+        J = cs.jacobian(c, U)
+        live = np.unique(np.asarray(J.sparsity().row(), dtype=np.int64))
+        self._live[k] = None if live.size == c.numel() else live
         return cs.Function(
             function_name(m.name, f"horizon_{k}"),
             [x, U],
-            [cs.densify(c), cs.densify(cs.jacobian(c, U)), cs.densify(cs.horzcat(*states))],
+            [cs.densify(c), cs.densify(J), cs.densify(cs.horzcat(*states))],
             ["x", "U"],
             ["c", "J", "X"],
+            _OPTIONS,
         )
+
+    def compile(self, **options: Any) -> None:
+        """Build every stage's three functions now and replace them by compiled ones.
+
+        `options` go to `adrctl.models.codegen.compile_functions` (`flags`, `jobs`,
+        `directory`); one C file per start stage, one cached shared library in all.
+        """
+        stages = [k for k in range(self.horizon) if self.remaining_rows(k)]
+        groups = [[self.residual(k), self.values(k), self.newton(k)] for k in stages]
+        if not groups:
+            return
+        built = compile_functions(groups, name=function_name(self.model.name, "horizon"), **options)
+        for k in stages:
+            for cache in (self._cache, self._values, self._newton):
+                cache[k] = built[cache[k].name()]
 
 
 class Evaluator:
@@ -160,11 +202,18 @@ class Evaluator:
             self._buffer.set_res(i, memoryview(arr))  # type: ignore[arg-type]
         # CasADi stores column-major: the transposed views have the CasADi shapes.
         self.outputs = [arr.T for arr in self._outs]
+        self._flat = [arr.reshape(-1) for arr in self._args]
 
     def evaluate(self, *args: Any) -> list[Any]:
-        """The outputs at `args` (views into the evaluator's arrays, valid until the next call)."""
-        for arr, value in zip(self._args, args, strict=True):
-            arr.reshape(-1)[:] = np.ravel(value)
+        """The outputs at `args` (views into the evaluator's arrays, valid until the next call).
+
+        Each argument is a vector of the input's size (or an array of its shape, read
+        column-major like CasADi).
+        """
+        for flat, value in zip(self._flat, args, strict=True):
+            if getattr(value, "ndim", 0) != 1:
+                value = np.ravel(value, order="F")
+            np.copyto(flat, value)
         self._run()
         return self.outputs
 

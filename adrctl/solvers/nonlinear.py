@@ -56,8 +56,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.linalg import cho_solve, lapack
@@ -85,8 +84,7 @@ NonlinearCorrection = Correction
 """Deprecated alias: the nonlinear layer returns a `Correction` (with `Correction.nonlinear`)."""
 
 
-@dataclass(frozen=True)
-class Step:
+class Step(NamedTuple):
     """One re-plan on a linear prediction `c + J dU`.
 
     Attributes:
@@ -136,81 +134,116 @@ def _direct_step(
 
     Gauss-Newton (`curvature=None`, positive weights): the range-space equations, `dU = -e -
     W^-1 J' lam` with `S lam = c - J e`, `S = J W^-1 J'` (7 x 7 on the quadrotor). Newton: the
-    KKT system `[[Hm, J'], [J, 0]] [dU; lam] = [-W e; -c]` in one LU solve, accepted when the
-    curvature along the step's tangential part `t` (its projection on the null space of `J`)
-    is positive, `t' Hm t > 0` (an inertia-free test, as in IPOPT's; the null-space method
-    tests `Z' Hm Z` whole). None when a weight is 0, `J` has (nearly) dependent rows (the
-    Cholesky diagonal of `S` or `J J'` spreads by more than 1 / `_DIRECT_RTOL`), the curvature
+    same range-space equations through the Cholesky factor of `Hm = W + curvature` where it is
+    positive definite (`_schur_step`), else the KKT system `[[Hm, J'], [J, 0]] [dU; lam] = [-W e;
+    -c]` in one LU solve, accepted when the curvature along the step's tangential part `t` (its
+    projection on the null space of `J`) is positive, `t' Hm t > 0` (an inertia-free test, as in
+    IPOPT's; the null-space method tests `Z' Hm Z` whole). Both give the one KKT point. None
+    when a weight is 0, `J` has (nearly) dependent rows (the Cholesky diagonal of `S`, `Hm` or
+    `J J'` spreads by more than 1 / `_DIRECT_RTOL`), the curvature
     test fails or a residual is left: those cases need the null-space method's least squares
-    or its Gauss-Newton fallback. Rows that no remaining action affects (zero rows of `J`,
-    e.g. a state constraint of the current stage) are left out: their residual stays.
+    or its Gauss-Newton fallback. Rows that no remaining action affects (zero rows of `J`, e.g.
+    a state constraint of the current stage) make `S` singular: the null-space method leaves
+    their residual as it is (the layer takes such rows out beforehand, `live_rows`).
     """
-    if weights.min() <= 0.0 and curvature is None:
+    if curvature is None and weights.min() <= 0.0:
         return None
-    live = np.abs(J).max(axis=1) > 0.0
-    if not live.all():  # rows no remaining action affects: their residual stays, lam_i = 0
-        if not live.any():
-            return None
-        step = _direct_step(c[live], J[live], e, weights, curvature)
-        if step is None or step.multipliers is None:
-            return None
-        lam_all = np.zeros(c.size)
-        lam_all[live] = step.multipliers
-        return Step(step.dU, _norm(c + J @ step.dU), lam_all, True)
-    N = J.shape[1]
     # LAPACK directly: numpy.linalg's per-call work costs more than these small solves.
     if curvature is None:
-        Hg, HJt = e, J.T / weights[:, None]  # W^-1 W e and W^-1 J'
-        factor, lam, info = lapack.dposv(J @ HJt, c - J @ Hg, lower=1)
+        sol = _schur_step(c, J, e, weights, None)
     else:
-        factor, y, info = lapack.dposv(J @ J.T, c, lower=1)
-    diag = np.diag(factor)
-    if info != 0 or not diag.size or diag.min() <= _DIRECT_RTOL * diag.max():
+        # Hm = W + curvature positive definite (the common case): the Schur complement, two
+        # Cholesky solves; else the KKT system, with the curvature tested on the null space.
+        sol = _schur_step(c, J, e, weights, curvature)
+        if sol is None:
+            sol = _kkt_step(c, J, e, weights, curvature)
+    if sol is None:
         return None
-    if curvature is None:
-        dU = -(Hg + HJt @ lam)
-    else:
-        rows = J.shape[0]
-        K = np.zeros((N + rows, N + rows))
-        K[:N, :N] = curvature
-        K.ravel()[: N * (N + rows) : N + rows + 1] += weights  # Hm = W + curvature
-        K[:N, N:] = J.T
-        K[N:, :N] = J
-        _, _, sol, info = lapack.dgesv(K, np.concatenate((-(weights * e), -c)))
-        if info != 0:
-            return None
-        dU, lam = sol[:N], sol[N:]
-        t = dU + J.T @ y  # the part of dU in the null space of J
-        tt = float(t @ t)
-        if not tt <= 0.0:
-            curv = float(t @ (curvature @ t)) + float(weights @ (t * t))
-            if not curv > 1e-12 * float(weights.max()) * tt:
-                return None
-    if not np.isfinite(dU).all():
-        return None
-    residual = _norm(c + J @ dU)
+    dU, lam = sol
+    r = c + J @ dU
+    residual = math.sqrt(float(r @ r))
+    # A non-finite dU leaves a NaN in r; a residual left is round-off the SVD handles better.
     if not residual <= 1e-9 * (1.0 + _norm(c)):
-        return None  # round-off the SVD handles better
+        return None
     return Step(dU, residual, lam, True)
+
+
+def _spread(factor: FloatArray) -> bool:
+    """Whether a Cholesky factor's diagonal spreads by more than 1 / `_DIRECT_RTOL`, or is empty."""
+    d = factor.diagonal().tolist()  # Python's min and max: cheaper than numpy's on these sizes
+    return not d or min(d) <= _DIRECT_RTOL * max(d)
+
+
+def _schur_step(
+    c: FloatArray, J: FloatArray, e: FloatArray, weights: FloatArray, curvature: FloatArray | None
+) -> tuple[FloatArray, FloatArray] | None:
+    """`(dU, lam)` of the KKT system through `Hm = W + curvature`'s Cholesky factor, or None.
+
+    `dU = -Hm^-1 (W e + J' lam)` with `S lam = c - J Hm^-1 W e`, `S = J Hm^-1 J'`. None when `Hm`
+    is not positive definite or `Hm` or `S` is (nearly) singular (`_spread`). Positive weights
+    without curvature: `Hm = W`, no factorisation.
+    """
+    if curvature is None:
+        He, HJt = e, J.T / weights[:, None]  # W^-1 W e and W^-1 J'
+    else:
+        N, rows = J.shape[1], J.shape[0]
+        Hm = curvature.copy()
+        Hm.ravel()[:: N + 1] += weights
+        rhs = np.empty((N, rows + 1))
+        rhs[:, :rows] = J.T
+        rhs[:, rows] = weights * e
+        factor, X, info = lapack.dposv(Hm, rhs, lower=1)
+        if info != 0 or _spread(factor):
+            return None
+        HJt, He = X[:, :rows], X[:, rows]
+    factor, lam, info = lapack.dposv(J @ HJt, c - J @ He, lower=1)
+    if info != 0 or _spread(factor):
+        return None
+    return -(He + HJt @ lam), lam
+
+
+def _kkt_step(
+    c: FloatArray, J: FloatArray, e: FloatArray, weights: FloatArray, curvature: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """`(dU, lam)` of `[[Hm, J'], [J, 0]] [dU; lam] = [-W e; -c]` in one LU solve, or None.
+
+    Accepted when `J` has independent rows and the curvature along the step's tangential part
+    `t` (its projection on the null space of `J`) is positive, `t' Hm t > 0`.
+    """
+    N, rows = J.shape[1], J.shape[0]
+    factor, y, info = lapack.dposv(J @ J.T, c, lower=1)
+    if info != 0 or _spread(factor):
+        return None
+    K = np.zeros((N + rows, N + rows))
+    K[:N, :N] = curvature
+    K.ravel()[: N * (N + rows) : N + rows + 1] += weights  # Hm = W + curvature
+    K[:N, N:] = J.T
+    K[N:, :N] = J
+    _, _, sol, info = lapack.dgesv(K, np.concatenate((-(weights * e), -c)))
+    if info != 0:
+        return None
+    dU, lam = sol[:N], sol[N:]
+    t = dU + J.T @ y  # the part of dU in the null space of J
+    tt = float(t @ t)
+    if not tt <= 0.0:
+        curv = float(t @ (curvature @ t)) + float(weights @ (t * t))
+        if not curv > 1e-12 * float(weights.max()) * tt:
+            return None
+    return dU, lam
 
 
 def _chord(J: FloatArray, weights: FloatArray, rtol: float) -> FloatArray:
     """`W^-1 J' (J W^-1 J')^+`, the chord steps' map from residual to step (positive weights).
 
-    Rows no action affects are left out (their columns are 0, as in the pseudo-inverse); the
-    rest goes through one LAPACK Cholesky solve, or `np.linalg.pinv` when it is (nearly)
-    singular.
+    One LAPACK Cholesky solve, or `np.linalg.pinv` when `J W^-1 J'` is (nearly) singular (rows
+    no action affects, dependent rows).
     """
     JW = J / weights
-    live = np.abs(J).max(axis=1) > 0.0
-    S = JW[live] @ J[live].T
+    S = JW @ J.T
     factor, inverse, info = lapack.dposv(S, np.eye(S.shape[0]), lower=1)
-    diag = np.diag(factor)
-    if info != 0 or not diag.size or diag.min() <= _DIRECT_RTOL * diag.max():
-        return JW.T @ np.linalg.pinv(JW @ J.T, rcond=rtol)
-    out = np.zeros((J.shape[1], J.shape[0]))
-    out[:, live] = JW[live].T @ inverse
-    return out
+    if info != 0 or _spread(factor):
+        return JW.T @ np.linalg.pinv(S, rcond=rtol)
+    return JW.T @ inverse
 
 
 def _null_space_step(
@@ -372,10 +405,14 @@ class NonlinearSafetyLayer:
         t0: absolute time of stage 0 (sudden constraints): earlier and later steps pass.
         trust: ratio of linearisation error to the step's first-order effect above which the
             layer warns.
+        compile: compile the CasADi functions of every stage to C now, into a shared library
+            cached on disk (`adrctl.models.codegen`; needs a C compiler): the same numbers,
+            about 10x faster evaluations, a one-time build of seconds to a minute per model
+            and schedule. False: CasADi's virtual machine, no compiler needed.
 
     Raises:
         ModelError: a schedule on another model.
-        ConfigError: bad options.
+        ConfigError: bad options, or `compile=True` without a C compiler.
         DimensionError: an action set of another size.
         SolverError: an unknown backend name.
     """
@@ -396,6 +433,7 @@ class NonlinearSafetyLayer:
         rtol: float = 1e-10,
         t0: int = 0,
         trust: float = 0.5,
+        compile: bool = False,
     ) -> None:
         self.functions = HorizonFunctions(model, schedule)
         self.model, self.schedule = model, schedule
@@ -430,6 +468,12 @@ class NonlinearSafetyLayer:
         self._predicted_t = -1
         self._last: _Evaluation | None = None  # the final evaluation of the previous step
         self._evaluators: dict[tuple[int, str], Evaluator] = {}
+        self._weights: dict[int, FloatArray] = {}  # the weights of n remaining moves
+        if not isinstance(compile, bool):
+            raise ConfigError(f"compile: expected True or False, got {compile!r}")
+        self.compiled = compile
+        if compile:
+            self.functions.compile()
 
     def prepare(self) -> NonlinearSafetyLayer:
         """Build every stage's CasADi functions now (else each is built on its first use)."""
@@ -478,33 +522,43 @@ class NonlinearSafetyLayer:
             return _passed(a)
         n = T - k
         fun = self._evaluator(k, kind="residual")
+        live = self.functions.live_rows(k)  # None: every row; else the rows the actions affect
         last = self._last
         warm = self._prediction is not None and self._predicted_t == t
         if self._prediction is not None and warm:
             U = self._prediction.ravel().copy()
         else:
-            U = np.tile(a, n)
+            U = _repeat(a, n)
         if self.action_set is not None:  # start inside the set: the steps keep it there
-            U = np.clip(U, np.tile(self.action_set.lower, n), np.tile(self.action_set.upper, n))
-        target = np.tile(a, n)
-        weights = np.full(n * nu, self.spread)
-        weights[:nu] = 1.0
+            U = np.clip(U, _repeat(self.action_set.lower, n), _repeat(self.action_set.upper, n))
+        target = _repeat(a, n)
+        weights = self._weights.get(n)
+        if weights is None:
+            weights = self._weights[n] = np.full(n * nu, self.spread)
+            weights[:nu] = 1.0
+            weights.setflags(write=False)
         if (
             warm
             and last is not None
             and self.action_set is None
-            and float(np.max(np.abs(x - last.x_next))) <= 1e-13 * (1.0 + float(np.max(np.abs(x))))
+            and float(np.abs(x - last.x_next).max()) <= 1e-13 * (1.0 + float(np.abs(x).max()))
         ):
             # The state is the one predicted: the previous evaluation's rows of stages k..T and
             # columns of the remaining actions are this step's linearisation.
             drop = self.functions.rows[k - 1]
-            c, J = last.c[drop:], last.J[drop:, nu:]
+            evaluation = _Evaluation.of(last.c_all[drop:], last.J_all[drop:, nu:], None, None, live)
         else:
-            first_eval = _evaluate(fun, x, U, None)
-            c, J = first_eval.c, first_eval.J
+            evaluation = _evaluate(fun, x, U, None, live)
+        c, J = evaluation.c, evaluation.J
+        # Rows no remaining action affects keep their residual through the step: `dead` is its
+        # square, added to every residual below (the steps work on the other rows).
+        dead = 0.0
+        if live is not None:
+            c_dead = np.delete(evaluation.c_all, live)
+            dead = float(c_dead @ c_dead)
         if not np.any(J):  # no remaining constraint depends on the actions
             self.reset()
-            res = _norm(c)
+            res = math.sqrt(float(c @ c) + dead)
             status = "pass" if res <= self.tol else "infeasible"
             return _passed(a, status, res, n)
         newton = self._evaluator(k, kind="newton")
@@ -515,15 +569,28 @@ class NonlinearSafetyLayer:
         solver, fell_back = None, False
         attempts: tuple[tuple[str, str], ...] = ()
         it, restoring, first, rho = 0, False, 0.0, 0.0
+        positive = self.spread > 0.0  # every weight positive
+        to_go = res = math.sqrt(float(c @ c) + dead)
+        norm_U = _norm(U)
+        parts: tuple[Any, float, float] | None = (
+            None  # (point, objective, ||r||_1) of the last merit
+        )
 
         def merit(V: FloatArray, r: FloatArray, least_squares: bool) -> float:
             # Level 1 (constraints out of reach): the squared residual; restoration: the
-            # residual; otherwise the exact penalty function of the problem.
+            # residual; otherwise the exact penalty function of the problem (the rows no action
+            # affects add a constant to each, left out). The parts of the last point evaluated
+            # are kept: the accepted trial is the next iteration's start.
+            nonlocal parts
             if least_squares:
                 return float(r @ r)
-            if restoring:
-                return float(np.abs(r).sum())
-            return 0.5 * float(weights @ (V - target) ** 2) + rho * float(np.abs(r).sum())
+            if parts is not None and parts[0] is V:
+                f, h = parts[1], parts[2]
+            else:
+                d = V - target
+                f, h = 0.5 * float(d @ (weights * d)), float(np.abs(r).sum())
+                parts = (V, f, h)
+            return h if restoring else f + rho * h
 
         chord: FloatArray | None = None  # W^-1 J' (J W^-1 J')^+ of a frozen Jacobian
         values = self._evaluator(k, kind="values") if self.action_set is None else None
@@ -533,19 +600,21 @@ class NonlinearSafetyLayer:
                 # residual is evaluated. Kept while it contracts the residual by half.
                 V = U - chord @ c
                 out = values.evaluate(x, V)
-                c_new = out[0].ravel().copy()
                 it += 1
-                if math.isfinite(float(c_new @ c_new)) and _norm(c_new) <= 0.5 * res:
-                    U, c = V, c_new
-                    self._last = _Evaluation(c, J, out[1][:, 1].copy(), None)
-                    res = _norm(c)
+                trial_eval = _Evaluation.of(
+                    out[0].ravel().copy(), evaluation.J_all, out[1][:, 1].copy(), None, live
+                )
+                res_new = math.sqrt(float(trial_eval.c @ trial_eval.c) + dead)
+                if math.isfinite(res_new) and res_new <= 0.5 * res:
+                    U, c, res = V, trial_eval.c, res_new
+                    self._last = evaluation = trial_eval
                     if res <= self.tol:
                         status = "exact"
                         break
                     continue
                 chord, curvature = None, None  # not contracting: back to full steps from U
-                full = _evaluate(fun, x, U, None)
-                c, J = full.c, full.J
+                evaluation = _evaluate(fun, x, U, None, live)
+                c, J = evaluation.c, evaluation.J
                 continue
             # Step 1 re-plans on the linearisation (Gauss-Newton); the next ones are Newton steps
             # with the previous step's multipliers, each damped until the exact penalty
@@ -592,23 +661,24 @@ class NonlinearSafetyLayer:
                 estimate = lam
             if estimate.size:
                 rho = max(rho, 2.0 * float(np.abs(estimate).max()))
-            least_squares = step.residual > self.tol
+            to_go = math.sqrt(step.residual * step.residual + dead)
+            least_squares = to_go > self.tol
             phi0 = merit(U, c, least_squares)
             alpha = 1.0
             # In Newton's quadratic regime (a step below sqrt(step_tol)) the next step would be
             # below step_tol: no curvature is needed any more, chord steps finish the job.
-            scale_U = 1.0 + _norm(U)
-            near = size <= math.sqrt(self.step_tol) * scale_U and it > 1
+            near = size <= math.sqrt(self.step_tol) * (1.0 + norm_U) and it > 1
             use_curvature = lam is not None and not restoring and not near
             full_fun = newton if use_curvature else fun
             full_lam = lam if use_curvature else None
             for trial in range(_BACKTRACKS + 1):
-                V = U + alpha * step.dU
+                V = U + step.dU if trial == 0 else U + alpha * step.dU
                 if trial == 0 or values is None:
-                    evaluation = _evaluate(full_fun, x, V, full_lam)
+                    evaluation = _evaluate(full_fun, x, V, full_lam, live)
                     r = evaluation.c
                 else:  # a shorter trial: the residual alone decides (Jacobian once accepted)
-                    r = values.evaluate(x, V)[0].ravel().copy()
+                    r = values.evaluate(x, V)[0].ravel()
+                    r = r.copy() if live is None else r[live]
                 if it == 1 and trial == 0:
                     lin_error = _norm(r - (c + J @ step.dU))
                     first_order = float(np.linalg.norm(J)) * size  # Frobenius: cheap bound
@@ -617,24 +687,24 @@ class NonlinearSafetyLayer:
                     break
                 alpha *= 0.5
             if alpha < 1.0 and values is not None:
-                evaluation = _evaluate(full_fun, x, V, full_lam)
+                evaluation = _evaluate(full_fun, x, V, full_lam, live)
             U, c, J, curvature = V, evaluation.c, evaluation.J, evaluation.curvature
             self._last = evaluation
             size *= alpha
-            res = _norm(c)
-            small = size <= self.step_tol * (1.0 + _norm(U)) or (near and alpha == 1.0)
+            res, norm_U = math.sqrt(float(c @ c) + dead), _norm(U)
+            small = size <= self.step_tol * (1.0 + norm_U) or (near and alpha == 1.0)
             if res <= self.tol and (small or restoring):
                 status = "exact"
                 break
-            if small and step.residual > self.tol:
+            if small and to_go > self.tol:
                 status = "infeasible"
                 break
             if res > self.tol and it >= self.iterations - self.iterations // 4:
                 restoring = True  # the last quarter of the steps only restores the constraints
-            if values is not None and small and alpha == 1.0 and np.all(weights > 0):
+            if values is not None and small and alpha == 1.0 and positive:
                 # Optimal to step_tol: the chord steps only remove the residual left.
                 chord = _chord(J, weights, self.rtol)
-        res = _norm(c)
+        res = math.sqrt(float(c @ c) + dead)
         if status == "not converged" and res <= self.tol:
             status = "exact"
         if outside and status != "failed":
@@ -644,7 +714,8 @@ class NonlinearSafetyLayer:
                 NonlinearityWarning,
                 stacklevel=2,
             )
-        to_go = step.residual if step is not None else res
+        if step is None:
+            to_go = res
         prediction = U.reshape(n, nu)
         self._prediction, self._predicted_t = prediction[1:].copy(), t + 1
         if n == 1:
@@ -669,25 +740,60 @@ class NonlinearSafetyLayer:
         )
 
 
-@dataclass(frozen=True)
-class _Evaluation:
-    """The model along a prediction: residual, Jacobian, the predicted next state, curvature."""
+class _Evaluation(NamedTuple):
+    """The model along a prediction.
+
+    Residual and Jacobian on the rows the actions affect (`c`, `J`) and on all rows (`c_all`,
+    `J_all`), the predicted next state, the curvature.
+    """
 
     c: FloatArray
     J: FloatArray
-    x_next: FloatArray
+    x_next: FloatArray | None
     curvature: FloatArray | None
+    c_all: FloatArray
+    J_all: FloatArray
+
+    @staticmethod
+    def of(
+        c_all: FloatArray,
+        J_all: FloatArray,
+        x_next: FloatArray | None,
+        curvature: FloatArray | None,
+        live: Any,
+    ) -> _Evaluation:
+        """The evaluation of all rows `c_all`, `J_all`, restricted to the rows `live`."""
+        if live is None:
+            return _Evaluation(c_all, J_all, x_next, curvature, c_all, J_all)
+        return _Evaluation(c_all[live], J_all[live], x_next, curvature, c_all, J_all)
 
 
-def _evaluate(fun: Evaluator, x: FloatArray, U: FloatArray, lam: FloatArray | None) -> _Evaluation:
-    out = fun.evaluate(x, U) if lam is None else fun.evaluate(x, U, lam)
+def _evaluate(
+    fun: Evaluator, x: FloatArray, U: FloatArray, lam: FloatArray | None, live: Any
+) -> _Evaluation:
+    if lam is None:
+        out = fun.evaluate(x, U)
+    elif live is None:
+        out = fun.evaluate(x, U, lam)
+    else:  # the rows no action affects have no multiplier (their curvature does not matter)
+        lam_all = np.zeros(fun.fun.size1_in(2))
+        lam_all[live] = lam
+        out = fun.evaluate(x, U, lam_all)
     c, J = out[0].ravel().copy(), out[1].copy()
-    L = out[3].copy() if lam is not None else None
     if not math.isfinite(float(c @ c) + float(J.sum())):
         raise ModelError("the model's rollout from x under the predicted actions is not finite")
-    if L is not None and not np.all(np.isfinite(L)):
+    # A non-finite curvature (or one whose sum overflows) is dropped: a Gauss-Newton step.
+    L = out[3].copy() if lam is not None else None
+    if L is not None and not math.isfinite(float(L.sum())):
         L = None
-    return _Evaluation(c, J, out[2][:, 1].copy(), L)
+    return _Evaluation.of(c, J, out[2][:, 1].copy(), L, live)
+
+
+def _repeat(v: FloatArray, n: int) -> FloatArray:
+    """`np.tile(v, n)` of a vector (a third of its cost)."""
+    out = np.empty((n, v.size))
+    out[:] = v
+    return out.reshape(-1)
 
 
 def _passed(a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0) -> Correction:
