@@ -95,6 +95,12 @@ class _Group(NamedTuple):
     """The same maps as numpy views, for the CPU path (`_NumpyShared`); None: torch only."""
 
 
+#: Named inputs `(("a", a), ("x", x))`, for the finiteness check's message.
+_Named = tuple[tuple[str, torch.Tensor], ...]
+
+#: Marks a missing cache entry (None is a cached value: the actions pass).
+_UNKNOWN: Any = object()
+
 #: numpy views of the inputs `(a, x, offset)` on the CPU path (None where the input is None).
 _Views = tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]
 
@@ -182,6 +188,29 @@ def _numpy_ready(*values: torch.Tensor | None) -> bool:
         if v is not None and (type(v) is not torch.Tensor or v.layout is not torch.strided):
             return False
     return True
+
+
+def _refuse_non_finite(*named: tuple[str, torch.Tensor]) -> None:
+    """The precise finiteness check (after a non-finite sum): name the first bad input."""
+    for name, value in named:
+        if not bool(torch.isfinite(value).all()):
+            raise DimensionError(f"{name}: expected finite entries, found NaN or infinity")
+
+
+def _check_output(out: np.ndarray, named: _Named) -> None:
+    """Refuse non-finite inputs after the fact, from the correction `out` they gave.
+
+    IEEE arithmetic carries a NaN or an infinity of an input into every entry of its row of
+    `M a + K x + k` (NaN * 0 is NaN, inf * 0 is NaN, and BLAS computes every product), so a
+    finite output means finite inputs: one dot product of the output with itself (written
+    just before, in cache) instead of one per input. A non-finite one (or an overflow of the
+    squares, from entries of 1e154 in float64) takes the precise check of the inputs, which
+    lets finite inputs pass (an overflowing correction is then inf, as torch's). Called
+    with numpy's warnings off.
+    """
+    flat = out.reshape(-1)
+    if not math.isfinite(float(np.dot(flat, flat))):
+        _refuse_non_finite(*named)
 
 
 def _group_arrays(stages: _Stages) -> list[_Arrays] | None:
@@ -332,16 +361,20 @@ class _NumpyShared(torch.autograd.Function):
         x: torch.Tensor | None,
         offset: torch.Tensor | None,
         views: _Views,
+        check: _Named | None,
     ) -> torch.Tensor:
         ctx.group = group
         arrays = group.arrays
         if arrays is None:
             raise DimensionError("_NumpyShared needs the stage's arrays")  # internal misuse
-        return torch.from_numpy(_numpy_correct(arrays, *views))
+        out = _numpy_correct(arrays, *views)
+        if check is not None:
+            _check_output(out, check)
+        return torch.from_numpy(out)
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        _, need_a, need_x, need_offset, _ = ctx.needs_input_grad
+        need_a, need_x, need_offset = ctx.needs_input_grad[1:4]
         group: _Group = ctx.group
         arrays = group.arrays
         grad_a = grad_x = None
@@ -357,7 +390,7 @@ class _NumpyShared(torch.autograd.Function):
                     grad_a = torch.from_numpy(np.matmul(g, arrays.M))
                 if need_x:
                     grad_x = torch.from_numpy(np.matmul(g, arrays.K))
-        return None, grad_a, grad_x, (grad if need_offset else None), None
+        return None, grad_a, grad_x, (grad if need_offset else None), None, None
 
 
 def _correct_rows(
@@ -384,7 +417,7 @@ def _correct_rows(
     if arrays is None or views is None or rows < _NUMPY_ROWS:
         return _correct(group, a, x, offset)
     if torch.is_grad_enabled() and any(v is not None and v.requires_grad for v in (a, x, offset)):
-        return _NumpyShared.apply(group, a, x, offset, views)
+        return _NumpyShared.apply(group, a, x, offset, views, None)
     return torch.from_numpy(_numpy_correct(arrays, *views))
 
 
@@ -413,7 +446,9 @@ class ADRLayer(nn.Module):
         dtype: floating dtype of the buffers and the computation.
         device: where the buffers live (default: the CPU).
         check_finite: refuse non-finite `x` or `a` with a `DimensionError` (one sum per input;
-            on a GPU it synchronises). Off, a NaN passes through as NaN.
+            on the CPU path with a shared time one dot product of the output, which carries
+            any NaN or infinity of the inputs; on a GPU it synchronises). Off, a NaN passes
+            through as NaN.
 
     Raises:
         ModelError: `plan_or_layer` is neither a plan nor holds one.
@@ -475,6 +510,8 @@ class ADRLayer(nn.Module):
         self._device = self.k.device
         self._dtype = self.k.dtype
         self._bias: dict[tuple[int, int], _Stages] = {}
+        #: `_forward_numpy`'s stage per (t, rows): the group, or None where the actions pass.
+        self._shared: dict[tuple[int, int], _Group | None] = {}
         self._arrays: list[_Arrays] | None = None
         if self._device.type == "cpu" and self._dtype in (torch.float32, torch.float64):
             MT, KT, k = _array(self.MT), _array(self.KT), _array(self.k)
@@ -582,11 +619,8 @@ class ADRLayer(nn.Module):
         else:
             for _, value in named:
                 total += float(value.detach().sum())
-        if math.isfinite(total):
-            return
-        for name, value in named:
-            if not bool(torch.isfinite(value).all()):
-                raise DimensionError(f"{name}: expected finite entries, found NaN or infinity")
+        if not math.isfinite(total):
+            _refuse_non_finite(*named)
 
     def _stages_at(self, t: Any, rows: int) -> _Stages | None:
         """The stages that correct the rows at times `t`, each with its rows; None: all pass."""
@@ -713,6 +747,36 @@ class ADRLayer(nn.Module):
             stages = self._stages_at(t, rows)
             return None if stages is None else _correct_rows(stages, self.nu, a, x, offset, views)
 
+    def _forward_numpy(self, t: int, rows: int, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """`forward` at a shared int time on the CPU path (checked plain tensors, many rows).
+
+        `_corrected` cut to what this case needs: the stage looked up once per (t, rows), one
+        `np.errstate` around the products and the autograd node, and the finiteness check on
+        the output (`_check_output`: one dot product instead of one per input).
+        """
+        self._check_buffers()
+        key = (t, rows)
+        group = self._shared.get(key, _UNKNOWN)
+        if group is _UNKNOWN:
+            if len(self._shared) >= _BIAS_CACHE:
+                self._shared.clear()
+            stages = self._stages_at(t, rows)
+            group = self._shared[key] = None if stages is None else stages.groups[0]
+        views = (_array(a), _array(x), None)
+        check = (("a", a), ("x", x)) if self.check_finite else None
+        with np.errstate(over="ignore", invalid="ignore"):
+            if group is None or group.arrays is None:
+                if check is not None:
+                    self._check_finite(*check, views=views)
+                # The plan passes actions unchanged here, bit for bit.
+                return a.clone() if group is None else _correct(group, a, x, None)
+            if torch.is_grad_enabled() and (a.requires_grad or x.requires_grad):
+                return _NumpyShared.apply(group, a, x, None, views, check)
+            out = _numpy_correct(group.arrays, *views)
+            if check is not None:
+                _check_output(out, check)
+            return torch.from_numpy(out)
+
     def offset(self, t: int | torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """The state part of the correction, `K_t x + k_t`, shape (N, nu)."""
         x = self._tensor("x", x, self.nx, None)
@@ -745,7 +809,15 @@ class ADRLayer(nn.Module):
                 `check_finite`).
         """
         a = self._tensor("a", a, self.nu, None)
-        x = self._tensor("x", x, self.nx, len(a))
+        rows = a.shape[0]  # (`len` of a tensor is a Python method, slower)
+        x = self._tensor("x", x, self.nx, rows)
+        if (
+            type(t) is int
+            and rows >= _NUMPY_ROWS
+            and self._arrays is not None
+            and _numpy_ready(a, x)
+        ):
+            return self._forward_numpy(t, rows, x, a)
         out = self._corrected(t, a, x, None, (("a", a), ("x", x)))
         # None: the plan passes actions unchanged here, bit for bit.
         return a.clone() if out is None else out

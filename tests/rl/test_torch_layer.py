@@ -309,6 +309,30 @@ def test_bad_inputs_are_typed_errors_naming_the_argument(call, error, message):
         call(layer, x, a)
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+@pytest.mark.parametrize("grad", [False, True])
+def test_a_non_finite_entry_that_the_maps_ignore_is_still_refused(bad, grad):
+    # The CPU path checks the output, not the inputs: a NaN or inf must reach it even where
+    # the stage's maps give the entry zero weight (a zero row of M_t^T or K_t^T).
+    problem = keep_straight_problem()
+    plan = ADRPlan(problem.dynamics, problem.constraints)
+    layer = ADRLayer(plan)
+    j = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    with torch.no_grad():
+        layer.MT[j, 1] = 0.0
+        layer.KT[j, 2] = 0.0
+    x = torch.zeros(600, 4, dtype=torch.float64)
+    a = torch.ones(600, 5, dtype=torch.float64, requires_grad=grad)
+    with pytest.raises(DimensionError, match="x: expected finite entries"):
+        layer(layer.t0 + j, x.index_fill(1, torch.tensor([2]), bad), a)
+    with pytest.raises(DimensionError, match="a: expected finite entries"):
+        layer(layer.t0 + j, x, a.detach().index_fill(1, torch.tensor([1]), bad))
+    with pytest.raises(DimensionError, match="a: expected finite entries"):
+        bad_a = a.detach().index_fill(0, torch.tensor([599]), bad).requires_grad_(grad)
+        layer(layer.t0 + j, x, bad_a)
+    assert torch.isfinite(layer(layer.t0 + j, x, a)).all()
+
+
 @pytest.mark.parametrize("size", [1e200, 1e308])
 def test_huge_finite_entries_pass_the_finiteness_check(size):
     # The finiteness sums (or squares) of such inputs overflow; the precise check lets them pass.
