@@ -58,6 +58,8 @@ from adrctl.solvers.safety import Correction, SafetyLayer
 
 _REQUIRED = ("dynamics", "constraints", "state", "t")
 _F64 = np.dtype(np.float64)
+#: Options of the nonlinear layer that `ADRSafetyWrapper(nonlinear_options=...)` passes on.
+_NONLINEAR_KEYS = frozenset({"iterations", "step_tol", "trust", "compile"})
 _PROJECTOR_KEYS = frozenset({"fallback", "tol", "metric", "solver_options"})
 
 #: Deprecated `qp_status` values per `safety_status` (the QP's outcome, as in 0.1).
@@ -199,6 +201,10 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             as one mapping.
         warn_on_miss: warn (once per episode) when the constraints will be missed; training
             loops that log `safety_status` may turn it off.
+        nonlinear_options: for an environment with a nonlinear model only, options of the
+            `NonlinearSafetyLayer` the wrapper builds: `iterations`, `step_tol`, `trust`,
+            `compile` (e.g. `{"compile": True}`: its CasADi functions compiled to C once and
+            cached, `adrctl.models.codegen`).
 
     Raises:
         WrapperOrderError: an action wrapper below this one.
@@ -222,6 +228,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         solver_options: Mapping[str, Mapping[str, Any]] | None = None,
         projector_options: Mapping[str, Any] | None = None,
         warn_on_miss: bool = True,
+        nonlinear_options: Mapping[str, Any] | None = None,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self,
@@ -236,6 +243,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             solver_options=solver_options,
             projector_options=projector_options,
             warn_on_miss=warn_on_miss,
+            nonlinear_options=nonlinear_options,
         )
         gym.Wrapper.__init__(self, env)
         check_no_action_wrapper_below(env)
@@ -286,13 +294,27 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         self._version: Any = None
         self._planned: tuple[Any, Any, int] | None = None  # (constraints, dynamics, t) planned
         self._warned = False
+        if nonlinear_options is not None:
+            if not isinstance(nonlinear_options, Mapping):
+                raise ConfigError(
+                    f"nonlinear_options: expected a mapping, got {type(nonlinear_options).__name__}"
+                )
+            unknown = sorted(set(nonlinear_options) - _NONLINEAR_KEYS)
+            if unknown:
+                raise ConfigError(
+                    f"nonlinear_options: expected keys among {sorted(_NONLINEAR_KEYS)}, "
+                    f"got {unknown}"
+                )
+            if model_data is None:
+                raise ConfigError(
+                    "nonlinear_options: given, but the environment's model is linear "
+                    "(no `model` and `schedule` on env.unwrapped)"
+                )
         if model_data is not None:
-            nonlinear_options = {**self._options}
+            layer_options = {**self._options, **(nonlinear_options or {})}
             if spread is None:
-                nonlinear_options.pop("spread")
-            self.nonlinear = SafetyLayer.from_model(
-                *model_data, self.action_set, **nonlinear_options
-            )
+                layer_options.pop("spread")
+            self.nonlinear = SafetyLayer.from_model(*model_data, self.action_set, **layer_options)
             return
         # Every option is checked now, by the layer itself, on the model without constraints.
         dynamics = base.dynamics  # type: ignore[attr-defined]

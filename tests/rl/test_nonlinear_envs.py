@@ -11,9 +11,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import adrctl.rl
-from adrctl.errors import DimensionError
-from adrctl.models import hover_thrust
+from adrctl.errors import ConfigError, DimensionError
+from adrctl.models import cartpole, cartpole_upright, hover_thrust
 from adrctl.rl import ADRSafetyWrapper
+from adrctl.rl.envs.nonlinear import CartPoleUprightEnv, NonlinearTaskEnv
 from adrctl.rl.envs.particle_world import ResetNeededError
 from adrctl.solvers.nonlinear import NonlinearSafetyLayer
 
@@ -122,3 +123,39 @@ def test_from_model_is_the_nonlinear_layer_and_the_wrapper_spreads_by_default():
     wrapped = ADRSafetyWrapper(gym.make("adrctl/PlanarQuadrotor-v0"))
     assert wrapped.nonlinear.spread == DEFAULT_SPREAD > 0
     assert ADRSafetyWrapper(gym.make("adrctl/PlanarQuadrotor-v0"), spread=0.0).nonlinear.spread == 0
+
+
+class _ShortCartPole(CartPoleUprightEnv):
+    """The cart-pole task over 6 steps (its functions compile in seconds)."""
+
+    def __init__(self) -> None:
+        model = cartpole()
+        NonlinearTaskEnv.__init__(self, model, cartpole_upright(model, horizon=6), -10.0, 10.0)
+
+
+def test_wrapper_passes_nonlinear_options_to_the_layer_it_builds(tmp_path, monkeypatch):
+    monkeypatch.setenv("ADRCTL_CACHE", str(tmp_path))
+    env = ADRSafetyWrapper(
+        _ShortCartPole(), bounded=False, nonlinear_options={"compile": True, "iterations": 30}
+    )
+    layer = env.nonlinear
+    assert isinstance(layer, NonlinearSafetyLayer) and layer.compiled
+    assert layer.iterations == 30
+    assert len(list((tmp_path / "casadi").glob("*.so"))) == 1
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    for _ in range(6):
+        _, _, _, _, info = env.step(rng.uniform(-1.0, 1.0, 1).astype(np.float32))
+        assert info["safety_status"] in ("exact", "pass")
+    assert np.abs(env.unwrapped.state[:2]).max() <= 1e-9  # upright, cart at 0, on the model
+
+
+def test_bad_nonlinear_options_raise_config_errors():
+    with pytest.raises(ConfigError, match="nonlinear_options: expected keys among"):
+        ADRSafetyWrapper(_ShortCartPole(), nonlinear_options={"spred": 1.0})
+    with pytest.raises(ConfigError, match="nonlinear_options: expected a mapping"):
+        ADRSafetyWrapper(_ShortCartPole(), nonlinear_options=[("compile", True)])  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="compile: expected True or False"):
+        ADRSafetyWrapper(_ShortCartPole(), nonlinear_options={"compile": "yes"})
+    with pytest.raises(ConfigError, match="the environment's model is linear"):
+        ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"), nonlinear_options={"compile": True})
