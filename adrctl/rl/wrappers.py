@@ -96,6 +96,15 @@ class SafetySettings:
     layer_options: Mapping[str, Any]
 
 
+def _check_keys(name: str, value: Any, keys: frozenset[str]) -> None:
+    """Refuse an options argument that is not a mapping with keys among `keys` (`ConfigError`)."""
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{name}: expected a mapping, got {type(value).__name__}")
+    unknown = sorted(set(value) - keys)
+    if unknown:
+        raise ConfigError(f"{name}: expected keys among {sorted(keys)}, got {unknown}")
+
+
 def safety_settings(
     space: gym.spaces.Box,
     *,
@@ -273,16 +282,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         self.action_set: Box | None = settings.action_set
         options: dict[str, Any] = dict(settings.layer_options)
         if projector_options is not None:
-            if not isinstance(projector_options, Mapping):
-                raise ConfigError(
-                    f"projector_options: expected a mapping, got {type(projector_options).__name__}"
-                )
-            unknown = sorted(set(projector_options) - _PROJECTOR_KEYS)
-            if unknown:
-                raise ConfigError(
-                    f"projector_options: expected keys among {sorted(_PROJECTOR_KEYS)}, "
-                    f"got {unknown}"
-                )
+            _check_keys("projector_options", projector_options, _PROJECTOR_KEYS)
             if not self.bounded:
                 raise ConfigError("projector_options: given, but the wrapper is not bounded")
             options.update(projector_options)
@@ -295,16 +295,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         self._planned: tuple[Any, Any, int] | None = None  # (constraints, dynamics, t) planned
         self._warned = False
         if nonlinear_options is not None:
-            if not isinstance(nonlinear_options, Mapping):
-                raise ConfigError(
-                    f"nonlinear_options: expected a mapping, got {type(nonlinear_options).__name__}"
-                )
-            unknown = sorted(set(nonlinear_options) - _NONLINEAR_KEYS)
-            if unknown:
-                raise ConfigError(
-                    f"nonlinear_options: expected keys among {sorted(_NONLINEAR_KEYS)}, "
-                    f"got {unknown}"
-                )
+            _check_keys("nonlinear_options", nonlinear_options, _NONLINEAR_KEYS)
             if model_data is None:
                 raise ConfigError(
                     "nonlinear_options: given, but the environment's model is linear "
