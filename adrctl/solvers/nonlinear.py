@@ -556,9 +556,14 @@ class NonlinearSafetyLayer:
         if live is not None:
             c_dead = np.delete(evaluation.c_all, live)
             dead = float(c_dead @ c_dead)
+
+        def total(r: FloatArray) -> float:
+            # ||c|| over every row: the rows the steps work on, and the constant rest.
+            return math.sqrt(float(r @ r) + dead)
+
         if not np.any(J):  # no remaining constraint depends on the actions
             self.reset()
-            res = math.sqrt(float(c @ c) + dead)
+            res = total(c)
             status = "pass" if res <= self.tol else "infeasible"
             return _passed(a, status, res, n)
         newton = self._evaluator(k, kind="newton")
@@ -570,11 +575,10 @@ class NonlinearSafetyLayer:
         attempts: tuple[tuple[str, str], ...] = ()
         it, restoring, first, rho = 0, False, 0.0, 0.0
         positive = self.spread > 0.0  # every weight positive
-        to_go = res = math.sqrt(float(c @ c) + dead)
+        to_go = res = total(c)
         norm_U = _norm(U)
-        parts: tuple[Any, float, float] | None = (
-            None  # (point, objective, ||r||_1) of the last merit
-        )
+        # (point, objective, ||r||_1) of the last point the merit function was evaluated at
+        parts: tuple[Any, float, float] | None = None
 
         def merit(V: FloatArray, r: FloatArray, least_squares: bool) -> float:
             # Level 1 (constraints out of reach): the squared residual; restoration: the
@@ -604,7 +608,7 @@ class NonlinearSafetyLayer:
                 trial_eval = _Evaluation.of(
                     out[0].ravel().copy(), evaluation.J_all, out[1][:, 1].copy(), None, live
                 )
-                res_new = math.sqrt(float(trial_eval.c @ trial_eval.c) + dead)
+                res_new = total(trial_eval.c)
                 if math.isfinite(res_new) and res_new <= 0.5 * res:
                     U, c, res = V, trial_eval.c, res_new
                     self._last = evaluation = trial_eval
@@ -672,7 +676,7 @@ class NonlinearSafetyLayer:
             full_fun = newton if use_curvature else fun
             full_lam = lam if use_curvature else None
             for trial in range(_BACKTRACKS + 1):
-                V = U + step.dU if trial == 0 else U + alpha * step.dU
+                V = U + alpha * step.dU
                 if trial == 0 or values is None:
                     evaluation = _evaluate(full_fun, x, V, full_lam, live)
                     r = evaluation.c
@@ -691,7 +695,7 @@ class NonlinearSafetyLayer:
             U, c, J, curvature = V, evaluation.c, evaluation.J, evaluation.curvature
             self._last = evaluation
             size *= alpha
-            res, norm_U = math.sqrt(float(c @ c) + dead), _norm(U)
+            res, norm_U = total(c), _norm(U)
             small = size <= self.step_tol * (1.0 + norm_U) or (near and alpha == 1.0)
             if res <= self.tol and (small or restoring):
                 status = "exact"
@@ -704,7 +708,7 @@ class NonlinearSafetyLayer:
             if values is not None and small and alpha == 1.0 and positive:
                 # Optimal to step_tol: the chord steps only remove the residual left.
                 chord = _chord(J, weights, self.rtol)
-        res = math.sqrt(float(c @ c) + dead)
+        res = total(c)
         if status == "not converged" and res <= self.tol:
             status = "exact"
         if outside and status != "failed":
