@@ -133,6 +133,10 @@ def test_figures_record_agreement_of_the_compared_methods(tiny_json):
         assert row["worst_equality_residual"] < 1e-8, backend
         assert row["worst_box_violation"] < 1e-8, backend
     assert fig["bounded"]["backends"]["daqp"]["success_rate"] == 1.0
+    for row in fig["torch_layer"].values():  # the layer and the bench's bare floor: ADR's map
+        for size in row["sizes"].values():
+            assert size["agreement"] < 1e-12
+            assert size["bare_agreement"] < 1e-12
 
 
 def test_run_benchmarks_refuses_unknown_sizes_figures_and_threads():

@@ -11,13 +11,22 @@ Compared side by side at each N (torch on the bench's thread count, float64):
   `Y = [A X 1]` (N, nu + nx + 1) prepared in advance: the same multiply-adds as the layer's
   forward, without its checks and its split into two products;
 - `numpy_gemm`: the same two products (`y @ wt`, then `g @ wt.T`) in numpy on the same data,
-  without autograd: the floor of the layer's CPU path.
+  without autograd: the floor of the layer's CPU path;
+- `autograd_floor`: `torch.autograd.grad(A * 1.0, A, G)`, a differentiable torch operation
+  with next to no arithmetic: autograd's fixed cost per forward + backward (graph, engine);
+- `bare_function`: a custom `torch.autograd.Function` that computes the layer's products in
+  numpy (`a M^T + x K^T + k` forward, `g M` backward) with no checks, no stage lookup and no
+  caches: the least a layer built on torch autograd and numpy's products costs here.
 
 The torch GEMM is no floor on the CPU: for a tall float64 matrix times a 10 x 5 or 5 x 5 one
 torch's product (MKL) is several times slower than numpy's (OpenBLAS), so the layer, which
 computes through numpy on zero-copy views of the tensors on the CPU, can beat it; what stays
 above the numpy floor is autograd's fixed cost per call (the graph, the engine), the input
 checks and the split into two products plus an addition.
+
+When `bare_function` alone misses the target, no autograd layer with these products can meet
+it on the machine: the bound is then autograd's fixed cost plus numpy's products, not the
+layer's own work (its checks and caches are `layer` over `bare_function`).
 
 Reported as actions per second (N / time of forward + backward). The target (>= 50 M actions/s
 at 4,096 rows) is checked on the paper's keep-straight task (nu = 5, nx = 4); on the random
@@ -77,6 +86,7 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
         rng = np.random.default_rng(0)
         generator = torch.Generator().manual_seed(0)
         rows: dict[str, Any] = {}
+        bare = _bare_function(amap)
         for n in config.sizes:
             X = torch.from_numpy(rng.standard_normal((n, plan.nx)))
             A = torch.from_numpy(rng.standard_normal((n, plan.nu))).requires_grad_(True)
@@ -86,16 +96,20 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
             env = {"torch": torch, "layer": layer, "t": t, "ts": ts, "X": X, "A": A, "G": G}
             env.update({"Y": Y, "WT": WT, "np": np, "y": Y.detach().numpy(), "g": G.numpy()})
             env.update({"wt": WT.numpy(), "w": np.ascontiguousarray(WT.numpy().T)})
+            env.update({"bare": bare, "bias": np.tile(amap.k, (n, 1))})
             methods = {
                 "layer": Method("torch.autograd.grad(layer(t, X, A), A, G)", env),
                 "layer_rows": Method("torch.autograd.grad(layer(ts, X, A), A, G)", env),
                 "gemm": Method("torch.autograd.grad(Y @ WT, Y, G)", env),
                 "numpy_gemm": Method("np.matmul(y, wt), np.matmul(g, w)", env),
+                "autograd_floor": Method("torch.autograd.grad(A * 1.0, A, G)", env),
+                "bare_function": Method("torch.autograd.grad(bare(A, X, bias), A, G)", env),
             }
             tm = compare(methods, rounds=config.rounds, batch_seconds=config.batch_seconds)
             m = min(n, 64)
             with torch.no_grad():
                 got = layer(t, X[:m], A[:m]).numpy()
+                got_bare = bare(A[:m], X[:m], np.tile(amap.k, (m, 1))).numpy()
                 got_rows = layer(ts[:m], X[:m], A[:m]).numpy()
             Xn, An = X[:m].numpy(), A.detach()[:m].numpy()
             ref = plan.correct_batch(t, Xn, An)
@@ -112,10 +126,13 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
                     "layer_over_gemm": tm.ratio("layer", "gemm"),
                     "layer_rows_over_gemm": tm.ratio("layer_rows", "gemm"),
                     "layer_over_numpy_gemm": tm.ratio("layer", "numpy_gemm"),
+                    "layer_over_bare_function": tm.ratio("layer", "bare_function"),
+                    "autograd_floor_over_layer": tm.ratio("autograd_floor", "layer"),
                 },
                 "agreement": float(
                     max(np.max(np.abs(got - ref)), np.max(np.abs(got_rows - ref_rows)))
                 ),
+                "bare_agreement": float(np.max(np.abs(got_bare - ref))),
             }
         out[problem.name] = {
             "description": problem.description,
@@ -127,6 +144,34 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
             "sizes": rows,
         }
     return out
+
+
+def _bare_function(amap: Any) -> Any:
+    """`apply` of a custom autograd function with the layer's numpy products and nothing else.
+
+    `bare(A, X, bias)`: forward `a M^T + x K^T + bias` on numpy views, backward `g M`; no
+    checks, no stage lookup (the bench's floor of a layer on autograd and numpy, not product
+    code).
+    """
+    import torch
+
+    MT = np.ascontiguousarray(amap.M.T)
+    KT = np.ascontiguousarray(amap.K.T)
+    M = np.ascontiguousarray(amap.M)
+
+    class Bare(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx: Any, a: Any, x: Any, bias: np.ndarray) -> Any:
+            out = np.matmul(x.numpy(), KT)
+            out += bias
+            out += np.matmul(a.detach().numpy(), MT)
+            return torch.from_numpy(out)
+
+        @staticmethod
+        def backward(ctx: Any, g: Any) -> Any:
+            return torch.from_numpy(np.matmul(g.numpy(), M)), None, None
+
+    return Bare.apply
 
 
 def run(config: TorchLayerConfig) -> FigureResult:
@@ -142,8 +187,9 @@ def run(config: TorchLayerConfig) -> FigureResult:
             ratios.update({f"{name}.N{size}.{key}": v for key, v in row["ratios"].items()})
             rows.append(
                 (name, size, aps["layer"], aps["layer_rows"], aps["gemm"], aps["numpy_gemm"],
+                 aps["autograd_floor"], aps["bare_function"],
                  row["ratios"]["layer_over_gemm"], row["ratios"]["layer_rows_over_gemm"],
-                 row["ratios"]["layer_over_numpy_gemm"], row["agreement"])
+                 row["ratios"]["layer_over_bare_function"], row["agreement"])
             )  # fmt: skip
         top = r["sizes"][n]
         summary.append(
@@ -166,11 +212,15 @@ def run(config: TorchLayerConfig) -> FigureResult:
         ">=",
         f"{top['ratios']['layer_over_gemm']:.2f}x the bare torch GEMM's time, "
         f"{top['ratios']['layer_over_numpy_gemm']:.2f}x numpy's; with a time per row "
-        f"{top['actions_per_s']['layer_rows'] / 1e6:.3g} M actions/s",
+        f"{top['actions_per_s']['layer_rows'] / 1e6:.3g} M actions/s; a bare autograd "
+        f"function with the same numpy products {top['actions_per_s']['bare_function'] / 1e6:.3g}"
+        f" M actions/s, autograd's fixed cost alone {top['median_us']['autograd_floor']:.3g} µs "
+        f"({top['actions_per_s']['autograd_floor'] / 1e6:.3g} M)",
     )
     table = Table(
         ("problem", "N", "layer", "layer, t per row", "torch GEMM", "numpy GEMM",
-         "layer / GEMM", "rows / GEMM", "layer / numpy", "max diff"),
+         "autograd floor", "bare function", "layer / GEMM", "rows / GEMM", "layer / bare",
+         "max diff"),
         tuple(rows),
         caption="Forward + backward, actions/s (float64, gradient in the actions):",
     )  # fmt: skip

@@ -76,7 +76,7 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         solver: str = "daqp",
         on_failure: Literal["raise", "unbounded"] = "raise",
         bounded: bool | None = None,
-        rtol: float = 1e-10,
+        rtol: float | None = None,
         tol: float = 1e-9,
         fallback: Sequence[str] | None = None,
         solver_options: Mapping[str, Mapping[str, Any]] | None = None,

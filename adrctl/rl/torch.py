@@ -448,7 +448,8 @@ class ADRLayer(nn.Module):
         check_finite: refuse non-finite `x` or `a` with a `DimensionError` (one sum per input;
             on the CPU path with a shared time one dot product of the output, which carries
             any NaN or infinity of the inputs; on a GPU it synchronises). Off, a NaN passes
-            through as NaN.
+            through as NaN. Under `torch.func` transforms (`vmap`, `jacrev`, ...) the check is
+            skipped, since a transform cannot branch on values; a NaN then propagates.
 
     Raises:
         ModelError: `plan_or_layer` is neither a plan nor holds one.
@@ -608,8 +609,8 @@ class ADRLayer(nn.Module):
         squares overflow from entries of 1e154 (float64), which the precise check then lets
         pass (`_corrected` calls it with numpy's warnings off).
         """
-        if not self.check_finite:
-            return
+        if not self.check_finite or torch._C._are_functorch_transforms_active():
+            return  # under `torch.func` transforms no value can be branched on (see `forward`)
         total = 0.0
         if views is not None:
             for array in views:

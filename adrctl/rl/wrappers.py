@@ -113,7 +113,7 @@ def safety_settings(
     solver: str,
     on_failure: Literal["raise", "unbounded"],
     bounded: bool | None,
-    rtol: float,
+    rtol: float | None,
     tol: float,
     fallback: Sequence[str] | None,
     solver_options: Mapping[str, Mapping[str, Any]] | None,
@@ -144,10 +144,11 @@ def safety_settings(
         "lookahead": lookahead,
         "spread": 0.0 if spread is None else spread,
         "solver": solver,
-        "rtol": rtol,
         "tol": tol,
         "fallback": fallback,
     }
+    if rtol is not None:  # None: each layer's own default (ADR plans 1e-12, nonlinear 1e-10)
+        options["rtol"] = rtol
     if solver_options is not None:
         options["solver_options"] = solver_options
     return SafetySettings(
@@ -202,7 +203,8 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             `SolverError`, or "unbounded": execute ADR's unbounded action (outside the bounds)
             with status "failed".
         bounded: keep actions in the action space's bounds; default: when it has a finite bound.
-        rtol: rank tolerance of the ADR plan.
+        rtol: rank tolerance of the layer's plan; None (default): the layer's own (1e-12 for
+            the linear ADR plan, 1e-10 for the nonlinear layer).
         tol: feasibility tolerance of the layer (`SafetyLayer`).
         fallback: backends tried after `solver` (None: the installed defaults; (): none).
         solver_options: per-backend settings merged over the defaults.
@@ -231,7 +233,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         solver: str = "daqp",
         on_failure: Literal["raise", "unbounded"] = "raise",
         bounded: bool | None = None,
-        rtol: float = 1e-10,
+        rtol: float | None = None,
         tol: float = 1e-9,
         fallback: Sequence[str] | None = None,
         solver_options: Mapping[str, Mapping[str, Any]] | None = None,

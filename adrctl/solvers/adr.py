@@ -20,9 +20,13 @@ the size of the rows `H_{t+1}` was computed from, so it bounds their round-off).
 These terms are the absolute floor: an `Na` that is zero in exact arithmetic
 but made of round-off (say `H_{t+1} Fa = 1e-17` because the action cannot
 reach the constrained state in one step) gets rank 0 instead of a huge,
-meaningless `y`, and an all-zero `Na` has rank 0. The default `rtol = 1e-10`
-sits well above accumulated round-off (about 1e-15 relative) and well below
-the coupling of any reasonably scaled constraint.
+meaningless `y`, and an all-zero `Na` has rank 0. The default `rtol = 1e-12`
+sits well above accumulated round-off (about 1e-15 relative; the round-off that a
+stage's own conditioning adds is tracked apart, `eps * cond(Na P)`, for the next
+stage) and below the coupling of any reasonably scaled constraint. (It was 1e-10
+before 0.2: a direction of `Na` at 6e-11 of the largest, real and not round-off,
+then counted as free and let a policy action of size 1e3 leave a residual above
+1e-9 of the later rows' size; the 10,000 cases of the fuzz suite pass with either.)
 
 Equilibration. A rule relative to the largest row would treat a row 1e-12 times
 smaller as zero, so the stage and terminal rows are first equilibrated
@@ -184,7 +188,7 @@ class ADRPlan:
         dynamics: LinearDynamics | Sequence[LinearDynamics],
         constraints: LinearConstraints,
         *,
-        rtol: float = 1e-10,
+        rtol: float = 1e-12,
         t0: int = 0,
     ) -> None:
         if not isinstance(constraints, LinearConstraints):

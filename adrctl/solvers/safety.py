@@ -102,7 +102,7 @@ class SafetyLayer:
         lookahead: bool = True,
         spread: float = 0.0,
         solver: str = "daqp",
-        rtol: float = 1e-10,
+        rtol: float = 1e-12,
         t0: int = 0,
         fallback: Sequence[str] | None = None,
         tol: float = 1e-9,

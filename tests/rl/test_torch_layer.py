@@ -237,6 +237,24 @@ def test_the_gradient_in_the_action_is_the_projection_onto_the_free_directions(p
     np.testing.assert_allclose(a.grad.numpy() @ plan.P[t], 0.0, atol=1e-12)
 
 
+def test_torch_func_vmap_and_jacrev_give_the_rows_and_the_map_m(plan):
+    """Under `torch.func` transforms (no value can be branched on) the layer still corrects:
+    vmap over single rows equals the batch, and the per-row Jacobian in `a` is `M_t`."""
+    X, A = _batch(plan, 5, seed=8)
+    layer = ADRLayer(plan)
+    t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+
+    def one(xi, ai):
+        return layer(t, xi[None], ai[None])[0]
+
+    rows = torch.func.vmap(one)(x, a)
+    np.testing.assert_allclose(rows.numpy(), _reference(plan, [t] * 5, X, A), atol=1e-12)
+    jac = torch.func.vmap(torch.func.jacrev(one, argnums=1))(x, a)
+    M = plan.affine_map(t).M
+    np.testing.assert_allclose(jac.numpy(), np.broadcast_to(M, (5, *M.shape)), atol=1e-14)
+
+
 def test_correct_with_offset_is_forward_with_the_state_part_given(plan, per_row):
     X, A = _batch(plan, 8, seed=7)
     layer = ADRLayer(plan)

@@ -99,6 +99,36 @@ def test_corrected_rollouts_from_a_feasible_start_meet_every_constraint(data, li
     assert max(H.shape[0] for H in plan.H) <= problem.nx + 1
 
 
+def test_a_weak_but_real_direction_of_na_is_corrected_with_the_default_rtol(problem_tools):
+    """Found by a non-derandomised run of the test above: redundant rows, nx = 8, nu = 3,
+    T = 35, policy actions of size 1e3. Stage 1's `Na` has a direction at 6e-11 of its largest
+    singular value; the 0.1 default `rtol = 1e-10` counted it as free, and the policy's
+    component along it left a residual of 4.9e-9 of the later rows' size. The default 1e-12
+    keeps it and meets every row to round-off."""
+    tools = problem_tools
+    rng = np.random.default_rng(4264723)  # the builder of `linear_problems`, step by step
+    d = tools.random_dynamics(rng, 8, 3, affine=True, fa_rank=None, norm=None, orthogonal=False)
+    x0 = rng.standard_normal(8)
+    us = rng.standard_normal((35, 3))
+    xs = tools.rollout_open_loop([d] * 35, x0, us)
+    lc = tools.constraints_along(
+        rng, xs, us, kind="any", density=1.0, redundant=True, ga_rank_deficient=False,
+        terminal=False, contradictory=False,
+    )  # fmt: skip
+    actions = 1000.0 * np.random.default_rng(0).standard_normal((35, 3))
+    plan, old = ADRPlan(d, lc), ADRPlan(d, lc, rtol=1e-10)
+    s = np.linalg.svd(plan.Na[1], compute_uv=False)
+    assert 1e-12 < s[-1] / s[0] < 1e-10  # the direction between the two rules
+    assert (plan.rank[1], old.rank[1]) == (3, 2)
+    for p, bound in ((plan, 1e-12), (old, None)):
+        xs_c, us_c = corrected_rollout(p, [d] * 35, x0, actions)
+        worst = relative_violations(lc, [d] * 35, xs_c, us_c).max()
+        if bound is None:
+            assert worst > 1e-9  # what the old rule left
+        else:
+            assert worst <= bound
+
+
 def test_rollout_method_matches_the_manual_loop_and_reports_the_correction(problem_tools):
     rng = np.random.default_rng(7)
     d = problem_tools.random_dynamics(rng, 4, 2)
