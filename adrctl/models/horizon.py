@@ -17,7 +17,8 @@ horizon, so the per-step cost of a Gauss-Newton iteration is one CasADi call how
 horizon. The functions are built once per start stage, on first use, and cached; nothing is
 built on the hot path afterwards. Their outputs are dense, so that `Evaluator` can evaluate them
 through CasADi's buffer interface into preallocated numpy arrays (about 10 us a call, against
-35-80 us for a call with numpy arguments). Common subexpressions are eliminated (`cse`), and
+35-80 us for a call with numpy arguments). Common subexpressions are eliminated (`cse`) in the
+functions of up to `CSE_MAX_INSTRUCTIONS` instructions (its build cost grows with the size), and
 `compile()` turns every stage's functions into C through `adrctl.models.codegen` (the same
 numbers, about ten times faster evaluations of the Newton functions, a one-time build).
 
@@ -42,9 +43,21 @@ from adrctl.models.codegen import compile_functions
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.symbolic import SymbolicModel, function_name
 
-#: Options of the built functions: common subexpressions eliminated (about 13 % fewer
-#: instructions on the quadrotor's Newton functions, the same values).
-_OPTIONS = {"cse": True}
+#: Functions up to this many instructions are rebuilt with common subexpressions eliminated
+#: (CasADi's `cse` option: about 15 % fewer instructions, the same values). CSE costs about
+#: 10-20 µs per instruction to build, ten times the plain build, so larger functions are kept
+#: as built: the cart-pole's (T = 50) Newton function of stage 0 has 657,000 instructions and
+#: took 10.7 s with CSE against 1.0 s without, its first episode about 10 minutes in all. Every
+#: function of the quadrotor task (at most 24,190) is below the limit.
+CSE_MAX_INSTRUCTIONS = 50_000
+
+
+def _function(name: str, inputs: list[Any], outputs: list[Any], names: tuple[Any, Any]) -> Any:
+    """`casadi.Function(name, inputs, outputs, *names)`, with CSE if it is small enough."""
+    fun = cs.Function(name, inputs, outputs, *names)
+    if fun.n_instructions() <= CSE_MAX_INSTRUCTIONS:
+        fun = cs.Function(name, inputs, outputs, *names, {"cse": True})
+    return fun
 
 
 class HorizonFunctions:
@@ -112,13 +125,11 @@ class HorizonFunctions:
         if fun is None:
             x, U = cs.SX.sym("x", self.model.nx), cs.SX.sym("U", self.model.nu * (self.horizon - k))
             c, _, X = self.residual(k)(x, U)
-            fun = self._values[k] = cs.Function(
+            fun = self._values[k] = _function(
                 function_name(self.model.name, f"values_{k}"),
                 [x, U],
                 [c, X],
-                ["x", "U"],
-                ["c", "X"],
-                _OPTIONS,
+                (["x", "U"], ["c", "X"]),
             )
         return fun
 
@@ -131,13 +142,11 @@ class HorizonFunctions:
             lam = cs.SX.sym("lam", self.remaining_rows(k))
             c, J, X = res(x, U)
             L = cs.hessian(cs.dot(lam, c), U)[0]
-            fun = self._newton[k] = cs.Function(
+            fun = self._newton[k] = _function(
                 function_name(self.model.name, f"newton_{k}"),
                 [x, U, lam],
                 [c, J, X, cs.densify(L)],
-                ["x", "U", "lam"],
-                ["c", "J", "X", "L"],
-                _OPTIONS,
+                (["x", "U", "lam"], ["c", "J", "X", "L"]),
             )
         return fun
 
@@ -157,13 +166,11 @@ class HorizonFunctions:
         J = cs.jacobian(c, U)
         live = np.unique(np.asarray(J.sparsity().row(), dtype=np.int64))
         self._live[k] = None if live.size == c.numel() else live
-        return cs.Function(
+        return _function(
             function_name(m.name, f"horizon_{k}"),
             [x, U],
             [cs.densify(c), cs.densify(J), cs.densify(cs.horzcat(*states))],
-            ["x", "U"],
-            ["c", "J", "X"],
-            _OPTIONS,
+            (["x", "U"], ["c", "J", "X"]),
         )
 
     def compile(self, **options: Any) -> None:

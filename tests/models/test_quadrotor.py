@@ -112,3 +112,22 @@ def test_horizon_functions_match_rollout_and_finite_differences(k):
 def test_horizon_functions_refuse_a_schedule_of_another_model():
     with pytest.raises(ModelError, match="schedule: built on another model object"):
         HorizonFunctions(planar_quadrotor(), ConstraintSchedule(double_integrator(), 3))
+
+
+def test_small_horizon_functions_get_cse_and_large_ones_keep_their_plain_build(monkeypatch):
+    """CSE (fewer instructions, the same numbers) up to `CSE_MAX_INSTRUCTIONS`; above it the
+    function is kept as built (CSE's build time grows with the size: minutes on the
+    cart-pole's T = 50 Newton functions)."""
+    import adrctl.models.horizon as horizon
+
+    m = planar_quadrotor()
+    s = quadrotor_altitude(m)
+    x = np.array([0.1, 0.9, 0.05, 0.2, -0.1, 0.02])
+    U = hover_thrust() * (1.0 + 0.1 * np.sin(np.arange(2 * s.horizon)))
+    lam = np.cos(np.arange(HorizonFunctions(m, s).remaining_rows(0)))
+    small = HorizonFunctions(m, s).newton(0)
+    monkeypatch.setattr(horizon, "CSE_MAX_INSTRUCTIONS", small.n_instructions() - 1)
+    plain = HorizonFunctions(m, s).newton(0)  # now above the limit: no CSE
+    assert small.n_instructions() < 0.95 * plain.n_instructions()
+    for got, want in zip(small(x, U, lam), plain(x, U, lam), strict=True):
+        np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-12, atol=1e-12)
