@@ -96,7 +96,8 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
             env = {"torch": torch, "layer": layer, "t": t, "ts": ts, "X": X, "A": A, "G": G}
             env.update({"Y": Y, "WT": WT, "np": np, "y": Y.detach().numpy(), "g": G.numpy()})
             env.update({"wt": WT.numpy(), "w": np.ascontiguousarray(WT.numpy().T)})
-            env.update({"bare": bare, "bias": np.tile(amap.k, (n, 1))})
+            bias = np.tile(amap.k, (n, 1))
+            env.update({"bare": bare, "bias": bias})
             methods = {
                 "layer": Method("torch.autograd.grad(layer(t, X, A), A, G)", env),
                 "layer_rows": Method("torch.autograd.grad(layer(ts, X, A), A, G)", env),
@@ -109,7 +110,7 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
             m = min(n, 64)
             with torch.no_grad():
                 got = layer(t, X[:m], A[:m]).numpy()
-                got_bare = bare(A[:m], X[:m], np.tile(amap.k, (m, 1))).numpy()
+                got_bare = bare(A[:m], X[:m], bias[:m]).numpy()
                 got_rows = layer(ts[:m], X[:m], A[:m]).numpy()
             Xn, An = X[:m].numpy(), A.detach()[:m].numpy()
             ref = plan.correct_batch(t, Xn, An)

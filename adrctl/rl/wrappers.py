@@ -122,7 +122,8 @@ def safety_settings(
     """Check a safety wrapper's options against its (1-D Box) action space, the one home.
 
     `spread=None` becomes 0 here (the linear layers' default; the nonlinear layer picks its
-    own). The `SafetyLayer` options themselves are checked when the first layer is built.
+    own); `rtol=None` is left out, so that each layer takes its own default. The
+    `SafetyLayer` options themselves are checked when the first layer is built.
 
     Raises:
         ConfigError: a bad `on_failure`, `bounded` or `warn_on_miss`, or `bounded=True` for

@@ -103,6 +103,8 @@ from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.trajectory import Trajectory
 
 _F64 = np.dtype(np.float64)
+#: Default relative tolerance of the rank decision and the row compression (module doc).
+DEFAULT_RTOL = 1e-12
 _TINY = float(np.finfo(np.float64).tiny)
 _EPS = float(np.finfo(np.float64).eps)
 _TIME_MIN, _TIME_MAX = -sys.maxsize, sys.maxsize
@@ -188,7 +190,7 @@ class ADRPlan:
         dynamics: LinearDynamics | Sequence[LinearDynamics],
         constraints: LinearConstraints,
         *,
-        rtol: float = 1e-12,
+        rtol: float = DEFAULT_RTOL,
         t0: int = 0,
     ) -> None:
         if not isinstance(constraints, LinearConstraints):
@@ -717,4 +719,4 @@ def _check_real(name: str, arr: FloatArray) -> None:
         raise DimensionError(f"{name}: expected a real array, got dtype {arr.dtype}")
 
 
-__all__ = ["ADRPlan", "AffineMap"]
+__all__ = ["DEFAULT_RTOL", "ADRPlan", "AffineMap"]

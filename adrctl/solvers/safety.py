@@ -29,7 +29,7 @@ from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import readonly
 from adrctl.solvers.action_sets import FAR, ActionSet
-from adrctl.solvers.adr import ADRPlan
+from adrctl.solvers.adr import DEFAULT_RTOL, ADRPlan
 from adrctl.solvers.correction import (
     NO_ATTEMPTS,
     STATUSES,
@@ -102,7 +102,7 @@ class SafetyLayer:
         lookahead: bool = True,
         spread: float = 0.0,
         solver: str = "daqp",
-        rtol: float = 1e-12,
+        rtol: float = DEFAULT_RTOL,
         t0: int = 0,
         fallback: Sequence[str] | None = None,
         tol: float = 1e-9,
