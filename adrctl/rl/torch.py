@@ -190,6 +190,13 @@ def _numpy_ready(*values: torch.Tensor | None) -> bool:
     return True
 
 
+def _dense(name: str, value: torch.Tensor) -> torch.Tensor:
+    """`value` as a strided tensor: sparse layouts made dense, nested tensors refused."""
+    if value.is_nested:
+        raise DimensionError(f"{name}: expected a dense (strided) tensor, got a nested tensor")
+    return value if value.layout is torch.strided else value.to_dense()
+
+
 def _refuse_non_finite(*named: tuple[str, torch.Tensor]) -> None:
     """The precise finiteness check (after a non-finite sum): name the first bad input."""
     for name, value in named:
@@ -436,7 +443,9 @@ class ADRLayer(nn.Module):
     computes in float32, whose correction carries a round-off of about 1e-7 times the size of
     the terms `|M_t a| + |K_t x| + |k_t|` (float32's unit round-off 6e-8 times a small multiple of
     nu + nx), so the constraints are then met to about 1e-6 of that size, not to 1e-12. Inputs of
-    another floating dtype are cast to the layer's; the output has the layer's dtype.
+    another floating dtype are cast to the layer's; the output has the layer's dtype. Sparse
+    inputs are made dense (`to_dense`, through which the gradient flows); nested tensors are
+    refused.
 
     Device: the buffers move with `.to(device)`; inputs must be on the layer's device.
 
@@ -557,12 +566,15 @@ class ADRLayer(nn.Module):
     def _tensor(self, name: str, value: Any, width: int, rows: int | None) -> torch.Tensor:
         """`value` as a (rows, width) tensor of the layer's dtype, after the checks.
 
-        Fast then precise: a plain tensor of the layer's dtype, device and shape returns at
-        once; anything else goes through the checks that name what is wrong (or cast it).
-        Finiteness is checked apart, by `_check_finite`.
+        Fast then precise: a plain strided tensor of the layer's dtype, device and shape
+        returns at once; anything else goes through the checks that name what is wrong (or
+        cast it). A sparse tensor is made dense (`to_dense`, differentiable); a nested one is
+        refused. Finiteness is checked apart, by `_check_finite`.
         """
         if (
             type(value) is torch.Tensor
+            and value.layout is torch.strided
+            and not value.is_nested
             and value.dtype is self._dtype
             and value.ndim == 2
             and value.shape[1] == width
@@ -572,6 +584,7 @@ class ADRLayer(nn.Module):
             return value
         if not isinstance(value, torch.Tensor):
             raise DimensionError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
+        value = _dense(name, value)
         if not value.is_floating_point():
             raise DimensionError(f"{name}: expected a floating tensor, got dtype {value.dtype}")
         if value.device != self._device:
@@ -628,6 +641,7 @@ class ADRLayer(nn.Module):
         self._check_buffers()
         T = self.horizon
         if isinstance(t, torch.Tensor):
+            t = _dense("t", t)
             if t.dtype.is_floating_point or t.dtype.is_complex or t.dtype == torch.bool:
                 raise DimensionError(f"t: expected an integer tensor, got dtype {t.dtype}")
             if t.ndim == 0:

@@ -327,6 +327,30 @@ def test_bad_inputs_are_typed_errors_naming_the_argument(call, error, message):
         call(layer, x, a)
 
 
+def test_sparse_inputs_are_made_dense_and_nested_ones_refused(plan, per_row):
+    # A sparse COO tensor is a torch.Tensor with another layout: the rows grouped by stage
+    # once raised torch's NotImplementedError (no strided views of it); it is now made dense.
+    X, A = _batch(plan, 24, seed=9)
+    rng = np.random.default_rng(10)
+    ts = torch.from_numpy(rng.integers(-1, plan.horizon + 1, size=len(X)))
+    t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    layer = ADRLayer(plan)
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+    for when, ref in ((t, _reference(plan, [t] * len(X), X, A)), (ts, _reference(plan, ts, X, A))):
+        for xs, as_ in ((x.to_sparse(), a), (x, a.to_sparse()), (x, a)):
+            out = layer(when, xs, as_)
+            assert out.layout is torch.strided
+            np.testing.assert_allclose(out.numpy(), ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        layer(ts.to_sparse(), x, a).numpy(), _reference(plan, ts, X, A), rtol=0, atol=1e-12
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # nested tensors are a prototype API
+        nested = torch.nested.nested_tensor([a[0], a[1]])
+    with pytest.raises(DimensionError, match=r"a: expected a dense \(strided\) tensor"):
+        layer(t, x[:2], nested)
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 @pytest.mark.parametrize("grad", [False, True])
 def test_a_non_finite_entry_that_the_maps_ignore_is_still_refused(bad, grad):
