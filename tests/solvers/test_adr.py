@@ -704,6 +704,17 @@ def _shifted(lc, rng, scale):
     )
 
 
+def _k_sensitivity(got, fresh, k):
+    """Stage k's 1 / sigma_min (0 without rank), and how far the plans' n1 difference moves k.
+
+    k = -P (Na P)^+ n1: an n1 difference d moves k by up to |d| / sigma_min. n1 is a difference
+    of terms of order one (e.g. 4e-5 from terms near 5), so its round-off is absolute: 2e-15
+    over sigma_min = 2.6e-5 moves k by 5e-11, whatever the size of n1.
+    """
+    gain = 1.0 / fresh.S[k][-1] if fresh.rank[k] else 0.0
+    return gain, gain * float(np.linalg.norm(got.n1[k] - fresh.n1[k]))
+
+
 def assert_plans_equal(got, fresh, tol=1e-12):
     """Same ranks and matrices; offsets h, n1, k and corrections within `tol` relative."""
     assert got.rank == fresh.rank
@@ -719,13 +730,14 @@ def assert_plans_equal(got, fresh, tol=1e-12):
         size = 1.0 + np.linalg.norm(fresh.n1[k]) + np.linalg.norm(fresh.Ns[k])
         np.testing.assert_allclose(got.n1[k], fresh.n1[k], rtol=0, atol=tol * size)
         mine, theirs = got.affine_map(fresh.t0 + k), fresh.affine_map(fresh.t0 + k)
-        # k = -P (Na P)^+ n1: an n1 round-off of tol * |n1| moves k by up to that / sigma_min.
-        gain = 1.0 / fresh.S[k][-1] if fresh.rank[k] else 0.0
+        # An n1 round-off of tol * |n1| moves k by up to that / sigma_min, and so does the
+        # plans' measured n1 difference (`_k_sensitivity`).
+        gain, moved = _k_sensitivity(got, fresh, k)
         size = 1.0 + np.linalg.norm(theirs.k) + np.linalg.norm(theirs.K)
         size += gain * (np.linalg.norm(fresh.n1[k]) + np.linalg.norm(fresh.Ns[k]))
         np.testing.assert_allclose(mine.M, theirs.M, rtol=0, atol=tol * size)
         np.testing.assert_allclose(mine.K, theirs.K, rtol=0, atol=tol * size)
-        np.testing.assert_allclose(mine.k, theirs.k, rtol=0, atol=tol * size)
+        np.testing.assert_allclose(mine.k, theirs.k, rtol=0, atol=tol * size + moved)
 
 
 @SETTINGS
@@ -760,10 +772,12 @@ def test_retarget_equals_a_fresh_plan_of_the_new_offsets(data, scale, linear_pro
             a = rng.standard_normal(problem.nu)
             want = fresh.correct(t0 + k, x, a)
             m = fresh.affine_map(t0 + k)  # the affine terms' sizes, as in assert_plans_equal
-            gain = 1.0 / fresh.S[k][-1] if fresh.rank[k] else 0.0
+            gain, moved = _k_sensitivity(got, fresh, k)
             size = 1.0 + np.abs(want).max() + np.linalg.norm(m.K) * np.linalg.norm(x)
             size += gain * (np.linalg.norm(fresh.n1[k]) + np.linalg.norm(fresh.Ns[k]))
-            np.testing.assert_allclose(got.correct(t0 + k, x, a), want, rtol=0, atol=1e-11 * size)
+            np.testing.assert_allclose(
+                got.correct(t0 + k, x, a), want, rtol=0, atol=1e-11 * size + moved
+            )
         assert abs(got.infeasibility(x) - fresh.infeasibility(x)) <= 1e-11 * (
             1 + fresh.infeasibility(x)
         )
