@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from adrctl.errors import DimensionError, ModelError
+from adrctl.errors import ConfigError, DimensionError, ModelError
 
 _PLAN_ATTRIBUTES = ("affine_map", "horizon", "t0", "nx", "nu", "rank")
 
@@ -461,7 +461,8 @@ class ADRLayer(nn.Module):
             skipped, since a transform cannot branch on values; a NaN then propagates.
 
     Raises:
-        ModelError: `plan_or_layer` is neither a plan nor holds one.
+        ModelError: `plan_or_layer` is neither a plan nor holds one; `dtype` is not floating.
+        ConfigError: `check_finite` is not a bool; `device` is unknown or not available here.
     """
 
     MT: torch.Tensor
@@ -486,6 +487,15 @@ class ADRLayer(nn.Module):
         super().__init__()
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ModelError(f"dtype: expected a floating torch dtype, got {dtype!r}")
+        if not isinstance(check_finite, (bool, np.bool_)):
+            raise ConfigError(f"check_finite: expected True or False, got {check_finite!r}")
+        if device is not None:
+            try:  # an unknown name or a device this torch cannot use (CUDA absent)
+                torch.empty(0, device=device)
+            except (RuntimeError, AssertionError, TypeError, ValueError) as exc:
+                raise ConfigError(
+                    f"device: expected a torch device available here, got {device!r} ({exc})"
+                ) from exc
         plan = _plan_of(plan_or_layer)
         self.t0 = int(plan.t0)
         self.horizon = T = int(plan.horizon)

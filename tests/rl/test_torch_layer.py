@@ -16,7 +16,7 @@ import torch
 
 import adrctl.rl.torch
 from adrctl.bench.problems import keep_straight_problem, random_problem
-from adrctl.errors import DimensionError, ModelError
+from adrctl.errors import ConfigError, DimensionError, ModelError
 from adrctl.rl.torch import ADRLayer
 from adrctl.solvers.adr import ADRPlan
 
@@ -325,6 +325,29 @@ def test_bad_inputs_are_typed_errors_naming_the_argument(call, error, message):
     a = torch.ones(7, 5, dtype=torch.float64)
     with pytest.raises(error, match=message):
         call(layer, x, a)
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"device": "nope"}, "device: expected a torch device available here, got 'nope'"),
+        ({"check_finite": "no"}, "check_finite: expected True or False, got 'no'"),
+        ({"dtype": torch.int64}, "dtype: expected a floating torch dtype"),
+    ],
+)
+def test_bad_options_are_typed_errors_naming_the_option(options, message):
+    problem = keep_straight_problem()
+    plan = ADRPlan(problem.dynamics, problem.constraints)
+    error = ModelError if "dtype" in options else ConfigError
+    with pytest.raises(error, match=message):
+        ADRLayer(plan, **options)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present: the device is available")
+def test_a_cuda_layer_without_cuda_is_a_config_error():
+    problem = keep_straight_problem()
+    with pytest.raises(ConfigError, match="device: expected a torch device available here"):
+        ADRLayer(ADRPlan(problem.dynamics, problem.constraints), device="cuda")
 
 
 def test_sparse_inputs_are_made_dense_and_nested_ones_refused(plan, per_row):
