@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from adrctl.errors import AdrctlError, DimensionError
+from adrctl.errors import AdrctlError, ConfigError, DimensionError
 
 FloatArray = NDArray[np.float64]
 
@@ -156,6 +156,18 @@ def check_number(
     if not ok:
         raise error(f"{name}: expected {expected}, got {value!r}")
     return number
+
+
+def check_flag(name: str, value: Any) -> bool:
+    """Return `value` as a bool after checking it is True or False (numpy's bools too).
+
+    Raises:
+        ConfigError: naming the option and the found value (a string such as "no" is refused
+            rather than taken as true).
+    """
+    if not isinstance(value, (bool, np.bool_)):
+        raise ConfigError(f"{name}: expected True or False, got {value!r}")
+    return bool(value)
 
 
 def check_integer(

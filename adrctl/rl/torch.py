@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from adrctl._validation import check_flag
 from adrctl.errors import ConfigError, DimensionError, ModelError
 
 _PLAN_ATTRIBUTES = ("affine_map", "horizon", "t0", "nx", "nu", "rank")
@@ -487,8 +488,7 @@ class ADRLayer(nn.Module):
         super().__init__()
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ModelError(f"dtype: expected a floating torch dtype, got {dtype!r}")
-        if not isinstance(check_finite, (bool, np.bool_)):
-            raise ConfigError(f"check_finite: expected True or False, got {check_finite!r}")
+        check_flag("check_finite", check_finite)
         if device is not None:
             try:  # an unknown name or a device this torch cannot use (CUDA absent)
                 torch.empty(0, device=device)

@@ -39,7 +39,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array
+from adrctl._validation import FloatArray, check_array, check_flag
 from adrctl.errors import (
     ConfigError,
     ConstraintMissWarning,
@@ -133,8 +133,7 @@ def safety_settings(
         raise ConfigError(f"on_failure: expected 'raise' or 'unbounded', got {on_failure!r}")
     if bounded is not None and not isinstance(bounded, (bool, np.bool_)):
         raise ConfigError(f"bounded: expected None, True or False, got {bounded!r}")
-    if not isinstance(warn_on_miss, (bool, np.bool_)):
-        raise ConfigError(f"warn_on_miss: expected True or False, got {warn_on_miss!r}")
+    check_flag("warn_on_miss", warn_on_miss)
     low = np.asarray(space.low, dtype=np.float64)
     high = np.asarray(space.high, dtype=np.float64)
     finite = bool(np.isfinite(low).any() or np.isfinite(high).any())

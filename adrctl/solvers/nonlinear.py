@@ -61,7 +61,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy.linalg import cho_solve, lapack
 
-from adrctl._validation import FloatArray, check_array, check_array_fast, check_time
+from adrctl._validation import FloatArray, check_array, check_array_fast, check_flag, check_time
 from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.horizon import Evaluator, HorizonFunctions
@@ -469,8 +469,7 @@ class NonlinearSafetyLayer:
         self._last: _Evaluation | None = None  # the final evaluation of the previous step
         self._evaluators: dict[tuple[int, str], Evaluator] = {}
         self._weights: dict[int, FloatArray] = {}  # the weights of n remaining moves
-        if not isinstance(compile, bool):
-            raise ConfigError(f"compile: expected True or False, got {compile!r}")
+        check_flag("compile", compile)
         self.compiled = compile
         if compile:
             self.functions.compile()

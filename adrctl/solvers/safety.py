@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_array_fast, check_time
+from adrctl._validation import FloatArray, check_array, check_array_fast, check_flag, check_time
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import readonly
@@ -117,8 +117,7 @@ class SafetyLayer:
                 "action_set: expected None, a Box, Polytope or intersection, "
                 f"got {type(action_set).__name__}"
             )
-        if not isinstance(lookahead, (bool, np.bool_)):
-            raise ConfigError(f"lookahead: expected True or False, got {lookahead!r}")
+        check_flag("lookahead", lookahead)
         self.spread = check_weight("spread", spread)
         self.tol = check_positive("tol", tol)
         if metric not in ("paper", "residual"):
