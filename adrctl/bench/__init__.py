@@ -4,8 +4,11 @@ The bench is a registry of figures, one module each under `adrctl/bench/` (see t
 docstrings for exactly what is timed): `online` (one step's correction against a QP projection,
 a KKT re-solve, Dalal et al.'s closed form and a bare mat-vec), `batch` (`correct_batch` at
 1 ... 4,096 environments), `backward` (the backward pass against the horizon), `bounded` (the
-lexicographic QP per backend), `overhead` (ADRSafetyWrapper's share of DDPG training) and
-`torch_layer` (ADRLayer forward + backward). Every figure times its methods in the same loop
+lexicographic QP per backend), `overhead` (ADRSafetyWrapper's share of DDPG training),
+`torch_layer` (ADRLayer forward + backward), `lookahead` (the bounded lookahead step against
+the one-step mode, a condensed MPC filter and CasADi Opti/IPOPT), `nonlinear` (the nonlinear
+layer against an IPOPT safety filter) and `vector` (the vector wrappers' share of a
+vectorised DDPG step). Every figure times its methods in the same loop
 (interleaved rounds, medians, paired ratios); `machine` records where the numbers come from.
 
 Adding a figure means adding one module, `adrctl/bench/<name>.py`, that defines:
@@ -15,7 +18,7 @@ Adding a figure means adding one module, `adrctl/bench/<name>.py`, that defines:
    `Target`s, its `Table`s, its `SummaryRow`s and a JSON `record` of the raw measurements,
    which nothing outside the module reads;
 3. `FIGURE = Figure(name=..., order=..., description=..., sizes=Sizes(full=..., quick=...,
-   tiny=...), run=run)`; `order` places it in the tables (today's: 10 ... 60).
+   tiny=...), run=run)`; `order` places it in the tables (today's: 10 ... 70).
 
 It is found by `figures()` without any other edit; `adrctl bench --only <name>` runs it and
 `tests/test_bench.py` runs it at its `tiny` size.
