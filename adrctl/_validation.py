@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg.blas import dnrm2 as _nrm2
 
 from adrctl.errors import AdrctlError, ConfigError, DimensionError
 
@@ -85,21 +86,55 @@ def check_array(
     return arr
 
 
+#: Entries up to which `finite` sums Python floats and `norm` uses `math.hypot`.
+_SHORT = 16
+
+
+def finite(flat: FloatArray) -> bool:
+    """Quick test that a 1-D float64 array has only finite entries (False: maybe not).
+
+    True is certain; False may also come from an overflow of huge finite entries, so callers
+    then run the precise check. Up to 16 entries (a single state or action) it sums Python
+    floats: NaN or infinity make the sum non-finite, an overflow gives inf without numpy's
+    RuntimeWarning, at about half the cost of a dot product there. Longer arrays take BLAS's
+    dot product of the array with itself, the fastest test there; its squares overflow from
+    entries of about 1e154, which then raises numpy's "overflow encountered" RuntimeWarning
+    before the precise check lets the finite values pass.
+    """
+    if flat.size <= _SHORT:
+        return math.isfinite(sum(flat.tolist()))
+    return math.isfinite(flat.dot(flat))
+
+
+def norm(v: FloatArray) -> float:
+    """Euclidean norm of a 1-D float64 array, without overflow or underflow of the squares.
+
+    `math.hypot` up to 16 entries (scaled, within one ulp), BLAS `nrm2` (scaled) beyond, so
+    entries of 1e200 give their norm and no warning (`sqrt(v @ v)` gives inf there).
+    """
+    if v.size <= _SHORT:
+        return math.hypot(*v.tolist())
+    return float(_nrm2(v))
+
+
 def check_array_fast(name: str, value: Any, shape: tuple[int, ...]) -> FloatArray:
     """`check_array(name, value, shape)` for hot paths: fast then precise.
 
-    A float64 `numpy.ndarray` of exactly `shape` whose squares sum to a finite number (so every
-    entry is finite) comes back as it is, without a copy, after a type, dtype and shape test and
-    one dot product. Anything else (lists, other dtypes or shapes, NaN, infinity, or squares
-    that overflow) goes through `check_array`, which converts it or names what is wrong.
+    A float64 `numpy.ndarray` of exactly `shape` that passes `finite` comes back as it is,
+    without a copy, after a type, dtype and shape test and one sum (or dot product). Anything
+    else (lists, other dtypes or shapes, NaN, infinity, or an overflow of that test) goes
+    through `check_array`, which converts it or names what is wrong.
 
     Raises:
         DimensionError: as `check_array`.
     """
-    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == shape:
-        flat = value if value.ndim == 1 else value.ravel()
-        if math.isfinite(flat.dot(flat)):
-            return value
+    if (
+        type(value) is np.ndarray
+        and value.dtype is _FLOAT64
+        and value.shape == shape
+        and finite(value if value.ndim == 1 else value.ravel())
+    ):
+        return value
     return check_array(name, value, shape)
 
 

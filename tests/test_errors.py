@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import adrctl
-from adrctl._validation import check_array, check_array_fast, check_time
+from adrctl._validation import check_array, check_array_fast, check_time, finite, norm
 from adrctl.errors import AdrctlError, DimensionError, InfeasibleError, ModelError, SolverError
 
 ERRORS = [DimensionError, ModelError, InfeasibleError, SolverError]
@@ -129,6 +129,30 @@ def test_check_array_fast_returns_finite_float64_arrays_as_they_are() -> None:
 def test_check_array_fast_misses_go_through_the_precise_messages(value, match) -> None:
     with pytest.raises(DimensionError, match=match):
         check_array_fast("x", value, (3,))
+
+
+@pytest.mark.filterwarnings("error")  # no numpy RuntimeWarning for huge finite entries
+@pytest.mark.parametrize("size", [1, 5, 16])
+def test_short_arrays_up_to_the_float64_maximum_pass_without_a_warning(size) -> None:
+    huge = np.full(size, np.finfo(np.float64).max)
+    huge[::2] *= -1.0
+    assert check_array_fast("x", huge, (size,)) is huge
+    assert check_array_fast("x", np.full(size, 1e200), (size,)) is not None
+    np.testing.assert_allclose(norm(np.full(size, 1e200)), np.sqrt(size) * 1e200, rtol=1e-15)
+
+
+@pytest.mark.parametrize("size", [0, 1, 5, 16, 17, 1000])
+def test_finite_and_norm_agree_with_numpy_on_ordinary_arrays(size) -> None:
+    v = np.random.default_rng(size).standard_normal(size)
+    assert finite(v)
+    assert norm(v) == pytest.approx(float(np.linalg.norm(v)), rel=1e-14, abs=0.0)
+    for bad in (np.nan, np.inf, -np.inf):
+        if size:
+            w = v.copy()
+            w[size // 2] = bad
+            assert not finite(w)
+    # long arrays too: no overflow of the squares in the norm (BLAS nrm2 is scaled)
+    assert norm(np.full(size, 1e200)) == pytest.approx(np.sqrt(size) * 1e200, rel=1e-14)
 
 
 def test_check_array_fast_converts_what_is_not_a_float64_array() -> None:

@@ -97,7 +97,7 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_number, check_time
+from adrctl._validation import FloatArray, check_array, check_number, check_time, finite, norm
 from adrctl.errors import ConfigError, DimensionError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.trajectory import Trajectory
@@ -437,7 +437,7 @@ class ADRPlan:
             if a.dtype is not _F64 or x.dtype is not _F64:  # complex, strings, objects: refused
                 self._check_inputs(x, a)
             out: FloatArray = np.array(a, dtype=_F64)
-            if not math.isfinite(out.dot(out) + x.dot(x)):
+            if not (finite(out) and finite(x)):
                 self._check_inputs(x, a)
             return out
         try:
@@ -445,7 +445,7 @@ class ADRPlan:
         except (TypeError, ValueError):  # string arrays: name the argument
             self._check_inputs(x, a)
             raise
-        if out.dtype is not _F64 or not math.isfinite(out.dot(out)):
+        if out.dtype is not _F64 or not finite(out):
             self._check_inputs(x, a)
         return out
 
@@ -636,7 +636,7 @@ class ADRPlan:
             return abs(float(H[0].dot(x)) + float(self.h[k][0]))
         r = H.dot(x)
         r += self.h[k]
-        return math.sqrt(r.dot(r))
+        return norm(r)
 
     def residual_to_go_rows(
         self, t: int, X: FloatArray, h_rows: FloatArray | None = None
@@ -667,7 +667,7 @@ class ADRPlan:
         r = self.Na[k].dot(a)
         r += self.Ns[k].dot(x)
         r += self.n1[k]
-        return math.sqrt(r.dot(r))
+        return norm(r)
 
 
 class _MatrixToken:

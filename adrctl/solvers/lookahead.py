@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as spa
 
-from adrctl._validation import FloatArray, check_array
+from adrctl._validation import FloatArray, check_array, norm
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import (
@@ -60,6 +60,8 @@ FUTURE_WEIGHT = 1e-10
 #: daqp's proximal-point iterations for the semi-definite level 1 (Hessian normalised to 2).
 DAQP_PSD = {"eps_prox": 1e-3, "eta_prox": 1e-12}
 _RANK_RTOL = 1e-10
+#: Level 1's linear term is capped at this many times the moves' reach (`TwoLevelQP`).
+LEVEL1_CAP = 1e3
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,6 +143,16 @@ class TwoLevelQP:
     norm 2 (daqp's proximal-point iterations solve the semi-definite problem). Backends that
     need a positive definite Hessian get the weight `FUTURE_WEIGHT` at least (see module doc).
 
+    Far out of reach. When D is bounded and level 1's linear term `AT1 b` is more than
+    `LEVEL1_CAP` (1e3) times the moves' reach (`sqrt(m)` times the largest action of D's
+    bounding box), level 1 runs with that term scaled down to the cap: the problem is then
+    nearly a linear program over D, whose plan the scaled one shares (the quadratic term only
+    breaks ties), and the backends see data of the size they are built for. Without it a state
+    of 1e160 (a diverged simulation) drove every backend to its iteration limit, about 95 s
+    per call, and from about 1e40 all of them failed. Measured on the paper's two tasks from
+    states up to 1e8: the capped plan's violation is the uncapped one's to 5e-15 relative, its
+    actions to 4e-8. The violation reported is always that of the true `b`.
+
     Args:
         A: the residual's matrix, shape (rows, m * nu).
         action_set: D.
@@ -187,6 +199,10 @@ class TwoLevelQP:
             self._box = (np.tile(action_set.lower, m), np.tile(action_set.upper, m))
         self._accept = 10.0 * tol * action_set.scale
         self._data: dict[str, _BackendData] = {}
+        # Level 1's largest linear term (module `LEVEL1_CAP`); inf for sets unbounded somewhere.
+        box = action_set.bounding_box()
+        reach = math.sqrt(self.moves) * max(action_set.scale, norm(box.center) + box.radius)
+        self._q1_cap = LEVEL1_CAP * reach if box.bounded else math.inf
 
     def _matrices(self, backend: str) -> _BackendData:
         got = self._data.get(backend)
@@ -305,19 +321,23 @@ class TwoLevelQP:
         u, second = self._level(2, self.chain[:1], "H2", q2, has_rows, exact, attempts, start)
         if u is not None:
             r = A @ u + b
-            violation = math.sqrt(r.dot(r))
+            violation = norm(r)
             if violation <= threshold or violation <= threshold + self.unavoidable(b):
                 return self._solution(u, violation, second, True, attempts)
             attempts.append((2, second, f"exact plan off by {violation:.3g}: least squares"))
         # Level 1: the least violation within D; level 2 with that residual held.
-        u1, first = self._level(1, self.chain, "H1", self.AT1 @ b, False, None, attempts, start)
+        q1 = self.AT1 @ b
+        size = norm(q1)
+        if size > self._q1_cap:  # far out of reach: the same plan in solvable units
+            q1 *= self._q1_cap / size
+        u1, first = self._level(1, self.chain, "H1", q1, False, None, attempts, start)
         if u1 is None:
             detail = "; ".join(f"{s}: {w}" for _, s, w in attempts)
             raise SolverError(f"level 1 failed on every backend ({detail})")
         held = self.V @ u1 if has_rows else None
         u2, second = self._level(2, self.chain, "H2", q2.copy(), has_rows, held, attempts, u1)
         u = u2 if u2 is not None else u1
-        violation = float(np.linalg.norm(A @ u + b))
+        violation = norm(A @ u + b)
         return self._solution(u, violation, second or first, u2 is not None, attempts)
 
     def _solution(

@@ -636,7 +636,7 @@ def test_nan_state_is_caught_where_the_correction_ignores_the_state():
         plan.correct_batch(0, np.array([[0.0, np.inf]]), np.zeros((1, 2)))
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+@pytest.mark.filterwarnings("error")  # and no numpy overflow warning on the one-row path
 def test_huge_finite_inputs_are_not_mistaken_for_non_finite_ones(mixed_plan):
     plan, _ = mixed_plan
     x, a = np.full(3, 1e200), np.full(2, 1e200)  # out @ out overflows, the values do not

@@ -113,6 +113,20 @@ def test_unreachable_altitude_in_the_box_reaches_the_bounded_least_squares_minim
         assert statuses == {"infeasible"}
 
 
+@pytest.mark.filterwarnings("error")
+@pytest.mark.parametrize("altitude", [1e40, 1e160])
+def test_a_diverged_altitude_is_infeasible_inside_the_box(altitude):
+    # Far out of reach: the re-plan's level 1 is capped (it failed on every backend before).
+    m = planar_quadrotor()
+    box = Box(0.0, 4 * H, (2,))
+    layer = NonlinearSafetyLayer(m, quadrotor_altitude(m), box)
+    x = np.zeros(6)
+    x[1], x[4] = altitude, -altitude
+    c = layer.correct(0, x, np.full(2, H))
+    assert c.status == "infeasible" and box.contains(c.action, tol=1e-9)
+    assert np.isfinite(c.violation_to_go)
+
+
 def test_reachable_altitude_with_an_active_box_is_met_inside_the_box():
     m = planar_quadrotor()
     s = quadrotor_altitude(m, altitude=2.0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -10,7 +11,7 @@ import qpsolvers
 from scipy.optimize import lsq_linear
 
 from adrctl.errors import ConfigError, DimensionError
-from adrctl.models import particle
+from adrctl.models import keep_straight, particle
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.tasks import intermediate_station
 from adrctl.solvers import (
@@ -373,3 +374,25 @@ def test_lookahead_accepts_per_step_linear_data_from_the_current_time():
     assert one.violation_to_go == pytest.approx(two.violation_to_go, abs=1e-12)
     with pytest.raises(DimensionError, match="start"):
         Lookahead(dyn, lc, D, start=99)
+
+
+@pytest.mark.filterwarnings("error")  # no overflow of squares on the way either
+@pytest.mark.parametrize("task", ["keep_straight", "station"])
+def test_lookahead_from_a_diverged_state_is_infeasible_inside_the_box(task):
+    # States of 1e10 ... 1e300 (a simulation that blew up): far out of reach of any move in
+    # the box. Before level 1 was capped, 1e40 made every backend fail ("failed") and 1e160
+    # took ~95 s per call at the backends' iteration limits.
+    m = particle("openai")
+    if task == "keep_straight":
+        lc = keep_straight(m).linearize()
+    else:
+        lc = intermediate_station(m, np.array([0.4, -0.2]), at=12, horizon=26).linearize()
+    box = Box(np.zeros(5), np.ones(5))
+    layer = SafetyLayer(m.linearize(), lc, box)
+    for scale in (1e10, 1e40, 1e160, 1e300):
+        for t in (0, 1):
+            c = layer.correct(t, np.full(4, scale), np.full(5, 0.5))
+            assert c.status == "infeasible", (scale, t, c.attempts)
+            assert ("daqp (level 1)", "ok") in c.attempts  # the primary backend, at once
+            assert box.contains(c.action, tol=1e-9)
+            assert 0.1 * scale <= c.violation_to_go < math.inf

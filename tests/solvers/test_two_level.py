@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
-from scipy.linalg import null_space
-from scipy.optimize import lsq_linear
+from scipy.linalg import norm, null_space
+from scipy.optimize import linprog, lsq_linear
 
 from adrctl.solvers import Box, Correction, NonlinearCorrection
 from adrctl.solvers._backends import backend_chain, backend_options
@@ -38,6 +40,36 @@ def test_two_level_qp_reaches_the_bounded_least_squares_minimum(seed):
     assert sol.violation == pytest.approx(float(np.linalg.norm(A @ best + b)), abs=1e-6)
     assert np.all(np.abs(sol.moves) <= 0.5 + 1e-9)
     assert sol.level2_found and sol.solver == "daqp"
+
+
+@pytest.mark.filterwarnings("error")  # no overflow of squares anywhere on the way
+@pytest.mark.parametrize("scale", [1e2, 1e4, 1e10, 1e40, 1e160, 1e300])
+@pytest.mark.parametrize("seed", range(4))
+def test_two_level_qp_far_out_of_reach_is_the_least_violation_on_the_primary_backend(seed, scale):
+    # A residual offset far beyond what moves in the box can change (a diverged state): level 1
+    # is then nearly a linear program over the box. Before level 1 was capped, every backend
+    # hit its limits from about 1e40 (SolverError) and spent ~95 s per call at 1e160.
+    rng = np.random.default_rng(seed)
+    m, nu, rows = 4, 2, 5
+    A = rng.standard_normal((rows, m * nu))
+    b = scale * rng.standard_normal(rows)
+    chain = backend_chain("daqp", None)  # the whole default fallback chain available
+    qp = TwoLevelQP(
+        A, Box(-0.5, 0.5, (nu,)), np.ones(m * nu), chain=chain,
+        options=backend_options(chain, None), tol=1e-9,
+    )  # fmt: skip
+    sol = qp.solve(b, np.zeros(nu), 1e-9)
+    assert np.abs(sol.moves).max() <= 0.5 + 1e-9
+    assert sol.solver == "daqp" and not sol.fell_back and sol.level2_found
+    assert sol.violation == norm(A @ sol.moves + b)  # the true offset's violation
+    # no point of the box does better: not its 256 vertices, not scipy's LP plan
+    vertices = np.array(list(itertools.product([-0.5, 0.5], repeat=m * nu)))
+    best = min(norm(A @ v + b) for v in vertices)
+    lp = linprog(A.T @ (b / norm(b)), bounds=[(-0.5, 0.5)] * (m * nu)).x
+    assert sol.violation <= min(best, norm(A @ lp + b)) * (1.0 + 1e-14)
+    if scale <= 1e4:  # where scipy's bounded least squares still works: its minimum
+        ls = lsq_linear(A, -b, bounds=(-0.5, 0.5), tol=1e-13).x
+        assert sol.violation == pytest.approx(norm(A @ ls + b), rel=1e-12)
 
 
 @pytest.mark.parametrize("seed", range(8))
