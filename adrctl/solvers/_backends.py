@@ -17,7 +17,7 @@ from adrctl._validation import FloatArray
 from adrctl.errors import SolverError
 
 #: Tried in this order after the primary backend when `fallback=None` (installed ones only).
-DEFAULT_FALLBACK: tuple[str, ...] = ("clarabel", "piqp", "proxqp")
+DEFAULT_FALLBACK: tuple[str, ...] = ("clarabel", "piqp")
 
 #: Backend settings passed to `qpsolvers.solve_problem` (override with `solver_options=`).
 #: Tight tolerances: corrections must be exact to ~1e-9, not to a solver's loose default.
@@ -31,7 +31,10 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
         "eps_duality_gap_abs": 1e-12,
         "eps_duality_gap_rel": 0.0,
     },
-    "proxqp": {"eps_abs": 1e-12, "eps_rel": 0.0, "max_iter": 10000},
+    # 200 outer iterations: solved problems of the test suite take at most 22; a problem it
+    # cannot solve (data of 1e10 with these absolute tolerances) took 8 ms per iteration, so
+    # the old 10,000 cost up to 170 s per call.
+    "proxqp": {"eps_abs": 1e-12, "eps_rel": 0.0, "max_iter": 200},
     "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True, "max_iter": 20000},
 }
 

@@ -234,7 +234,7 @@ class LexicographicProjector:
         solver: primary qpsolvers backend name; "daqp" suits these small dense problems.
         metric: "paper" (default) or "residual" (see above).
         fallback: backends tried in order after `solver`; None means `DEFAULT_FALLBACK`
-            (clarabel, piqp, proxqp) restricted to the installed ones; () disables fallback.
+            (clarabel, piqp) restricted to the installed ones; () disables fallback.
         tol: feasibility tolerance [action units, distance to a face of D]: `a_hat` within
             `tol` of D is returned as is; `tol` (in QP units) is the level-2 retry slack and
             `10 tol s` the largest violation of D accepted from a backend (see above).

@@ -396,3 +396,22 @@ def test_lookahead_from_a_diverged_state_is_infeasible_inside_the_box(task):
             assert ("daqp (level 1)", "ok") in c.attempts  # the primary backend, at once
             assert box.contains(c.action, tol=1e-9)
             assert 0.1 * scale <= c.violation_to_go < math.inf
+
+
+@pytest.mark.parametrize("scale", [1e10, 1e40, 1e160])
+def test_an_unbounded_set_from_a_diverged_state_answers_with_an_action_in_the_set(scale):
+    # No cap applies (the moves' reach is unbounded); the backends cannot meet their absolute
+    # tolerances on plans of that size. The layer must still answer with an action in D and
+    # an honest status, on the default chain (daqp, clarabel, piqp: each bounded per call;
+    # proxqp, which took 60-170 s per call here, is no longer part of it).
+    m = particle("openai")
+    lc = intermediate_station(m, np.array([0.4, -0.2]), at=12, horizon=26).linearize()
+    box = Box(np.zeros(5), np.full(5, np.inf))
+    layer = SafetyLayer(m.linearize(), lc, box)
+    for t in (0, 1):
+        c = layer.correct(t, np.full(4, scale), np.full(5, 0.5))
+        assert c.status in {"failed", "infeasible", "lookahead"}
+        assert box.contains(c.action, tol=1e-9)
+        assert not any("proxqp" in step + why for step, why in c.attempts)
+        if c.status != "failed":
+            assert c.violation_to_go < math.inf
