@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from adrctl._validation import FloatArray, check_array
+from adrctl._validation import FloatArray, check_array, norm
 from adrctl.errors import DimensionError
 from adrctl.solvers._backends import readonly
 
@@ -140,7 +140,7 @@ class ActionSet:
                         out[i] = max(out[i], value) if sign > 0 else min(out[i], value)
         bounded = bool(np.isfinite(lo).all() and np.isfinite(hi).all())
         center = (lo + hi) / 2.0 if bounded else np.zeros(self.nu)
-        radius = float(np.linalg.norm((hi - lo) / 2.0)) if bounded else math.inf
+        radius = norm((hi - lo) / 2.0) if bounded else math.inf  # no overflow of squares
         self._bbox = BoundingBox(readonly(lo), readonly(hi), bounded, readonly(center), radius)
         return self._bbox
 

@@ -120,6 +120,19 @@ def _fro(arr: FloatArray) -> float:
     return math.sqrt(float(flat.dot(flat)))
 
 
+def _rescaled(W: FloatArray, A: FloatArray, X: FloatArray) -> FloatArray:
+    """Rows `W [a; x; 1]` of finite rows whose products overflowed, each row scaled first.
+
+    `s (W [a/s; x/s; 1/s])` with `s` the row's largest entry (at least 1): only a result beyond
+    the float64 maximum is then inf. The rare path of `correct` and `correct_batch`.
+    """
+    scale = np.maximum(1.0, np.maximum(np.abs(A).max(axis=1), np.abs(X).max(axis=1)))
+    stacked = np.hstack((A, X, np.ones((len(A), 1)))) / scale[:, None]
+    with np.errstate(over="ignore"):
+        out: FloatArray = (stacked @ W.T) * scale[:, None]
+    return out
+
+
 def _compress(
     Hh: FloatArray, scale_x: float, scale_c: float, rtol: float, keep: list[Any] | None = None
 ) -> FloatArray:
@@ -446,7 +459,8 @@ class ADRPlan:
             self._check_inputs(x, a)
             raise
         if out.dtype is not _F64 or not finite(out):
-            self._check_inputs(x, a)
+            self._check_inputs(x, a)  # finite inputs: the products overflowed, see `_rescaled`
+            out = _rescaled(W, a[None, :], x[None, :])[0]
         return out
 
     def correct_batch(
@@ -503,6 +517,12 @@ class ADRPlan:
         fo, fa, fx = out.ravel(), A.ravel(), X.ravel()
         if out.dtype is not _F64 or not math.isfinite(fo.dot(fo) + fa.dot(fa) + fx.dot(fx)):
             self._check_batch(X, A)
+            if not np.isfinite(out).all():  # finite inputs whose products overflowed
+                Wb = W if offsets is None else np.hstack((W[:, :-1], np.zeros((self.nu, 1))))
+                out = _rescaled(Wb, A.astype(_F64), X.astype(_F64))
+                if offsets is not None:
+                    with np.errstate(over="ignore"):
+                        out += offsets
         return out
 
     # ------------------------------------------------------------------ queries

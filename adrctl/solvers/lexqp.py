@@ -439,6 +439,8 @@ class LexicographicProjector:
         of evaluating a row at `x` (`16 eps |C_i| |x|`, which only an unbounded coordinate of
         an unbounded D can make large); it never grows with the input.
         """
+        if not np.isfinite(x).all():  # an answer beyond the float64 range (inputs near it)
+            return _Try(None, "point not finite (overflow of the answer's size)", math.nan)
         v = self._violation(x)
         if v <= self._accept:
             return _Try(x, why, v)
@@ -529,7 +531,8 @@ class LexicographicProjector:
         a_in = a
         a = self.action_set.bring_near(a)  # huge inputs: see above
         # The QPs' unit: the set's size when bounded, else about the size of the answer.
-        sigma = max(float(np.abs(a - self._origin).max()), gap)
+        # (the gap of the action brought near: a huge coordinate of the input must not set it)
+        sigma = max(float(np.abs(a - self._origin).max()), self.gap(a))
         if self._bounded:
             sigma = min(sigma, _UNIT_CAP * self._unit)
         r, nu = stage.r, self._nu

@@ -143,11 +143,19 @@ class TwoLevelQP:
     norm 2 (daqp's proximal-point iterations solve the semi-definite problem). Backends that
     need a positive definite Hessian get the weight `FUTURE_WEIGHT` at least (see module doc).
 
+    Units. The QPs work on `u / unit`, `unit = D.scale` (the largest offset of D's unit rows,
+    at least 1): the backends' absolute tolerances (daqp's `primal_tol` 1e-12, ...) then act
+    on moves of size about 1, so a set like `Box(-1e8, 1e8)` is solved as well as `Box(-1, 1)`
+    (before, its actions of 5e7 made every backend miss its tolerance: status "failed" for an
+    action that was safe). Sets within [-1, 1] have `unit = 1`: nothing changes for them.
+    Results, violations and `start` are in action units.
+
     Far out of reach. When D is bounded and level 1's linear term `AT1 b` is more than
     `LEVEL1_CAP` (1e3) times the moves' reach (`sqrt(m)` times the largest action of D's
-    bounding box), level 1 runs with that term scaled down to the cap: the problem is then
-    nearly a linear program over D, whose plan the scaled one shares (the quadratic term only
-    breaks ties), and the backends see data of the size they are built for. Without it a state
+    bounding box, in those units), level 1 runs with that term scaled down to the cap: the
+    problem is then nearly a linear program over D, whose plan the scaled one shares (the
+    quadratic term only breaks ties), and the backends see data of the size they are built
+    for. Without it a state
     of 1e160 (a diverged simulation) drove every backend to its iteration limit, about 95 s
     per call, and from about 1e40 all of them failed. Measured on the paper's two tasks from
     states up to 1e8: the capped plan's violation is the uncapped one's to 5e-15 relative, its
@@ -192,16 +200,22 @@ class TwoLevelQP:
         self.Ur = U[:, :rank] / s[:rank]
         self._w = weights  # backends that need a PD Hessian get FUTURE_WEIGHT at least
         self._w2 = -2.0 * weights.reshape(self.moves, nu)  # q2 = (w2 * target).ravel()
-        self._C, self._d = action_set.rows
+        # The QPs run on the moves in units of the set's own size (`ActionSet.scale`, 1 for
+        # sets within [-1, 1]): the backends' absolute tolerances then act on data of size
+        # about 1 whatever the set's size (see the class doc, "Units").
+        self._unit = unit = action_set.scale
+        C, d = action_set.rows
+        self._C, self._d = C, d / unit
         self._box: tuple[FloatArray, FloatArray] | None = None
         if action_set.is_box:
             m = self.moves
-            self._box = (np.tile(action_set.lower, m), np.tile(action_set.upper, m))
-        self._accept = 10.0 * tol * action_set.scale
+            lo, hi = action_set.lower / unit, action_set.upper / unit
+            self._box = (np.tile(lo, m), np.tile(hi, m))
+        self._accept = 10.0 * tol  # in those units: 10 tol times the set's scale
         self._data: dict[str, _BackendData] = {}
         # Level 1's largest linear term (module `LEVEL1_CAP`); inf for sets unbounded somewhere.
         box = action_set.bounding_box()
-        reach = math.sqrt(self.moves) * max(action_set.scale, norm(box.center) + box.radius)
+        reach = math.sqrt(self.moves) * max(1.0, (norm(box.center) + box.radius) / unit)
         self._q1_cap = LEVEL1_CAP * reach if box.bounded else math.inf
 
     def _matrices(self, backend: str) -> _BackendData:
@@ -211,14 +225,15 @@ class TwoLevelQP:
         m = self.moves
         sparse = backend not in qpsolvers().dense_solvers
         conv: Any = spa.csc_matrix if sparse else np.array
-        D = self.action_set
+        D, unit = self.action_set, self._unit
         lb = ub = None
         if backend == "daqp":  # the box as simple bounds, only the general rows as G
             G0, h0 = D.general_rows
             if np.isfinite(D.lower).any() or np.isfinite(D.upper).any():
-                lb, ub = np.tile(D.lower, m), np.tile(D.upper, m)
+                lb, ub = np.tile(D.lower / unit, m), np.tile(D.upper / unit, m)
         else:
             G0, h0 = D.rows
+        h0 = h0 / unit
         G = np.kron(np.eye(m), G0) if G0.shape[0] else None
         H1, w = self._H1, self._w
         if backend not in PSD_BACKENDS:  # quadprog & co.: positive definite Hessians only
@@ -237,8 +252,8 @@ class TwoLevelQP:
         self._data[backend] = out
         return out
 
-    def outside(self, u: FloatArray) -> float:
-        """Largest violation of D over the moves of `u` (a distance)."""
+    def _outside(self, u: FloatArray) -> float:
+        """Largest violation of D over the moves `u` in the QPs' units (a distance / unit)."""
         if self._box is not None:  # a box: compare with the tiled bounds directly
             lo, hi = self._box
             return max(0.0, float(np.maximum(u - hi, lo - u).max()))
@@ -275,7 +290,7 @@ class TwoLevelQP:
                 )  # fmt: skip
             why = got.why
             if got.x is not None:
-                v = self.outside(got.x)
+                v = self._outside(got.x)
                 if v <= accept:
                     attempts.append((level, backend, why))
                     return got.x, backend
@@ -313,13 +328,18 @@ class TwoLevelQP:
         Raises:
             SolverError: level 1 failed on every backend (no move in D could be found).
         """
+        unit = self._unit  # the QPs' moves are u / unit (see "Units" in the class doc)
         q2 = (self._w2 * target.reshape(-1, self.nu)).ravel()
         attempts: list[tuple[int, str, str]] = []
         has_rows = self.V.shape[0] > 0
         A = self.A
-        exact = -(self.Ur.T @ b) if has_rows else None
+        if unit != 1.0:
+            q2 /= unit
+            start = None if start is None else start / unit
+        exact = -(self.Ur.T @ b) / unit if has_rows else None
         u, second = self._level(2, self.chain[:1], "H2", q2, has_rows, exact, attempts, start)
         if u is not None:
+            u = u * unit
             r = A @ u + b
             violation = norm(r)
             if violation <= threshold or violation <= threshold + self.unavoidable(b):
@@ -327,6 +347,8 @@ class TwoLevelQP:
             attempts.append((2, second, f"exact plan off by {violation:.3g}: least squares"))
         # Level 1: the least violation within D; level 2 with that residual held.
         q1 = self.AT1 @ b
+        if unit != 1.0:
+            q1 /= unit
         size = norm(q1)
         if size > self._q1_cap:  # far out of reach: the same plan in solvable units
             q1 *= self._q1_cap / size
@@ -336,7 +358,7 @@ class TwoLevelQP:
             raise SolverError(f"level 1 failed on every backend ({detail})")
         held = self.V @ u1 if has_rows else None
         u2, second = self._level(2, self.chain, "H2", q2.copy(), has_rows, held, attempts, u1)
-        u = u2 if u2 is not None else u1
+        u = (u2 if u2 is not None else u1) * unit
         violation = norm(A @ u + b)
         return self._solution(u, violation, second or first, u2 is not None, attempts)
 
@@ -506,9 +528,12 @@ class Lookahead:
     def threshold(self, x: FloatArray) -> float:
         """The violation above which the remaining constraints count as missed from `x`.
 
-        `tol * (1 + ||[B e]||_F) * max(1, ||x||_inf)`: relative to the rows' own size.
+        `tol * (1 + ||[B e]||_F) * max(1, s, ||x||_inf)`: relative to the rows' own size, `s`
+        the action set's scale (`ActionSet.scale`; the moves, and the round-off of their
+        residual, are as large as the set).
         """
-        return self.tol * self._size * max(1.0, float(np.abs(x).max(initial=0.0)))
+        scale = max(self.action_set.scale, float(np.abs(x).max(initial=0.0)))
+        return self.tol * self._size * scale
 
     def solve(self, x: Any, a: Any, *, start: Any = None) -> LookaheadSolution:
         """Run the lookahead from state `x` with the policy's action `a`.

@@ -61,7 +61,14 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy.linalg import cho_solve, lapack
 
-from adrctl._validation import FloatArray, check_array, check_array_fast, check_flag, check_time
+from adrctl._validation import (
+    FloatArray,
+    check_array,
+    check_array_fast,
+    check_flag,
+    check_time,
+    norm,
+)
 from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.horizon import Evaluator, HorizonFunctions
@@ -108,8 +115,8 @@ class Step(NamedTuple):
 
 
 def _norm(v: FloatArray) -> float:
-    """The 2-norm of a vector (a dot product: a third of `np.linalg.norm`'s cost here)."""
-    return math.sqrt(float(v @ v))
+    """The 2-norm of a vector, without overflow of the squares (`adrctl._validation.norm`)."""
+    return norm(v)
 
 
 def _range_basis(J: FloatArray, rtol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -161,7 +168,7 @@ def _direct_step(
         return None
     dU, lam = sol
     r = c + J @ dU
-    residual = math.sqrt(float(r @ r))
+    residual = _norm(r)
     # A non-finite dU leaves a NaN in r; a residual left is round-off the SVD handles better.
     if not residual <= 1e-9 * (1.0 + _norm(c)):
         return None
@@ -520,6 +527,8 @@ class NonlinearSafetyLayer:
             self.reset()
             return _passed(a)
         n = T - k
+        if self.action_set is not None:  # huge coordinates first near the set, as the linear
+            a = self.action_set.bring_near(a)  # layer does (`FAR` set sizes; keeps QP data finite)
         fun = self._evaluator(k, kind="residual")
         live = self.functions.live_rows(k)  # None: every row; else the rows the actions affect
         last = self._last
@@ -550,15 +559,14 @@ class NonlinearSafetyLayer:
             evaluation = _evaluate(fun, x, U, None, live)
         c, J = evaluation.c, evaluation.J
         # Rows no remaining action affects keep their residual through the step: `dead` is its
-        # square, added to every residual below (the steps work on the other rows).
+        # norm, combined with every residual below (the steps work on the other rows).
         dead = 0.0
         if live is not None:
-            c_dead = np.delete(evaluation.c_all, live)
-            dead = float(c_dead @ c_dead)
+            dead = _norm(np.delete(evaluation.c_all, live))
 
         def total(r: FloatArray) -> float:
             # ||c|| over every row: the rows the steps work on, and the constant rest.
-            return math.sqrt(float(r @ r) + dead)
+            return math.hypot(_norm(r), dead)
 
         if not np.any(J):  # no remaining constraint depends on the actions
             self.reset()
@@ -664,7 +672,7 @@ class NonlinearSafetyLayer:
                 estimate = lam
             if estimate.size:
                 rho = max(rho, 2.0 * float(np.abs(estimate).max()))
-            to_go = math.sqrt(step.residual * step.residual + dead)
+            to_go = math.hypot(step.residual, dead)
             least_squares = to_go > self.tol
             phi0 = merit(U, c, least_squares)
             alpha = 1.0
@@ -783,7 +791,7 @@ def _evaluate(
         lam_all[live] = lam
         out = fun.evaluate(x, U, lam_all)
     c, J = out[0].ravel().copy(), out[1].copy()
-    if not math.isfinite(float(c @ c) + float(J.sum())):
+    if not math.isfinite(float(c.sum()) + float(J.sum())):  # sums: no overflow of squares
         raise ModelError("the model's rollout from x under the predicted actions is not finite")
     # A non-finite curvature (or one whose sum overflows) is dropped: a Gauss-Newton step.
     L = out[3].copy() if lam is not None else None

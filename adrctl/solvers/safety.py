@@ -131,6 +131,8 @@ class SafetyLayer:
                 f"got R^{action_set.nu}"
             )
         self.action_set = action_set
+        #: The actions' size in `threshold`: the set's scale (`ActionSet.scale`), 1 without one.
+        self._action_size = 1.0 if action_set is None else float(action_set.scale)
         self.lookahead = bool(lookahead) and action_set is not None
         self.nx, self.nu, self.t0, self.horizon = plan.nx, plan.nu, plan.t0, plan.horizon
         self.solver = solver
@@ -245,11 +247,14 @@ class SafetyLayer:
     def threshold(self, t: int, x: FloatArray) -> float:
         """The violation above which stage `t`'s constraints count as missed from `x`.
 
-        `tol * (1 + ||[Ns n1]||_F) * max(1, ||x||_inf)`, relative to the stacked rows' size.
+        `tol * (1 + ||[Ns n1]||_F) * max(1, s, ||x||_inf)`, relative to the stacked rows' size,
+        where `s` is the action set's scale (`ActionSet.scale`, 1 without a set): the plan's
+        moves are as large as the set, and so is the round-off of their residual (a safe
+        action of 5e9 in `Box(-1e10, 1e10)` leaves 2e-6 of it).
         """
         k = t - self.t0
         size = self._size[k] if 0 <= k < self.horizon else 1.0
-        return self.tol * size * max(1.0, float(np.abs(x).max(initial=0.0)))
+        return self.tol * size * max(self._action_size, float(np.abs(x).max(initial=0.0)))
 
     def _inputs(self, t: Any, x: Any, a: Any) -> tuple[int, FloatArray, FloatArray]:
         """`t`, `x`, `a` checked; float64 arrays of the right shape and finite take no copy."""
@@ -487,7 +492,7 @@ class SafetyLayer:
             size: Any = self._size[k] if 0 <= k < self.horizon else 1.0
             if sizes is not None and 0 <= k < self.horizon:
                 size = sizes
-            threshold = self.tol * size * np.maximum(1.0, np.abs(X).max(axis=1))
+            threshold = self.tol * size * np.maximum(self._action_size, np.abs(X).max(axis=1))
             missed = np.flatnonzero((violation > self.tol) & (violation > threshold)).tolist()
             if missed:
                 marked = list(statuses)

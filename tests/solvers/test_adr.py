@@ -644,6 +644,34 @@ def test_huge_finite_inputs_are_not_mistaken_for_non_finite_ones(mixed_plan):
     assert plan.correct(0, x, a).shape == (2,)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # the first product
+@pytest.mark.parametrize("task", ["keep_straight", "station"])
+def test_actions_near_the_float64_maximum_are_corrected_without_overflow(task):
+    # M a for |a| near the float64 maximum fits (||M|| <= 1), but the products on the way
+    # overflowed: the result had inf entries. Rows are now rescaled on that rare path.
+    from adrctl.models import intermediate_station, keep_straight, particle
+
+    m = particle("openai")
+    tasks = {
+        "keep_straight": keep_straight,
+        "station": lambda m: intermediate_station(m, [0.4, -0.2]),
+    }
+    plan = ADRPlan(m.linearize(), tasks[task](m).linearize())
+    rng = np.random.default_rng(0)
+    big = 0.5 * np.finfo(np.float64).max
+    U = rng.standard_normal((8, 5))
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    x = np.zeros(4)
+    for t in range(plan.horizon):
+        M = plan.affine_map(t).M
+        want = big * (U @ M.T)  # the offsets k_t are below round-off at this size
+        got = np.vstack([plan.correct(t, x, big * u) for u in U])
+        batch = plan.correct_batch(t, np.zeros((8, 4)), big * U)
+        assert np.isfinite(got).all() and np.isfinite(batch).all()
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * big)
+        np.testing.assert_allclose(batch, want, rtol=1e-12, atol=1e-12 * big)
+
+
 def test_construction_rejects_mismatched_sizes_and_bad_options():
     lc = LinearConstraints([np.zeros((1, 2))], [np.ones((1, 1))], [np.zeros(1)])
     good = LinearDynamics(np.eye(2), np.ones((2, 1)))

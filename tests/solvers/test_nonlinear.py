@@ -123,8 +123,24 @@ def test_a_diverged_altitude_is_infeasible_inside_the_box(altitude):
     x = np.zeros(6)
     x[1], x[4] = altitude, -altitude
     c = layer.correct(0, x, np.full(2, H))
-    assert c.status == "infeasible" and box.contains(c.action, tol=1e-9)
+    # in D to the layer's acceptance, 10 tol times the set's scale (a fallback's point may
+    # sit 1.5e-9 outside)
+    assert c.status == "infeasible" and box.contains(c.action, tol=10 * 1e-9 * 4 * H)
     assert np.isfinite(c.violation_to_go)
+
+
+def test_actions_near_the_float64_maximum_are_brought_near_the_box_first():
+    # was an untyped scipy ValueError ("array must not contain infs or NaNs")
+    m = planar_quadrotor()
+    box = Box(0.0, 4 * H, (2,))
+    layer = NonlinearSafetyLayer(m, quadrotor_altitude(m), box)
+    big = np.finfo(np.float64).max
+    for a in ([big, big], [-big, -big], [1e300, -1e300]):
+        layer.reset()
+        c = layer.correct(0, np.zeros(6), np.array(a))
+        assert c.status == "exact" and box.contains(c.action, tol=1e-7)
+        near = layer.correct(0, np.zeros(6), box.bring_near(np.array(a)))
+        np.testing.assert_allclose(c.action, near.action, atol=1e-9)
 
 
 def test_reachable_altitude_with_an_active_box_is_met_inside_the_box():

@@ -415,3 +415,38 @@ def test_an_unbounded_set_from_a_diverged_state_answers_with_an_action_in_the_se
         assert not any("proxqp" in step + why for step, why in c.attempts)
         if c.status != "failed":
             assert c.violation_to_go < math.inf
+
+
+@pytest.mark.parametrize("half_width", [1e3, 1e8, 1e10])
+def test_a_safe_action_in_a_large_box_is_kept_by_the_lookahead(half_width):
+    # The lookahead's QPs run in units of the set's size: a Box(-1e8, 1e8) with a safe action of
+    # 5e7 was "failed" (zeros) before, every backend missing its absolute tolerance.
+    m = particle("openai")
+    box = Box(-half_width, half_width, (5,))
+    layer = SafetyLayer(m.linearize(), keep_straight(m).linearize(), box)
+    a = np.full(5, 0.5 * half_width)  # in the box; from x = 0 it meets v_y(x_1) = 0
+    c = layer.correct(0, np.zeros(4), a)
+    assert c.status == "lookahead" and box.contains(c.action, tol=1e-9 * half_width)
+    np.testing.assert_allclose(c.action, a, rtol=1e-12)
+    assert c.violation_to_go <= layer.threshold(0, np.zeros(4))
+
+
+@pytest.mark.parametrize("lookahead", [True, False], ids=["lookahead", "one-step"])
+def test_huge_inputs_on_half_unbounded_and_huge_boxes_stay_finite_and_in_the_set(lookahead):
+    m = particle("openai")
+    dyn, lc = m.linearize(), keep_straight(m).linearize()
+    big = np.finfo(np.float64).max
+    half = Box(np.zeros(5), np.full(5, np.inf))
+    layer = SafetyLayer(dyn, lc, half, lookahead=lookahead)
+    # a coordinate of -F below a finite bound: its projection is 0 (was 5e302, the QPs'
+    # unit taken from the input's gap before it was brought near the set)
+    c = layer.correct(11, np.zeros(4), np.array([-big, 0.0, 0.0, 0.0, 0.0]))
+    np.testing.assert_array_equal(c.action, np.zeros(5))
+    for a in ([big, -1.0, 0, 0, 0], [big, -big, 0, 0, 0]):  # NaN before (inf * 0)
+        for t in (0, 11):
+            c = layer.correct(t, np.zeros(4), np.array(a, dtype=float))
+            assert np.isfinite(c.action).all() and half.contains(c.action, tol=1e-9)
+    huge = Box(-1e300, 1e300, (5,))
+    assert huge.bounding_box().radius == pytest.approx(np.sqrt(5) * 1e300, rel=1e-15)
+    c = SafetyLayer(dyn, lc, huge, lookahead=lookahead).correct(0, np.zeros(4), np.full(5, big))
+    assert np.isfinite(c.action).all() and huge.contains(c.action, tol=1e291)
