@@ -34,7 +34,18 @@ def _setup(tmp: Path) -> dict[str, str]:
     garbage.mkdir(parents=True)
     header = ",".join(CSV_COLUMNS)
     (garbage / "progress.csv").write_text(f"{header}\n0,1,0,0,0.1,1\n\x00garbage\n1,2,0,0,0.2,2\n")
+    (tmp / "list.json").write_text("[1, 2]")
+    (tmp / "empty.toml").write_text("")
+    (tmp / "spec3.json").write_text('{"spec": 3}')
+    badcfg = tmp / "badcfg" / "t" / "m" / "seed0"
+    badcfg.mkdir(parents=True)
+    (badcfg / "progress.csv").write_text(f"{header}\n0,1,0,0,0.1,1\n")
+    (badcfg / "config.json").write_text('{"task": "t", "seed":')  # cut short
     return {
+        "LIST": str(tmp / "list.json"),
+        "EMPTY": str(tmp / "empty.toml"),
+        "SPEC3": str(tmp / "spec3.json"),
+        "BADCFG": str(tmp / "badcfg"),
         "FILE": str(tmp / "file"),
         "BINARY": str(tmp / "binary"),
         "GARBAGE": str(tmp / "garbage"),
@@ -161,6 +172,63 @@ CASES: list[tuple[str, list[str], int, str]] = [
         r"--out: cannot write into .*file/r: Not a directory",
     ),
     ("unknown command", ["frobnicate"], 2, r"argument COMMAND: invalid choice: 'frobnicate'"),
+    # found by a reliability audit: each was a Python traceback (exit 1) before
+    (
+        "train env option the env does not take",
+        [*TRAIN, "--set", "env_options.foo=3", "--out", "{RUNS}"],
+        2,
+        r"env_options: adrctl/KeepStraight-v0 does not accept them: .*'foo'",
+    ),
+    (
+        "train fallback not a list",
+        [*TRAIN, "--method", "ddpg+adr", "--safety-option", "fallback=3", "--out", "{RUNS}"],
+        2,
+        r"fallback: expected a sequence of names, got 3",
+    ),
+    (
+        "train imports not a list",
+        [*TRAIN, "--set", "imports=3", "--out", "{RUNS}"],
+        2,
+        r"imports: expected a list of module names, got 3",
+    ),
+    (
+        "train shaping potential not callable",
+        [
+            *TRAIN,
+            "--method",
+            "ddpg+shaping",
+            "--set",
+            "shaping.potential=os:path",
+            "--out",
+            "{RUNS}",
+        ],
+        2,
+        r"shaping\.potential: expected a callable potential\(obs\), got module",
+    ),
+    (
+        "train config a JSON list",
+        ["train", "--config", "{LIST}"],
+        2,
+        r"list\.json: expected a JSON object, got list",
+    ),
+    (
+        "train config spec not an object",
+        ["train", "--config", "{SPEC3}"],
+        2,
+        r"expected `spec` to be an object, got int",
+    ),
+    (
+        "train empty config",
+        ["train", "--config", "{EMPTY}"],
+        2,
+        r"empty\.toml: the file sets no field; expected at least env and method",
+    ),
+    (
+        "plot damaged config.json",
+        ["plot", "{BADCFG}", "-o", "{PNG}"],
+        2,
+        r"seed0/config\.json: cannot read the run's config: Expecting value",
+    ),
 ]
 
 
@@ -253,3 +321,28 @@ def test_ctrl_c_or_sigterm_during_training_is_one_line(
         f"adrctl demo: interrupted by {name}; every run stopped at a checkpoint, "
         "continue with --resume"
     )
+
+
+def test_a_read_only_out_folder_is_a_bad_option_not_a_full_disk(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # `check_output_dir` names --out; EROFS behind it turned it into "free space and run again"
+    import errno
+
+    from adrctl.commands import exit_status, report_error
+    from adrctl.errors import ConfigError
+
+    cause = OSError(errno.EROFS, "Read-only file system", "/ro/tmpabc")
+    bad_option = ConfigError("--out: cannot write into /ro: Read-only file system")
+    bad_option.__cause__ = cause
+    assert exit_status(bad_option) == 2
+    report_error("train", bad_option)
+    assert capsys.readouterr().err.strip() == (
+        "adrctl train: --out: cannot write into /ro: Read-only file system"
+    )
+    # a read-only file system met later (no option to name): exit 1, the file and advice
+    late = OSError(errno.EROFS, "Read-only file system", "/ro/fig.png")
+    assert exit_status(late) == 1
+    report_error("plot", late)
+    err = capsys.readouterr().err
+    assert "writing /ro/fig.png; write to a writable place" in err and "free space" not in err

@@ -79,7 +79,13 @@ def _chain(exc: BaseException) -> list[BaseException]:
 
 
 def _disk_error(exc: BaseException) -> OSError | None:
-    """The full-disk or I/O `OSError` behind `exc`, if any."""
+    """The full-disk or I/O `OSError` behind `exc`, if any (none behind a `ConfigError`).
+
+    A `ConfigError` already names the option and the path at fault (`check_output_dir`: a
+    read-only `--out` is a bad option, exit 2, not a full disk).
+    """
+    if isinstance(exc, ConfigError):
+        return None
     for e in _chain(exc):
         if isinstance(e, OSError) and e.errno in _RUNTIME_ERRNOS:
             return e
@@ -105,7 +111,11 @@ def _message(exc: BaseException) -> str:
     disk = _disk_error(exc)
     if disk is not None:
         where = f" writing {disk.filename}" if disk.filename else ""
-        return f"{os.strerror(disk.errno or 0).lower()}{where}; free space and run again"
+        advice = {
+            errno.EROFS: "write to a writable place and run again",
+            errno.EIO: "check the device and run again",
+        }.get(disk.errno or 0, "free space and run again")
+        return f"{os.strerror(disk.errno or 0).lower()}{where}; {advice}"
     text = " ".join(str(exc).split())
     return text or type(exc).__name__
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 from pathlib import Path
 
 from adrctl.commands import report_error
@@ -59,12 +60,15 @@ def command(args: argparse.Namespace) -> int:
         extra = f"; figure: {result.figure}" if result.figure else ""
         print(f"\nsweep in {result.out_dir}; table: {result.summary_path}{extra}")
     if not result.complete:
+        out = f" --out {shlex.quote(str(args.out))}" if args.out is not None else ""
         failed = (
             f"{len(result.errors)} trials failed ({result.errors[0]}); " if result.errors else ""
         )
         report_error(
             "sweep",
-            RuntimeError(f"incomplete: {failed}continue with: adrctl sweep {args.file} --resume"),
+            RuntimeError(
+                f"incomplete: {failed}continue with: adrctl sweep {args.file}{out} --resume"
+            ),
         )
         return 1
     return 0

@@ -110,13 +110,17 @@ def write_checkpoint(
     }
     header["sha256"] = _digest(header, payload)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(_MAGIC)
-        f.write(json.dumps(header, sort_keys=True).encode() + b"\n")
-        f.write(payload)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(_MAGIC)
+            f.write(json.dumps(header, sort_keys=True).encode() + b"\n")
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, a signal: leave no half-written file behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _refuse(path: Path, why: str) -> CheckpointError:

@@ -240,7 +240,14 @@ def _train(
         repaired = restore_progress(csv_path, ckpt.progress)
         if repaired is not None:
             warnings.warn(repaired, ProgressRepairedWarning, stacklevel=3)
-        _write_config(directory, meta)  # the episode count may have grown
+        if episodes > done:
+            _write_config(directory, meta)  # the episode count has grown
+        elif episodes < done:  # config.json keeps the run's own count, which the logs hold
+            warnings.warn(
+                f"{directory}: the run already has {done} episodes, more than the {episodes} "
+                "asked for; nothing to do (its files are left as they are)",
+                stacklevel=3,
+            )
     else:
         _write_config(directory, meta)
         with open(csv_path, "w", newline="") as f:

@@ -185,7 +185,10 @@ def make_env(spec: RunSpec, gym_spec: gym.envs.registration.EnvSpec | None = Non
         kwargs.setdefault("variant", spec.variant)
     if gym_spec is None:
         gym_spec = gym.spec(env_id(spec.env, spec.imports))
-    env: gym.Env = gym.make(gym_spec, **kwargs)
+    try:
+        env: gym.Env = gym.make(gym_spec, **kwargs)
+    except TypeError as exc:  # an option the env's constructor does not take
+        raise ConfigError(f"env_options: {gym_spec.id} does not accept them: {exc}") from exc
     if method.wrapper == "adr":
         from adrctl.rl.wrappers import ADRSafetyWrapper
 
@@ -199,6 +202,11 @@ def make_env(spec: RunSpec, gym_spec: gym.envs.registration.EnvSpec | None = Non
         _check_options("shaping", options, RewardShapingWrapper.__init__)
         if isinstance(options.get("potential"), str):
             options["potential"] = _load_object(options["potential"], "shaping.potential")
+            if not callable(options["potential"]):
+                raise ConfigError(
+                    f"shaping.potential: expected a callable potential(obs), got "
+                    f"{type(options['potential']).__name__} from {spec.shaping['potential']!r}"
+                )
         env = RewardShapingWrapper(env, **options)
     return env
 

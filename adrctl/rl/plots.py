@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -193,6 +194,17 @@ def make_figure(
     logs = find_runs(runs_dir)
     if task is not None:
         logs = [log for log in logs if log.task == task]
+    empty = [log for log in logs if not len(log.episode)]
+    if empty:  # killed before its first episode ended: nothing to draw, the others are drawn
+        warnings.warn(
+            "plot: no episode logged yet in "
+            + ", ".join(
+                str(log.directory or f"{log.task}/{log.method}/seed{log.seed}") for log in empty
+            )
+            + "; left out",
+            stacklevel=2,
+        )
+        logs = [log for log in logs if len(log.episode)]
     if not logs:
         where = f" for task {task!r}" if task is not None else ""
         raise FileNotFoundError(f"runs_dir: no progress.csv found under {runs_dir}{where}")

@@ -189,6 +189,17 @@ def read_progress(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     return {name: data[:, j] for j, name in enumerate(header)}
 
 
+def read_json_object(path: Path, what: str = "the run's config") -> dict[str, Any]:
+    """A JSON file holding one object (a run's config.json, ...), or a `ConfigError` naming it."""
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:  # unreadable, not UTF-8, not JSON
+        raise ConfigError(f"{path}: cannot read {what}: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ConfigError(f"{path}: expected a JSON object ({what}), got {type(meta).__name__}")
+    return meta
+
+
 def find_runs(runs_dir: str | os.PathLike[str]) -> list[RunLog]:
     """Every run under `runs_dir` (layout ``<task>/<method>/seed<k>/progress.csv``).
 
@@ -203,8 +214,7 @@ def find_runs(runs_dir: str | os.PathLike[str]) -> list[RunLog]:
         d = csv_path.parent
         meta: dict[str, Any] = {}
         if (d / "config.json").exists():
-            with open(d / "config.json") as f:
-                meta = json.load(f)
+            meta = read_json_object(d / "config.json")
         cols = read_progress(csv_path)
         try:
             seed = int(meta.get("seed", d.name.removeprefix("seed")))
@@ -305,6 +315,7 @@ __all__ = [
     "RunSummary",
     "find_runs",
     "progress_line",
+    "read_json_object",
     "read_progress",
     "restore_progress",
     "run_dir",

@@ -178,7 +178,9 @@ class RunSpec:
                 f"variant: expected one of {', '.join(VARIANTS)}, got {self.variant!r}"
             )
         imports = (self.imports,) if isinstance(self.imports, str) else self.imports
-        if not all(isinstance(m, str) and m for m in imports):
+        if not isinstance(imports, (list, tuple)) or not all(
+            isinstance(m, str) and m for m in imports
+        ):
             raise ConfigError(f"imports: expected a list of module names, got {self.imports!r}")
         object.__setattr__(self, "imports", tuple(imports))
         if not isinstance(self.ddpg, DDPGConfig):
@@ -285,9 +287,15 @@ def load_spec(path: str | os.PathLike[str], **overrides: Any) -> RunSpec:
             data = json.loads(p.read_text())
         except (OSError, ValueError) as exc:
             raise ConfigError(f"{p}: cannot read the file: {exc}") from exc
+        if not isinstance(data, dict):
+            raise ConfigError(f"{p}: expected a JSON object, got {type(data).__name__}")
         data = data.get("spec", data)
+        if not isinstance(data, dict):
+            raise ConfigError(f"{p}: expected `spec` to be an object, got {type(data).__name__}")
     else:
         data = read_toml(p)
+    if not data:  # an empty file would silently run the defaults (keep-straight, ddpg, ...)
+        raise ConfigError(f"{p}: the file sets no field; expected at least env and method")
     return RunSpec.from_dict(_set_dotted(data, overrides), where=str(p))
 
 

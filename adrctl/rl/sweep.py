@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from adrctl.errors import ConfigError
-from adrctl.rl.runs import RunSummary, find_runs, summarize
+from adrctl.rl.runs import RunSummary, find_runs, read_json_object, run_dir, summarize
 from adrctl.rl.spec import RunSpec, read_toml
 
 INSTALL_HINT = 'Ray Tune is not installed; pip install "adrctl[sweep]"'
@@ -276,7 +276,11 @@ def summarize_sweep(out_dir: str | os.PathLike[str]) -> list[ConfigSummary]:
                 raise ConfigError(f"{tag_dir}: seed {log.seed} appears twice")
             by_seed[log.seed] = summarize(log)
         overrides_path = tag_dir / "overrides.json"
-        overrides = json.loads(overrides_path.read_text()) if overrides_path.exists() else {}
+        overrides = (
+            read_json_object(overrides_path, "the trial's overrides")
+            if overrides_path.exists()
+            else {}
+        )
         sums = [by_seed[s] for s in sorted(by_seed)]
         configs.append(
             ConfigSummary(
@@ -392,6 +396,8 @@ def run_sweep(
     finally:
         if started_here:
             ray.shutdown()
+    if resume and not errors:
+        _finish_damaged_runs(sweep, out)
     complete = not errors and _finished_runs(out) == _trial_count(sweep)
     configs = summarize_sweep(out) if (out / "runs").is_dir() else []
     markdown = sweep_markdown(configs)
@@ -421,14 +427,46 @@ def _trial_count(sweep: SweepSpec) -> int:
     )
 
 
+def _logged_rows(progress: Path) -> int:
+    """Complete rows of a progress.csv (0 when it is missing)."""
+    try:
+        with open(progress, "rb") as f:
+            return max(0, f.read().count(b"\n") - 1)
+    except FileNotFoundError:
+        return 0
+
+
+def _finish_damaged_runs(sweep: SweepSpec, out: Path) -> None:
+    """On resume: runs that Tune counts as finished but whose progress.csv lost rows.
+
+    Tune never reruns a finished trial, so such a run (a log cut short or deleted after the
+    sweep) is resumed here in this process, as `adrctl train --resume` does: from its
+    checkpoint, which restores the logged rows (`ProgressRepairedWarning`), or from the start
+    when it has none.
+    """
+    from adrctl.rl.experiment import run_spec
+
+    runs = out / "runs"
+    if not runs.is_dir():
+        return
+    for tag_dir in sorted(p for p in runs.iterdir() if (p / "overrides.json").exists()):
+        overrides = read_json_object(tag_dir / "overrides.json", "the trial's overrides")
+        for seed in sweep.base.seeds:
+            spec = sweep.base.replace(**overrides, seeds=[seed])
+            d = run_dir(tag_dir, spec.env, spec.method, seed)
+            if d.is_dir() and _logged_rows(d / "progress.csv") < spec.episodes:
+                run_spec(spec, seed, tag_dir, resume=True, progress=False)
+
+
 def _finished_runs(out: Path) -> int:
     """Run folders under ``out/runs`` that logged all the episodes of their spec."""
     count = 0
     for config_path in (out / "runs").glob("**/seed*/config.json"):
-        episodes = int(json.loads(config_path.read_text())["spec"]["episodes"])
-        with open(config_path.parent / "progress.csv", "rb") as f:
-            rows = f.read().count(b"\n") - 1
-        count += rows >= episodes
+        spec = read_json_object(config_path).get("spec")
+        episodes = spec.get("episodes") if isinstance(spec, dict) else None
+        if not isinstance(episodes, int):
+            raise ConfigError(f"{config_path}: expected spec.episodes, an integer, in it")
+        count += _logged_rows(config_path.parent / "progress.csv") >= episodes
     return count
 
 

@@ -84,8 +84,8 @@ def backend_chain(solver: Any, fallback: Sequence[str] | None) -> tuple[str, ...
     primary = check_backend(solver, "solver")
     if fallback is None:
         chain = [s for s in DEFAULT_FALLBACK if s in qpsolvers().available_solvers]
-    elif isinstance(fallback, str):
-        raise SolverError(f"fallback: expected a sequence of names, got the string {fallback!r}")
+    elif isinstance(fallback, str) or not isinstance(fallback, Sequence):
+        raise SolverError(f"fallback: expected a sequence of names, got {fallback!r}")
     else:
         chain = [check_backend(s, "fallback") for s in fallback]
     return (primary, *dict.fromkeys(s for s in chain if s != primary))

@@ -237,6 +237,33 @@ def test_finished_run_resumes_to_itself(tmp_path: Path) -> None:
     assert (d / "progress.csv").read_text() == before
 
 
+def test_resume_with_fewer_episodes_leaves_the_run_as_it_is_and_says_so(tmp_path: Path) -> None:
+    # config.json was rewritten to the smaller count while the logs kept 3 episodes
+    d = run_experiment("keep-straight", "ddpg", 0, 3, tmp_path, config=FAST, progress=False)
+    files = {n: (d / n).read_bytes() for n in ("progress.csv", "config.json", "checkpoint.pt")}
+    with pytest.warns(UserWarning, match="already has 3 episodes, more than the 2 asked for"):
+        run_experiment("keep-straight", "ddpg", 0, 2, tmp_path, resume=True, config=FAST)
+    assert {n: (d / n).read_bytes() for n in files} == files
+
+
+def test_a_failed_checkpoint_write_leaves_no_temporary_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a full disk during the write left a checkpoint.pt.tmp behind (and the disk full)
+    from adrctl.rl import checkpoint as ckpt
+
+    def full_disk(*args: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ckpt.os, "fsync", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        ckpt.write_checkpoint(
+            tmp_path / "checkpoint.pt", episodes=1, wall_time=0.0, meta={}, learner={},
+            progress="",
+        )  # fmt: skip
+    assert list(tmp_path.iterdir()) == []
+
+
 KILL_CONFIG = DDPGConfig(batch_size=128, learning_starts=104, update_every=1, buffer_size=5000)
 _KILLED_RUN = textwrap.dedent(
     """

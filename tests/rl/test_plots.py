@@ -225,3 +225,13 @@ def test_titles_fit_inside_the_figure(tmp_path: Path, runs) -> None:
     for text in texts:
         extent = text.get_window_extent(renderer)
         assert box.x0 <= extent.x0 and extent.x1 <= box.x1 and extent.y1 <= box.y1, text
+
+
+def test_a_run_killed_before_its_first_episode_is_left_out_with_a_warning(
+    tmp_path: Path, runs
+) -> None:
+    # header only (killed during episode 0): plotting failed for the whole folder before
+    _write_run(tmp_path, "keep-straight", "ddpg", 7, [], [])
+    with pytest.warns(UserWarning, match=r"no episode logged yet in .*ddpg/seed7; left out"):
+        fig = make_figure(tmp_path, smooth=1)
+    assert sorted(_method_lines(fig.axes[0])) == ["DDPG (3 seeds)", "DDPG+ADR (3 seeds)"]

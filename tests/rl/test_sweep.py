@@ -17,7 +17,7 @@ import pytest
 
 from adrctl.errors import ConfigError
 from adrctl.rl.experiment import RunSpec, run_spec
-from adrctl.rl.runs import CSV_COLUMNS, find_runs, summarize
+from adrctl.rl.runs import CSV_COLUMNS, ProgressRepairedWarning, find_runs, summarize
 from adrctl.rl.sweep import (
     INSTALL_HINT,
     SweepSpec,
@@ -101,7 +101,8 @@ def test_tiny_sweep_writes_run_folders_reports_to_tune_and_summarizes_seeds(
     result = run_sweep(sweep, tmp_path / "out")
     assert result.complete
     # Every trial's run folder is the run a plain run_spec gives.
-    assert _sweep_rows(tmp_path / "out") == _direct(sweep, tmp_path / "direct")
+    oracle = _direct(sweep, tmp_path / "direct")
+    assert _sweep_rows(tmp_path / "out") == oracle
     # Tune got one report per episode of every trial.
     reports = sorted((tmp_path / "out" / "tune" / "tiny").glob("trial-*/result.json"))
     assert len(reports) == 4
@@ -121,6 +122,14 @@ def test_tiny_sweep_writes_run_folders_reports_to_tune_and_summarizes_seeds(
     assert result.figure is not None and result.figure.stat().st_size > 10_000
     with pytest.raises(FileExistsError, match="resume"):
         run_sweep(sweep, tmp_path / "out")
+    # A finished trial's log cut short after the sweep: Tune never reruns a finished trial, so
+    # the resume repairs it from the run's checkpoint (it reported "incomplete" forever before).
+    victim = sorted((tmp_path / "out" / "runs").glob("*/*/*/seed0/progress.csv"))[0]
+    victim.write_text("".join(victim.read_text().splitlines(keepends=True)[:3]))
+    with pytest.warns(ProgressRepairedWarning):
+        again = run_sweep(sweep, tmp_path / "out", resume=True, plot=False)
+    assert again.complete
+    assert _sweep_rows(tmp_path / "out") == oracle
 
 
 def _wait_until_quiet(out: Path, seconds: float = 2.0) -> None:
