@@ -155,11 +155,11 @@ class TwoLevelQP:
     bounding box, in those units), level 1 runs with that term scaled down to the cap: the
     problem is then nearly a linear program over D, whose plan the scaled one shares (the
     quadratic term only breaks ties), and the backends see data of the size they are built
-    for. Without it a state
-    of 1e160 (a diverged simulation) drove every backend to its iteration limit, about 95 s
-    per call, and from about 1e40 all of them failed. Measured on the paper's two tasks from
-    states up to 1e8: the capped plan's violation is the uncapped one's to 5e-15 relative, its
-    actions to 4e-8. The violation reported is always that of the true `b`.
+    for. Without it a state of 1e160 (a diverged simulation) drove every backend to its
+    iteration limit, about 95 s per call, and from about 1e40 all of them failed. Measured on
+    the paper's two tasks from states up to 1e8: the capped plan's violation is the uncapped
+    one's to 5e-15 relative, its actions to 4e-8. The violation reported is always that of
+    the true `b`.
 
     Args:
         A: the residual's matrix, shape (rows, m * nu).
