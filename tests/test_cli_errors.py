@@ -209,7 +209,7 @@ CASES: list[tuple[str, list[str], int, str]] = [
         "train config a JSON list",
         ["train", "--config", "{LIST}"],
         2,
-        r"list\.json: expected a JSON object, got list",
+        r"list\.json: expected a JSON object \(the run spec\), got list",
     ),
     (
         "train config spec not an object",

@@ -45,6 +45,7 @@ import tomllib
 
 from adrctl.errors import ConfigError
 from adrctl.rl.ddpg import DDPGConfig
+from adrctl.rl.runs import read_json_object
 
 TASKS: dict[str, str] = {
     "keep-straight": "adrctl/KeepStraight-v0",
@@ -283,12 +284,7 @@ def load_spec(path: str | os.PathLike[str], **overrides: Any) -> RunSpec:
     """
     p = Path(path)
     if p.suffix.lower() == ".json":
-        try:
-            data = json.loads(p.read_text())
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"{p}: cannot read the file: {exc}") from exc
-        if not isinstance(data, dict):
-            raise ConfigError(f"{p}: expected a JSON object, got {type(data).__name__}")
+        data = read_json_object(p, "the run spec")
         data = data.get("spec", data)
         if not isinstance(data, dict):
             raise ConfigError(f"{p}: expected `spec` to be an object, got {type(data).__name__}")
