@@ -114,11 +114,6 @@ class Step(NamedTuple):
     attempts: tuple[tuple[str, str], ...] = ()
 
 
-def _norm(v: FloatArray) -> float:
-    """The 2-norm of a vector, without overflow of the squares (`adrctl._validation.norm`)."""
-    return norm(v)
-
-
 def _range_basis(J: FloatArray, rtol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Left and right singular vectors and values of the numerical range of `J`."""
     Uj, s, Vt = np.linalg.svd(J, full_matrices=True)
@@ -168,9 +163,9 @@ def _direct_step(
         return None
     dU, lam = sol
     r = c + J @ dU
-    residual = _norm(r)
+    residual = norm(r)
     # A non-finite dU leaves a NaN in r; a residual left is round-off the SVD handles better.
-    if not residual <= 1e-9 * (1.0 + _norm(c)):
+    if not residual <= 1e-9 * (1.0 + norm(c)):
         return None
     return Step(dU, residual, lam, True)
 
@@ -300,7 +295,7 @@ def _null_space_step(
         dU = dp + Z @ z
     HdU = weights * dU + (curvature @ dU if curved and curvature is not None else 0.0)
     lam = -(Ur @ ((Vr.T @ (We + HdU)) / s)) if r else np.zeros(c.size)
-    return Step(dU, _norm(c + J @ dU), lam, True)
+    return Step(dU, norm(c + J @ dU), lam, True)
 
 
 def plan_step(
@@ -341,13 +336,13 @@ def plan_step(
     )
     b = c - J @ U
     try:
-        sol = qp.solve(b, target, qp_tol * (1.0 + _norm(b)), U)
+        sol = qp.solve(b, target, qp_tol * (1.0 + norm(b)), U)
     except SolverError as exc:
         failed = (("two-level QP", str(exc)),)
-        return Step(np.zeros(U.shape[0]), _norm(c), None, False, None, False, failed)
+        return Step(np.zeros(U.shape[0]), norm(c), None, False, None, False, failed)
     attempts = tuple((f"{backend} (level {level})", why) for level, backend, why in sol.attempts)
     dU = sol.moves - U
-    step = Step(dU, _norm(c + J @ dU), None, True, sol.solver, sol.fell_back, attempts)
+    step = Step(dU, norm(c + J @ dU), None, True, sol.solver, sol.fell_back, attempts)
     if action_set.is_box:
         n = U.shape[0] // nu
         lower, upper = np.tile(action_set.lower, n), np.tile(action_set.upper, n)
@@ -388,7 +383,7 @@ def _polish(
     if not (np.all(lower <= V) and np.all(upper >= V)) or sub.residual > step.residual:
         return step
     return Step(
-        dU, _norm(c + J @ dU), None, True, step.solver, step.fell_back,
+        dU, norm(c + J @ dU), None, True, step.solver, step.fell_back,
         step.attempts,
     )  # fmt: skip
 
@@ -562,11 +557,11 @@ class NonlinearSafetyLayer:
         # norm, combined with every residual below (the steps work on the other rows).
         dead = 0.0
         if live is not None:
-            dead = _norm(np.delete(evaluation.c_all, live))
+            dead = norm(np.delete(evaluation.c_all, live))
 
         def total(r: FloatArray) -> float:
             # ||c|| over every row: the rows the steps work on, and the constant rest.
-            return math.hypot(_norm(r), dead)
+            return math.hypot(norm(r), dead)
 
         if not np.any(J):  # no remaining constraint depends on the actions
             self.reset()
@@ -583,7 +578,7 @@ class NonlinearSafetyLayer:
         it, restoring, first, rho = 0, False, 0.0, 0.0
         positive = self.spread > 0.0  # every weight positive
         to_go = res = total(c)
-        norm_U = _norm(U)
+        norm_U = norm(U)
         # (point, objective, ||r||_1) of the last point the merit function was evaluated at
         parts: tuple[Any, float, float] | None = None
 
@@ -638,7 +633,7 @@ class NonlinearSafetyLayer:
                 action_set=self.action_set, chain=self._chain, options=self._options,
                 rtol=self.rtol,
             )  # fmt: skip
-            size = _norm(step.dU)
+            size = norm(step.dU)
             if it == 0:
                 first = size
             elif not restoring and size > first:
@@ -656,7 +651,7 @@ class NonlinearSafetyLayer:
                     action_set=self.action_set,
                     rtol=self.rtol,
                 )
-                size = _norm(step.dU)
+                size = norm(step.dU)
             attempts += step.attempts
             fell_back = fell_back or step.fell_back
             if not step.found:
@@ -691,7 +686,7 @@ class NonlinearSafetyLayer:
                     r = values.evaluate(x, V)[0].ravel()
                     r = r.copy() if live is None else r[live]
                 if it == 1 and trial == 0:
-                    lin_error = _norm(r - (c + J @ step.dU))
+                    lin_error = norm(r - (c + J @ step.dU))
                     first_order = float(np.linalg.norm(J)) * size  # Frobenius: cheap bound
                     outside = lin_error > self.trust * max(first_order, self.tol)
                 if merit(V, r, least_squares) <= phi0 + 1e-12 * (1.0 + abs(phi0)):
@@ -702,7 +697,7 @@ class NonlinearSafetyLayer:
             U, c, J, curvature = V, evaluation.c, evaluation.J, evaluation.curvature
             self._last = evaluation
             size *= alpha
-            res, norm_U = total(c), _norm(U)
+            res, norm_U = total(c), norm(U)
             small = size <= self.step_tol * (1.0 + norm_U) or (near and alpha == 1.0)
             if res <= self.tol and (small or restoring):
                 status = "exact"
