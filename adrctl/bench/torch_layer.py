@@ -216,7 +216,12 @@ def run(config: TorchLayerConfig) -> FigureResult:
         f"{top['actions_per_s']['layer_rows'] / 1e6:.3g} M actions/s; a bare autograd "
         f"function with the same numpy products {top['actions_per_s']['bare_function'] / 1e6:.3g}"
         f" M actions/s, autograd's fixed cost alone {top['median_us']['autograd_floor']:.3g} µs "
-        f"({top['actions_per_s']['autograd_floor'] / 1e6:.3g} M)",
+        f"({top['actions_per_s']['autograd_floor'] / 1e6:.3g} M)"
+        + (
+            ", itself below the target in this run (every layer on torch autograd pays it)"
+            if top["actions_per_s"]["autograd_floor"] < TARGET_ACTIONS_PER_S
+            else ""
+        ),
     )
     table = Table(
         ("problem", "N", "layer", "layer, t per row", "torch GEMM", "numpy GEMM",

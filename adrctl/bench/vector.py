@@ -239,7 +239,10 @@ def _run(config: VectorConfig) -> FigureResult:
         single = got[f"keep_straight/{bounds}+single"]["safety_share_percent"]
         vector = got[f"keep_straight/{bounds}+adr"]["safety_share_percent"]
         ratios[f"keep_straight.{bounds}.vector_over_single"] = vector / single
-    main = got["keep_straight/unbounded+adr"]["safety_share_percent"]
+    main_row = got["keep_straight/unbounded+adr"]
+    main = main_row["safety_share_percent"]
+    reads = 100.0 * main_row["read_us_per_step"] / main_row["step_us"]
+    ratios["keep_straight.unbounded.read_share"] = reads / 100.0
     target = Target(
         "vector_safety_share",
         f"vector wrapper <= {TARGET_SHARE_PERCENT:g} % of a vectorised DDPG step at {n} envs "
@@ -247,7 +250,9 @@ def _run(config: VectorConfig) -> FigureResult:
         main,
         TARGET_SHARE_PERCENT,
         "<=",
-        "; ".join(f"{r[0]} {r[6]:.2f} %" for r in rows),
+        "; ".join(f"{r[0]} {r[6]:.2f} %" for r in rows)
+        + f"; of KeepStraight unbounded's share, reading the {n} envs' state, t and version "
+        f"alone is {reads:.2f} %",
     )
     table = Table(
         ("task", "N", "step [µs]", "safety [µs]", "reads [µs]", "builds [µs]", "share [%]",

@@ -198,13 +198,19 @@ def make_figure(
     if empty:  # killed before its first episode ended: nothing to draw, the others are drawn
         warnings.warn(
             "plot: no episode logged yet in "
-            + ", ".join(
-                str(log.directory or f"{log.task}/{log.method}/seed{log.seed}") for log in empty
-            )
+            + ", ".join(_name(log) for log in empty)
             + "; left out",
             stacklevel=2,
         )
         logs = [log for log in logs if len(log.episode)]
+    partial = [log for log in logs if log.incomplete]
+    if partial:  # killed or still running: drawn as far as they go
+        warnings.warn(
+            "plot: incomplete runs (episodes logged of planned), drawn as far as they go: "
+            + ", ".join(f"{_name(log)} ({len(log.episode)} of {log.planned})" for log in partial)
+            + "; `adrctl train --resume` (or `reproduce --resume`) completes them",
+            stacklevel=2,
+        )
     if not logs:
         where = f" for task {task!r}" if task is not None else ""
         raise FileNotFoundError(f"runs_dir: no progress.csv found under {runs_dir}{where}")
@@ -256,6 +262,11 @@ def make_figure(
         ax_r.legend(loc="best", fontsize="small")
     fig.suptitle(_title(counts))
     return fig
+
+
+def _name(log: RunLog) -> str:
+    """The run's folder, or task/method/seed."""
+    return str(log.directory or f"{log.task}/{log.method}/seed{log.seed}")
 
 
 def _one_per_method(groups: Sequence[SetupGroup], g: SetupGroup) -> bool:

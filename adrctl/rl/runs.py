@@ -140,6 +140,13 @@ class RunLog:
     """`setup_of` the run's config.json (empty without one)."""
     directory: Path | None = None
     """The run directory."""
+    planned: int | None = None
+    """The episodes its config.json asks for (None: not recorded)."""
+
+    @property
+    def incomplete(self) -> bool:
+        """Whether fewer episodes are logged than its config.json asks for (killed, resumable)."""
+        return self.planned is not None and len(self.episode) < self.planned
 
     @property
     def setup_key(self) -> str:
@@ -200,6 +207,13 @@ def read_json_object(path: Path, what: str = "the run's config") -> dict[str, An
     return meta
 
 
+def _planned(meta: dict[str, Any]) -> int | None:
+    """The episode count a run's config.json records (None: none, or not an integer)."""
+    spec = meta.get("spec")
+    episodes = spec.get("episodes") if isinstance(spec, dict) else meta.get("episodes")
+    return episodes if type(episodes) is int and episodes >= 0 else None
+
+
 def find_runs(runs_dir: str | os.PathLike[str]) -> list[RunLog]:
     """Every run under `runs_dir` (layout ``<task>/<method>/seed<k>/progress.csv``).
 
@@ -232,6 +246,7 @@ def find_runs(runs_dir: str | os.PathLike[str]) -> list[RunLog]:
                 wall_time=cols["wall_time"],
                 setup=setup_of(meta) if meta else {},
                 directory=d,
+                planned=_planned(meta),
             )
         )
     return logs

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 from pathlib import Path
 
 import numpy as np
@@ -235,3 +236,22 @@ def test_a_run_killed_before_its_first_episode_is_left_out_with_a_warning(
     with pytest.warns(UserWarning, match=r"no episode logged yet in .*ddpg/seed7; left out"):
         fig = make_figure(tmp_path, smooth=1)
     assert sorted(_method_lines(fig.axes[0])) == ["DDPG (3 seeds)", "DDPG+ADR (3 seeds)"]
+
+
+def test_an_incomplete_run_is_drawn_with_a_warning_naming_it_and_its_episode_counts(
+    tmp_path: Path, runs
+) -> None:
+    # a run whose config.json asks for more episodes than its progress.csv holds (killed)
+    _write_run(tmp_path, "keep-straight", "ddpg", 7, [-5.0, -4.0, -3.0], [0.1, 0.2, 0.3])
+    d = run_dir(tmp_path, "keep-straight", "ddpg", 7)
+    config = {"task": "keep-straight", "method": "ddpg", "seed": 7, "spec": {"episodes": 40}}
+    (d / "config.json").write_text(json.dumps(config))
+    done = run_dir(tmp_path, "keep-straight", "ddpg+adr", 0)  # complete: not named
+    done_config = {**config, "method": "ddpg+adr", "seed": 0, "spec": {"episodes": EPISODES}}
+    (done / "config.json").write_text(json.dumps(done_config))
+    with pytest.warns(UserWarning, match=r"incomplete runs .*ddpg/seed7 \(3 of 40\); ") as rec:
+        fig = make_figure(tmp_path, smooth=1)
+    assert not any("seed0" in str(w.message) for w in rec)
+    # drawn as far as it goes: a line of 3 episodes (its own setup: it has a config.json)
+    lengths = sorted(len(line.get_xdata()) for line in _method_lines(fig.axes[0]).values())
+    assert lengths[0] == 3 and lengths[-1] == EPISODES
