@@ -192,6 +192,21 @@ def run_spec(
     return directory
 
 
+def _warn_restart(csv_path: Path, ckpt_path: Path) -> None:
+    """Warn that a resumed run with logged episodes and no checkpoint starts over."""
+    try:
+        with open(csv_path, "rb") as f:
+            logged = max(0, f.read().count(b"\n") - 1)
+    except FileNotFoundError:
+        return
+    if logged:
+        warnings.warn(
+            f"{ckpt_path}: not found (killed before its first checkpoint, or deleted); the run "
+            f"starts over from episode 0 and its {logged} logged episode(s) are redone",
+            stacklevel=4,
+        )
+
+
 def _check_existing(directory: Path, resume: bool) -> None:
     if not resume and (
         (directory / "progress.csv").exists() or (directory / "checkpoint.pt").exists()
@@ -249,6 +264,8 @@ def _train(
                 stacklevel=3,
             )
     else:
+        if resume:
+            _warn_restart(csv_path, ckpt_path)
         _write_config(directory, meta)
         with open(csv_path, "w", newline="") as f:
             f.write(PROGRESS_HEADER)

@@ -230,6 +230,18 @@ def test_resume_drops_rows_written_after_the_last_checkpoint(tmp_path: Path) -> 
     assert _results(d) == _results(whole)
 
 
+def test_resume_without_a_checkpoint_starts_over_says_so_and_redoes_the_same_rows(
+    tmp_path: Path,
+) -> None:
+    d = run_experiment("keep-straight", "ddpg", 0, 3, tmp_path, config=FAST, progress=False)
+    before = _results(d)
+    (d / "checkpoint.pt").unlink()  # deleted, or killed before its first checkpoint
+    with pytest.warns(UserWarning, match=r"checkpoint.pt: not found .* its 3 logged episode"):
+        run_experiment("keep-straight", "ddpg", 0, 3, tmp_path, resume=True, config=FAST)
+    assert _results(d) == before
+    assert (d / "checkpoint.pt").exists()
+
+
 def test_finished_run_resumes_to_itself(tmp_path: Path) -> None:
     d = run_experiment("keep-straight", "ddpg", 0, 3, tmp_path, config=FAST, progress=False)
     before = (d / "progress.csv").read_text()
