@@ -54,8 +54,9 @@ def check_array(
         found = type(value).__name__
         try:
             value = np.asarray(value)
-        except (TypeError, ValueError) as exc:
-            raise DimensionError(f"{name}: expected a real array, got {found}") from exc
+        except (TypeError, ValueError, RuntimeError) as exc:  # RuntimeError: a torch tensor
+            why = f" ({exc})" if isinstance(exc, RuntimeError) else ""  # that requires grad
+            raise DimensionError(f"{name}: expected a real array, got {found}{why}") from exc
         kind = value.dtype.kind
         if kind not in _REAL_KINDS:
             raise DimensionError(

@@ -11,29 +11,133 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
+import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import DummyVecEnv, VecCheckNan, VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from adrctl.errors import ModelError
-from adrctl.rl.vector import Reader, VectorCorrection, VectorSafety, check_sub_env, local_reader
+from adrctl.errors import ConfigError, ModelError, WrapperOrderError
+from adrctl.rl.vector import (
+    Reader,
+    VectorCorrection,
+    VectorSafety,
+    check_sub_env,
+    local_reader,
+    shadow_message,
+    shadowing_wrapper,
+)
+from adrctl.rl.wrappers import ADRSafetyWrapper
+
+#: SB3 wrappers that override `step_async` without changing the actions.
+_ACTION_NEUTRAL: tuple[type[VecEnvWrapper], ...] = (VecCheckNan,)
 
 
-def _remote_reader(venv: VecEnv) -> Reader:
-    """A `Reader` through `get_attr`, each name first looked for with `has_attr`.
+class _Probe(type):
+    """Metaclass of the chain probes: `isinstance(wrapper, probe)` runs the probe's test.
 
-    A failed `get_attr` would end a `SubprocVecEnv`'s workers.
+    SB3's `env_is_wrapped(cls)` walks each sub-env's wrapper chain with `isinstance(w, cls)`,
+    in the worker process for a `SubprocVecEnv` (the class travels by reference), so a probe
+    class checks every wrapper of every sub-env where it lives.
     """
-    present: dict[str, bool] = {}
 
-    def read(name: str, indices: Sequence[int] | None) -> list[Any]:
-        if name not in present:
-            present[name] = venv.has_attr(name)
-        if not present[name]:
+    def __instancecheck__(cls, obj: Any) -> bool:
+        return bool(cls.test(obj))  # type: ignore[attr-defined]
+
+
+class _ActionWrapperProbe(metaclass=_Probe):
+    """A gymnasium action wrapper in the chain (it would change the corrected actions)."""
+
+    @staticmethod
+    def test(wrapper: Any) -> bool:
+        return isinstance(wrapper, gym.ActionWrapper)
+
+
+class _SafetyWrapperProbe(metaclass=_Probe):
+    """An `ADRSafetyWrapper` in the chain (every action would be corrected twice)."""
+
+    @staticmethod
+    def test(wrapper: Any) -> bool:
+        return isinstance(wrapper, ADRSafetyWrapper)
+
+
+class _ShadowProbe(metaclass=_Probe):
+    """A wrapper that defines an attribute the safety layer reads (hiding the base env's)."""
+
+    @staticmethod
+    def test(wrapper: Any) -> bool:
+        return isinstance(wrapper, gym.Wrapper) and shadowing_wrapper(wrapper) is not None
+
+
+class _RemoteReader:
+    """A `Reader` of a `VecEnv`'s sub-envs through `get_attr` (other processes).
+
+    Each name is first looked for per env with `has_wrapper_attr` (a failed `get_attr` would
+    end a `SubprocVecEnv`'s workers); `get_attr` takes indices, so `partial` is True.
+    """
+
+    partial = True
+
+    def __init__(self, venv: VecEnv) -> None:
+        self.venv = venv
+        self._present: dict[str, list[bool]] = {}
+
+    def present(self, name: str) -> list[bool]:
+        """Per env, whether its chain has attribute `name`."""
+        if name not in self._present:
+            self._present[name] = [bool(v) for v in self.venv.env_method("has_wrapper_attr", name)]
+        return self._present[name]
+
+    def __call__(self, name: str, indices: Sequence[int] | None) -> list[Any]:
+        """Attribute `name` of the envs `indices` (None: all)."""
+        have = self.present(name)
+        if not all(have[i] for i in (range(len(have)) if indices is None else indices)):
             raise AttributeError(f"a sub-env has no attribute {name!r}")
-        return list(venv.get_attr(name, indices=None if indices is None else list(indices)))
+        return list(self.venv.get_attr(name, indices=None if indices is None else list(indices)))
 
-    return read
+
+def _check_chain(venv: VecEnv) -> None:
+    """Refuse VecEnv wrappers below ours that may change actions (they override `step_async`).
+
+    Raises:
+        WrapperOrderError: naming the wrapper.
+    """
+    current: Any = venv
+    while isinstance(current, VecEnvWrapper):
+        own = type(current).step_async is not VecEnvWrapper.step_async
+        if own and not isinstance(current, _ACTION_NEUTRAL):
+            raise WrapperOrderError(
+                f"venv: expected no VecEnvWrapper below ADRVecEnvWrapper that handles the "
+                f"actions (overrides step_async), found {type(current).__name__}; it could "
+                "change the corrected actions. Apply it above ADRVecEnvWrapper instead"
+            )
+        current = current.venv
+
+
+def _check_remote_sub_envs(venv: VecEnv) -> None:
+    """The checks of `check_sub_env` and `check_remote_sub_env`, through `env_is_wrapped`."""
+    for probe, kind, error in (
+        (_ActionWrapperProbe, WrapperOrderError, "an action wrapper in its chain would change "
+         "the corrected actions; apply it above ADRVecEnvWrapper instead"),
+        (_SafetyWrapperProbe, ConfigError, "expected no ADRSafetyWrapper in its chain (the "
+         "vector wrapper corrects every action itself); wrap the vector env or its sub-envs, "
+         "not both"),
+    ):  # fmt: skip
+        hits = [i for i, v in enumerate(venv.env_is_wrapped(probe)) if v]  # type: ignore[arg-type]
+        if hits:
+            raise kind(f"venv: sub-env {hits[0]}: {error}")
+    hits = [i for i, v in enumerate(venv.env_is_wrapped(_ShadowProbe)) if v]  # type: ignore[arg-type]
+    if hits:
+        raise ModelError(shadow_message(hits[0], "a wrapper in its chain defines one of them"))
+
+
+def _check_action_spaces(venv: VecEnv, spaces: Sequence[Any]) -> None:
+    """Every sub-env's action space must be the VecEnv's (one set of bounds for all rows)."""
+    for i, space in enumerate(spaces):
+        if space != venv.action_space:
+            raise ModelError(
+                f"venv: expected every sub-env to have the VecEnv's action space "
+                f"{venv.action_space}, sub-env {i} has {space}"
+            )
 
 
 class ADRVecEnvWrapper(VecEnvWrapper):
@@ -42,8 +146,12 @@ class ADRVecEnvWrapper(VecEnvWrapper):
     Every sub-env must provide, on its `unwrapped` env, what the single wrapper reads
     (`dynamics`, `constraints`, `state`, `t`, optional `constraints_version`). Each env
     executes the single wrapper's action, with its statuses and violations (see
-    `adrctl.rl.vector`). `DummyVecEnv`s are read in-process, others (`SubprocVecEnv`) through
-    `get_attr`.
+    `adrctl.rl.vector`). A `DummyVecEnv` (also behind `VecEnvWrapper`s such as `VecNormalize`)
+    is read in-process on the sub-envs' `unwrapped` objects, others (`SubprocVecEnv`) through
+    `get_attr`. The sub-envs' chains are checked in their own processes (`env_is_wrapped`
+    with probe classes): no action wrapper, no `ADRSafetyWrapper`, and, where `get_attr`
+    reads, no wrapper that defines a read attribute. Every sub-env must have the VecEnv's
+    action space (one set of bounds for all rows).
 
     Each step's `infos[i]` gets the single wrapper's keys: `policy_action`, `corrected_action`
     (float64, shape (nu,)), `constraint_violation` (the env's own value where it reports one),
@@ -60,11 +168,16 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         safety: the `VectorSafety` engine (its `layers`, `safety_seconds`, ...).
 
     Raises:
-        WrapperOrderError: an action wrapper inside a `DummyVecEnv`'s sub-env.
-        ModelError: the sub-envs provide no model data, or their action space is not a Box.
-        ConfigError: a bad option value, or an `ADRSafetyWrapper` inside a `DummyVecEnv`'s
-            sub-env.
+        WrapperOrderError: an action wrapper inside a sub-env, or a `VecEnvWrapper` below
+            this one that overrides `step_async` (it could change the actions; SB3's
+            `VecCheckNan` is allowed).
+        ModelError: the sub-envs provide no model data, their action spaces differ or are
+            not a Box, or a wrapper that hides a read attribute from `get_attr` (other
+            processes).
+        ConfigError: a bad option value, or an `ADRSafetyWrapper` inside a sub-env.
         SolverError: an unknown backend name.
+        DimensionError: at a step, a non-finite action or state, or a sub-env time `t` that
+            is not an integer (naming the sub-env).
     """
 
     def __init__(
@@ -85,13 +198,17 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         if not isinstance(venv, VecEnv):
             raise ModelError(f"venv: expected an SB3 VecEnv, got {type(venv).__name__}")
         super().__init__(venv)
+        _check_chain(venv)
         base = venv.unwrapped
-        if isinstance(base, DummyVecEnv) and base is venv:
+        if isinstance(base, DummyVecEnv):  # in this process: read on `unwrapped`
             for sub in base.envs:
                 check_sub_env(sub)
+            _check_action_spaces(venv, [sub.action_space for sub in base.envs])
             read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:
-            read = _remote_reader(venv)
+            _check_remote_sub_envs(venv)
+            _check_action_spaces(venv, venv.get_attr("action_space"))
+            read = _RemoteReader(venv)
         self.safety = VectorSafety(
             venv.num_envs, venv.action_space, read, lookahead=lookahead, spread=spread,
             solver=solver, on_failure=on_failure, bounded=bounded, rtol=rtol, tol=tol,

@@ -508,14 +508,17 @@ class ADRLayer(nn.Module):
             amap = plan.affine_map(self.t0 + j)
             MT[j], KT[j], k[j] = amap.M.T, amap.K.T, amap.k
         MT[T] = np.eye(nu)
-        #: Stages (relative) at which the correction can change an action (rank > 0).
+        #: Stages (relative) at which the correction can change an action (rank > 0), as the
+        #: maps say (`_refresh` reads them from the buffers, so a loaded state dict sets them).
         self.constrained = tuple(bool(plan.rank[j] > 0) for j in range(T))
-        for name, value in (("MT", MT), ("KT", KT), ("k", k)):
-            self.register_buffer(name, torch.tensor(value, dtype=dtype, device=device))
-        group_of = [T] + [j if self.constrained[j] else T for j in range(T)] + [T]
-        for name, ints in (("group_of", group_of), ("stage_ids", range(T + 1))):
-            table = torch.tensor(list(ints), dtype=torch.int64, device=device)
-            self.register_buffer(name, table, persistent=False)
+        # Normal tensors also when built under `torch.inference_mode` (a layer made there can
+        # still be trained through outside it).
+        with torch.inference_mode(False):
+            for name, value in (("MT", MT), ("KT", KT), ("k", k)):
+                self.register_buffer(name, torch.tensor(value, dtype=dtype, device=device))
+            for name, ints in (("group_of", [T] * (T + 2)), ("stage_ids", range(T + 1))):
+                table = torch.tensor(list(ints), dtype=torch.int64, device=device)
+                self.register_buffer(name, table, persistent=False)
         self._refresh()
 
     def _refresh(self) -> None:
@@ -528,6 +531,7 @@ class ADRLayer(nn.Module):
         """
         self._stages = [(self.MT[j], self.KT[j], self.k[j]) for j in range(self.horizon + 1)]
         self._device = self.k.device
+        self._pass_table()
         self._dtype = self.k.dtype
         self._bias: dict[tuple[int, int], _Stages] = {}
         #: `_forward_numpy`'s stage per (t, rows): the group, or None where the actions pass.
@@ -548,13 +552,58 @@ class ADRLayer(nn.Module):
             self._group_of = _array(self.group_of)
         self._versions = self._buffer_versions()
 
+    def _pass_table(self) -> None:
+        """`constrained` and `group_of` from the maps in the buffers (identity maps pass).
+
+        On the meta device (no data) the plan's ranks, as built, are kept.
+        """
+        T = self.horizon
+        with torch.inference_mode(False), torch.no_grad():
+            if self.MT.device.type != "meta":
+                eye = torch.eye(self.nu, dtype=self.MT.dtype, device=self.MT.device)
+                changes = (
+                    (self.MT[:T] != eye).flatten(1).any(1)
+                    | (self.KT[:T] != 0).flatten(1).any(1)
+                    | (self.k[:T] != 0).any(1)
+                )
+                self.constrained = tuple(bool(c) for c in changes.tolist())
+            group_of = [T] + [j if self.constrained[j] else T for j in range(T)] + [T]
+            self.group_of = torch.tensor(group_of, dtype=torch.int64, device=self.MT.device)
+
+    def get_extra_state(self) -> dict[str, int]:
+        """The plan's first time `t0` and sizes, saved in `state_dict` with the maps."""
+        return {"t0": self.t0, "horizon": self.horizon, "nx": self.nx, "nu": self.nu}
+
+    def set_extra_state(self, state: Any) -> None:
+        """Take `t0` from a state dict of a layer of the same sizes (`load_state_dict`).
+
+        Raises:
+            ModelError: a state of a layer with another horizon, nx or nu, or no such state.
+        """
+        sizes = {"horizon": self.horizon, "nx": self.nx, "nu": self.nu}
+        if not isinstance(state, dict) or {k: state.get(k) for k in sizes} != sizes:
+            raise ModelError(
+                f"state_dict: expected the extra state of an ADRLayer with {sizes}, got {state!r}"
+            )
+        t0 = state.get("t0")
+        if type(t0) is not int:
+            raise ModelError(f"state_dict: expected an integer t0, got {t0!r}")
+        self.t0 = t0
+        self._refresh()
+
     def _buffer_versions(self) -> tuple[int, ...]:
-        """Identity and version counter of each map buffer (changes with any in-place write)."""
+        """Identity and version counter of each map buffer (changes with any in-place write).
+
+        Inference tensors (made under `torch.inference_mode`, where only in-place writes made
+        there are invisible) have no version counter: -1.
+        """
         buffers = self._buffers
         MT, KT, k = buffers["MT"], buffers["KT"], buffers["k"]
         if MT is None or KT is None or k is None:
             raise ModelError("ADRLayer: its buffers MT, KT and k must stay tensors")
-        return (id(MT), MT._version, id(KT), KT._version, id(k), k._version)
+        return tuple(
+            v for b in (MT, KT, k) for v in (id(b), -1 if b.is_inference() else b._version)
+        )
 
     def _check_buffers(self) -> None:
         """Rebuild the caches if a map buffer changed since they were built."""

@@ -28,7 +28,10 @@ to stack them; inside a training loop, where the policy and the 64 env steps run
 reads, the same reads miss the caches and cost 40-100 µs (they touch each env's object, its
 state array and its data). Envs that pushed their state into a shared array at every step
 would save that read, but pay for the copy in their own step, for every env, so that is not
-done. Envs in other processes (`AsyncVectorEnv`, `SubprocVecEnv`) are read with `get_attr`:
+done. An env without `constraints_version` keeps its layer for the episode (as with the single
+wrapper); the others are still tracked. Envs in other processes (`AsyncVectorEnv`,
+`SubprocVecEnv`) are read with `get_attr`, which returns the first attribute of that name in
+the wrapper chain, so a wrapper that defines one of the read names is refused there:
 three round trips to every worker per step, and `constraints`/`dynamics` when a version
 changes. That is correct without any help from the env, but it costs about as much as the
 step itself (measured by `adrctl bench --only vector`); the alternative, states published in
@@ -86,10 +89,15 @@ from adrctl.solvers.action_sets import Box
 from adrctl.solvers.safety import BatchCorrection, Correction, SafetyLayer
 
 _REQUIRED = ("dynamics", "constraints", "state", "t")
+#: Every attribute the wrappers read on a sub-env's `unwrapped` env.
+READ_NAMES = (*_REQUIRED, "constraints_version")
 _F64 = np.dtype(np.float64)
 _SMALL = 4  # groups of fewer rows run `SafetyLayer.correct` per row (cheaper than a batch)
 
-#: Reads attribute `name` of the envs `indices` (None: all), in order.
+#: Reads attribute `name` of the envs `indices` (None: all), in order. A reader may also have
+#: `present(name) -> list[bool]` (per env, whether it has the attribute) and `partial` (whether
+#: it can read some envs of a name that others lack); without them, a name is read from all
+#: envs or none.
 Reader = Callable[[str, Sequence[int] | None], list[Any]]
 
 
@@ -135,6 +143,34 @@ def _digest(dynamics: Any, constraints: LinearConstraints, t: int) -> tuple[byte
     matrices = h.digest()
     _update(h, [*constraints.g1, constraints.g1T])
     return matrices, h.digest()
+
+
+#: Times beyond this are clipped to it: outside every plan, where actions pass.
+_T_LIMIT = 2**62
+
+
+def _checked_times(times: list[Any]) -> list[int]:
+    """The envs' times as ints (numpy integers converted, huge ones clipped to `_T_LIMIT`).
+
+    Raises:
+        DimensionError: a time that is not an integer, naming the sub-env.
+    """
+    out = []
+    for i, v in enumerate(times):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise DimensionError(f"env: sub-env {i}: t: expected an integer time step, got {v!r}")
+        out.append(min(max(int(v), -_T_LIMIT), _T_LIMIT))
+    return out
+
+
+def _check_states(X: FloatArray) -> None:
+    """Raise the `DimensionError` naming the sub-env whose state is not finite."""
+    bad = np.flatnonzero(~np.isfinite(X).all(axis=1))
+    if bad.size:
+        i = int(bad[0])
+        raise DimensionError(
+            f"env: sub-env {i}: state: expected finite values, got {X[i].tolist()!r}"
+        )
 
 
 def _check_actions(A: FloatArray) -> None:
@@ -232,11 +268,7 @@ class VectorSafety:
                 f" {', '.join(missing)} missing or None (the vector wrappers take linear "
                 "models; for `model`/`schedule` envs put an ADRSafetyWrapper in each env)"
             )
-        try:
-            read("constraints_version", None)
-            self._versioned = True
-        except AttributeError:
-            self._versioned = False
+        self._vrows = self._versioned_rows(read)
         probe = read("dynamics", [0])[0]
         probe = probe if isinstance(probe, LinearDynamics) else next(iter(probe))
         if not isinstance(probe, LinearDynamics):
@@ -273,19 +305,61 @@ class VectorSafety:
         self._unbounded = np.array(["unbounded"] * n, dtype=object)  # copied per step
         self._same_status: dict[str, NDArray[np.object_]] = {}  # all-equal statuses, copied
 
+    def _versioned_rows(self, read: Reader) -> list[int] | None:
+        """The envs that have `constraints_version` (None: all), as the single wrapper's.
+
+        An env without it keeps its layer for the episode (rebuilt at resets only), the others
+        are rebuilt when their version changes.
+
+        Raises:
+            ModelError: some envs have it and others not, with a reader that reads all envs.
+        """
+        present = getattr(read, "present", None)
+        if present is None:
+            try:
+                read("constraints_version", None)
+            except AttributeError:
+                return []
+            return None
+        have = [bool(v) for v in present("constraints_version")]
+        if all(have):
+            return None
+        rows = [i for i, h in enumerate(have) if h]
+        if rows and not getattr(read, "partial", False):
+            raise ModelError(
+                f"env: sub-envs {rows} have `constraints_version` and sub-envs "
+                f"{[i for i, h in enumerate(have) if not h]} do not; read through get_attr, "
+                "either all or none must have it"
+            )
+        return rows
+
+    def _read_versions(self, indices: Sequence[int] | None) -> list[Any] | None:
+        """`constraints_version` of the envs `indices` (None: all), None for envs without it."""
+        vrows = self._vrows
+        if vrows is None:
+            return self.read("constraints_version", indices)
+        if not vrows:
+            return None
+        idx = range(self.num_envs) if indices is None else indices
+        have = set(vrows)
+        rows = [i for i in idx if i in have]
+        got = dict(zip(rows, self.read("constraints_version", rows) if rows else [], strict=True))
+        return [got.get(i) for i in idx]
+
     # -- model data ----------------------------------------------------------------------------
 
     def _read_state(self) -> None:
         """Read every env's state, time and constraints version; rebuild the stale layers."""
         start = perf_counter()
         read = self.read
-        if isinstance(read, LocalReader):  # the objects themselves: one list per attribute
+        versions: list[Any] | None
+        if isinstance(read, LocalReader) and self._vrows is None:  # one list per attribute
             bases = read.bases
             states = [b.state for b in bases]
             times = [b.t for b in bases]
-            versions = [b.constraints_version for b in bases] if self._versioned else None
+            versions = [b.constraints_version for b in bases]
         else:
-            versions = read("constraints_version", None) if self._versioned else None
+            versions = self._read_versions(None)
             states, times = read("state", None), read("t", None)
         self._store_state(states, times)
         self.read_seconds += perf_counter() - start
@@ -315,9 +389,12 @@ class VectorSafety:
         self.X = X.reshape(n, nx)
         if len(times) != n:
             raise ModelError(f"env: expected {n} times t, got {len(times)}")
+        first = times[0] if times else 0
+        self._one_time = times.count(first) == n
+        if not (self._one_time and type(first) is int):
+            times = _checked_times(times)
         self._times = times
         self._T = None
-        self._one_time = times.count(times[0]) == n
 
     @property
     def T(self) -> NDArray[np.int64]:
@@ -343,7 +420,7 @@ class VectorSafety:
         read, idx = self.read, list(indices)
         constraints = read("constraints", idx)
         dynamics = read("dynamics", idx)
-        versions = read("constraints_version", idx) if self._versioned else [None] * len(idx)
+        versions = self._read_versions(idx) or [None] * len(idx)
         self.read_seconds += perf_counter() - start
         changed = False
         for i, lc, dyn, version in zip(idx, constraints, dynamics, versions, strict=True):
@@ -466,6 +543,7 @@ class VectorSafety:
                 batch = self._correct_group(layer, t, rows, A)
             except DimensionError:
                 _check_actions(A)  # a non-finite action: the error names `actions`
+                _check_states(self.X)  # a non-finite state: the error names the sub-env
                 raise
             executed, violation, togo = batch.actions, batch.violation, batch.violation_to_go
             status = self._status_array(batch.status)
@@ -492,6 +570,7 @@ class VectorSafety:
                 batch = self._correct_group(layer, t, group, A)
             except DimensionError:
                 _check_actions(A)
+                _check_states(self.X)
                 raise
             executed[group] = batch.actions
             violation[group] = batch.violation
@@ -613,8 +692,15 @@ class LocalReader:
         bases: the sub-envs' `unwrapped` objects, in order.
     """
 
+    partial = True
+    """Reads of some envs only are possible (`indices`), also of a name other envs lack."""
+
     def __init__(self, bases: Sequence[Any]) -> None:
         self.bases = list(bases)
+
+    def present(self, name: str) -> list[bool]:
+        """Per env, whether its `unwrapped` object has attribute `name`."""
+        return [hasattr(b, name) for b in self.bases]
 
     def __call__(self, name: str, indices: Sequence[int] | None) -> list[Any]:
         """Attribute `name` of the envs `indices` (None: all)."""
@@ -649,22 +735,104 @@ def check_sub_env(env: gym.Env[Any, Any]) -> None:
         current = current.env
 
 
-def _gym_remote_reader(venv: gym.vector.VectorEnv[Any, Any, Any]) -> Reader:
-    """A `Reader` through `get_attr`, each name first looked for with `has_wrapper_attr`.
+def shadowing_wrapper(env: gym.Env[Any, Any]) -> tuple[str, str] | None:
+    """The first wrapper of `env`'s chain that defines an attribute of `READ_NAMES`, and it.
 
-    A failed `get_attr` would end an `AsyncVectorEnv`'s workers.
+    `get_attr` (the only way to read envs in other processes) returns the first attribute of
+    that name in the chain, so such a wrapper would hide the base env's value.
     """
-    present: dict[str, bool] = {}
+    current: Any = env
+    while isinstance(current, gym.Wrapper):
+        for name in READ_NAMES:
+            if hasattr(current, name):
+                return type(current).__name__, name
+        current = current.env
+    return None
 
-    def read(name: str, indices: Sequence[int] | None) -> list[Any]:
-        if name not in present:
-            present[name] = all(venv.call("has_wrapper_attr", name))  # type: ignore[attr-defined]
-        if not present[name]:
+
+def check_remote_sub_env(env: gym.Env[Any, Any], index: int) -> None:
+    """`check_sub_env`, and no wrapper that hides a read attribute (see `shadowing_wrapper`).
+
+    For sub-envs read through `get_attr`, checked on a copy made in this process.
+
+    Raises:
+        WrapperOrderError, ConfigError: as `check_sub_env`.
+        ModelError: a wrapper defines `state`, `t`, `dynamics`, `constraints` or
+            `constraints_version`.
+    """
+    check_sub_env(env)
+    found = shadowing_wrapper(env)
+    if found is not None:
+        raise ModelError(shadow_message(index, f"its wrapper {found[0]} defines `{found[1]}`"))
+
+
+def shadow_message(index: int, what: str) -> str:
+    """The error for a sub-env read through `get_attr` whose chain hides a read attribute."""
+    return (
+        f"env: sub-env {index} is read through get_attr, and {what}, which hides the base "
+        "env's own (the safety layer needs the base env's `state`, `t`, `dynamics`, "
+        "`constraints`, `constraints_version`); rename the wrapper's attribute, or use an "
+        "in-process vector env (SyncVectorEnv, DummyVecEnv), which is read on `unwrapped`"
+    )
+
+
+class GymRemoteReader:
+    """A `Reader` of a gymnasium vector env's sub-envs through `get_attr` (other processes).
+
+    Each name is first looked for with `has_wrapper_attr` (a failed `get_attr` would end an
+    `AsyncVectorEnv`'s workers); `get_attr` reads every env, so `partial` is False.
+    """
+
+    partial = False
+
+    def __init__(self, venv: gym.vector.VectorEnv[Any, Any, Any]) -> None:
+        self.venv = venv
+        self._present: dict[str, list[bool]] = {}
+
+    def present(self, name: str) -> list[bool]:
+        """Per env, whether its chain has attribute `name`."""
+        if name not in self._present:
+            self._present[name] = [
+                bool(v)
+                for v in self.venv.call("has_wrapper_attr", name)  # type: ignore[attr-defined]
+            ]
+        return self._present[name]
+
+    def __call__(self, name: str, indices: Sequence[int] | None) -> list[Any]:
+        """Attribute `name` of the envs `indices` (None: all)."""
+        if not all(self.present(name)):
             raise AttributeError(f"a sub-env has no attribute {name!r}")
-        values = list(venv.get_attr(name))  # type: ignore[attr-defined]
+        values = list(self.venv.get_attr(name))  # type: ignore[attr-defined]
         return values if indices is None else [values[i] for i in indices]
 
-    return read
+
+def _gym_sub_env_makers(venv: gym.vector.VectorEnv[Any, Any, Any]) -> list[Any] | None:
+    """The env constructors of an `AsyncVectorEnv` (`env_fns`), None for other vector envs."""
+    fns = getattr(venv, "env_fns", None)
+    if isinstance(venv, gym.vector.AsyncVectorEnv) and isinstance(fns, Sequence):
+        return list(fns)
+    return None
+
+
+def check_gym_remote_sub_envs(venv: gym.vector.VectorEnv[Any, Any, Any]) -> None:
+    """Check the sub-envs of an `AsyncVectorEnv` on copies made here, one per constructor.
+
+    Each distinct `env_fns` entry is called once in this process (as `AsyncVectorEnv` does
+    with its first one), its chain checked (`check_remote_sub_env`), and the copy closed.
+    """
+    fns = _gym_sub_env_makers(venv)
+    if fns is None:
+        return
+    seen: set[int] = set()
+    for i, fn in enumerate(fns):
+        if id(fn) in seen:
+            continue
+        seen.add(id(fn))
+        env = fn()
+        try:
+            check_remote_sub_env(env, i)
+        finally:
+            env.close()
 
 
 _INFO_KEYS = (
@@ -705,12 +873,23 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
     Attributes:
         safety: the `VectorSafety` engine (its `layers`, `safety_seconds`, ...).
 
+    Sub-envs of an `AsyncVectorEnv` are checked on copies made in this process, one per
+    distinct `env_fns` entry (as `AsyncVectorEnv` makes one itself); other vector env types
+    that are not a `SyncVectorEnv` are read through `get_attr` without that check.
+
     Raises:
-        WrapperOrderError: an action wrapper below this one (vector or inside a sub-env).
-        ModelError: the sub-envs provide no model data, or their action space is not a Box.
+        WrapperOrderError: an action wrapper below this one (vector, or inside a sub-env of
+            a `SyncVectorEnv` or an `AsyncVectorEnv`).
+        ModelError: the sub-envs provide no model data, their action space is not a Box, or
+            (sub-envs in other processes, read through `get_attr`) a wrapper in a sub-env
+            defines `state`, `t`, `dynamics`, `constraints` or `constraints_version`, which
+            would hide the base env's; some sub-envs with `constraints_version` and some
+            without, in other processes.
         ConfigError: a bad option value, the `SAME_STEP` autoreset mode, or an
-            `ADRSafetyWrapper` inside an in-process sub-env.
+            `ADRSafetyWrapper` inside a sub-env.
         SolverError: an unknown backend name.
+        DimensionError: at a step, a non-finite action or state, or a sub-env time `t` that
+            is not an integer (naming the sub-env).
     """
 
     def __init__(
@@ -753,7 +932,8 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
                 check_sub_env(sub)
             read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:
-            read = _gym_remote_reader(env)
+            check_gym_remote_sub_envs(base)
+            read = GymRemoteReader(env)
         self.safety = VectorSafety(
             env.num_envs, env.single_action_space, read, lookahead=lookahead, spread=spread,
             solver=solver, on_failure=on_failure, bounded=bounded, rtol=rtol, tol=tol,

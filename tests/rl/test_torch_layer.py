@@ -17,6 +17,7 @@ import torch
 import adrctl.rl.torch
 from adrctl.bench.problems import keep_straight_problem, random_problem
 from adrctl.errors import ConfigError, DimensionError, ModelError
+from adrctl.models.linear import LinearConstraints
 from adrctl.rl.torch import ADRLayer
 from adrctl.solvers.adr import ADRPlan
 
@@ -210,6 +211,58 @@ def test_loading_a_state_dict_replaces_the_cached_maps(plan):
     np.testing.assert_array_equal(
         torch.autograd.grad(after, a, g)[0].numpy(), torch.autograd.grad(want, a, g)[0].numpy()
     )
+
+
+def test_a_loaded_state_dict_brings_its_stages_and_t0_at_every_time(plan, per_row):
+    # the pass-through table (which stages change actions) and t0 stayed the old plan's: a
+    # stage constrained only in the loaded plan passed actions unchanged
+    late = LinearConstraints(
+        [np.zeros((0, plan.nx))] * (plan.horizon - 3) + [np.eye(1, plan.nx)] * 3,
+        [np.zeros((0, plan.nu))] * (plan.horizon - 3) + [np.eye(1, plan.nu)] * 3,
+        [np.zeros(0)] * (plan.horizon - 3) + [np.array([0.5])] * 3,
+        nx=plan.nx, nu=plan.nu,
+    )  # fmt: skip
+    other = ADRPlan(plan.dynamics, late, t0=plan.t0 + 2)
+    layer = ADRLayer(plan)
+    layer.load_state_dict(ADRLayer(other).state_dict())
+    assert layer.t0 == other.t0
+    X, A = _batch(plan, 9, seed=3)
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+    times = range(plan.t0 - 1, other.t0 + other.horizon + 2)
+    for t in times:
+        np.testing.assert_allclose(
+            layer(t, x, a).numpy(), _reference(other, [t] * 9, X, A), rtol=0, atol=1e-12,
+            err_msg=f"t={t}",
+        )  # fmt: skip
+    ts = torch.tensor([list(times)[i % len(times)] for i in range(9)])
+    np.testing.assert_allclose(
+        layer(ts, x, a).numpy(), _reference(other, ts.tolist(), X, A), rtol=0, atol=1e-12
+    )
+
+
+def test_a_state_dict_of_a_layer_of_other_sizes_is_refused(plan):
+    other = random_problem(
+        "other", nx=plan.nx, nu=plan.nu, horizon=plan.horizon + 1, state_rows=1, mixed_rows=1,
+        terminal_rows=1, seed=2,
+    )  # fmt: skip
+    state = ADRLayer(ADRPlan(other.dynamics, other.constraints)).state_dict()
+    with pytest.raises((ModelError, RuntimeError), match=r"horizon|size mismatch"):
+        ADRLayer(plan).load_state_dict(state)
+
+
+def test_a_layer_built_or_moved_under_inference_mode_works_and_trains_outside_it(plan):
+    X, A = _batch(plan, 5, seed=4)
+    t = plan.t0 + next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    with torch.inference_mode():
+        layer = ADRLayer(plan)
+        inside = layer(t, torch.from_numpy(X), torch.from_numpy(A))
+        layer = layer.to(torch.float64)
+    np.testing.assert_allclose(inside.numpy(), _reference(plan, [t] * 5, X, A), atol=1e-12)
+    a = torch.from_numpy(A).requires_grad_(True)
+    out = layer(t, torch.from_numpy(X), a)
+    (grad,) = torch.autograd.grad(out.sum(), a)
+    M = plan.affine_map(t).M
+    np.testing.assert_allclose(grad.numpy(), np.ones((5, plan.nu)) @ M, rtol=0, atol=1e-12)
 
 
 def test_a_time_tensor_with_one_stage_equals_the_shared_time(plan, per_row):

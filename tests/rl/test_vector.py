@@ -599,3 +599,232 @@ def test_a_failed_qp_raises_or_executes_the_single_wrappers_fallback(on_failure)
         _assert_same_step(info, oracle.step(a)[4], "the failed step")
     assert list(info["qp_status"]) == ["failed", "failed"]
     assert info["corrected_action"].max() > 1.0  # ADR's unbounded action, outside the box
+
+
+# ------------------------------------------------------------------ sub-env chains and model data
+
+
+def _shifted() -> gym.Env[Any, Any]:
+    """KeepStraight behind an action wrapper that moves every action (re-breaks constraints)."""
+    import adrctl.rl
+
+    del adrctl
+    env = gym.make(TASKS[0], action_bounds=None)
+    shift = np.array([0.0, 0.0, 0.0, 0.3, 0.0])
+    return gym.wrappers.TransformAction(env, lambda a: a + shift, env.action_space)
+
+
+class _Clock(gym.Wrapper):
+    """A logging wrapper with its own `t` (elapsed seconds), which `get_attr` finds first."""
+
+    def __init__(self, env: gym.Env[Any, Any]) -> None:
+        super().__init__(env)
+        self.t = 0.0
+
+    def step(self, action: Any) -> Any:
+        self.t += 0.1
+        return self.env.step(action)
+
+
+def _clocked() -> gym.Env[Any, Any]:
+    import adrctl.rl
+
+    del adrctl
+    return _Clock(gym.make(TASKS[1], action_bounds=None))
+
+
+def _remote(kind: str, makers: list[Any]) -> Any:
+    """A vector env of `makers` of the given kind (the SB3 ones wrapped as the user would)."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    if kind == "gym-async":
+        return gym.vector.AsyncVectorEnv(makers)
+    if kind == "sb3-normalized-dummy":
+        return VecNormalize(DummyVecEnv(makers))
+    if kind == "sb3-subproc":
+        return SubprocVecEnv(makers, start_method="fork")
+    return VecNormalize(SubprocVecEnv(makers, start_method="fork"))
+
+
+KINDS = ("gym-async", "sb3-normalized-dummy", "sb3-subproc", "sb3-normalized-subproc")
+
+
+def _wrap(venv: Any) -> Any:
+    if isinstance(venv, gym.vector.VectorEnv):
+        return ADRVectorSafetyWrapper(venv)
+    return ADRVecEnvWrapper(venv)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_an_action_wrapper_inside_the_sub_envs_is_refused_in_every_kind_of_vector_env(kind):
+    # before, only a plain SyncVectorEnv or DummyVecEnv was checked: the others corrected
+    # actions that the sub-envs then moved (an env-measured violation of 0.15 at "exact")
+    venv = _remote(kind, [_shifted] * 2)
+    try:
+        with pytest.raises(WrapperOrderError, match=r"TransformAction|action wrapper"):
+            _wrap(venv)
+    finally:
+        venv.close()
+
+
+@pytest.mark.parametrize("kind", [k for k in KINDS if k != "sb3-normalized-dummy"])
+def test_a_wrapper_that_hides_a_read_attribute_is_refused_where_get_attr_reads(kind):
+    # get_attr returns the first `t` of the chain: the Clock's 2.5 s instead of step 25, so
+    # the station's constraint was skipped ("pass") with a violation of 1.18
+    venv = _remote(kind, [_clocked] * 2)
+    try:
+        with pytest.raises(ModelError, match=r"sub-env 0 is read through get_attr, and .*`t`"):
+            _wrap(venv)
+    finally:
+        venv.close()
+
+
+@pytest.mark.parametrize("kind", ["gym-sync", "sb3-normalized-dummy"])
+def test_in_process_envs_are_read_on_unwrapped_so_a_clock_wrapper_changes_nothing(kind):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    rng = np.random.default_rng(0)
+    actions = [rng.standard_normal((2, 5)).astype(np.float32) for _ in range(26)]
+    if kind == "gym-sync":
+        venv: Any = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([_clocked] * 2))
+        venv.reset(seed=0)
+        infos = [venv.step(a)[4] for a in actions]
+        violation = [info["constraint_violation"] for info in infos]
+        status = [list(info["safety_status"]) for info in infos]
+    else:
+        venv = ADRVecEnvWrapper(VecNormalize(DummyVecEnv([_clocked] * 2)))
+        venv.reset()
+        steps = [venv.step(a)[3] for a in actions]
+        violation = [[i["constraint_violation"] for i in infos] for infos in steps]
+        status = [[i["safety_status"] for i in infos] for infos in steps]
+    venv.close()
+    # the station's constraints are planned (statuses "exact", not "pass") and met, as
+    # measured by the envs themselves
+    assert sum(s.count("exact") for s in status) >= 2
+    assert float(np.max(violation)) < 1e-9
+
+
+def test_an_env_without_constraints_version_leaves_version_tracking_on_for_the_others():
+    # one such env switched the tracking off for all: a constraint posted to another env
+    # was never planned (its vx ran to 0.96 against 0.2, status "pass")
+    class NoVersion(gym.Env):  # a user's linear env with fixed constraints, no version
+        def __init__(self) -> None:
+            self.inner = gym.make(TASKS[0], action_bounds=None).unwrapped
+            self.action_space = self.inner.action_space
+            self.observation_space = self.inner.observation_space
+
+        dynamics = property(lambda s: s.inner.dynamics)
+        constraints = property(lambda s: s.inner.constraints)
+        state = property(lambda s: s.inner.state)
+        t = property(lambda s: s.inner.t)
+
+        def reset(self, seed: Any = None, options: Any = None) -> Any:
+            return self.inner.reset(seed=seed)
+
+        def step(self, a: Any) -> Any:
+            return self.inner.step(a)
+
+    plain = _maker(TASKS[0], None, False)
+    venv = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([NoVersion, plain]))
+    ref = gym.vector.SyncVectorEnv(
+        [lambda: ADRSafetyWrapper(NoVersion()), _maker(TASKS[0], None, True)]
+    )
+    venv.reset(seed=3)
+    ref.reset(seed=3)
+    vx = LinearConstraints(
+        [np.array([[0.0, 0.0, 1.0, 0.0]])] * 10, [np.zeros((1, 5))] * 10, [np.array([-0.2])] * 10,
+        nx=4, nu=5,
+    )  # fmt: skip
+    rng = np.random.default_rng(1)
+    for step in range(10):
+        if step == 4:  # "vx = 0.2 from t = 5" posted to env 1 of both
+            venv.env.unwrapped.envs[1].unwrapped.post_constraints(vx, t0=5)
+            ref.envs[1].unwrapped.post_constraints(vx, t0=5)
+        a = rng.standard_normal((2, 5))
+        got, want = venv.step(a)[4], ref.step(a)[4]
+        _assert_same_step(got, want, f"step {step}")
+    state = venv.env.unwrapped.envs[1].unwrapped.state
+    assert abs(state[2] - 0.2) < 1e-12
+    np.testing.assert_allclose(state, ref.envs[1].unwrapped.state, rtol=0, atol=1e-12)
+
+
+def test_sb3_sub_envs_with_other_action_bounds_are_refused():
+    # DummyVecEnv takes them; the wrapper used env 0's bounds for all (env 1 executed 1.0
+    # in a Box(0, 0.3))
+    venv = DummyVecEnv([_maker(TASKS[1], (0.0, 1.0), False), _maker(TASKS[1], (0.0, 0.3), False)])
+    with pytest.raises(ModelError, match=r"sub-env 1 has Box\(0.0, 0.3"):
+        ADRVecEnvWrapper(venv)
+
+
+def test_a_vec_env_wrapper_that_handles_the_actions_is_refused_below_the_wrapper():
+    from stable_baselines3.common.vec_env import VecCheckNan, VecEnvWrapper
+
+    class Scale(VecEnvWrapper):
+        def step_async(self, actions: np.ndarray) -> None:
+            self.venv.step_async(2.0 * actions)
+
+        def reset(self) -> Any:
+            return self.venv.reset()
+
+        def step_wait(self) -> Any:
+            return self.venv.step_wait()
+
+    base = DummyVecEnv([_maker(TASKS[0], None, False)] * 2)
+    with pytest.raises(WrapperOrderError, match="Scale"):
+        ADRVecEnvWrapper(Scale(base))
+    ADRVecEnvWrapper(VecCheckNan(base)).reset()  # checks the actions, changes none
+
+
+@pytest.mark.parametrize("value", [3.7, None, 3.0 + 0j, "3"])
+def test_a_sub_env_time_that_is_no_integer_is_refused_naming_the_sub_env(value):
+    venv = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False)] * 2))
+    venv.reset(seed=0)
+    venv.env.unwrapped.envs[1].unwrapped.t = value
+    with pytest.raises(DimensionError, match="sub-env 1: t: expected an integer time step"):
+        venv.safety.correct(np.zeros((2, 5)))
+
+
+def test_huge_and_numpy_integer_times_pass_as_the_single_wrapper():
+    venv = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False)] * 2))
+    venv.reset(seed=0)
+    bases = [e.unwrapped for e in venv.env.unwrapped.envs]
+    bases[0].t, bases[1].t = np.int32(2), 2**70  # stage 2, and far beyond the plan
+    a = np.random.default_rng(0).standard_normal((2, 5))
+    c = venv.safety.correct(a)
+    assert list(c.status) == ["exact", "pass"]
+    np.testing.assert_array_equal(c.corrected_action[1], a[1])
+    layer = venv.safety.layers[0]
+    assert layer is not None
+    want = layer.correct(2, bases[0].state, a[0]).action
+    np.testing.assert_allclose(c.corrected_action[0], want, rtol=0, atol=1e-14)
+
+
+def test_a_non_finite_state_is_reported_naming_the_sub_env():
+    venv = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False)] * 5))
+    venv.reset(seed=0)
+    venv.env.unwrapped.envs[3].unwrapped.state = np.array([0.0, np.nan, 0.0, 0.0])
+    with pytest.raises(DimensionError, match=r"sub-env 3: state: expected finite values"):
+        venv.step(np.zeros((5, 5), np.float32))
+
+
+def test_a_safety_wrapper_inside_sub_envs_in_other_processes_is_refused():
+    venv = SubprocVecEnv([_maker(TASKS[0], None, True)] * 2, start_method="fork")
+    try:
+        with pytest.raises(ConfigError, match="sub-env 0: expected no ADRSafetyWrapper"):
+            ADRVecEnvWrapper(venv)
+    finally:
+        venv.close()
+
+
+def test_a_tensor_that_requires_grad_is_refused_with_a_typed_error_naming_the_actions():
+    import torch
+
+    venv = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False)] * 2))
+    venv.reset(seed=0)
+    with pytest.raises(DimensionError, match=r"actions: .*Tensor \(.*requires grad"):
+        venv.step(torch.zeros(2, 5, requires_grad=True))
+    single = ADRSafetyWrapper(gym.make(TASKS[0], action_bounds=None))
+    single.reset(seed=0)
+    with pytest.raises(DimensionError, match=r"action: .*Tensor \(.*requires grad"):
+        single.step(torch.zeros(5, requires_grad=True))
+    assert list(venv.step(torch.zeros(2, 5))[4]["safety_status"]) == ["exact", "exact"]
