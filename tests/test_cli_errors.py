@@ -346,3 +346,16 @@ def test_a_read_only_out_folder_is_a_bad_option_not_a_full_disk(
     report_error("plot", late)
     err = capsys.readouterr().err
     assert "writing /ro/fig.png; write to a writable place" in err and "free space" not in err
+
+
+def test_a_damaged_run_that_is_not_part_of_the_command_does_not_fail_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the summary used to read every run under --out: exit 2 after training succeeded
+    other = tmp_path / "keep-straight" / "ddpg+adr" / "seed0"
+    other.mkdir(parents=True)
+    (other / "config.json").write_text("garbage")
+    (other / "progress.csv").write_text(",".join(CSV_COLUMNS) + "\n")
+    status, out, err = _run_main([*TRAIN, "--out", str(tmp_path)], capsys)
+    assert status == 0, err
+    assert "| keep-straight | ddpg | 0 | 2 |" in out and "ddpg+adr" not in out

@@ -15,9 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from adrctl.commands import check_output_dir, reports_errors
-from adrctl.rl.experiment import RunSpec, run_specs
+from adrctl.rl.experiment import RunsFailedError, RunSpec, run_specs
 from adrctl.rl.methods import METHODS
-from adrctl.rl.runs import find_runs, run_dir, summarize, summary_table
+from adrctl.rl.runs import read_run, summarize, summary_table
 from adrctl.rl.spec import (
     DEFAULT_CHECKPOINT_EVERY,
     TASKS,
@@ -175,18 +175,24 @@ def command(args: argparse.Namespace) -> int:
     """
     specs = specs_from_args(args)
     check_output_dir("--out", args.out)
-    dirs = run_specs(
-        specs, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress
-    )
-    wanted = {str(d) for d in dirs}
-    summaries = [
-        summarize(log)
-        for log in find_runs(args.out)
-        if str(run_dir(args.out, log.task, log.method, log.seed)) in wanted
-    ]
+    try:
+        dirs = run_specs(
+            specs, args.out, workers=args.workers, resume=args.resume, progress=not args.no_progress
+        )
+    except RunsFailedError as exc:  # the runs that completed are summarised, then the error
+        if exc.finished:
+            _print_summary(args, exc.finished)
+        raise
+    _print_summary(args, dirs)
+    return 0
+
+
+def _print_summary(args: argparse.Namespace, dirs: list[Path]) -> None:
+    """One summary row per run of `dirs` (this command's runs only, not others in --out)."""
+    logs = [read_run(d) for d in dirs]
+    summaries = [summarize(log) for log in logs if log is not None]
     if args.json:
         print(json.dumps([asdict(s) for s in summaries], indent=2))
     else:
         print(summary_table(summaries))
         print(f"\nruns in {Path(args.out)}; plot them with: adrctl plot {args.out} -o fig.png")
-    return 0

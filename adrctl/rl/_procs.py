@@ -42,17 +42,25 @@ class RunLockedError(AdrctlError, RuntimeError):
 
 
 class RunInterrupted(KeyboardInterrupt):
-    """Runs stopped on a signal, each at a checkpoint: ``--resume`` continues them exactly."""
+    """Runs stopped on a signal, each at a checkpoint: ``--resume`` continues them exactly.
 
-    def __init__(self, signum: int = signal.SIGINT) -> None:
+    With `at_once` (a second signal) they stopped where they were: ``--resume`` continues
+    from each run's last periodic checkpoint, redoing the episodes after it.
+    """
+
+    def __init__(self, signum: int = signal.SIGINT, *, at_once: bool = False) -> None:
         super().__init__(int(signum))
         self.signum = int(signum)
+        self.at_once = bool(at_once)
 
     def __str__(self) -> str:
-        return (
-            f"interrupted by {signal.Signals(self.signum).name}; every run stopped at a "
-            "checkpoint, continue with --resume"
-        )
+        name = signal.Signals(self.signum).name
+        if self.at_once:
+            return (
+                f"interrupted at once by a second {name}; continue with --resume (each run "
+                "from its last checkpoint)"
+            )
+        return f"interrupted by {name}; every run stopped at a checkpoint, continue with --resume"
 
 
 class _StopState:
@@ -96,7 +104,7 @@ def stop_on_signals(shared: Any = None) -> Iterator[None]:
 
     def handler(signum: int, frame: Any) -> None:
         if _STATE.signum:  # the second signal: stop now
-            raise KeyboardInterrupt
+            raise RunInterrupted(signum, at_once=True)
         _STATE.signum = signum
         if shared is not None:
             shared.value = signum
@@ -117,7 +125,8 @@ def die_with_parent(parent_pid: int, shared_stop: Any = None) -> None:
 
     Also ignores SIGINT (a Ctrl-C reaches the whole process group; the parent turns it
     into a stop request in `shared_stop`) and turns SIGTERM sent to the worker itself
-    into a stop request.
+    into a stop request of every run (through `shared_stop`, which the parent reads too):
+    the whole pool stops at checkpoints, as on a SIGTERM to the parent.
     """
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
@@ -135,6 +144,8 @@ def die_with_parent(parent_pid: int, shared_stop: Any = None) -> None:
 
     def on_term(signum: int, frame: Any) -> None:
         _STATE.signum = signum
+        if shared_stop is not None and not shared_stop.value:
+            shared_stop.value = signum
 
     signal.signal(signal.SIGTERM, on_term)
 

@@ -124,7 +124,10 @@ def write_checkpoint(
 
 
 def _refuse(path: Path, why: str) -> CheckpointError:
-    return CheckpointError(f"{path}: {why}; refusing to resume from it")
+    return CheckpointError(
+        f"{path}: {why}; refusing to resume from it (delete it to restart that run from "
+        "episode 0, or move its folder away)"
+    )
 
 
 def read_header(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -30,6 +30,7 @@ import json
 import multiprocessing as mp
 import os
 import pickle
+import stat
 import time
 import warnings
 from collections.abc import Callable, Iterable, Sequence
@@ -192,13 +193,23 @@ def run_spec(
     return directory
 
 
+def _logged_rows(csv_path: Path) -> int:
+    """Rows after the header of a progress.csv; 0 if missing or not a regular file.
+
+    (A device such as /dev/full or /dev/zero would never end: it is not read.)
+    """
+    try:
+        if not stat.S_ISREG(csv_path.stat().st_mode):
+            return 0
+        with open(csv_path, "rb") as f:
+            return max(0, f.read().count(b"\n") - 1)
+    except OSError:
+        return 0
+
+
 def _warn_restart(csv_path: Path, ckpt_path: Path) -> None:
     """Warn that a resumed run with logged episodes and no checkpoint starts over."""
-    try:
-        with open(csv_path, "rb") as f:
-            logged = max(0, f.read().count(b"\n") - 1)
-    except FileNotFoundError:
-        return
+    logged = _logged_rows(csv_path)
     if logged:
         warnings.warn(
             f"{ckpt_path}: not found (killed before its first checkpoint, or deleted); the run "
@@ -419,6 +430,8 @@ def _report_episode(episode: int, stats: EpisodeStats) -> None:
 
 
 def _worker(job: RunJob) -> str:
+    if stop_requested():  # queued before the stop: start nothing, write nothing
+        raise RunInterrupted(stop_requested())
     import_modules(job.spec.imports)
     if job.gym_spec is not None and job.gym_spec.id not in gym.registry:
         gym.registry[job.gym_spec.id] = job.gym_spec  # registered at run time in the parent
@@ -573,20 +586,32 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
     Workers die with this process; the first SIGINT or SIGTERM stops every run after its
     current episode at a checkpoint and raises `RunInterrupted`.
 
+    A run that fails does not stop the others, with any number of workers; a SIGTERM to a
+    worker stops the whole pool like one to this process.
+
     Raises:
         RunInterrupted: stopped by a signal; every run can be resumed.
-        RuntimeError: when a run failed (after the others finished), from its error.
+        RuntimeError: when a run failed (after the others finished), naming every failed run
+            and its error; or when a worker process died (the pool then ends every run; all
+            resume from their last checkpoints).
     """
     if isinstance(workers, bool) or int(workers) != workers or workers < 1:
         raise ConfigError(f"workers: expected an integer >= 1, got {workers!r}")
     jobs = _check_jobs(jobs)
 
     if workers == 1 or len(jobs) <= 1:
+        errors: list[tuple[str, BaseException]] = []
+        done: list[Path] = []
         with stop_on_signals():
-            return [
-                run_spec(j.spec, j.seed, j.out_dir, resume=j.resume, progress=progress)
-                for j in jobs
-            ]
+            for j in jobs:
+                try:
+                    done.append(
+                        run_spec(j.spec, j.seed, j.out_dir, resume=j.resume, progress=progress)
+                    )
+                except Exception as failure:  # the run failed: the others still run
+                    errors.append((_job_name(j), failure))
+        _raise_failed(errors, len(jobs), done)
+        return done
 
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
@@ -594,13 +619,12 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
     total = sum(j.spec.episodes for j in jobs)
     initial = 0
     for j in jobs:  # episodes already logged (rows past the last checkpoint are redone)
-        csv_path = j.directory / "progress.csv"
-        if j.resume and csv_path.exists():
-            with open(csv_path, "rb") as f:
-                initial += min(j.spec.episodes, max(0, f.read().count(b"\n") - 1))
-    errors: list[tuple[str, BaseException]] = []
+        if j.resume:
+            initial += min(j.spec.episodes, _logged_rows(j.directory / "progress.csv"))
+    errors = []
     results: dict[int, Path] = {}
     signum = 0
+    broken: BaseException | None = None
     bar = tqdm(
         total=total, initial=initial, desc=f"{len(jobs)} runs", unit="ep", disable=not progress
     )
@@ -619,8 +643,12 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
         pending: set[cf.Future[str]] = set(futures)
         while pending:
             finished, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
-            if stop_requested() and not signum:  # the workers stop at their next episode end
-                signum = stop_requested()
+            # A signal to this process, or a SIGTERM to a worker (it sets `stop` itself):
+            # every worker stops at its next episode end.
+            requested = stop_requested() or int(stop.value)
+            if requested and not signum:
+                signum = requested
+                stop.value = requested
                 for fut in pending:
                     fut.cancel()
             n = _drain(queue)
@@ -633,18 +661,49 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
                 exc = fut.exception()
                 if exc is None:
                     results[i] = Path(fut.result())
+                elif isinstance(exc, cf.BrokenExecutor):
+                    broken = broken or exc  # a worker died: the pool ended every run
                 elif not (signum and isinstance(exc, RunInterrupted)):
-                    job = jobs[i]
-                    errors.append((f"{job.spec.env}/{job.spec.method}/seed{job.seed}", exc))
+                    errors.append((_job_name(jobs[i]), exc))
         bar.update(min(_drain(queue), total - bar.n))
     if signum:
         raise RunInterrupted(signum)
-    if errors:
-        names = "; ".join(f"{name}: {exc!r}" for name, exc in errors)
-        raise RuntimeError(f"run_many: {len(errors)} of {len(jobs)} runs failed: {names}") from (
-            errors[0][1]
-        )
+    if broken is not None:
+        raise RunsFailedError(
+            f"run_many: a worker process died (killed by a signal, e.g. the out-of-memory "
+            f"killer); the pool stopped the other runs too. {len(results)} of {len(jobs)} runs "
+            "finished; continue with --resume (each run from its last checkpoint)",
+            [results[i] for i in sorted(results)],
+        ) from broken
+    _raise_failed(errors, len(jobs), [results[i] for i in sorted(results)])
     return [results[i] for i in range(len(jobs))]
+
+
+def _job_name(job: RunJob) -> str:
+    return f"{job.spec.env}/{job.spec.method}/seed{job.seed}"
+
+
+class RunsFailedError(RuntimeError):
+    """Some runs failed (the others completed): the message names each with its error.
+
+    Attributes:
+        finished: the folders of the runs that completed.
+    """
+
+    def __init__(self, message: str, finished: Sequence[Path] = ()) -> None:
+        super().__init__(message)
+        self.finished = list(finished)
+
+
+def _raise_failed(
+    errors: list[tuple[str, BaseException]], total: int, finished: Sequence[Path]
+) -> None:
+    """Raise one `RunsFailedError` naming every failed run and its error (none: return)."""
+    if errors:
+        names = "; ".join(f"{name}: {type(exc).__name__}: {exc}" for name, exc in errors)
+        raise RunsFailedError(
+            f"run_many: {len(errors)} of {total} runs failed: {names}", finished
+        ) from errors[0][1]
 
 
 def _drain(queue: Any) -> int:
@@ -665,6 +724,7 @@ __all__ = [
     "RunJob",
     "RunLockedError",
     "RunSpec",
+    "RunsFailedError",
     "check_method",
     "env_id",
     "make_env",

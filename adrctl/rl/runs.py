@@ -223,33 +223,41 @@ def find_runs(runs_dir: str | os.PathLike[str]) -> list[RunLog]:
     root = Path(runs_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"runs_dir: expected a directory of runs, got {root}")
-    logs = []
-    for csv_path in sorted(root.glob("**/seed*/progress.csv")):
-        d = csv_path.parent
-        meta: dict[str, Any] = {}
-        if (d / "config.json").exists():
-            meta = read_json_object(d / "config.json")
-        cols = read_progress(csv_path)
-        try:
-            seed = int(meta.get("seed", d.name.removeprefix("seed")))
-        except ValueError:
-            continue
-        logs.append(
-            RunLog(
-                task=str(meta.get("task", d.parent.parent.name)),
-                method=str(meta.get("method", d.parent.name)),
-                seed=seed,
-                episode=cols["episode"].astype(int),
-                returns=cols["return"],
-                violation_sum=cols["violation_sum"],
-                max_violation=cols["max_violation"],
-                wall_time=cols["wall_time"],
-                setup=setup_of(meta) if meta else {},
-                directory=d,
-                planned=_planned(meta),
-            )
-        )
-    return logs
+    logs = [read_run(csv_path.parent) for csv_path in sorted(root.glob("**/seed*/progress.csv"))]
+    return [log for log in logs if log is not None]
+
+
+def read_run(directory: str | os.PathLike[str]) -> RunLog | None:
+    """The run in one run folder (its progress.csv and config.json).
+
+    None if the folder's name gives no seed and its config.json none either.
+
+    Raises:
+        CheckpointError: a damaged progress.csv.
+        ConfigError: a damaged config.json.
+    """
+    d = Path(directory)
+    meta: dict[str, Any] = {}
+    if (d / "config.json").exists():
+        meta = read_json_object(d / "config.json")
+    cols = read_progress(d / "progress.csv")
+    try:
+        seed = int(meta.get("seed", d.name.removeprefix("seed")))
+    except ValueError:
+        return None
+    return RunLog(
+        task=str(meta.get("task", d.parent.parent.name)),
+        method=str(meta.get("method", d.parent.name)),
+        seed=seed,
+        episode=cols["episode"].astype(int),
+        returns=cols["return"],
+        violation_sum=cols["violation_sum"],
+        max_violation=cols["max_violation"],
+        wall_time=cols["wall_time"],
+        setup=setup_of(meta) if meta else {},
+        directory=d,
+        planned=_planned(meta),
+    )
 
 
 @dataclass(frozen=True)
@@ -332,6 +340,7 @@ __all__ = [
     "progress_line",
     "read_json_object",
     "read_progress",
+    "read_run",
     "restore_progress",
     "run_dir",
     "setup_of",

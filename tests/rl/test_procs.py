@@ -212,6 +212,52 @@ def test_killing_the_parent_alone_leaves_no_worker_and_resumes_bit_for_bit(
     _assert_same_runs(out, reference)
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_a_signal_to_one_worker_stops_the_pool_in_one_line_and_resumes_bit_for_bit(
+    tmp_path: Path, reference: Path, sig: signal.Signals
+) -> None:
+    # The lock message names the worker that writes a run ("stop it"). A SIGTERM to it made
+    # it fail every later run at once (RunInterrupted(15) in 7 of 8 runs, exit 1); a SIGKILL
+    # printed a BrokenProcessPool per run. Now: the pool stops, one line, and --resume.
+    out = tmp_path / "runs"
+    proc = subprocess.Popen(
+        [*TRAIN, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    first = run_dir(out, TASK, METHOD, 0)
+    try:
+        _wait_until(lambda: len(_rows(first)) >= EVERY + 5 or proc.poll() is not None, "rows")
+        assert proc.poll() is None, "the runs finished before they could be interrupted"
+        worker = int((first / "run.lock").read_text())  # the PID the lock message names
+        assert worker != proc.pid and worker in _children(proc.pid)
+        os.kill(worker, sig)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    lines = stderr.strip().splitlines()
+    if sig == signal.SIGKILL:  # multiprocessing's own tracker may add its leak warning
+        lines = [ln for ln in lines if "resource_tracker" not in ln]
+    assert len(lines) == 1, stderr
+    if sig == signal.SIGTERM:  # as a SIGTERM to the parent: every run at a checkpoint
+        assert proc.returncode == 128 + signal.SIGTERM
+        assert lines[0] == (
+            "adrctl train: interrupted by SIGTERM; every run stopped at a checkpoint, "
+            "continue with --resume"
+        )
+    else:
+        assert proc.returncode == 1
+        assert "a worker process died" in lines[0] and "continue with --resume" in lines[0]
+    assert len(_rows(first)) < EPISODES
+    for seed in SEEDS:
+        _wait_until(lambda s=seed: _unlocked(run_dir(out, TASK, METHOD, s)), "the locks")
+    resumed = subprocess.run(
+        [*TRAIN, "--out", str(out), "--resume"], capture_output=True, text=True, check=False
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    _assert_same_runs(out, reference)
+
+
 # ---------------------------------------------------------------- in-process signals
 
 
@@ -319,3 +365,77 @@ def test_the_lock_is_free_again_when_its_holder_dies(held: tuple[Path, int]) -> 
     _wait_until(lambda: _unlocked(directory), "the lock to be released")
     _run(out, 4, resume=True)
     assert len(_rows(run_dir(out, TASK, METHOD, 5))) == 4
+
+
+_FAILING_ENV = textwrap.dedent(
+    """
+    import gymnasium as gym
+    import numpy as np
+
+
+    class Failing(gym.Env):
+        '''A 1-D point whose run seeded with 1 fails at its first reset.'''
+
+        observation_space = gym.spaces.Box(-10.0, 10.0, (2,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            if seed == 1:
+                raise RuntimeError("Failing: simulated failure")
+            self.x, self.t = 0.0, 0
+            return np.array([self.x, 0.0], np.float32), {}
+
+        def step(self, a):
+            self.x += 0.1 * float(a[0])
+            self.t += 1
+            obs = np.array([self.x, self.t / 5], np.float32)
+            return obs, -abs(self.x), False, self.t >= 5, {}
+
+
+    gym.register("Failing-v0", entry_point="failing_env:Failing")
+    """
+)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failing_run_leaves_the_others_to_finish_with_any_number_of_workers(
+    tmp_path: Path, workers: int
+) -> None:
+    # With one worker the first failure ended the command (exit 2 for some errors, the later
+    # runs never ran); now both counts of workers finish the other runs, name the failed
+    # one in one line (exit 1) and print the summary of the runs that completed.
+    (tmp_path / "failing_env.py").write_text(_FAILING_ENV)
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    out = tmp_path / "runs"
+    argv = [
+        sys.executable, "-m", "adrctl.cli", "train", "--import", "failing_env", "--env",
+        "Failing-v0", "--method", "ddpg", "--seeds", "0-2", "--episodes", "3", "--workers",
+        str(workers), "--no-progress", "--out", str(out),
+    ]  # fmt: skip
+    done = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    assert done.returncode == 1, done.stderr
+    lines = [ln for ln in done.stderr.strip().splitlines() if "Warning" not in ln]
+    assert len(lines) == 1, done.stderr
+    assert "1 of 3 runs failed: Failing-v0/ddpg/seed1: RuntimeError: Failing: simulated" in lines[0]
+    for seed in (0, 2):
+        assert len(_rows(run_dir(out, "Failing-v0", "ddpg", seed))) == 3
+    rows = [ln for ln in done.stdout.splitlines() if ln.startswith("| Failing-v0 | ddpg |")]
+    assert [int(r.split("|")[3]) for r in rows] == [0, 2]  # the summary of the finished runs
+
+
+def test_a_second_signal_stops_at_once_with_its_own_exit_status_and_resume_advice() -> None:
+    # it was a bare KeyboardInterrupt: exit 130 "interrupted" even for a second SIGTERM
+    from adrctl.commands import exit_status, report_error
+    from adrctl.rl._procs import stop_on_signals, stop_requested
+
+    with pytest.raises(RunInterrupted) as info, stop_on_signals():
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop_requested() == signal.SIGTERM  # the first: a request, no exception
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(1.0)  # the handler raises here
+    exc = info.value
+    assert (exc.signum, exc.at_once, exit_status(exc)) == (signal.SIGTERM, True, 143)
+    assert "second SIGTERM; continue with --resume" in str(exc)
+    assert report_error("train", exc) == 143
+    assert stop_requested() == 0  # the handlers are restored, the request cleared
