@@ -166,12 +166,8 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_killing_the_parent_alone_leaves_no_worker_and_resumes_bit_for_bit(
-    tmp_path: Path, reference: Path, sig: signal.Signals
-) -> None:
-    out = tmp_path / "runs"
+def _train_and_interrupt(out: Path, send) -> tuple[subprocess.Popen[str], str, set[int]]:  # type: ignore[no-untyped-def]
+    """Start the runs, wait until seed 0 trains, `send(proc)` a signal; (proc, stderr, workers)."""
     proc = subprocess.Popen(
         [*TRAIN, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -180,12 +176,32 @@ def test_killing_the_parent_alone_leaves_no_worker_and_resumes_bit_for_bit(
         _wait_until(lambda: len(_rows(first)) >= EVERY + 5 or proc.poll() is not None, "rows")
         assert proc.poll() is None, "the runs finished before they could be interrupted"
         workers = _children(proc.pid)
-        assert len(workers) >= 2  # two pool workers (and multiprocessing's resource tracker)
-        proc.send_signal(sig)  # the parent alone, as `timeout` or `docker stop` do
+        send(proc)
         _, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
+    assert len(_rows(first)) < EPISODES
+    return proc, stderr, workers
+
+
+def _resume_to_the_reference(out: Path, reference: Path) -> None:
+    resumed = subprocess.run(
+        [*TRAIN, "--out", str(out), "--resume"], capture_output=True, text=True, check=False
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    _assert_same_runs(out, reference)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_killing_the_parent_alone_leaves_no_worker_and_resumes_bit_for_bit(
+    tmp_path: Path, reference: Path, sig: signal.Signals
+) -> None:
+    out = tmp_path / "runs"
+    # the parent alone, as `timeout` or `docker stop` do
+    proc, stderr, workers = _train_and_interrupt(out, lambda p: p.send_signal(sig))
+    assert len(workers) >= 2  # two pool workers (and multiprocessing's resource tracker)
     _wait_until(lambda: not _alive(workers), f"workers {sorted(_alive(workers))} to exit")
     for seed in SEEDS:  # and with them their locks
         _wait_until(lambda s=seed: _unlocked(run_dir(out, TASK, METHOD, s)), "the locks")
@@ -203,13 +219,7 @@ def test_killing_the_parent_alone_leaves_no_worker_and_resumes_bit_for_bit(
             d = run_dir(out, TASK, METHOD, seed)
             if (d / "checkpoint.pt").exists():
                 assert read_checkpoint(d / "checkpoint.pt").episodes == len(_rows(d))
-    assert len(_rows(first)) < EPISODES
-
-    resumed = subprocess.run(
-        [*TRAIN, "--out", str(out), "--resume"], capture_output=True, text=True, check=False
-    )
-    assert resumed.returncode == 0, resumed.stderr
-    _assert_same_runs(out, reference)
+    _resume_to_the_reference(out, reference)
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
@@ -221,20 +231,14 @@ def test_a_signal_to_one_worker_stops_the_pool_in_one_line_and_resumes_bit_for_b
     # it fail every later run at once (RunInterrupted(15) in 7 of 8 runs, exit 1); a SIGKILL
     # printed a BrokenProcessPool per run. Now: the pool stops, one line, and --resume.
     out = tmp_path / "runs"
-    proc = subprocess.Popen(
-        [*TRAIN, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
     first = run_dir(out, TASK, METHOD, 0)
-    try:
-        _wait_until(lambda: len(_rows(first)) >= EVERY + 5 or proc.poll() is not None, "rows")
-        assert proc.poll() is None, "the runs finished before they could be interrupted"
+
+    def to_the_worker(proc: subprocess.Popen[str]) -> None:
         worker = int((first / "run.lock").read_text())  # the PID the lock message names
         assert worker != proc.pid and worker in _children(proc.pid)
         os.kill(worker, sig)
-        _, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+
+    proc, stderr, _ = _train_and_interrupt(out, to_the_worker)
     lines = stderr.strip().splitlines()
     if sig == signal.SIGKILL:  # multiprocessing's own tracker may add its leak warning
         lines = [ln for ln in lines if "resource_tracker" not in ln]
@@ -248,14 +252,9 @@ def test_a_signal_to_one_worker_stops_the_pool_in_one_line_and_resumes_bit_for_b
     else:
         assert proc.returncode == 1
         assert "a worker process died" in lines[0] and "continue with --resume" in lines[0]
-    assert len(_rows(first)) < EPISODES
     for seed in SEEDS:
         _wait_until(lambda s=seed: _unlocked(run_dir(out, TASK, METHOD, s)), "the locks")
-    resumed = subprocess.run(
-        [*TRAIN, "--out", str(out), "--resume"], capture_output=True, text=True, check=False
-    )
-    assert resumed.returncode == 0, resumed.stderr
-    _assert_same_runs(out, reference)
+    _resume_to_the_reference(out, reference)
 
 
 # ---------------------------------------------------------------- in-process signals

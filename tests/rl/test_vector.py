@@ -655,25 +655,25 @@ def _wrap(venv: Any) -> Any:
     return ADRVecEnvWrapper(venv)
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_an_action_wrapper_inside_the_sub_envs_is_refused_in_every_kind_of_vector_env(kind):
-    # before, only a plain SyncVectorEnv or DummyVecEnv was checked: the others corrected
-    # actions that the sub-envs then moved (an env-measured violation of 0.15 at "exact")
-    venv = _remote(kind, [_shifted] * 2)
-    try:
-        with pytest.raises(WrapperOrderError, match=r"TransformAction|action wrapper"):
-            _wrap(venv)
-    finally:
-        venv.close()
+#: (maker, error, message) of sub-env chains refused, by the kinds of vector env that refuse
+#: them. Before, an action wrapper was only found in a plain SyncVectorEnv or DummyVecEnv
+#: (the others corrected actions that the sub-envs then moved: an env-measured violation of
+#: 0.15 at "exact"); and get_attr returned the first `t` of the chain, the Clock's 2.5 s
+#: instead of step 25, so the station's constraint "passed" with a violation of 1.18.
+REFUSED = [
+    (kind, _shifted, WrapperOrderError, r"TransformAction|action wrapper") for kind in KINDS
+] + [
+    (kind, _clocked, ModelError, r"sub-env 0 is read through get_attr, and .*`t`")
+    for kind in KINDS
+    if kind != "sb3-normalized-dummy"  # read in-process on `unwrapped`: nothing is hidden
+]
 
 
-@pytest.mark.parametrize("kind", [k for k in KINDS if k != "sb3-normalized-dummy"])
-def test_a_wrapper_that_hides_a_read_attribute_is_refused_where_get_attr_reads(kind):
-    # get_attr returns the first `t` of the chain: the Clock's 2.5 s instead of step 25, so
-    # the station's constraint was skipped ("pass") with a violation of 1.18
-    venv = _remote(kind, [_clocked] * 2)
+@pytest.mark.parametrize(("kind", "maker", "error", "match"), REFUSED)
+def test_sub_env_chains_that_would_break_the_correction_are_refused(kind, maker, error, match):
+    venv = _remote(kind, [maker] * 2)
     try:
-        with pytest.raises(ModelError, match=r"sub-env 0 is read through get_attr, and .*`t`"):
+        with pytest.raises(error, match=match):
             _wrap(venv)
     finally:
         venv.close()
