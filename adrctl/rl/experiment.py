@@ -623,7 +623,7 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
             initial += min(j.spec.episodes, _logged_rows(j.directory / "progress.csv"))
     errors = []
     results: dict[int, Path] = {}
-    signum = 0
+    signum = own = 0
     broken: BaseException | None = None
     bar = tqdm(
         total=total, initial=initial, desc=f"{len(jobs)} runs", unit="ep", disable=not progress
@@ -645,7 +645,8 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
             finished, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
             # A signal to this process, or a SIGTERM to a worker (it sets `stop` itself):
             # every worker stops at its next episode end.
-            requested = stop_requested() or int(stop.value)
+            own = own or stop_requested()
+            requested = own or int(stop.value)
             if requested and not signum:
                 signum = requested
                 stop.value = requested
@@ -666,7 +667,9 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
                 elif not (signum and isinstance(exc, RunInterrupted)):
                     errors.append((_job_name(jobs[i]), exc))
         bar.update(min(_drain(queue), total - bar.n))
-    if signum:
+    # A worker that died breaks the pool, which then sends SIGTERM to the others (they set
+    # `stop` as for a user's SIGTERM): only a signal to this process comes before that report.
+    if signum and (own or broken is None):
         raise RunInterrupted(signum)
     if broken is not None:
         raise RunsFailedError(
