@@ -592,7 +592,9 @@ class ADRLayer(nn.Module):
         self._refresh()
 
     def _buffer_versions(self) -> tuple[int, ...]:
-        """Identity and version counter of each map buffer (changes with any in-place write).
+        """Identity, storage and version counter of each map buffer (any write changes one).
+
+        The storage address catches `buffer.data = other`, which keeps identity and version.
 
         Inference tensors (made under `torch.inference_mode`, where only in-place writes made
         there are invisible) have no version counter: -1.
@@ -601,8 +603,12 @@ class ADRLayer(nn.Module):
         MT, KT, k = buffers["MT"], buffers["KT"], buffers["k"]
         if MT is None or KT is None or k is None:
             raise ModelError("ADRLayer: its buffers MT, KT and k must stay tensors")
-        return tuple(
-            v for b in (MT, KT, k) for v in (id(b), -1 if b.is_inference() else b._version)
+        if MT.is_inference() or KT.is_inference() or k.is_inference():
+            return (id(MT), MT.data_ptr(), id(KT), KT.data_ptr(), id(k), k.data_ptr(), -1)
+        return (
+            *(id(MT), MT.data_ptr(), MT._version),
+            *(id(KT), KT.data_ptr(), KT._version),
+            *(id(k), k.data_ptr(), k._version),
         )
 
     def _check_buffers(self) -> None:

@@ -508,3 +508,22 @@ def test_layer_on_cuda_matches_the_cpu():
     np.testing.assert_allclose(out.detach().cpu().numpy(), cpu.numpy(), atol=1e-12)
     out.sum().backward()
     assert a.grad is not None and a.grad.device.type == "cuda"
+
+
+def test_replacing_a_buffers_data_refreshes_the_cached_maps(plan):
+    # `buffer.data = other` keeps the tensor's identity and version counter: the cached
+    # views stayed the old maps
+    other = random_problem(
+        "other", nx=plan.nx, nu=plan.nu, horizon=plan.horizon, state_rows=1, mixed_rows=1,
+        terminal_rows=1, seed=21,
+    )  # fmt: skip
+    source = ADRLayer(ADRPlan(other.dynamics, other.constraints))
+    source.t0 = plan.t0
+    layer = ADRLayer(plan)
+    X, A = _batch(plan, 8, seed=5)
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+    t = plan.t0 + next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    layer(t, x, a)  # the caches are built
+    for name in ("MT", "KT", "k"):
+        getattr(layer, name).data = getattr(source, name).detach().clone()
+    np.testing.assert_array_equal(layer(t, x, a).numpy(), source(t, x, a).numpy())
