@@ -189,15 +189,21 @@ def test_the_layer_equals_the_explicit_expression_and_its_autograd(plan, rows):
             )
 
 
-def test_loading_a_state_dict_replaces_the_cached_maps(plan):
-    # The layer caches copies of its maps (repeated biases, M_t and K_t for the backward):
-    # writing the buffers in place (load_state_dict) must not leave them stale.
+def _layer_of_another_plan(plan: ADRPlan) -> ADRLayer:
+    """A layer of a random plan of `plan`'s sizes and t0 (other maps at every stage)."""
     other = random_problem(
         "other", nx=plan.nx, nu=plan.nu, horizon=plan.horizon, state_rows=1, mixed_rows=1,
         terminal_rows=1, seed=21,
     )  # fmt: skip
     source = ADRLayer(ADRPlan(other.dynamics, other.constraints))
     source.t0 = plan.t0
+    return source
+
+
+def test_loading_a_state_dict_replaces_the_cached_maps(plan):
+    # The layer caches copies of its maps (repeated biases, M_t and K_t for the backward):
+    # writing the buffers in place (load_state_dict) must not leave them stale.
+    source = _layer_of_another_plan(plan)
     layer = ADRLayer(plan)
     X, A = _batch(plan, 40, seed=17)
     x, a = torch.from_numpy(X), torch.from_numpy(A).requires_grad_(True)
@@ -513,12 +519,7 @@ def test_layer_on_cuda_matches_the_cpu():
 def test_replacing_a_buffers_data_refreshes_the_cached_maps(plan):
     # `buffer.data = other` keeps the tensor's identity and version counter: the cached
     # views stayed the old maps
-    other = random_problem(
-        "other", nx=plan.nx, nu=plan.nu, horizon=plan.horizon, state_rows=1, mixed_rows=1,
-        terminal_rows=1, seed=21,
-    )  # fmt: skip
-    source = ADRLayer(ADRPlan(other.dynamics, other.constraints))
-    source.t0 = plan.t0
+    source = _layer_of_another_plan(plan)
     layer = ADRLayer(plan)
     X, A = _batch(plan, 8, seed=5)
     x, a = torch.from_numpy(X), torch.from_numpy(A)
