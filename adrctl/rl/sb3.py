@@ -19,6 +19,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 from adrctl.errors import ConfigError, ModelError, WrapperOrderError
 from adrctl.rl.vector import (
     Reader,
+    RemoteReader,
     VectorCorrection,
     VectorSafety,
     check_sub_env,
@@ -68,31 +69,13 @@ class _ShadowProbe(metaclass=_Probe):
         return isinstance(wrapper, gym.Wrapper) and shadowing_wrapper(wrapper) is not None
 
 
-class _RemoteReader:
-    """A `Reader` of a `VecEnv`'s sub-envs through `get_attr` (other processes).
+def _remote_reader(venv: VecEnv) -> RemoteReader:
+    """A `RemoteReader` of an SB3 VecEnv (`get_attr` takes indices)."""
 
-    Each name is first looked for per env with `has_wrapper_attr` (a failed `get_attr` would
-    end a `SubprocVecEnv`'s workers); `get_attr` takes indices, so `partial` is True.
-    """
+    def get(name: str, indices: Sequence[int] | None) -> list[Any]:
+        return list(venv.get_attr(name, indices=None if indices is None else list(indices)))
 
-    partial = True
-
-    def __init__(self, venv: VecEnv) -> None:
-        self.venv = venv
-        self._present: dict[str, list[bool]] = {}
-
-    def present(self, name: str) -> list[bool]:
-        """Per env, whether its chain has attribute `name`."""
-        if name not in self._present:
-            self._present[name] = [bool(v) for v in self.venv.env_method("has_wrapper_attr", name)]
-        return self._present[name]
-
-    def __call__(self, name: str, indices: Sequence[int] | None) -> list[Any]:
-        """Attribute `name` of the envs `indices` (None: all)."""
-        have = self.present(name)
-        if not all(have[i] for i in (range(len(have)) if indices is None else indices)):
-            raise AttributeError(f"a sub-env has no attribute {name!r}")
-        return list(self.venv.get_attr(name, indices=None if indices is None else list(indices)))
+    return RemoteReader(lambda name: venv.env_method("has_wrapper_attr", name), get, partial=True)
 
 
 def _check_chain(venv: VecEnv) -> None:
@@ -208,7 +191,7 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         else:
             _check_remote_sub_envs(venv)
             _check_action_spaces(venv, venv.get_attr("action_space"))
-            read = _RemoteReader(venv)
+            read = _remote_reader(venv)
         self.safety = VectorSafety(
             venv.num_envs, venv.action_space, read, lookahead=lookahead, spread=spread,
             solver=solver, on_failure=on_failure, bounded=bounded, rtol=rtol, tol=tol,

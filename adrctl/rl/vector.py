@@ -30,13 +30,13 @@ state array and its data). Envs that pushed their state into a shared array at e
 would save that read, but pay for the copy in their own step, for every env, so that is not
 done. An env without `constraints_version` keeps its layer for the episode (as with the single
 wrapper); the others are still tracked. Envs in other processes (`AsyncVectorEnv`,
-`SubprocVecEnv`) are read with `get_attr`, which returns the first attribute of that name in
-the wrapper chain, so a wrapper that defines one of the read names is refused there:
-three round trips to every worker per step, and `constraints`/`dynamics` when a version
-changes. That is correct without any help from the env, but it costs about as much as the
-step itself (measured by `adrctl bench --only vector`); the alternative, states published in
-`info`, would need every env to publish them and would miss changes made between steps (a
-`call("post_constraints", ...)`), so it is not used.
+`SubprocVecEnv`) are read with `get_attr`: three round trips to every worker per step, and
+`constraints`/`dynamics` when a version changes. That is correct without any help from the
+env, but it costs about as much as the step itself (measured by `adrctl bench --only vector`);
+the alternative, states published in `info`, would need every env to publish them and would
+miss changes made between steps (a `call("post_constraints", ...)`), so it is not used.
+`get_attr` returns the first attribute of a name in the wrapper chain, so there a wrapper that
+defines one of the read names is refused.
 
 When all envs are corrected, share one plan's matrices and one `t` (the common case), the
 step is one `SafetyLayer.correct_rows` for all rows, whose `ADRPlan.correct_batch` checks
@@ -776,34 +776,54 @@ def shadow_message(index: int, what: str) -> str:
     )
 
 
-class GymRemoteReader:
-    """A `Reader` of a gymnasium vector env's sub-envs through `get_attr` (other processes).
+class RemoteReader:
+    """A `Reader` of sub-envs in other processes through their vector env's `get_attr`.
 
-    Each name is first looked for with `has_wrapper_attr` (a failed `get_attr` would end an
-    `AsyncVectorEnv`'s workers); `get_attr` reads every env, so `partial` is False.
+    Each name is first looked for per env (a failed `get_attr` would end the workers).
+
+    Args:
+        has: per env, whether the chain has attribute `name` (`has_wrapper_attr`).
+        get: attribute `name` of the envs `indices` (None: all).
+        partial: whether `get` can read some envs of a name that others lack.
     """
 
-    partial = False
-
-    def __init__(self, venv: gym.vector.VectorEnv[Any, Any, Any]) -> None:
-        self.venv = venv
+    def __init__(
+        self,
+        has: Callable[[str], Sequence[Any]],
+        get: Callable[[str, Sequence[int] | None], list[Any]],
+        *,
+        partial: bool,
+    ) -> None:
+        self._has, self._get, self.partial = has, get, partial
         self._present: dict[str, list[bool]] = {}
 
     def present(self, name: str) -> list[bool]:
         """Per env, whether its chain has attribute `name`."""
         if name not in self._present:
-            self._present[name] = [
-                bool(v)
-                for v in self.venv.call("has_wrapper_attr", name)  # type: ignore[attr-defined]
-            ]
+            self._present[name] = [bool(v) for v in self._has(name)]
         return self._present[name]
 
     def __call__(self, name: str, indices: Sequence[int] | None) -> list[Any]:
         """Attribute `name` of the envs `indices` (None: all)."""
-        if not all(self.present(name)):
+        have = self.present(name)
+        wanted = range(len(have)) if indices is None or not self.partial else indices
+        if not all(have[i] for i in wanted):
             raise AttributeError(f"a sub-env has no attribute {name!r}")
-        values = list(self.venv.get_attr(name))  # type: ignore[attr-defined]
+        return self._get(name, indices)
+
+
+def gym_remote_reader(venv: gym.vector.VectorEnv[Any, Any, Any]) -> RemoteReader:
+    """A `RemoteReader` of a gymnasium vector env (`get_attr` reads every env)."""
+
+    def get(name: str, indices: Sequence[int] | None) -> list[Any]:
+        values = list(venv.get_attr(name))  # type: ignore[attr-defined]
         return values if indices is None else [values[i] for i in indices]
+
+    return RemoteReader(
+        lambda name: venv.call("has_wrapper_attr", name),  # type: ignore[attr-defined]
+        get,
+        partial=False,
+    )
 
 
 def _gym_sub_env_makers(venv: gym.vector.VectorEnv[Any, Any, Any]) -> list[Any] | None:
@@ -933,7 +953,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:
             check_gym_remote_sub_envs(base)
-            read = GymRemoteReader(env)
+            read = gym_remote_reader(env)
         self.safety = VectorSafety(
             env.num_envs, env.single_action_space, read, lookahead=lookahead, spread=spread,
             solver=solver, on_failure=on_failure, bounded=bounded, rtol=rtol, tol=tol,
@@ -1033,11 +1053,18 @@ def _own_or(
 
 
 __all__ = [
+    "READ_NAMES",
     "ADRVectorSafetyWrapper",
     "LocalReader",
     "Reader",
+    "RemoteReader",
     "VectorCorrection",
     "VectorSafety",
+    "check_gym_remote_sub_envs",
+    "check_remote_sub_env",
     "check_sub_env",
+    "gym_remote_reader",
     "local_reader",
+    "shadow_message",
+    "shadowing_wrapper",
 ]
