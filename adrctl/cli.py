@@ -57,13 +57,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     (2 for bad input, 1 for failed runs or a full disk, 130 for Ctrl-C, 143 for SIGTERM);
     only unexpected exceptions (bugs) show a traceback.
     """
+    from adrctl._warnings import one_line_warnings
     from adrctl.commands import exit_status, report_error, sigterm_interrupts
 
     args_in = list(sys.argv[1:] if argv is None else argv)
     selected = next((a for a in args_in if not a.startswith("-")), None)
     name = selected if selected in COMMANDS else None
     try:
-        with sigterm_interrupts():
+        with sigterm_interrupts(), one_line_warnings(f"adrctl {name}" if name else "adrctl"):
             parser = build_parser(name)
             args = parser.parse_args(args_in)
             module, _help = COMMANDS[args.command]

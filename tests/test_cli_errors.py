@@ -359,3 +359,21 @@ def test_a_damaged_run_that_is_not_part_of_the_command_does_not_fail_it(
     status, out, err = _run_main([*TRAIN, "--out", str(tmp_path)], capsys)
     assert status == 0, err
     assert "| keep-straight | ddpg | 0 | 2 |" in out and "ddpg+adr" not in out
+
+
+def test_warnings_of_a_command_are_one_line_each_without_source_lines(tmp_path: Path) -> None:
+    # Python's format added "…/experiment.py:189:" and the source line `_train(spec, ...)`
+    for workers in ("1", "2"):
+        done = subprocess.run(
+            [sys.executable, "-m", "adrctl.cli", *TRAIN, "--seeds", "0-1", "--workers", workers,
+             "--out", str(tmp_path / workers)],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        lines = done.stderr.strip().splitlines()
+        # the same warning once per process (Python's "default" filter): the parent, or each
+        # of the two workers
+        assert len(lines) == (1 if workers == "1" else 2), done.stderr
+        for line in lines:
+            assert line.startswith("adrctl train: NoUpdatesWarning: keep-straight/ddpg: 2 ")
+        assert ".py:" not in done.stderr

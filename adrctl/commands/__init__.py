@@ -16,7 +16,8 @@ the exception to the exit status (`adrctl.cli.main` uses both for every command,
 130   Ctrl-C (SIGINT); 143: SIGTERM (128 + the signal number)
 ====  ===========================================================================
 
-Any other exception is a bug and keeps its traceback.
+Any other exception is a bug and keeps its traceback. Warnings print as one line too,
+``adrctl NAME: Category: message`` (`adrctl._warnings`, installed by `adrctl.cli.main`).
 """
 
 from __future__ import annotations

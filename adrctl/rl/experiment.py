@@ -42,6 +42,7 @@ import gymnasium as gym
 import torch
 from tqdm import tqdm
 
+from adrctl import _warnings
 from adrctl.errors import CheckpointError, ConfigError
 from adrctl.rl._procs import (
     RunInterrupted,
@@ -417,9 +418,11 @@ class RunJob:
 _PROGRESS_QUEUE: Any = None
 
 
-def _init_worker(queue: Any, parent_pid: int, stop: Any) -> None:
+def _init_worker(queue: Any, parent_pid: int, stop: Any, warning_prefix: str | None) -> None:
     global _PROGRESS_QUEUE
     die_with_parent(parent_pid, stop)
+    if warning_prefix is not None:  # the command line's one-line warnings, here too
+        _warnings.install(warning_prefix)
     _PROGRESS_QUEUE = queue
     torch.set_num_threads(1)
 
@@ -635,7 +638,7 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
             max_workers=min(int(workers), len(jobs)),
             mp_context=ctx,
             initializer=_init_worker,
-            initargs=(queue, os.getpid(), stop),
+            initargs=(queue, os.getpid(), stop, _warnings.prefix()),
         ) as pool,
     ):
         with children_ignore_sigint():  # submit starts the workers
