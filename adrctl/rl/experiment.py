@@ -30,7 +30,6 @@ import json
 import multiprocessing as mp
 import os
 import pickle
-import stat
 import time
 import warnings
 from collections.abc import Callable, Iterable, Sequence
@@ -68,6 +67,7 @@ from adrctl.rl.methods import make_env as make_spec_env
 from adrctl.rl.runs import (
     PROGRESS_HEADER,
     ProgressRepairedWarning,
+    logged_rows,
     progress_line,
     restore_progress,
     run_dir,
@@ -194,23 +194,9 @@ def run_spec(
     return directory
 
 
-def _logged_rows(csv_path: Path) -> int:
-    """Rows after the header of a progress.csv; 0 if missing or not a regular file.
-
-    (A device such as /dev/full or /dev/zero would never end: it is not read.)
-    """
-    try:
-        if not stat.S_ISREG(csv_path.stat().st_mode):
-            return 0
-        with open(csv_path, "rb") as f:
-            return max(0, f.read().count(b"\n") - 1)
-    except OSError:
-        return 0
-
-
 def _warn_restart(csv_path: Path, ckpt_path: Path) -> None:
     """Warn that a resumed run with logged episodes and no checkpoint starts over."""
-    logged = _logged_rows(csv_path)
+    logged = logged_rows(csv_path)
     if logged:
         warnings.warn(
             f"{ckpt_path}: not found (killed before its first checkpoint, or deleted); the run "
@@ -623,7 +609,7 @@ def run_jobs(jobs: Sequence[RunJob], *, workers: int, progress: bool) -> list[Pa
     initial = 0
     for j in jobs:  # episodes already logged (rows past the last checkpoint are redone)
         if j.resume:
-            initial += min(j.spec.episodes, _logged_rows(j.directory / "progress.csv"))
+            initial += min(j.spec.episodes, logged_rows(j.directory / "progress.csv"))
     errors = []
     results: dict[int, Path] = {}
     signum = own = 0

@@ -28,6 +28,7 @@ import csv
 import io
 import json
 import os
+import stat
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -207,6 +208,21 @@ def read_json_object(path: Path, what: str = "the run's config") -> dict[str, An
     return meta
 
 
+def logged_rows(progress: Path) -> int:
+    """Complete rows after the header of a progress.csv (0 when it is missing).
+
+    A path that is not a regular file (a device such as /dev/full or /dev/zero would never
+    end) counts 0 rows and is not read.
+    """
+    try:
+        if not stat.S_ISREG(progress.stat().st_mode):
+            return 0
+        with open(progress, "rb") as f:
+            return max(0, f.read().count(b"\n") - 1)
+    except FileNotFoundError:
+        return 0
+
+
 def _planned(meta: dict[str, Any]) -> int | None:
     """The episode count a run's config.json records (None: none, or not an integer)."""
     spec = meta.get("spec")
@@ -337,6 +353,7 @@ __all__ = [
     "RunLog",
     "RunSummary",
     "find_runs",
+    "logged_rows",
     "progress_line",
     "read_json_object",
     "read_progress",

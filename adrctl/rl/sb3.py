@@ -8,7 +8,7 @@ SB3's `step_async`/`step_wait` protocol, its list-of-dicts `info` and its resets
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 import gymnasium as gym
@@ -98,19 +98,20 @@ def _check_chain(venv: VecEnv) -> None:
 
 def _check_remote_sub_envs(venv: VecEnv) -> None:
     """The checks of `check_sub_env` and `check_remote_sub_env`, through `env_is_wrapped`."""
-    for probe, kind, error in (
-        (_ActionWrapperProbe, WrapperOrderError, "an action wrapper in its chain would change "
-         "the corrected actions; apply it above ADRVecEnvWrapper instead"),
-        (_SafetyWrapperProbe, ConfigError, "expected no ADRSafetyWrapper in its chain (the "
-         "vector wrapper corrects every action itself); wrap the vector env or its sub-envs, "
-         "not both"),
-    ):  # fmt: skip
-        hits = [i for i, v in enumerate(venv.env_is_wrapped(probe)) if v]  # type: ignore[arg-type]
+    checks: tuple[tuple[type, Callable[[int], Exception]], ...] = (
+        (_ActionWrapperProbe, lambda i: WrapperOrderError(
+            f"venv: sub-env {i}: an action wrapper in its chain would change the corrected "
+            "actions; apply it above ADRVecEnvWrapper instead")),
+        (_SafetyWrapperProbe, lambda i: ConfigError(
+            f"venv: sub-env {i}: expected no ADRSafetyWrapper in its chain (the vector wrapper "
+            "corrects every action itself); wrap the vector env or its sub-envs, not both")),
+        (_ShadowProbe, lambda i: ModelError(
+            shadow_message(i, "a wrapper in its chain defines one of them"))),
+    )  # fmt: skip
+    for probe, error in checks:
+        hits = [i for i, v in enumerate(venv.env_is_wrapped(probe)) if v]
         if hits:
-            raise kind(f"venv: sub-env {hits[0]}: {error}")
-    hits = [i for i, v in enumerate(venv.env_is_wrapped(_ShadowProbe)) if v]  # type: ignore[arg-type]
-    if hits:
-        raise ModelError(shadow_message(hits[0], "a wrapper in its chain defines one of them"))
+            raise error(hits[0])
 
 
 def _check_action_spaces(venv: VecEnv, spaces: Sequence[Any]) -> None:

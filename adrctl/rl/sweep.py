@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from adrctl.errors import ConfigError
-from adrctl.rl.runs import RunSummary, find_runs, read_json_object, run_dir, summarize
+from adrctl.rl.runs import RunSummary, find_runs, logged_rows, read_json_object, run_dir, summarize
 from adrctl.rl.spec import RunSpec, read_toml
 
 INSTALL_HINT = 'Ray Tune is not installed; pip install "adrctl[sweep]"'
@@ -427,15 +427,6 @@ def _trial_count(sweep: SweepSpec) -> int:
     )
 
 
-def _logged_rows(progress: Path) -> int:
-    """Complete rows of a progress.csv (0 when it is missing)."""
-    try:
-        with open(progress, "rb") as f:
-            return max(0, f.read().count(b"\n") - 1)
-    except FileNotFoundError:
-        return 0
-
-
 def _finish_damaged_runs(sweep: SweepSpec, out: Path) -> None:
     """On resume: runs that Tune counts as finished but whose progress.csv lost rows.
 
@@ -454,7 +445,7 @@ def _finish_damaged_runs(sweep: SweepSpec, out: Path) -> None:
         for seed in sweep.base.seeds:
             spec = sweep.base.replace(**overrides, seeds=[seed])
             d = run_dir(tag_dir, spec.env, spec.method, seed)
-            if d.is_dir() and _logged_rows(d / "progress.csv") < spec.episodes:
+            if d.is_dir() and logged_rows(d / "progress.csv") < spec.episodes:
                 run_spec(spec, seed, tag_dir, resume=True, progress=False)
 
 
@@ -466,7 +457,7 @@ def _finished_runs(out: Path) -> int:
         episodes = spec.get("episodes") if isinstance(spec, dict) else None
         if not isinstance(episodes, int):
             raise ConfigError(f"{config_path}: expected spec.episodes, an integer, in it")
-        count += _logged_rows(config_path.parent / "progress.csv") >= episodes
+        count += logged_rows(config_path.parent / "progress.csv") >= episodes
     return count
 
 
