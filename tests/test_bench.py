@@ -133,6 +133,10 @@ def test_figures_record_agreement_of_the_compared_methods(tiny_json):
         assert row["worst_equality_residual"] < 1e-8, backend
         assert row["worst_box_violation"] < 1e-8, backend
     assert fig["bounded"]["backends"]["daqp"]["success_rate"] == 1.0
+    for kind in ("unbounded", "bounded"):  # the env's step and the wrapper's add up
+        row = fig["overhead"]["env"]["variants"][f"{kind}+adr"]
+        total = row["env_step_us"] + row["wrapper_step_us"]
+        assert total == pytest.approx(row["wrapped_step_us"], rel=1e-9), kind
     for row in fig["torch_layer"].values():  # the layer and the bench's bare floor: ADR's map
         for size in row["sizes"].values():
             assert size["agreement"] < 1e-12
@@ -275,3 +279,85 @@ def test_cli_writes_output_and_markdown_files(tmp_path, capsys):
     assert list(json.loads(out.read_text())["figures"]) == ["batch"]
     assert "| problem |" in md.read_text()
     assert "1. Batched correction" in capsys.readouterr().out
+
+
+def test_a_target_whose_value_does_not_count_is_missed_whatever_its_value():
+    t = Target("a", "", 1.0, 2.0, "<=", "detail", "3 of 10 calls failed")
+    assert not t.met
+    assert t.to_json()["invalid"] == "3 of 10 calls failed"
+    assert t.to_json()["met"] is False
+
+
+def test_jsonable_turns_numpy_booleans_and_arrays_into_json_values():
+    from adrctl.bench.figure import jsonable
+
+    got = jsonable({"b": np.bool_(True), "f": np.array([1.5, np.nan]), "i": np.arange(3)})
+    assert got == {"b": True, "f": [1.5, None], "i": [0, 1, 2]}
+    assert json.loads(json.dumps(got, allow_nan=False)) == got
+
+
+def test_a_figure_that_raises_is_recorded_and_the_others_still_run():
+    from adrctl.bench.batch import BatchConfig
+
+    broken = BatchConfig(rounds=0, batch_seconds=1e-5, sizes=(3,))  # no round: no median
+    run = run_benchmarks("tiny", ["online", "batch"], configs={"batch": broken})
+    assert [fr.figure.name for fr in run.figures] == ["online"]
+    (failure,) = run.failed
+    assert failure.name == "batch"
+    assert failure.error.startswith("StatisticsError")
+    assert "Traceback" in failure.traceback
+    out = json.loads(json.dumps(run.to_json(), allow_nan=False))
+    assert out["failed"] == [{"figure": "batch", "error": failure.error}]
+    assert list(out["figures"]) == ["online"]
+    assert "Failed figures (not in the tables): batch" in format_table(run)
+
+
+def test_cli_a_failed_figure_exits_1_and_still_prints_the_finished_ones(
+    monkeypatch, capsys, tmp_path
+):
+    import adrctl.commands.bench as command
+    from adrctl.bench.batch import BatchConfig
+    from adrctl.cli import main
+
+    real = command.run_benchmarks
+
+    def with_a_broken_batch(size, figures, **kwargs):
+        broken = BatchConfig(rounds=0, batch_seconds=1e-5, sizes=(3,))
+        return real(size, figures, configs={"batch": broken}, **kwargs)
+
+    monkeypatch.setattr(command, "run_benchmarks", with_a_broken_batch)
+    out = tmp_path / "r.json"
+    assert main(["bench", "--tiny", "--only", "online,batch", "--output", str(out)]) == 1
+    captured = capsys.readouterr()
+    assert "1. Online" in captured.out
+    assert "adrctl bench: figure batch failed: StatisticsError" in captured.err
+    assert list(json.loads(out.read_text())["figures"]) == ["online"]
+
+
+def test_online_agreement_reports_a_nan_action_as_inf():
+    from adrctl.bench.online import agreement
+
+    case = build_case(keep_straight_problem(), samples=3, seed=0)
+    case.layers["nan"] = lambda x, a: np.full_like(a, np.nan)
+    case.layers["exact"] = case.adr
+    got = agreement(case)
+    assert got["nan"] == math.inf
+    assert got["exact"] == 0.0
+
+
+def test_lookahead_largest_difference_keeps_a_nan_wherever_it_is():
+    from adrctl.bench.lookahead import _largest
+
+    assert math.isnan(_largest([np.array([0.0, 1.0]), np.array([np.nan, 0.5])]))
+    assert _largest([np.array([0.0, 1.0]), np.array([3.0])]) == 3.0
+    assert _largest([]) == 0.0
+
+
+def test_bounded_daqp_target_does_not_count_a_time_with_failed_calls():
+    from adrctl.bench.bounded import daqp_target
+
+    failing = daqp_target({"median_us": 1.0, "success_rate": 0.7, "failures": 3}, 10)
+    assert failing.value <= failing.threshold and not failing.met
+    assert "3 of 10 calls failed" in failing.invalid
+    passing = daqp_target({"median_us": 1.0, "success_rate": 1.0, "failures": 0}, 10)
+    assert passing.met and passing.invalid == ""

@@ -41,12 +41,20 @@ from adrctl.bench.figure import (
     Table,
     Target,
 )
-from adrctl.bench.runner import BenchRun, FigureRun, figure_names, figures, run_benchmarks
+from adrctl.bench.runner import (
+    BenchRun,
+    FigureFailure,
+    FigureRun,
+    figure_names,
+    figures,
+    run_benchmarks,
+)
 
 __all__ = [
     "SIZE_NAMES",
     "BenchRun",
     "Figure",
+    "FigureFailure",
     "FigureResult",
     "FigureRun",
     "Sizes",

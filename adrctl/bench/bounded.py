@@ -182,6 +182,20 @@ def measure(config: BoundedConfig) -> dict[str, Any]:
     }
 
 
+def daqp_target(daqp: dict[str, Any], samples: int) -> Target:
+    """The daqp target: its median µs per call, not counted if some calls failed."""
+    failures = int(daqp["failures"])
+    return Target(
+        "lexqp_daqp",
+        "lexicographic QP with daqp: median <= 100 µs per step (a_hat outside the box)",
+        daqp["median_us"],
+        100.0,
+        "<=",
+        f"success rate {daqp['success_rate']:.1%}",
+        f"{failures} of {samples} calls failed (their time is in the median)" if failures else "",
+    )
+
+
 def run(config: BoundedConfig) -> FigureResult:
     """The bounded figure: measure, then its ratios, targets, table and summary."""
     bq = measure(config)
@@ -194,14 +208,7 @@ def run(config: BoundedConfig) -> FigureResult:
     if "daqp" in backends:
         d = backends["daqp"]
         targets = (
-            Target(
-                "lexqp_daqp",
-                "lexicographic QP with daqp: median <= 100 µs per step (a_hat outside the box)",
-                d["median_us"],
-                100.0,
-                "<=",
-                f"success rate {d['success_rate']:.1%}",
-            ),
+            daqp_target(d, bq["samples"]),
             Target(
                 "lexqp_fast_path",
                 "lexicographic QP fast path (a_hat inside the box): median <= 5 µs",
@@ -257,4 +264,4 @@ FIGURE = Figure(
 )
 
 
-__all__ = ["BACKENDS", "FIGURE", "BoundedConfig", "measure", "run", "samples"]
+__all__ = ["BACKENDS", "FIGURE", "BoundedConfig", "daqp_target", "measure", "run", "samples"]

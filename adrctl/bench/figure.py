@@ -15,6 +15,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, is_dataclass
 from typing import Any, Generic, Literal, TypeVar
 
+import numpy as np
+
 from adrctl.errors import ConfigError
 
 #: The run sizes, largest first: `full` (the published numbers), `quick` (within about two
@@ -63,11 +65,14 @@ class Target:
     """`<=` (lower is better) or `>=`."""
     detail: str = ""
     """Where the value comes from (worst problem, cross-checks)."""
+    invalid: str = ""
+    """Why the value does not count (empty: it does); a target with a reason is missed
+    whatever its value, e.g. a time of calls of which some failed."""
 
     @property
     def met(self) -> bool:
-        """Whether the value meets the threshold (NaN never does)."""
-        if not math.isfinite(self.value):
+        """Whether the value meets the threshold (NaN and an `invalid` value never do)."""
+        if self.invalid or not math.isfinite(self.value):
             return False
         if self.comparison == "<=":
             return self.value <= self.threshold
@@ -125,7 +130,7 @@ class Figure(Generic[C]):
     name: str
     """The `--only` key and the JSON key."""
     order: int
-    """Place in the tables (ascending; ties by name). Today's: 10, 20, ... 60."""
+    """Place in the tables (ascending; ties by name). Today's: 10, 20, ... 90."""
     description: str
     """One line for `--help` and the docs."""
     sizes: Sizes[C]
@@ -137,18 +142,24 @@ class Figure(Generic[C]):
 
 
 def jsonable(obj: Any) -> Any:
-    """Plain JSON types: dataclasses and numpy scalars to Python, NaN to None, keys to str."""
+    """Plain JSON types: dataclasses, numpy scalars and arrays to Python, NaN to None, keys to str.
+
+    numpy arrays become (nested) lists, numpy booleans `bool`, numpy integers `int`; anything
+    else that is not a number becomes its `str`.
+    """
     if is_dataclass(obj) and not isinstance(obj, type):
         return jsonable(asdict(obj))
     if isinstance(obj, Mapping):
         return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [jsonable(v) for v in obj]
-    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if obj is None or isinstance(obj, str):
         return obj
-    if isinstance(obj, int):
-        return int(obj)
-    if hasattr(obj, "dtype") and getattr(obj.dtype, "kind", "") in "iu":
+    if isinstance(obj, (int, np.integer)):
         return int(obj)
     try:
         value = float(obj)

@@ -1,4 +1,4 @@
-"""Figure: the lookahead safety layer per step on the intermediate station, against MPC filters.
+"""Figure 7: the lookahead safety layer per step on the intermediate station, against MPC filters.
 
 Problem: the paper's intermediate station (particle, openai variant, `Box(0, 1)` actions,
 p = goal + (0.3, 0.3) at x_12). Samples: every lookahead step of random-policy episodes from
@@ -42,6 +42,8 @@ from adrctl.solvers.safety import SafetyLayer
 #: Targets of issue 10: median lookahead step [µs], and its share of the rebuilt MPC filter.
 STEP_TARGET_US = 100.0
 MPC_RATIO_TARGET = 0.5
+#: Largest difference to the lookahead's actions for the MPC comparison to count.
+MPC_AGREEMENT = 1e-8
 
 
 @dataclass(frozen=True)
@@ -202,6 +204,13 @@ def ddpg_share(episodes: int, seed: int = 0) -> dict[str, float]:
     }
 
 
+def _largest(differences: list[Any]) -> float:
+    """The largest entry of the arrays `differences`: NaN if any entry is NaN, 0 if none."""
+    if not differences:
+        return 0.0
+    return float(np.max(np.concatenate([np.ravel(d) for d in differences])))
+
+
 def measure(config: LookaheadConfig) -> dict[str, Any]:
     """The figure's record: per-call times, agreement with the lookahead, DDPG share."""
     samples = station_samples(config.episodes, config.seed)
@@ -212,15 +221,15 @@ def measure(config: LookaheadConfig) -> dict[str, Any]:
         "mpc_qpsolvers": mpc_filter,
     }
     times = time_chunks(functions, samples, chunks=config.chunks)
-    mpc_dev = max(
-        float(np.max(np.abs(mpc_filter(s) - ref)))
-        for s, ref in zip(samples, reference, strict=True)
+    # np.max, not max: a failed filter's NaN must show (Python's max drops a later NaN).
+    mpc_dev = _largest(
+        [np.abs(mpc_filter(s) - ref) for s, ref in zip(samples, reference, strict=True)]
     )
     # CasADi: a subset of samples, each with its own Opti (built before timing).
     picks = samples[:: max(1, len(samples) // max(1, config.casadi_samples))]
     picks = picks[: config.casadi_samples]
     casadi_times: list[float] = []
-    casadi_dev = 0.0
+    casadi_devs: list[Any] = []
     paired: list[float] = []
     for s in picks:
         solve = casadi_filter(s)
@@ -232,7 +241,8 @@ def measure(config: LookaheadConfig) -> dict[str, Any]:
         s.layer.correct(s.t, s.x, s.a)
         paired.append((time.perf_counter() - t1) / casadi_times[-1])
         ref = s.layer.correct(s.t, s.x, s.a).action
-        casadi_dev = max(casadi_dev, float(np.max(np.abs(got - ref))))
+        casadi_devs.append(np.abs(got - ref))
+    casadi_dev = _largest(casadi_devs)
     med = {name: statistics.median(v) for name, v in times.items()}
     pairs = [
         lk / mp for lk, mp in zip(times["lookahead"], times["mpc_qpsolvers"], strict=True) if mp
@@ -278,6 +288,10 @@ def run(config: LookaheadConfig) -> FigureResult:
             MPC_RATIO_TARGET,
             "<=",
             f"same answers to {r['max_action_difference']['mpc_qpsolvers']:.1e}",
+            ""
+            if r["max_action_difference"]["mpc_qpsolvers"] <= MPC_AGREEMENT
+            else f"the MPC filter's answers differ by "
+            f"{r['max_action_difference']['mpc_qpsolvers']:.3g} > {MPC_AGREEMENT:g} (or failed)",
         ),
     )
     rows: list[tuple[Any, ...]] = [

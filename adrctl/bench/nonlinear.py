@@ -1,4 +1,4 @@
-"""Figure 7: the nonlinear safety layer per step against an IPOPT safety filter of the same problem.
+"""Figure 8: the nonlinear safety layer per step against an IPOPT safety filter of the same problem.
 
 Problem: the planar quadrotor task (`planar_quadrotor`, `quadrotor_altitude`: pz = 1 m at t = 20,
 theta = 0 at t = 5…10), random thrusts hover ± 30 % from rest, corrected at the real state on the
@@ -334,7 +334,7 @@ def run(config: NonlinearConfig) -> FigureResult:
 
 FIGURE = Figure(
     name="nonlinear",
-    order=70,
+    order=80,
     description="the nonlinear safety layer per step against an IPOPT safety filter (quadrotor)",
     sizes=Sizes(
         full=NonlinearConfig(episodes=40),

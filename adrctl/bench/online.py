@@ -311,9 +311,11 @@ def agreement(case: OnlineCase) -> dict[str, float]:
                 except SolverError:
                     worst = math.inf
                     break
-                worst = max(
-                    worst, float(np.max(np.abs(got - ref))) / (1.0 + float(np.max(np.abs(ref))))
-                )
+                diff = float(np.max(np.abs(got - ref))) / (1.0 + float(np.max(np.abs(ref))))
+                if not math.isfinite(diff):  # a NaN action (max would drop it) or inf
+                    worst = math.inf
+                    break
+                worst = max(worst, diff)
             out[name] = worst
     return out
 

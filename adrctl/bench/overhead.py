@@ -11,9 +11,11 @@ Variants are interleaved block by block (a block is a few whole episodes); the f
 median over blocks of steps/s. The wrapper's own cost is measured inside each wrapped run, not as
 a difference of two noisy runs: a pass-through `gym.Wrapper` above the safety wrapper times its
 `step` and `reset`, one below it times the environment's; the difference is the wrapper's own
-time (the lower timer's call overhead, about 0.2 µs, counts against the wrapper). Where the
-wrapper keeps its own counter (`safety_seconds`), that is reported too. The plan is rebuilt
-at every reset, so `reset` time is reported separately from `step` time.
+time (the lower timer's call overhead, about 0.2 µs, counts against the wrapper). The targets
+use the wrapper's own counter (`safety_seconds`: its work in `step`, the correction and the
+`info` entries, as the vector wrapper's), which leaves out only those timers' overhead; the
+timers' difference is reported beside it. The plan is rebuilt at every reset, so `reset` time
+is reported separately from `step` time.
 """
 
 from __future__ import annotations
@@ -131,6 +133,9 @@ def env_steps(rounds: int, episodes: int) -> dict[str, Any]:
         _env_block(v, acts[v.name.startswith("bounded")], 2, 10_000)
     own0 = {v.name: v.own_seconds() for v in variants}
     outer0 = {v.name: (v.outer.step_seconds if v.outer else 0.0) for v in variants}
+    inner0 = {
+        v.name: (v.inner.step_seconds, v.inner.steps) if v.inner else (0.0, 0) for v in variants
+    }
     for r in range(rounds):
         shift = r % len(variants)
         for v in variants[shift:] + variants[:shift]:
@@ -146,7 +151,8 @@ def env_steps(rounds: int, episodes: int) -> dict[str, Any]:
             row["wrapper_step_us"] = step_s / n * 1e6
             row["wrapper_reset_us_per_step"] = reset_s / n * 1e6
             row["wrapper_reset_us"] = reset_s / (rounds * episodes) * 1e6
-            row["env_step_us"] = v.inner.step_seconds / v.inner.steps * 1e6
+            inner_s, inner_n = inner0[v.name]
+            row["env_step_us"] = (v.inner.step_seconds - inner_s) / (v.inner.steps - inner_n) * 1e6
             row["wrapped_step_us"] = (v.outer.step_seconds - outer0[v.name]) / n * 1e6
         out["variants"][v.name] = row
     _add_slowdowns(out)

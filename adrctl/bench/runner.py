@@ -12,6 +12,7 @@ import importlib
 import os
 import pkgutil
 import time
+import traceback
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
@@ -83,6 +84,17 @@ class FigureRun:
 
 
 @dataclass(frozen=True)
+class FigureFailure:
+    """A figure that raised instead of returning its result (the others still ran)."""
+
+    name: str
+    error: str
+    """`Type: message` of the exception."""
+    traceback: str
+    """The formatted traceback, for a bug report."""
+
+
+@dataclass(frozen=True)
 class BenchRun:
     """The result of `run_benchmarks`: the figures run, the machine, the threads."""
 
@@ -94,6 +106,8 @@ class BenchRun:
     threads: Mapping[str, Any]
     """The requested count and the state in force during the run."""
     elapsed_seconds: float
+    failed: tuple[FigureFailure, ...] = ()
+    """The figures that raised, in table order (their targets are not in `targets`)."""
 
     @property
     def targets(self) -> tuple[Target, ...]:
@@ -117,6 +131,7 @@ class BenchRun:
                 for run in self.figures
             },
             "targets": [t.to_json() for t in self.targets],
+            "failed": [{"figure": f.name, "error": f.error} for f in self.failed],
             "elapsed_seconds": self.elapsed_seconds,
         }
         clean: dict[str, Any] = jsonable(out)
@@ -141,6 +156,9 @@ def run_benchmarks(
             libraries' defaults.
         progress: called with a line of text before each figure (e.g. print to stderr).
 
+    A figure that raises (an `Exception`) is recorded in `BenchRun.failed` and the others still
+    run; an interrupt (KeyboardInterrupt) ends the run.
+
     Raises:
         ConfigError: an unknown size or figure, a config for a figure not run, or a negative
             thread count.
@@ -157,6 +175,7 @@ def run_benchmarks(
     start = time.perf_counter()
     machine = dict(machine_info())
     done: list[FigureRun] = []
+    failed: list[FigureFailure] = []
     torch = any(f.uses_torch for f in chosen)
     with limit_threads(threads, torch=torch) as state:
         for i, figure in enumerate(chosen, start=1):
@@ -164,7 +183,12 @@ def run_benchmarks(
             if progress is not None:
                 progress(f"adrctl bench: figure {i} of {len(chosen)} ({figure.name}) ...")
             t0 = time.perf_counter()
-            result = figure.run(config)
+            try:
+                result = figure.run(config)
+            except Exception as exc:  # one figure's failure must not discard the others
+                text = "".join(traceback.format_exception(exc))
+                failed.append(FigureFailure(figure.name, f"{type(exc).__name__}: {exc}", text))
+                continue
             done.append(FigureRun(figure, config, result, time.perf_counter() - t0))
     with contextlib.suppress(OSError):
         machine["load_average_end"] = [round(v, 2) for v in os.getloadavg()]
@@ -174,7 +198,16 @@ def run_benchmarks(
         machine=machine,
         threads={"requested": threads, "during_run": state},
         elapsed_seconds=time.perf_counter() - start,
+        failed=tuple(failed),
     )
 
 
-__all__ = ["BenchRun", "FigureRun", "figure_names", "figures", "run_benchmarks", "select"]
+__all__ = [
+    "BenchRun",
+    "FigureFailure",
+    "FigureRun",
+    "figure_names",
+    "figures",
+    "run_benchmarks",
+    "select",
+]

@@ -1,4 +1,4 @@
-"""Figure: `ADRLayer` (adrctl.rl.torch) forward + backward on torch batches, actions/s on the CPU.
+"""Figure 6: `ADRLayer` (adrctl.rl.torch) forward + backward on torch batches, actions/s on the CPU.
 
 Compared side by side at each N (torch on the bench's thread count, float64):
 
@@ -32,7 +32,7 @@ Reported as actions per second (N / time of forward + backward). The target (>= 
 at 4,096 rows) is checked on the paper's keep-straight task (nu = 5, nx = 4); on the random
 problem with nx = nu = 10 even the bare GEMM is slower than that, so it is reported against its
 GEMM only. Every run also checks the layer against `plan.correct_batch` (shared time) and
-`plan.correct` (time per row).
+`plan.correct` (time per row), and its gradient in the actions against `G M_t` (shared time).
 """
 
 from __future__ import annotations
@@ -112,6 +112,9 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
                 got = layer(t, X[:m], A[:m]).numpy()
                 got_bare = bare(A[:m], X[:m], bias[:m]).numpy()
                 got_rows = layer(ts[:m], X[:m], A[:m]).numpy()
+            A_m = A.detach()[:m].clone().requires_grad_(True)
+            (grad_a,) = torch.autograd.grad(layer(t, X[:m], A_m), A_m, G[:m])
+            grad_ref = G[:m].numpy() @ amap.M  # d(M a + K x + k)/da applied to G
             Xn, An = X[:m].numpy(), A.detach()[:m].numpy()
             ref = plan.correct_batch(t, Xn, An)
             ref_rows = np.vstack(
@@ -130,8 +133,14 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
                     "layer_over_bare_function": tm.ratio("layer", "bare_function"),
                     "autograd_floor_over_layer": tm.ratio("autograd_floor", "layer"),
                 },
-                "agreement": float(
-                    max(np.max(np.abs(got - ref)), np.max(np.abs(got_rows - ref_rows)))
+                "agreement": float(  # np.max: a NaN anywhere shows
+                    np.max(
+                        [
+                            np.max(np.abs(got - ref)),
+                            np.max(np.abs(got_rows - ref_rows)),
+                            np.max(np.abs(grad_a.numpy() - grad_ref)),
+                        ]
+                    )
                 ),
                 "bare_agreement": float(np.max(np.abs(got_bare - ref))),
             }

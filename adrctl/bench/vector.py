@@ -1,4 +1,4 @@
-"""Figure 7: the vector safety wrapper's share of a vectorised DDPG training step.
+"""Figure 9: the vector safety wrapper's share of a vectorised DDPG training step.
 
 A `SyncVectorEnv` of N (64 at full size) paper tasks inside `ADRVectorSafetyWrapper` drives
 one `DDPG` agent (the paper's `DDPGConfig`, buffer filled before timing so every timed block
@@ -12,7 +12,7 @@ lookahead QPs where the stage has them, as the single wrapper).
 
 The same loop without the wrapper gives the raw step rate, and with one `ADRSafetyWrapper`
 inside each env (KeepStraight) the cost of the single-env wrappers (the sum of their
-`safety_seconds`, which time `correct` only, not their `info`) for comparison; all variants
+`safety_seconds`: the correction and the `info` entries, as here) for comparison; all variants
 run in interleaved blocks. One `AsyncVectorEnv` of a few envs gives the cost of reading the
 model data through `get_attr` against its step, once.
 """
@@ -282,7 +282,7 @@ def _run(config: VectorConfig) -> FigureResult:
 
 FIGURE = Figure(
     name="vector",
-    order=70,
+    order=90,
     description="ADRVectorSafetyWrapper's share of a vectorised DDPG training step at 64 envs",
     sizes=Sizes(
         full=VectorConfig(num_envs=64, rounds=7, steps=52, warmup=2048, async_envs=4),

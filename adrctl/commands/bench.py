@@ -73,8 +73,9 @@ def format_table(run: BenchRun, *, markdown: bool = False) -> str:
         lines += ["", f"{h}Summary", "", format_summary(run, markdown=True), ""]
     lines.append(
         f"Threads during the run: {run.threads.get('requested')} "
-        "(BLAS and torch; 0 = library defaults). Ratios are medians of per-round ratios of "
-        "methods timed side by side."
+        "(BLAS and torch; 0 = library defaults). Ratios of two methods timed side by side are "
+        "medians of per-round ratios; slowdowns and the ratios of the QP backends and of the "
+        "backward pass are ratios of medians."
     )
     for i, fr in enumerate(run.figures, start=1):
         lines += ["", f"{h}{i}. {fr.result.heading}", ""]
@@ -93,7 +94,13 @@ def format_table(run: BenchRun, *, markdown: bool = False) -> str:
         ]  # fmt: skip
         lines += _render(("target", "what", "threshold", "value", "result"), rows, markdown)
         lines.append("")
-        lines += [f"- {t.name}: {t.detail}" for t in targets]
+        lines += [
+            f"- {t.name}: {t.detail}" + (f" (not counted: {t.invalid})" if t.invalid else "")
+            for t in targets
+        ]
+    if run.failed:
+        names = ", ".join(f.name for f in run.failed)
+        lines += ["", f"Failed figures (not in the tables): {names}"]
     return "\n".join(lines)
 
 
@@ -163,7 +170,11 @@ def check_output_path(option: str, path: Path | None) -> None:
 
 
 def command(args: argparse.Namespace) -> int:
-    """Run `adrctl bench`; 0 (targets are reported, not enforced), 2 on a bad option."""
+    """Run `adrctl bench`; 0 (targets are reported, not enforced), 2 on a bad option.
+
+    1 when a figure raised: the finished figures are still printed and written, the failed
+    ones named on stderr (with their traceback).
+    """
     size = "quick" if args.quick else "tiny" if args.tiny else "full"
     try:
         figures = parse_only(args.only)
@@ -191,7 +202,10 @@ def command(args: argparse.Namespace) -> int:
         print(f"adrctl bench: cannot write the results: {exc}", file=sys.stderr)
         return 1
     print(text if args.json else format_table(run))
-    return 0
+    for failure in run.failed:
+        print(failure.traceback, end="", file=sys.stderr)
+        print(f"adrctl bench: figure {failure.name} failed: {failure.error}", file=sys.stderr)
+    return 1 if run.failed else 0
 
 
 __all__ = ["add_arguments", "check_output_path", "command", "format_summary", "format_table"]

@@ -527,6 +527,9 @@ class DDPG:
             self.obs_dim, self.act_dim, cfg.buffer_size, safety=cfg.safety == "in-actor"
         )
         self.safety_layer: ADRLayer | None = None
+        #: In-actor, after `load_state_dict`: (t0, horizon, nu, MT) of the saved layer, which
+        #: the first plan attached must match (the buffer's offsets were stored under them).
+        self._saved_maps: tuple[int, int, int, torch.Tensor] | None = None
         """In-actor mode: the ADRLayer whose `M_t` the update uses (built from the first plan)."""
         self._checked_plan: Any = None
         self._actor_params = list(self.actor.parameters())
@@ -689,17 +692,27 @@ class DDPG:
             return
         layer = ADRLayer(plan_or_layer)
         known = self.safety_layer
-        if known is None:
+        # Before any plan of this session: the maps of the plan that filled the loaded buffer.
+        if known is not None:
+            t0, horizon, nu, MT = known.t0, known.horizon, known.nu, known.MT
+        elif self._saved_maps is not None:
+            t0, horizon, nu, MT = self._saved_maps
+        else:
             self.safety_layer = layer
-        elif (layer.t0, layer.horizon, layer.nu) != (known.t0, known.horizon, known.nu) or float(
-            (layer.MT - known.MT).abs().max()
+            self._checked_plan = plan_or_layer
+            return
+        if (layer.t0, layer.horizon, layer.nu) != (t0, horizon, nu) or float(
+            (layer.MT - MT).abs().max()
         ) > _SAME_MAP_TOL:
             raise ConfigError(
                 "plan: in-actor safety needs the same action map M_t = Z_t Z_t^T in every "
                 "episode (only offsets may change), got a plan with other constraint matrices "
-                f"(t0 {layer.t0}, horizon {layer.horizon}; the layer's: t0 {known.t0}, "
-                f"horizon {known.horizon}); sudden constraints are not supported in-actor"
+                f"(t0 {layer.t0}, horizon {layer.horizon}; the layer's: t0 {t0}, "
+                f"horizon {horizon}); sudden constraints are not supported in-actor"
+                + ("" if known is not None else " (the layer's maps from the loaded state)")
             )
+        if known is None:
+            self.safety_layer = layer
         self._checked_plan = plan_or_layer
 
     def safety_inputs(self, env: gym.Env[Any, Any], t: int, x: Any) -> SafetyInputs:
@@ -719,6 +732,16 @@ class DDPG:
                 f"found none in {env}"
             ) from exc
         if plan is None:
+            try:  # ADRSafetyWrapper's nonlinear layer, None for linear models
+                nonlinear = env.get_wrapper_attr("nonlinear") is not None
+            except AttributeError:
+                nonlinear = False
+            if nonlinear:
+                raise ConfigError(
+                    'env: safety="in-actor" needs a linear model (one ADR plan per episode, '
+                    "whose affine map ADRLayer applies); this env's safety wrapper runs the "
+                    'nonlinear layer: use DDPGConfig(safety="wrapper") (method ddpg+adr)'
+                )
             raise ConfigError("env: the safety wrapper has no plan yet; reset the env first")
         plan = getattr(plan, "plan", plan)  # a SafetyLayer holds its ADRPlan as `.plan`
         self.attach_plan(plan)
@@ -776,7 +799,18 @@ class DDPG:
             "seed": self.seed,
             "numpy_rng": self.rng.bit_generator.state,
             "torch_rng": self.torch_generator.get_state(),
+            "safety_maps": self._maps_state(),
         }
+
+    def _maps_state(self) -> dict[str, Any] | None:
+        """In-actor: the action maps `M_t` the buffer's transitions were stored under."""
+        layer = self.safety_layer
+        if layer is not None:
+            return {"t0": layer.t0, "horizon": layer.horizon, "nu": layer.nu, "MT": layer.MT}
+        if self._saved_maps is not None:
+            t0, horizon, nu, MT = self._saved_maps
+            return {"t0": t0, "horizon": horizon, "nu": nu, "MT": MT}
+        return None
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict` returned; the config must match this agent's."""
@@ -797,6 +831,13 @@ class DDPG:
         self.seed = int(state["seed"])
         self.rng.bit_generator.state = state["numpy_rng"]
         self.torch_generator.set_state(state["torch_rng"])
+        maps = state.get("safety_maps")  # absent in states saved before it was kept
+        self.safety_layer = None
+        self._checked_plan = None
+        self._saved_maps = None
+        if maps is not None:
+            MT = maps["MT"].detach().to(torch.float64).clone()
+            self._saved_maps = (int(maps["t0"]), int(maps["horizon"]), int(maps["nu"]), MT)
 
 
 # ---------------------------------------------------------------------- episode loop

@@ -12,8 +12,9 @@ applies them with batched products (the identity for rows that pass).
 On the CPU (float32 and float64 layers) a shared time from `_NUMPY_ROWS` rows and the grouped
 rows compute forward and backward by numpy on zero-copy views of the tensors, inside custom
 autograd functions: torch's CPU product of a tall (N, 5) matrix by a small one is several
-times slower than numpy's. Other devices and dtypes, tensor subclasses and `torch.func`
-transforms use torch's operations; the results agree to round-off.
+times slower than numpy's. Other devices and dtypes, tensor subclasses, `torch.func`
+transforms and forward-mode AD (`torch.autograd.forward_ad`) use torch's operations (with a
+time per row, the gathered maps at any batch size); the results agree to round-off.
 
 Because the map is affine, the layer is differentiable in `a` and `x` (`d a_hat / d a = M_t`),
 so a policy can be trained through it: the gradient then moves only the free directions,
@@ -181,9 +182,21 @@ def _numpy_correct(
     return out
 
 
+def _transformed() -> bool:
+    """Whether a `torch.func` transform or a forward-mode AD level (`dual_level`) is active.
+
+    Under either, the layer computes with torch's operations only: its custom autograd
+    functions have no forward-mode rule (`jvp`) nor `setup_context`, and numpy would drop
+    the tangents.
+    """
+    return bool(torch._C._are_functorch_transforms_active()) or (
+        getattr(torch.autograd.forward_ad, "_current_level", -1) >= 0
+    )
+
+
 def _numpy_ready(*values: torch.Tensor | None) -> bool:
-    """Whether plain strided tensors can go through numpy (no tensor subclass, no torch.func)."""
-    if torch._C._are_functorch_transforms_active():
+    """Whether plain strided tensors can go through numpy (no subclass, transform or dual level)."""
+    if _transformed():
         return False
     for v in values:
         if v is not None and (type(v) is not torch.Tensor or v.layout is not torch.strided):
@@ -441,9 +454,11 @@ class ADRLayer(nn.Module):
     row's maps (no synchronisation).
 
     Precision: the buffers are float64 by default; `dtype=torch.float32` (or `.to(torch.float32)`)
-    computes in float32, whose correction carries a round-off of about 1e-7 times the size of
-    the terms `|M_t a| + |K_t x| + |k_t|` (float32's unit round-off 6e-8 times a small multiple of
-    nu + nx), so the constraints are then met to about 1e-6 of that size, not to 1e-12. Inputs of
+    computes in float32, whose correction carries a round-off of about 1e-7 times
+    `|M_t| |a| + |K_t| |x| + |k_t|`, with entrywise absolute values (float32's unit round-off
+    6e-8 times a small multiple of nu + nx): the size of the inputs through the maps, not of the
+    result. An action mostly along the constrained directions, which the correction removes,
+    keeps an error of about 1e-7 |a|; the constraints are met to that scale, not to 1e-12. Inputs of
     another floating dtype are cast to the layer's; the output has the layer's dtype. Sparse
     inputs are made dense (`to_dense`, through which the gradient flows); nested tensors are
     refused.
@@ -497,7 +512,7 @@ class ADRLayer(nn.Module):
                     f"device: expected a torch device available here, got {device!r} ({exc})"
                 ) from exc
         plan = _plan_of(plan_or_layer)
-        self.t0 = int(plan.t0)
+        self._t0 = int(plan.t0)
         self.horizon = T = int(plan.horizon)
         self.nx, self.nu = nx, nu = int(plan.nx), int(plan.nu)
         self.check_finite = bool(check_finite)
@@ -570,6 +585,19 @@ class ADRLayer(nn.Module):
             group_of = [T] + [j if self.constrained[j] else T for j in range(T)] + [T]
             self.group_of = torch.tensor(group_of, dtype=torch.int64, device=self.MT.device)
 
+    @property
+    def t0(self) -> int:
+        """The plan's first absolute time step (stage 0); setting it refreshes the caches."""
+        return self._t0
+
+    @t0.setter
+    def t0(self, value: int) -> None:
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ModelError(f"t0: expected an integer time step, got {value!r}")
+        self._t0 = int(value)
+        if "k" in self._buffers:  # after __init__: the caches hold absolute times
+            self._refresh()
+
     def get_extra_state(self) -> dict[str, int]:
         """The plan's first time `t0` and sizes, saved in `state_dict` with the maps."""
         return {"t0": self.t0, "horizon": self.horizon, "nx": self.nx, "nu": self.nu}
@@ -588,8 +616,7 @@ class ADRLayer(nn.Module):
         t0 = state.get("t0")
         if type(t0) is not int:
             raise ModelError(f"state_dict: expected an integer t0, got {t0!r}")
-        self.t0 = t0
-        self._refresh()
+        self.t0 = t0  # refreshes the caches
 
     def _buffer_versions(self) -> tuple[int, ...]:
         """Identity, storage and version counter of each map buffer (any write changes one).
@@ -617,8 +644,20 @@ class ADRLayer(nn.Module):
             self._refresh()
 
     def _apply(self, fn: Any, recurse: bool = True) -> ADRLayer:
-        """`nn.Module._apply` (behind `.to`, `.cuda`, `.double`), then the caches refreshed."""
-        super()._apply(fn, recurse)
+        """`nn.Module._apply` (behind `.to`, `.cuda`, `.double`), then the caches refreshed.
+
+        The buffers stay normal tensors under `torch.inference_mode` (so the layer can be
+        trained through outside it), and a conversion to a dtype that is not floating is
+        refused before any buffer changes.
+
+        Raises:
+            ModelError: the conversion would give a dtype that is not floating (complex, int).
+        """
+        with torch.inference_mode(False), torch.no_grad():
+            probe = fn(self.k.detach()[:0])
+            if isinstance(probe, torch.Tensor) and not probe.dtype.is_floating_point:
+                raise ModelError(f"dtype: expected a floating torch dtype, got {probe.dtype}")
+            super()._apply(fn, recurse)
         self._refresh()
         return self
 
@@ -709,6 +748,8 @@ class ADRLayer(nn.Module):
             t = _dense("t", t)
             if t.dtype.is_floating_point or t.dtype.is_complex or t.dtype == torch.bool:
                 raise DimensionError(f"t: expected an integer tensor, got dtype {t.dtype}")
+            if t.device.type == "meta":
+                raise DimensionError("t: expected a tensor with data, got one on the meta device")
             if t.ndim == 0:
                 return self._stages_at(int(t), rows)
             if t.shape != (rows,):
@@ -724,16 +765,18 @@ class ADRLayer(nn.Module):
     def _sorted_stages(self, t: torch.Tensor) -> _Stages | None:
         """Rows grouped by the stage that corrects them (`t` one time per row), sorted once.
 
-        Batches under `_GROUPED_ROWS` rows gather each row's maps instead (the identity for
-        rows that pass), one group of all rows with per-row maps.
+        Batches under `_GROUPED_ROWS` rows, and any batch under a `torch.func` transform or
+        forward-mode AD, gather each row's maps instead (the identity for rows that pass), one
+        group of all rows with per-row maps.
         """
         T = self.horizon
         if len(t) >= _GROUPED_ROWS and self._arrays is not None and _numpy_ready(t):
             return self._sorted_stages_numpy(t)
+        transformed = _transformed()
         # Time -> slot: `group_of` covers t0 - 1 ... t0 + T; clamping sends the rest to its ends.
         shifted = t.to(device=self._device, dtype=torch.int64) - (self.t0 - 1)
         stage = self.group_of[shifted.clamp_(0, T + 1)]
-        if len(t) < _GROUPED_ROWS:
+        if len(t) < _GROUPED_ROWS or transformed:  # grouping uses `_RowStages`: no jvp
             return _Stages(
                 [_Group(self.MT[stage], self.KT[stage], self.k[stage], slice(None))], None
             )

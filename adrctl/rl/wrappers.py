@@ -189,8 +189,9 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
     once per episode (`ConstraintMissWarning`), naming the reachable residual and whether the
     action bounds force the miss.
 
-    `safety_seconds` and `safety_calls` count the wall time [s] and the number of corrections
-    made by `step`, so the layer's own cost can be measured inside a training run.
+    `safety_seconds` and `safety_calls` count the wall time [s] of the wrapper's own work in
+    `step` (the correction and the `info` entries; not the wrapped env's step) and the number
+    of corrections, so the layer's own cost can be measured inside a training run.
 
     Args:
         env: the environment; `env.unwrapped` must provide `dynamics` (a `LinearDynamics` or one
@@ -291,7 +292,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         self._options: dict[str, Any] = options
         self.layer: SafetyLayer | NonlinearSafetyLayer | None = None
         self.nonlinear: NonlinearSafetyLayer | None = None
-        self.safety_seconds = 0.0  # cumulative wall time inside the correction [s]
+        self.safety_seconds = 0.0  # cumulative wall time of the own work in step [s]
         self.safety_calls = 0
         self._version: Any = None
         self._planned: tuple[Any, Any, int] | None = None  # (constraints, dynamics, t) planned
@@ -429,7 +430,6 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         """Correct `action` (never modified) and step the environment with the float64 result."""
         start = perf_counter()
         policy, c = self.correct(action)
-        self.safety_seconds += perf_counter() - start
         self.safety_calls += 1
         if (
             c.status in ("infeasible", "failed", "not converged")
@@ -437,7 +437,9 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             and self.warn_on_miss
         ):
             self._warn(c)
+        own = perf_counter() - start
         obs, reward, terminated, truncated, info = self.env.step(c.action)
+        start = perf_counter()
         info = dict(info)
         info["policy_action"] = policy
         info["corrected_action"] = c.action
@@ -449,6 +451,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         if qp == "optimal" and c.fell_back and c.solver is not None:
             qp = f"fallback:{c.solver}"
         info["qp_status"] = qp if self.bounded else "unbounded"
+        self.safety_seconds += own + (perf_counter() - start)
         return obs, reward, terminated, truncated, info
 
     def _warn(self, c: Correction) -> None:

@@ -164,3 +164,41 @@ def test_state_round_trip_keeps_the_safety_inputs():
         np.testing.assert_array_equal(
             getattr(again.buffer, name)[:n], getattr(agent.buffer, name)[:n]
         )
+
+
+def test_a_loaded_agent_refuses_a_plan_with_other_maps_than_its_buffer():
+    """The state keeps the maps M_t the buffer's offsets were stored under: a restored agent
+    refuses another task's plan as the live one does, and accepts the same task's."""
+    env = _env()
+    agent = DDPG(env.observation_space, env.action_space, IN_ACTOR, seed=6)
+    run_episode(env, agent, seed=0)
+    state = agent.state_dict()
+    other = _env("adrctl/KeepStraight-v0", steps=range(3, 9))
+    other.reset(seed=0)
+    with pytest.raises(ConfigError, match="same action map M_t"):  # the live agent
+        agent.attach_plan(other.get_wrapper_attr("plan"))
+    restored = DDPG(env.observation_space, env.action_space, IN_ACTOR, seed=7)
+    restored.load_state_dict(state)
+    with pytest.raises(ConfigError, match="same action map M_t.*from the loaded state"):
+        restored.attach_plan(other.get_wrapper_attr("plan"))
+    restored = DDPG(env.observation_space, env.action_space, IN_ACTOR, seed=7)
+    restored.load_state_dict(torch.load(_saved(state), weights_only=True))
+    run_episode(env, restored, seed=1)  # the same task: accepted, and it learns on
+    assert restored.safety_layer is not None
+    assert restored.state_dict()["safety_maps"]["t0"] == state["safety_maps"]["t0"]
+
+
+def _saved(state):
+    import io
+
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    buffer.seek(0)
+    return buffer
+
+
+def test_in_actor_on_a_nonlinear_env_says_it_needs_a_linear_model():
+    env = ADRSafetyWrapper(gym.make("adrctl/CartPoleUpright-v0"))
+    agent = DDPG(env.observation_space, env.action_space, IN_ACTOR, seed=8)
+    with pytest.raises(ConfigError, match='in-actor" needs a linear model'):
+        run_episode(env, agent, seed=0)

@@ -263,12 +263,15 @@ def test_a_layer_built_or_moved_under_inference_mode_works_and_trains_outside_it
         layer = ADRLayer(plan)
         inside = layer(t, torch.from_numpy(X), torch.from_numpy(A))
         layer = layer.to(torch.float64)
+        converted = ADRLayer(plan).float()  # a conversion there: new buffers, still normal
     np.testing.assert_allclose(inside.numpy(), _reference(plan, [t] * 5, X, A), atol=1e-12)
-    a = torch.from_numpy(A).requires_grad_(True)
-    out = layer(t, torch.from_numpy(X), a)
-    (grad,) = torch.autograd.grad(out.sum(), a)
+    assert not any(b.is_inference() for b in converted.buffers())
     M = plan.affine_map(t).M
-    np.testing.assert_allclose(grad.numpy(), np.ones((5, plan.nu)) @ M, rtol=0, atol=1e-12)
+    for net, dtype, tol in ((layer, torch.float64, 1e-12), (converted, torch.float32, 1e-6)):
+        a = torch.from_numpy(A).to(dtype).requires_grad_(True)
+        out = net(t, torch.from_numpy(X).to(dtype), a)
+        (grad,) = torch.autograd.grad(out.sum(), a)
+        np.testing.assert_allclose(grad.numpy(), np.ones((5, plan.nu)) @ M, rtol=0, atol=tol)
 
 
 def test_a_time_tensor_with_one_stage_equals_the_shared_time(plan, per_row):
@@ -342,11 +345,16 @@ def test_float32_meets_the_stated_round_off_and_casts_inputs(plan):
     X, A = _batch(plan, 256, seed=9)
     layer32 = ADRLayer(plan, dtype=torch.float32)
     t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
-    out = layer32(t, torch.from_numpy(X).float(), torch.from_numpy(A).float())
-    assert out.dtype == torch.float32
-    ref = _reference(plan, [t] * len(X), X.astype(np.float32), A.astype(np.float32))
     amap = plan.affine_map(t)
-    size = np.abs(A @ amap.M.T) + np.abs(X @ amap.K.T) + np.abs(amap.k)
+    # Half the rows: large actions along the constrained directions, which the correction
+    # removes (the result is small; the round-off scales with the inputs, not the result).
+    constrained = np.eye(plan.nu) - amap.M
+    big = A.copy()
+    big[::2] = 1e3 * A[::2] @ constrained.T
+    out = layer32(t, torch.from_numpy(X).float(), torch.from_numpy(big).float())
+    assert out.dtype == torch.float32
+    ref = _reference(plan, [t] * len(X), X.astype(np.float32), big.astype(np.float32))
+    size = np.abs(big) @ np.abs(amap.M.T) + np.abs(X) @ np.abs(amap.K.T) + np.abs(amap.k)
     assert np.all(np.abs(out.numpy() - ref) <= 1e-6 * (size + 1e-30))
     # float64 inputs to a float32 layer are cast; `.to(float64)` switches the computation.
     assert layer32(t, torch.from_numpy(X), torch.from_numpy(A)).dtype == torch.float32
@@ -528,3 +536,79 @@ def test_replacing_a_buffers_data_refreshes_the_cached_maps(plan):
     for name in ("MT", "KT", "k"):
         getattr(layer, name).data = getattr(source, name).detach().clone()
     np.testing.assert_array_equal(layer(t, x, a).numpy(), source(t, x, a).numpy())
+
+
+@pytest.mark.parametrize("rows", [6, 600])
+def test_forward_mode_ad_gives_the_tangent_m_v_with_shared_and_per_row_times(plan, rows):
+    """Forward-mode AD (`dual_level`) at any batch size: the tangent of the correction along
+    a tangent `V` of the actions is `V M_t^T` row by row (the custom functions have no jvp,
+    so the layer computes with torch's operations there)."""
+    import torch.autograd.forward_ad as fwad
+
+    X, A = _batch(plan, rows, seed=21)
+    V = np.random.default_rng(22).standard_normal(A.shape)
+    layer = ADRLayer(plan)
+    t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    ts = torch.arange(rows) % (plan.horizon + 2) - 1  # every stage, and outside the plan
+    for time in (t, ts):
+        times = [t] * rows if time is t else ts.tolist()
+        with fwad.dual_level():
+            dual = fwad.make_dual(torch.from_numpy(A), torch.from_numpy(V))
+            out = fwad.unpack_dual(layer(time, torch.from_numpy(X), dual))
+        assert out.tangent is not None
+        np.testing.assert_allclose(out.primal.numpy(), _reference(plan, times, X, A), atol=1e-12)
+        tangent = np.vstack([v @ plan.affine_map(k).M.T for k, v in zip(times, V, strict=True)])
+        np.testing.assert_allclose(out.tangent.numpy(), tangent, rtol=0, atol=1e-12)
+
+
+def test_torch_func_with_a_time_per_row_works_on_large_batches(plan):
+    """`torch.func.grad` of a loss through a per-row-time batch of 600 rows (which, outside
+    transforms, is grouped by `_RowStages`): the gradient is `M_t^T 1` row by row."""
+    X, A = _batch(plan, 600, seed=23)
+    layer = ADRLayer(plan)
+    ts = torch.arange(600) % (plan.horizon + 2) - 1
+
+    def loss(a):
+        return layer(ts, torch.from_numpy(X), a).sum()
+
+    grad = torch.func.grad(loss)(torch.from_numpy(A))
+    ones = np.ones(plan.nu)
+    ref = np.vstack([ones @ plan.affine_map(k).M for k in ts.tolist()])
+    np.testing.assert_allclose(grad.numpy(), ref, rtol=0, atol=1e-12)
+
+
+def test_setting_t0_moves_the_stages_for_every_batch_size(plan):
+    X, A = _batch(plan, 600, seed=24)
+    layer = ADRLayer(plan)
+    t = next(k for k in range(1, plan.horizon) if plan.rank[k] > 0)
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+    before = layer(t, x, a)  # fills the caches of a shared time
+    layer.t0 = 1  # stage t - 1 now answers time t
+    ref = _reference(plan, [t - 1] * 600, X, A)
+    np.testing.assert_allclose(layer(t, x, a).numpy(), ref, atol=1e-12)
+    np.testing.assert_allclose(layer(t, x[:5], a[:5]).numpy(), ref[:5], atol=1e-12)
+    layer.t0 = 0
+    np.testing.assert_allclose(layer(t, x, a).numpy(), before.numpy(), atol=0)
+    with pytest.raises(ModelError, match="t0: expected an integer time step, got 1.5"):
+        layer.t0 = 1.5
+
+
+def test_a_conversion_to_a_dtype_that_is_not_floating_is_refused_and_changes_nothing(plan):
+    layer = ADRLayer(plan)
+    for dtype in (torch.complex128, torch.complex64):  # (torch itself refuses integers)
+        with pytest.raises(ModelError, match=f"dtype: expected a floating torch dtype, got {dtype}"):
+            layer.to(dtype)
+    assert all(b.dtype == torch.float64 for b in (layer.MT, layer.KT, layer.k))
+    X, A = _batch(plan, 3)
+    np.testing.assert_allclose(
+        layer(0, torch.from_numpy(X), torch.from_numpy(A)).numpy(),
+        _reference(plan, [0] * 3, X, A),
+        atol=1e-12,
+    )
+
+
+def test_a_time_tensor_on_the_meta_device_is_a_dimension_error(plan):
+    X, A = _batch(plan, 3)
+    with pytest.raises(DimensionError, match="t: expected a tensor with data, got one on the meta"):
+        ADRLayer(plan)(torch.zeros(3, dtype=torch.int64, device="meta"), torch.from_numpy(X),
+                       torch.from_numpy(A))  # fmt: skip
