@@ -4,6 +4,10 @@ Python's default format adds the file, the line number and the source line of th
 warned, which on a terminal reads like part of a traceback. The command line replaces
 `warnings.formatwarning` while a command runs (and in its pool workers); `warnings`' filters
 and recording (`catch_warnings(record=True)`, `pytest.warns`) are untouched.
+
+A category that repeats (a `ConstraintMissWarning` per episode of a long run) prints its
+first `LIMIT` warnings in a process, then one line saying that the rest are not shown: a
+reproduction run would otherwise print thousands of them. The run logs keep the numbers.
 """
 
 from __future__ import annotations
@@ -14,6 +18,11 @@ from collections.abc import Iterator
 from typing import Any
 
 _PREFIX: list[str] = []  # the prefix in use (empty: Python's own format)
+
+#: Warnings of one category printed per process before the rest are not shown.
+LIMIT = 10
+
+_SHOWN: dict[str, int] = {}  # per category name: warnings formatted so far
 
 
 def prefix() -> str | None:
@@ -31,19 +40,29 @@ def install(text: str) -> None:
 def one_line_warnings(text: str) -> Iterator[None]:
     """While the block runs, warnings print as ``TEXT: Category: message``."""
     old = warnings.formatwarning
+    counts = dict(_SHOWN)
+    _SHOWN.clear()
     install(text)
     try:
         yield
     finally:
         _PREFIX.pop()
         warnings.formatwarning = old
+        _SHOWN.clear()
+        _SHOWN.update(counts)
 
 
 def _format(
     message: Warning | str, category: type[Warning], filename: str, lineno: int, line: Any = None
 ) -> str:
-    text = " ".join(str(message).split())
-    return f"{prefix() or 'adrctl'}: {category.__name__}: {text}\n"
+    name = category.__name__
+    shown = _SHOWN[name] = _SHOWN.get(name, 0) + 1
+    head = f"{prefix() or 'adrctl'}: {name}: "
+    if shown > LIMIT + 1:
+        return ""  # `showwarning` then writes nothing
+    if shown == LIMIT + 1:
+        return f"{head}further {name}s of this process are not shown ({LIMIT} were)\n"
+    return head + " ".join(str(message).split()) + "\n"
 
 
-__all__ = ["install", "one_line_warnings", "prefix"]
+__all__ = ["LIMIT", "install", "one_line_warnings", "prefix"]

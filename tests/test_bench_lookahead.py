@@ -32,3 +32,22 @@ def test_the_figure_records_times_ratios_and_agreement_at_its_tiny_size():
     assert record["max_action_difference"]["casadi_ipopt"] < 1e-6
     assert np.isfinite(record["lookahead_over_mpc"])
     assert isinstance(FIGURE.sizes.quick, LookaheadConfig)
+
+
+def test_cli_json_stdout_is_one_object_even_when_ipopt_prints():
+    """IPOPT and other C libraries write to file descriptor 1; with --json that goes to
+    stderr during the run, so stdout parses as one JSON object."""
+    import json
+    import subprocess
+    import sys
+
+    code = "from adrctl.cli import main; raise SystemExit(main())"
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "bench", "--tiny", "--only", "lookahead", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert list(out["figures"]) == ["lookahead"]

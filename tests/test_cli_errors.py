@@ -56,6 +56,64 @@ def _setup(tmp: Path) -> dict[str, str]:
 
 CASES: list[tuple[str, list[str], int, str]] = [
     (
+        "validate no seeds",
+        ["validate", "--seeds", "0"],
+        2,
+        r"^adrctl validate: --seeds: expected an integer >= 1, got 0",
+    ),
+    (
+        "validate a task the model ignores",
+        ["validate", "--model", "random", "--task", "intermediate-station"],
+        2,
+        r"--task: not used with --model random",
+    ),
+    (
+        "validate an error injection the quadrotor cannot take",
+        ["validate", "--model", "quadrotor", "--inject-error", "dynamics"],
+        2,
+        r"--inject-error: not available with --model quadrotor",
+    ),
+    (
+        "demo episodes not a number",
+        ["demo", "--episodes", "abc", "--no-train"],
+        2,
+        r"--episodes: expected an integer >= 1, got 'abc'",
+    ),
+    (
+        "plot output of an unknown format",
+        ["plot", "{RUNS}", "-o", "{FILE}.txt"],
+        2,
+        r"^adrctl plot: -o/--output: expected a file ending in \.png",
+    ),
+    (
+        "train safety options for a method without the safety layer",
+        [
+            "train",
+            "--env",
+            "keep-straight",
+            "--method",
+            "ddpg",
+            "--episodes",
+            "2",
+            "--safety-option",
+            "lookahead=false",
+        ],
+        2,
+        r"^adrctl train: --safety-option: the method\(s\) ddpg run no safety layer",
+    ),
+    (
+        "reproduce into a file",
+        ["reproduce", "--quick", "--out", "{FILE}"],
+        2,
+        r"^adrctl reproduce: --out: expected a folder, got the file '.*file'",
+    ),
+    (
+        "train zero episodes on the command line",
+        ["train", "--env", "keep-straight", "--method", "ddpg", "--episodes", "0"],
+        2,
+        r"^adrctl train: --episodes: expected an integer >= 1, got 0",
+    ),
+    (
         "validate negative seed",
         ["validate", "--seed", "-1"],
         2,
@@ -107,7 +165,7 @@ CASES: list[tuple[str, list[str], int, str]] = [
         "train bad checkpoint interval, several seeds",
         [*TRAIN, "--seeds", "0-2", "--checkpoint-every", "0", "--out", "{RUNS}"],
         2,
-        r"checkpoint_every: expected an integer >= 1, got 0",
+        r"--checkpoint-every: expected an integer >= 1, got 0",
     ),
     (
         "train no workers, several seeds",
@@ -377,3 +435,31 @@ def test_warnings_of_a_command_are_one_line_each_without_source_lines(tmp_path: 
         for line in lines:
             assert line.startswith("adrctl train: NoUpdatesWarning: keep-straight/ddpg: 2 ")
         assert ".py:" not in done.stderr
+
+
+def test_a_repeating_warning_category_stops_after_its_limit_with_one_line() -> None:
+    """A warning per episode (ConstraintMissWarning on an unreachable station) would print
+    thousands of lines in a reproduction run: each category prints LIMIT, then one notice.
+    (What `warnings.showwarning` writes is `formatwarning`'s text; "" writes nothing.)"""
+    import warnings
+
+    from adrctl._warnings import LIMIT, one_line_warnings
+    from adrctl.errors import ConstraintMissWarning
+
+    def show(message, category):
+        return warnings.formatwarning(message, category, "x.py", 1)
+
+    with one_line_warnings("adrctl reproduce"):
+        texts = [show(f"episode {e}: missed", ConstraintMissWarning) for e in range(LIMIT + 20)]
+        other = show("other", UserWarning)  # another category still prints
+    assert texts[:LIMIT] == [
+        f"adrctl reproduce: ConstraintMissWarning: episode {e}: missed\n" for e in range(LIMIT)
+    ]
+    assert texts[LIMIT] == (
+        f"adrctl reproduce: ConstraintMissWarning: further ConstraintMissWarnings of this "
+        f"process are not shown ({LIMIT} were)\n"
+    )
+    assert set(texts[LIMIT + 1 :]) == {""}
+    assert other == "adrctl reproduce: UserWarning: other\n"
+    with one_line_warnings("adrctl train"):  # a new command counts afresh
+        assert show("again", ConstraintMissWarning).endswith("again\n")

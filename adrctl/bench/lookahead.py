@@ -159,7 +159,7 @@ def casadi_filter(sample: Sample) -> Callable[[Sample], FloatArray]:
     opti.minimize(cs.sumsqr(u[:5] - a))
     opti.subject_to(cs.mtimes(cs.DM(A), u) + cs.mtimes(cs.DM(B), x) + cs.DM(e) == 0)
     opti.subject_to(opti.bounded(0, u, 1))
-    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "tol": 1e-10})
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-10})
 
     def solve(s: Sample) -> FloatArray:
         opti.set_value(x, s.x)

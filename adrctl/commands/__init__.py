@@ -147,6 +147,23 @@ def reports_errors(name: str) -> Callable[[F], F]:
     return wrap
 
 
+@contextlib.contextmanager
+def option_names(names: dict[str, str]) -> Iterator[None]:
+    """Re-raise API errors that start with a parameter's name under its option's name.
+
+    ``out: expected ...`` becomes ``-o/--output: expected ...``, the same exception type.
+    """
+    try:
+        yield
+    except (AdrctlError, ValueError, FileNotFoundError) as exc:
+        text = str(exc)
+        for name, option in names.items():
+            if text.startswith(f"{name}: "):
+                renamed = type(exc)(option + text[len(name) :])
+                raise renamed.with_traceback(exc.__traceback__) from exc
+        raise
+
+
 def check_int(option: str, value: int, minimum: int) -> int:
     """`value` if it is at least `minimum`, else a `ConfigError` naming the `option`."""
     if value < minimum:
@@ -161,6 +178,8 @@ def check_output_dir(option: str, path: str | os.PathLike[str]) -> Path:
         ConfigError: naming `option`, when the folder cannot be made or written to.
     """
     folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"{option}: expected a folder, got the file {str(folder)!r}")
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=folder):

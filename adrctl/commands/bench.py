@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -104,6 +105,27 @@ def format_table(run: BenchRun, *, markdown: bool = False) -> str:
     return "\n".join(lines)
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    """Send what the libraries print to stdout (from C too) to stderr, for the time of the run.
+
+    `--json` then prints one JSON object and nothing else (IPOPT's banner, solver logs).
+    """
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no file descriptor 1 (an embedding host): nothing to protect
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `adrctl bench`."""
     names = ",".join(figure_names())
@@ -191,7 +213,8 @@ def command(args: argparse.Namespace) -> int:
     def progress(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
-    run = run_benchmarks(size, figures, threads=args.threads, progress=progress)
+    with _stdout_to_stderr() if args.json else contextlib.nullcontext():
+        run = run_benchmarks(size, figures, threads=args.threads, progress=progress)
     text = json.dumps(run.to_json(), indent=1, allow_nan=False)
     try:
         if args.output:

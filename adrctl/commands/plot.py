@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from adrctl.commands import reports_errors
+from adrctl.commands import option_names, reports_errors
 from adrctl.rl.plots import FORMATS, plot_runs
 
 
@@ -35,12 +35,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 @reports_errors("plot")
 def command(args: argparse.Namespace) -> int:
     """Run `adrctl plot`; print the path written. Returns the exit code (2: bad input)."""
-    out = plot_runs(
-        args.runs,
-        args.output,
-        task=args.task,
-        smooth=args.smooth,
-        reward_scale=getattr(args, "reward_scale", "auto"),
-    )
+    names = {"runs_dir": "runs", "out": "-o/--output", "smooth": "--smooth", "task": "--task"}
+    with option_names(names | {"reward_scale": "--reward-scale"}):
+        out = plot_runs(
+            args.runs,
+            args.output,
+            task=args.task,
+            smooth=args.smooth,
+            reward_scale=getattr(args, "reward_scale", "auto"),
+        )
     print(out)
     return 0

@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--address",
         default=None,
-        help="Ray cluster to join: auto or ray://host:port (default: start a local Ray)",
+        help="Ray cluster to join: auto, ray://host:port or host:port (default: start a local Ray)",
     )
     parser.add_argument(
         "--num-cpus", type=int, default=2, help="CPUs of the local Ray (default: %(default)s)"
@@ -35,9 +35,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def command(args: argparse.Namespace) -> int:
     """Run `adrctl sweep`; print the per-config table. Exit 0 done, 1 incomplete, 2 bad input."""
     try:
-        from adrctl.rl.sweep import load_sweep, run_sweep
+        from adrctl.errors import ConfigError
+        from adrctl.rl.sweep import check_ray_settings, load_sweep, run_sweep
 
         sweep = load_sweep(args.file)
+        try:  # the same checks as run_sweep's, named by their options
+            check_ray_settings(sweep, args.address, args.num_cpus)
+        except ConfigError as exc:
+            text = str(exc).replace("address:", "--address:", 1).replace("num_cpus", "--num-cpus")
+            raise ConfigError(text) from exc
         out = args.out or Path("sweeps") / args.file.stem
         result = run_sweep(
             sweep,
@@ -49,6 +55,12 @@ def command(args: argparse.Namespace) -> int:
         )
     except ImportError as exc:  # Ray is an optional extra
         report_error("sweep", exc)
+        return 2
+    except FileExistsError as exc:  # the API's advice in the command line's words
+        report_error(
+            "sweep",
+            FileExistsError(str(exc).replace("pass resume=True (--resume)", "pass --resume")),
+        )
         return 2
     except (ValueError, OSError) as exc:
         report_error("sweep", exc)

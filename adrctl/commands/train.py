@@ -14,9 +14,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from adrctl.commands import check_output_dir, reports_errors
+from adrctl.commands import check_output_dir, option_names, reports_errors
+from adrctl.errors import ConfigError
 from adrctl.rl.experiment import RunsFailedError, RunSpec, run_specs
-from adrctl.rl.methods import METHODS
+from adrctl.rl.methods import METHODS, get_method
 from adrctl.rl.runs import read_run, summarize, summary_table
 from adrctl.rl.spec import (
     DEFAULT_CHECKPOINT_EVERY,
@@ -157,12 +158,27 @@ def specs_from_args(args: argparse.Namespace) -> list[RunSpec]:
         if missing:
             raise ValueError(f"expected {', '.join(missing)} (or --config FILE)")
         base = RunSpec(env=envs[0], method=methods[0])
-    base = base.replace(**overrides) if overrides else base
-    return [
+    given = {n: "--" + n.replace("_", "-") for n in ("seeds", "episodes", "variant",
+             "checkpoint_every") if getattr(args, n) is not None}  # fmt: skip
+    with option_names(given):
+        base = base.replace(**overrides) if overrides else base
+    specs = [
         base.replace(env=e, method=m)
         for e in (envs or [base.env])
         for m in (methods or [base.method])
     ]
+    if args.safety_option and not any(_has_safety(spec) for spec in specs):
+        names = sorted({spec.method for spec in specs})
+        raise ConfigError(
+            f"--safety-option: the method(s) {', '.join(names)} run no safety layer (no ADR "
+            "wrapper), so the options would be ignored; pick a method with +adr"
+        )
+    return specs
+
+
+def _has_safety(spec: RunSpec) -> bool:
+    """Whether the spec's method wraps the env in the ADR safety layer (its safety options)."""
+    return get_method(spec.method, spec.imports).wrapper == "adr"
 
 
 @reports_errors("train")

@@ -6,6 +6,7 @@ import argparse
 import json
 
 from adrctl.commands import check_int, reports_errors
+from adrctl.errors import ConfigError
 from adrctl.solvers.validate import INJECTIONS, MODELS, TASKS, validate
 
 
@@ -20,8 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--task",
         choices=TASKS,
-        default="keep-straight",
-        help="constraint task, not for 'random' (default: %(default)s)",
+        default=None,
+        help="constraint task, not for random or quadrotor (default: keep-straight)",
     )
     parser.add_argument(
         "--seeds", type=int, default=3, help="number of seeds (default: %(default)s)"
@@ -39,10 +40,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 @reports_errors("validate")
 def command(args: argparse.Namespace) -> int:
     """Run `adrctl validate`: exit status 0 when all figures pass, 1 otherwise, 2 on bad input."""
+    if args.task is not None and args.model in ("random", "quadrotor"):
+        raise ConfigError(
+            f"--task: not used with --model {args.model} (its constraints are its own), "
+            f"got {args.task}"
+        )
+    if args.inject_error is not None and args.model == "quadrotor":
+        raise ConfigError(
+            "--inject-error: not available with --model quadrotor (validated against IPOPT), "
+            f"got {args.inject_error}"
+        )
     report = validate(
         model=args.model,
-        task=args.task,
-        seeds=args.seeds,
+        task=args.task or "keep-straight",
+        seeds=check_int("--seeds", args.seeds, 1),
         seed=check_int("--seed", args.seed, 0),
         inject_error=args.inject_error,
     )

@@ -3,7 +3,8 @@
 A sweep file (TOML)::
 
     name = "lr-sweep"                 # optional; the Tune experiment name
-    num_samples = 1                   # repeats of the grid, for sampled fields
+    num_samples = 1                   # draws of the sampled fields (each a config per grid point)
+    sample_seed = 0                   # optional; seeds the draws (the same configs on resume)
     max_concurrent = 2                # optional; trials at a time
     cpus_per_trial = 1
 
@@ -19,6 +20,12 @@ A sweep file (TOML)::
 
     [sample]                          # drawn once per sample (num_samples)
     "ddpg.tau" = { loguniform = [0.001, 0.05] }   # or uniform, randint, choice
+
+The sampled fields are drawn before the sweep starts (`draw_samples`, from ``sample_seed``),
+``num_samples`` times; each draw is one more config at every grid point, and every seed of
+``base.seeds`` runs that same config, so the quartiles across seeds are of one config
+(Tune's own sampling would draw anew per trial, that is per seed). ``randint = [low, high]``
+excludes ``high``, as in Tune.
 
 One Tune trial is one (config, seed). It writes the usual run folder under
 ``out_dir/runs/<config tag>/`` (`adrctl.rl.runs`) and reports every episode to Tune
@@ -41,11 +48,15 @@ import hashlib
 import json
 import math
 import os
+import re
 import statistics
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from adrctl.errors import ConfigError
 from adrctl.rl.runs import RunSummary, find_runs, logged_rows, read_json_object, run_dir, summarize
@@ -57,7 +68,16 @@ INSTALL_HINT = 'Ray Tune is not installed; pip install "adrctl[sweep]"'
 SAMPLERS: tuple[str, ...] = ("uniform", "loguniform", "randint", "choice")
 """Distributions of the ``[sample]`` table."""
 
-_TOP_KEYS = ("name", "num_samples", "max_concurrent", "cpus_per_trial", "base", "grid", "sample")
+_TOP_KEYS = (
+    "name",
+    "num_samples",
+    "sample_seed",
+    "max_concurrent",
+    "cpus_per_trial",
+    "base",
+    "grid",
+    "sample",
+)
 
 
 @dataclass(frozen=True)
@@ -73,7 +93,9 @@ class SweepSpec:
     name: str = "sweep"
     """Tune experiment name (a folder under ``out_dir/tune``)."""
     num_samples: int = 1
-    """Repeats of the grid (each draws the sampled fields anew)."""
+    """Draws of the sampled fields, each one config per grid point (1 without them)."""
+    sample_seed: int = 0
+    """Seed of the draws (`draw_samples`): the same configs on every run and resume."""
     max_concurrent: int | None = None
     """Trials at a time; None: as many as the CPUs allow."""
     cpus_per_trial: float = 1.0
@@ -92,6 +114,11 @@ class SweepSpec:
                 raise ConfigError(
                     f"sample.{key}: expected one of {{{', '.join(SAMPLERS)} = [...]}}, got {dist!r}"
                 )
+        for key, dist in self.sample.items():  # bad bounds fail here, before Ray starts
+            kind, args = next(iter(dist.items()))
+            if not isinstance(args, list) or not args:
+                raise ConfigError(f"sample.{key}: {kind} expects a list, got {args!r}")
+            _draw(np.random.default_rng(0), f"sample.{key}", kind, args)
         both = set(self.grid) & set(self.sample)
         if both:
             raise ConfigError(f"grid and sample: {', '.join(sorted(both))} given in both")
@@ -100,6 +127,13 @@ class SweepSpec:
             self.base.replace(**{key: example})
         if isinstance(self.num_samples, bool) or int(self.num_samples) < 1:
             raise ConfigError(f"num_samples: expected an integer >= 1, got {self.num_samples!r}")
+        if int(self.num_samples) > 1 and not self.sample:
+            raise ConfigError(
+                f"num_samples: {self.num_samples} draws need [sample] fields; without them every "
+                "draw is the same config (repeat a config through base.seeds)"
+            )
+        if isinstance(self.sample_seed, bool) or not isinstance(self.sample_seed, int):
+            raise ConfigError(f"sample_seed: expected an integer, got {self.sample_seed!r}")
         if self.max_concurrent is not None and int(self.max_concurrent) < 1:
             raise ConfigError(
                 f"max_concurrent: expected an integer >= 1, got {self.max_concurrent!r}"
@@ -131,21 +165,84 @@ def load_sweep(path: str | os.PathLike[str]) -> SweepSpec:
         sample=dict(data.get("sample", {})),
         name=str(data.get("name", p.stem)),
         num_samples=int(data.get("num_samples", 1)),
+        sample_seed=data.get("sample_seed", 0),
         max_concurrent=data.get("max_concurrent"),
         cpus_per_trial=float(data.get("cpus_per_trial", 1.0)),
     )
 
 
-def check_grid(sweep: SweepSpec) -> None:
-    """Build every grid config's env once (names, options, wrappers), before any trial runs."""
+def draw_samples(sweep: SweepSpec) -> list[dict[str, Any]]:
+    """The sampled fields' values, `num_samples` draws from `sample_seed` (empty: no fields).
+
+    Distributions as Tune's: ``uniform = [low, high]``, ``loguniform = [low, high]`` (uniform in
+    the logarithm), ``randint = [low, high]`` (integers, ``high`` excluded), ``choice =
+    [values...]``.
+
+    Raises:
+        ConfigError: bounds that are not numbers, or empty or inverted ranges.
+    """
+    if not sweep.sample:
+        return []
+    rng = np.random.default_rng(sweep.sample_seed)
+    draws: list[dict[str, Any]] = []
+    for _ in range(sweep.num_samples):
+        draw: dict[str, Any] = {}
+        for key, dist in sweep.sample.items():
+            kind, args = next(iter(dist.items()))
+            draw[key] = _draw(rng, f"sample.{key}", kind, args)
+        draws.append(draw)
+    return draws
+
+
+def _draw(rng: np.random.Generator, name: str, kind: str, args: list[Any]) -> Any:
+    if kind == "choice":
+        return args[int(rng.integers(len(args)))]
+    if len(args) != 2 or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in args
+    ):
+        raise ConfigError(f"{name}: {kind} expects [low, high], two numbers, got {args!r}")
+    low, high = args
+    if kind == "randint":
+        if not (isinstance(low, int) and isinstance(high, int) and low < high):
+            raise ConfigError(f"{name}: randint expects integers low < high, got {args!r}")
+        return int(rng.integers(low, high))
+    if kind == "loguniform" and not 0 < low < high:
+        raise ConfigError(f"{name}: loguniform expects 0 < low < high, got {args!r}")
+    if not low < high:
+        raise ConfigError(f"{name}: {kind} expects low < high, got {args!r}")
+    if kind == "loguniform":
+        return float(math.exp(rng.uniform(math.log(low), math.log(high))))
+    return float(rng.uniform(low, high))
+
+
+def configs(sweep: SweepSpec) -> list[dict[str, Any]]:
+    """Every config of the sweep: the grid's combinations, each with every draw of samples."""
     import itertools
 
-    from adrctl.rl.methods import make_env
-
     keys = list(sweep.grid)
-    for values in itertools.product(*(sweep.grid[k] for k in keys)):
-        spec = sweep.base.replace(**dict(zip(keys, values, strict=True)))
-        make_env(spec).close()
+    draws = draw_samples(sweep) or [{}]
+    return [
+        {**dict(zip(keys, values, strict=True)), **draw}
+        for values in itertools.product(*(sweep.grid[k] for k in keys))
+        for draw in draws
+    ]
+
+
+def check_grid(sweep: SweepSpec) -> None:
+    """Build every config's env and learner once, before any trial runs.
+
+    Bad names, options and wrappers fail here, and a config whose warm-up outlasts its run
+    warns here (`NoUpdatesWarning`), in the driver, where the user sees it.
+    """
+    from adrctl.rl.methods import make_env, make_learner, warn_if_no_updates
+
+    for overrides in configs(sweep):
+        spec = sweep.base.replace(**overrides)
+        env = make_env(spec)
+        try:
+            warn_if_no_updates(spec, make_learner(spec, env, spec.seeds[0]), env)
+        finally:
+            env.close()
 
 
 def config_tag(overrides: Mapping[str, Any]) -> str:
@@ -180,13 +277,11 @@ def _import_ray() -> Any:
 def _param_space(sweep: SweepSpec) -> dict[str, Any]:
     from ray import tune
 
-    overrides: dict[str, Any] = {k: tune.grid_search(v) for k, v in sweep.grid.items()}
-    for key, dist in sweep.sample.items():
-        kind, args = next(iter(dist.items()))
-        overrides[key] = (
-            getattr(tune, kind)(args) if kind == "choice" else getattr(tune, kind)(*args)
-        )
-    return {"overrides": overrides, "seed": tune.grid_search(list(sweep.base.seeds))}
+    space: dict[str, Any] = {
+        "overrides": tune.grid_search(configs(sweep)),
+        "seed": tune.grid_search(list(sweep.base.seeds)),
+    }
+    return space
 
 
 def _trial(config: dict[str, Any]) -> None:
@@ -343,7 +438,11 @@ def run_sweep(
 
     Raises:
         ImportError: Ray Tune is not installed (the message says how to install it).
+        ConfigError: an address that is none of the forms above, `num_cpus` below 1, or a
+            `cpus_per_trial` larger than the local instance's CPUs (no trial could start:
+            Tune would wait for ever).
     """
+    check_ray_settings(sweep, address, num_cpus)
     ray = _import_ray()
     from ray import tune
 
@@ -367,6 +466,12 @@ def run_sweep(
         started_here = True
     try:
         trainable = tune.with_resources(_trial, {"cpu": float(sweep.cpus_per_trial)})
+        if resume and not tune.Tuner.can_restore(str(experiment)):
+            warnings.warn(
+                f"--resume: no sweep to restore in {experiment}; starting it",
+                UserWarning,
+                stacklevel=2,
+            )
         if resume and tune.Tuner.can_restore(str(experiment)):
             tuner = tune.Tuner.restore(
                 str(experiment), trainable, resume_unfinished=True, resume_errored=True
@@ -384,7 +489,7 @@ def run_sweep(
                 trainable,
                 param_space=space,
                 tune_config=tune.TuneConfig(
-                    num_samples=sweep.num_samples,
+                    num_samples=1,  # the draws are configs of the grid (`configs`)
                     max_concurrent_trials=sweep.max_concurrent,
                     trial_dirname_creator=lambda trial: f"trial-{trial.trial_id}",
                     reuse_actors=True,
@@ -412,6 +517,32 @@ def run_sweep(
 
         figure = plot_runs(out / "runs", out / "sweep.png")
     return SweepResult(configs, complete, errors, out, summary_path, figure)
+
+
+_ADDRESS = re.compile(r"^(auto|(ray://)?[A-Za-z0-9_.\-\[\]:]+:[0-9]{1,5})$")
+
+
+def check_ray_settings(sweep: SweepSpec, address: str | None, num_cpus: int | None) -> None:
+    """Refuse Ray settings under which the sweep could not start, before Ray starts.
+
+    Raises:
+        ConfigError: see `run_sweep`.
+    """
+    if address is not None:
+        if not isinstance(address, str) or not _ADDRESS.match(address):
+            raise ConfigError(
+                f"address: expected auto, ray://host:port or host:port, got {address!r}"
+            )
+        return
+    if num_cpus is None:
+        return
+    if isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1:
+        raise ConfigError(f"num_cpus: expected an integer >= 1, got {num_cpus!r}")
+    if float(sweep.cpus_per_trial) > num_cpus:
+        raise ConfigError(
+            f"cpus_per_trial: {sweep.cpus_per_trial:g} CPUs per trial, but the local Ray has "
+            f"{num_cpus} (num_cpus): no trial could start; lower cpus_per_trial or raise num_cpus"
+        )
 
 
 def _error_line(result: Any) -> str:
@@ -468,7 +599,10 @@ __all__ = [
     "SweepResult",
     "SweepSpec",
     "check_grid",
+    "check_ray_settings",
     "config_tag",
+    "configs",
+    "draw_samples",
     "load_sweep",
     "run_sweep",
     "summarize_sweep",

@@ -457,7 +457,7 @@ def validate_builtin(
         model: "particle" (MPE, the paper's), "double-integrator", "random" (a random stable
             system with random mixed, redundant and terminal constraints; `task` is then unused)
             or "quadrotor" (the nonlinear planar quadrotor and its task, against IPOPT; `task`
-            and `inject_error` unused).
+            unused, `inject_error` refused).
         task: "keep-straight" or "intermediate-station" (the paper's Appendix B tasks).
         seeds: number of seeds (each: a new start, goal or random problem).
         seed: first seed.
@@ -489,6 +489,11 @@ def validate_builtin(
             f"got {type(tolerances).__name__}"
         )
     if model == "quadrotor":
+        if inject_error is not None:
+            raise ConfigError(
+                f"inject_error: not available with model 'quadrotor' (validated against IPOPT), "
+                f"got {inject_error!r}"
+            )
         return _quadrotor(seeds, seed, rollouts, tolerances)
     tol = dict(TOLERANCES)
     for name, value in (tolerances or {}).items():

@@ -179,7 +179,7 @@ def test_a_loaded_agent_refuses_a_plan_with_other_maps_than_its_buffer():
         agent.attach_plan(other.get_wrapper_attr("plan"))
     restored = DDPG(env.observation_space, env.action_space, IN_ACTOR, seed=7)
     restored.load_state_dict(state)
-    with pytest.raises(ConfigError, match="same action map M_t.*from the loaded state"):
+    with pytest.raises(ConfigError, match=r"same action map M_t.*from the loaded state"):
         restored.attach_plan(other.get_wrapper_attr("plan"))
     restored = DDPG(env.observation_space, env.action_space, IN_ACTOR, seed=7)
     restored.load_state_dict(torch.load(_saved(state), weights_only=True))

@@ -17,12 +17,15 @@ import pytest
 
 from adrctl.errors import ConfigError
 from adrctl.rl.experiment import RunSpec, run_spec
+from adrctl.rl.methods import NoUpdatesWarning
 from adrctl.rl.runs import CSV_COLUMNS, ProgressRepairedWarning, find_runs, summarize
 from adrctl.rl.sweep import (
     INSTALL_HINT,
     SweepSpec,
     check_grid,
     config_tag,
+    configs,
+    draw_samples,
     load_sweep,
     run_sweep,
 )
@@ -230,3 +233,94 @@ def test_summary_json_lists_each_config_with_its_seeds(tmp_path: Path) -> None:
     (config,) = summarize_sweep(out)
     assert (config.tag, config.seeds, config.overrides) == ("base", (0, 1), {})
     assert json.loads(json.dumps(config.final_return)) == list(config.final_return)
+
+
+def test_sampled_fields_are_drawn_once_per_sample_and_shared_by_its_seeds(
+    tmp_path: Path, ray_address: str
+) -> None:
+    """A sampled field is one value per draw, run by every seed: each config of the summary
+    has all the seeds (Tune's own sampling would draw per trial, i.e. per seed)."""
+    text = SWEEP.format(episodes=3).replace('[grid]\n"ddpg.actor_lr" = [1e-2, 1e-3]\n', "")
+    text = text.replace('name = "tiny"', 'name = "sampled"\nnum_samples = 2\nsample_seed = 7')
+    (tmp_path / "sweep.toml").write_text(
+        text + '[sample]\n"ddpg.tau" = { loguniform = [0.001, 0.05] }\n'
+    )
+    sweep = load_sweep(tmp_path / "sweep.toml")
+    draws = draw_samples(sweep)
+    assert draws == draw_samples(sweep)  # the same configs on every run (and resume)
+    assert len({d["ddpg.tau"] for d in draws}) == 2
+    result = run_sweep(sweep, tmp_path / "out", plot=False)
+    assert result.complete
+    assert sorted(c.overrides["ddpg.tau"] for c in result.configs) == sorted(
+        d["ddpg.tau"] for d in draws
+    )
+    assert all(c.seeds == (0, 1) for c in result.configs)
+
+
+def test_draws_follow_their_distributions_and_bad_bounds_are_refused() -> None:
+    base = RunSpec(episodes=3)
+    sample = {
+        "ddpg.tau": {"loguniform": [1e-3, 1e-1]},
+        "ddpg.gamma": {"uniform": [0.9, 0.99]},
+        "ddpg.batch_size": {"randint": [8, 10]},
+        "method": {"choice": ["ddpg", "ddpg+adr"]},
+    }
+    draws = draw_samples(SweepSpec(base=base, sample=sample, num_samples=200, sample_seed=1))
+    assert len(draws) == 200
+    assert all(1e-3 <= d["ddpg.tau"] < 1e-1 and 0.9 <= d["ddpg.gamma"] < 0.99 for d in draws)
+    assert {d["ddpg.batch_size"] for d in draws} == {8, 9}  # high excluded, as Tune's
+    assert {d["method"] for d in draws} == {"ddpg", "ddpg+adr"}
+    taus = sorted(d["ddpg.tau"] for d in draws)  # uniform in the logarithm: median near 1e-2
+    assert 5e-3 < taus[100] < 2e-2
+    grid = SweepSpec(base=base, grid={"ddpg.actor_lr": [1e-2, 1e-3]}, sample=sample, num_samples=3)
+    assert len(configs(grid)) == 6
+    for bad, message in (
+        ({"loguniform": [0.0, 1.0]}, "loguniform expects 0 < low < high"),
+        ({"uniform": [1.0, 0.5]}, "uniform expects low < high"),
+        ({"randint": [1.5, 3]}, "randint expects integers low < high"),
+    ):
+        with pytest.raises(ConfigError, match=rf"sample\.ddpg\.tau: {message}"):
+            SweepSpec(base=base, sample={"ddpg.tau": bad})
+    with pytest.raises(ConfigError, match="num_samples: 3 draws need \\[sample\\] fields"):
+        SweepSpec(base=base, num_samples=3)
+
+
+def test_a_config_that_never_updates_warns_in_the_driver_before_the_sweep() -> None:
+    sweep = SweepSpec(base=RunSpec(episodes=5), grid={"ddpg.actor_lr": [1e-2]})
+    with pytest.warns(NoUpdatesWarning, match="zero gradient updates"):
+        check_grid(sweep)
+
+
+@pytest.mark.parametrize(
+    ("argv", "cpus_per_trial", "message"),
+    [
+        (["--num-cpus", "0"], 1, "--num-cpus: expected an integer >= 1, got 0"),
+        (["--num-cpus", "-1"], 1, "--num-cpus: expected an integer >= 1, got -1"),
+        ([], 4, "cpus_per_trial: 4 CPUs per trial, but the local Ray has 2 (--num-cpus)"),
+        (["--address", "foo"], 1, "--address: expected auto, ray://host:port or host:port"),
+    ],
+)
+def test_ray_settings_under_which_no_trial_could_start_exit_2_before_ray_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv, cpus_per_trial, message
+) -> None:
+    from adrctl.cli import main
+
+    text = SWEEP.format(episodes=2).replace('name = "tiny"', f"cpus_per_trial = {cpus_per_trial}")
+    (tmp_path / "sweep.toml").write_text(text)
+    assert main(["sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "o"), *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "o").exists()  # refused before the sweep folder or Ray
+
+
+def test_resume_of_a_folder_without_a_sweep_warns_and_starts_it(
+    tmp_path: Path, ray_address: str
+) -> None:
+    (tmp_path / "sweep.toml").write_text(
+        SWEEP.format(episodes=2).replace('[grid]\n"ddpg.actor_lr" = [1e-2, 1e-3]\n', "")
+    )
+    with pytest.warns(UserWarning, match="--resume: no sweep to restore in .*; starting it"):
+        result = run_sweep(
+            load_sweep(tmp_path / "sweep.toml"), tmp_path / "o", resume=True, plot=False
+        )
+    assert result.complete

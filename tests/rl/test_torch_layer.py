@@ -589,14 +589,16 @@ def test_setting_t0_moves_the_stages_for_every_batch_size(plan):
     np.testing.assert_allclose(layer(t, x[:5], a[:5]).numpy(), ref[:5], atol=1e-12)
     layer.t0 = 0
     np.testing.assert_allclose(layer(t, x, a).numpy(), before.numpy(), atol=0)
-    with pytest.raises(ModelError, match="t0: expected an integer time step, got 1.5"):
+    with pytest.raises(ModelError, match=r"t0: expected an integer time step, got 1\.5"):
         layer.t0 = 1.5
 
 
 def test_a_conversion_to_a_dtype_that_is_not_floating_is_refused_and_changes_nothing(plan):
     layer = ADRLayer(plan)
     for dtype in (torch.complex128, torch.complex64):  # (torch itself refuses integers)
-        with pytest.raises(ModelError, match=f"dtype: expected a floating torch dtype, got {dtype}"):
+        with pytest.raises(
+            ModelError, match=f"dtype: expected a floating torch dtype, got {dtype}"
+        ):
             layer.to(dtype)
     assert all(b.dtype == torch.float64 for b in (layer.MT, layer.KT, layer.k))
     X, A = _batch(plan, 3)
