@@ -37,6 +37,14 @@ class CheckpointError(AdrctlError, ValueError):
     """A run's checkpoint or progress log is damaged, truncated, foreign or of another format."""
 
 
+class RenderModeError(ModelError, TypeError):
+    """A render mode the environment does not offer.
+
+    Also a `TypeError`, which callers that try a mode and fall back without one expect of an
+    unsupported keyword (SB3's `make_vec_env` asks for "rgb_array" first).
+    """
+
+
 class WrapperOrderError(ModelError):
     """An action-transforming wrapper sits between `ADRSafetyWrapper` and the base environment."""
 
@@ -93,6 +101,7 @@ __all__ = [
     "DimensionError",
     "InfeasibleError",
     "ModelError",
+    "RenderModeError",
     "ResetNeededError",
     "SolverError",
     "WrapperOrderError",

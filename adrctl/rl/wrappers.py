@@ -16,8 +16,9 @@ instead of `dynamics` and `constraints` gets the nonlinear layer, `SafetyLayer.f
 (`adrctl.solvers.nonlinear`), with the action space's bounds as its set when bounded and
 `spread = adrctl.solvers.nonlinear.DEFAULT_SPREAD` unless given. Its reset info reports
 `violation_to_go` as NaN (not computed before the first correction). The nonlinear layer holds
-CasADi symbols and does not pickle: vector environments build it in each worker (their
-`env_fns`), which gymnasium's and SB3's subprocess vector envs do.
+CasADi symbols and does not pickle (`pickle` and `copy.deepcopy` of such a wrapper raise
+`ModelError`): vector environments build it in each worker (their `env_fns`), which
+gymnasium's and SB3's subprocess vector envs do.
 
 It must be the last action transform before the base environment: an action wrapper below it
 (`ClipAction`, `RescaleAction`, any `gym.ActionWrapper`) would change the corrected action and
@@ -25,7 +26,9 @@ re-break the equality, so construction raises `WrapperOrderError`. Put such wrap
 
 It works per environment inside vector environments (gymnasium's `SyncVectorEnv` and
 `AsyncVectorEnv`, Stable-Baselines3's `DummyVecEnv` and `SubprocVecEnv`): its `info` values are
-scalars, strings or fixed-shape arrays, reset info carries the same keys, and it pickles.
+scalars, strings or fixed-shape arrays, reset info carries the wrapper's own keys (those of
+the env's step info, such as the particle envs' `reward_terms`, are the env's), and with a
+linear layer it pickles.
 """
 
 from __future__ import annotations
@@ -393,6 +396,21 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         return obs, info
 
     # -- one step ------------------------------------------------------------------------------
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The wrapper's state for `pickle` and `copy.deepcopy` (linear layers only).
+
+        Raises:
+            ModelError: the wrapper holds the nonlinear layer, whose CasADi functions do not
+                pickle; wrap a copy of the environment anew instead.
+        """
+        if self.nonlinear is not None:
+            raise ModelError(
+                "ADRSafetyWrapper: a wrapper with the nonlinear layer cannot be pickled or "
+                "copied (its CasADi functions do not pickle); wrap a copy of the environment "
+                "anew: ADRSafetyWrapper(copy.deepcopy(wrapper.env))"
+            )
+        return dict(self.__dict__)
 
     def correct(self, action: Any) -> tuple[FloatArray, Correction]:
         """What `step` would do now: the policy's action as float64 and the `Correction`."""

@@ -281,3 +281,42 @@ def test_bad_arguments_raise_typed_errors_naming_them():
         env.step(np.zeros(4))
     with pytest.raises(ModelError, match="options"):
         env.reset(options={"start": [0, 0]})
+
+
+@pytest.mark.parametrize("env_id", sorted(i for i in gym.registry if i.startswith("adrctl/")))
+def test_every_env_takes_render_mode_none_and_refuses_others_as_a_type_error(env_id):
+    """`render_mode=None` is accepted everywhere; another mode is a `RenderModeError`, a
+    `ModelError` and a `TypeError` (what SB3's make_vec_env falls back on); `render()` warns
+    and returns None."""
+    from adrctl.errors import RenderModeError
+
+    env = gym.make(env_id, render_mode=None)
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match="does not render"):
+        assert env.unwrapped.render() is None
+    for mode in ("rgb_array", "human"):
+        with pytest.raises(RenderModeError, match=f"render_mode: expected None .*got '{mode}'"):
+            gym.make(env_id, render_mode=mode)
+    assert issubclass(RenderModeError, TypeError) and issubclass(RenderModeError, ModelError)
+
+
+def test_sb3_make_vec_env_builds_the_wrapped_particle_envs_from_their_ids():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from adrctl.rl import ADRSafetyWrapper
+
+    for env_id in ("adrctl/KeepStraight-v0", "adrctl/IntermediateStation-v0"):
+        venv = make_vec_env(env_id, n_envs=2, seed=0, wrapper_class=ADRSafetyWrapper)
+        obs = venv.reset()
+        assert obs.shape[0] == 2
+        venv.step(np.full((2, 5), 0.5, dtype=np.float32))
+        venv.close()
+
+
+def test_nonlinear_envs_refuse_reset_options_other_than_the_state():
+    env = gym.make("adrctl/PlanarQuadrotor-v0")
+    with pytest.raises(
+        ModelError, match=r"options: expected the key 'state' only, got \['agent'\]"
+    ):
+        env.reset(seed=0, options={"agent": (0, 0)})

@@ -159,3 +159,20 @@ def test_bad_nonlinear_options_raise_config_errors():
         ADRSafetyWrapper(_ShortCartPole(), nonlinear_options={"compile": "yes"})
     with pytest.raises(ConfigError, match="the environment's model is linear"):
         ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"), nonlinear_options={"compile": True})
+
+
+def test_a_wrapper_with_the_nonlinear_layer_refuses_copies_with_a_typed_error():
+    import copy
+    import pickle
+
+    from adrctl.errors import ModelError
+    from adrctl.rl import ADRSafetyWrapper
+
+    wrapper = ADRSafetyWrapper(gym.make("adrctl/PlanarQuadrotor-v0"))
+    wrapper.reset(seed=0)
+    for copier in (copy.deepcopy, pickle.dumps):
+        with pytest.raises(ModelError, match="nonlinear layer cannot be pickled or copied"):
+            copier(wrapper)
+    again = ADRSafetyWrapper(copy.deepcopy(wrapper.env))  # the advice of the message
+    again.reset(seed=0)
+    assert again.step(np.full(2, 2.0))[4]["safety_status"] in ("exact", "inside", "lookahead")

@@ -21,10 +21,11 @@ from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.quadrotor import hover_thrust, planar_quadrotor
 from adrctl.models.symbolic import SymbolicModel
 from adrctl.models.tasks import cartpole_upright, quadrotor_altitude
+from adrctl.rl.envs._render import NoRender, check_render_mode
 from adrctl.rl.envs.particle_world import ResetNeededError
 
 
-class NonlinearTaskEnv(gym.Env[NDArray[np.float32], NDArray[np.floating[Any]]]):
+class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floating[Any]]]):
     """Base class: a `SymbolicModel` under the equality constraints of a `ConstraintSchedule`.
 
     The observation is the state followed by the elapsed fraction `t / horizon` (float32).
@@ -44,8 +45,15 @@ class NonlinearTaskEnv(gym.Env[NDArray[np.float32], NDArray[np.floating[Any]]]):
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
 
     def __init__(
-        self, model: SymbolicModel, schedule: ConstraintSchedule, low: Any, high: Any
+        self,
+        model: SymbolicModel,
+        schedule: ConstraintSchedule,
+        low: Any,
+        high: Any,
+        render_mode: str | None = None,
     ) -> None:
+        check_render_mode(render_mode)
+        self.render_mode = render_mode
         self.model, self.schedule, self.horizon = model, schedule, schedule.horizon
         shape = (model.nu,)
         self.action_space = spaces.Box(
@@ -81,8 +89,15 @@ class NonlinearTaskEnv(gym.Env[NDArray[np.float32], NDArray[np.floating[Any]]]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
-        """Start an episode; `options={"state": x0}` fixes the start."""
+        """Start an episode; `options={"state": x0}` fixes the start (no other key).
+
+        Raises:
+            ModelError: an option other than "state".
+        """
         super().reset(seed=seed)
+        unknown = sorted(set(options or {}) - {"state"})
+        if unknown:
+            raise ModelError(f"options: expected the key 'state' only, got {unknown}")
         if options and "state" in options:
             self.state = check_array("options['state']", options["state"], (self.model.nx,))
             self.state = self.state.copy()
@@ -161,10 +176,11 @@ class PlanarQuadrotorEnv(NonlinearTaskEnv):
     Truncates after 20 steps.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, render_mode: str | None = None) -> None:
         model = planar_quadrotor()
         self.hover = hover_thrust()
-        super().__init__(model, quadrotor_altitude(model), 0.0, np.full(2, 4 * self.hover))
+        high = np.full(2, 4 * self.hover)
+        super().__init__(model, quadrotor_altitude(model), 0.0, high, render_mode=render_mode)
 
     def _start(self) -> FloatArray:
         x = np.zeros(6)
@@ -205,9 +221,9 @@ class CartPoleUprightEnv(NonlinearTaskEnv):
     Truncates after 50 steps.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, render_mode: str | None = None) -> None:
         model = cartpole()
-        super().__init__(model, cartpole_upright(model), -10.0, 10.0)
+        super().__init__(model, cartpole_upright(model), -10.0, 10.0, render_mode=render_mode)
 
     def _start(self) -> FloatArray:
         x = np.zeros(4)

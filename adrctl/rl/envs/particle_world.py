@@ -21,6 +21,7 @@ from adrctl.models.particle import VARIANTS, particle
 from adrctl.models.symbolic import SymbolicModel
 from adrctl.models.tasks import EPISODE_LENGTH
 from adrctl.models.timeline import constraints_tail, empty_constraints, place_constraints
+from adrctl.rl.envs._render import NoRender, check_render_mode
 
 ActionBounds = tuple[Any, Any] | None
 
@@ -33,25 +34,26 @@ def _split_rows(Ga: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     return ~state_only, state_only
 
 
-class ParticleWorldEnv(gym.Env[NDArray[np.float32], NDArray[np.floating[Any]]]):
+class ParticleWorldEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floating[Any]]]):
     """Base class: one particle agent going to a goal for 26 steps, under linear constraints.
 
-    Subclasses give the episode's task constraints (`_task_constraints`) and the reward terms
-    (`_reward_terms`). See `KeepStraightEnv` and `IntermediateStationEnv` for the full
-    description. Only `render_mode=None` is supported (no rendering).
+        Subclasses give the episode's task constraints (`_task_constraints`) and the reward terms
+        (`_reward_terms`). See `KeepStraightEnv` and `IntermediateStationEnv` for the full
+        description. Only `render_mode=None` is supported (no rendering: `render()` warns and
+    returns None; another mode is a `RenderModeError`, also a `TypeError`).
 
     Attributes:
-        model: the symbolic particle model (`SymbolicModel`), built once.
-        dynamics: its exact `LinearDynamics` (Fs, Fa, f1), used for every step.
-        horizon: steps per episode (26).
-        state: the current state `[px, py, vx, vy]` (float64), None before the first reset.
-        t: steps taken in this episode.
-        goal: the goal position (float64, shape (2,)).
-        constraints: the episode's constraints posted so far, on the absolute time line
-            (horizon 26); `info["constraint_violation"]` is measured against them.
-        constraints_version: incremented whenever `constraints` changes (reset or post), so a
-            safety layer knows when to rebuild its plan.
-        constraints_posted_at: the step `t` at which `constraints` last changed.
+            model: the symbolic particle model (`SymbolicModel`), built once.
+            dynamics: its exact `LinearDynamics` (Fs, Fa, f1), used for every step.
+            horizon: steps per episode (26).
+            state: the current state `[px, py, vx, vy]` (float64), None before the first reset.
+            t: steps taken in this episode.
+            goal: the goal position (float64, shape (2,)).
+            constraints: the episode's constraints posted so far, on the absolute time line
+                (horizon 26); `info["constraint_violation"]` is measured against them.
+            constraints_version: incremented whenever `constraints` changes (reset or post), so a
+                safety layer knows when to rebuild its plan.
+            constraints_posted_at: the step `t` at which `constraints` last changed.
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "render_fps": 10}  # noqa: RUF012
@@ -65,8 +67,7 @@ class ParticleWorldEnv(gym.Env[NDArray[np.float32], NDArray[np.floating[Any]]]):
     ) -> None:
         if variant not in VARIANTS:
             raise ModelError(f"variant: expected one of {VARIANTS}, got {variant!r}")
-        if render_mode is not None:
-            raise ModelError(f"render_mode: expected None (no rendering), got {render_mode!r}")
+        check_render_mode(render_mode)
         self.render_mode = render_mode
         self.variant = variant
         self.horizon = EPISODE_LENGTH
