@@ -130,4 +130,4 @@ def test_bad_arguments_are_rejected_by_name(capsys):
         validate(tolerances={"nope": 1.0})
     status, out, err = run_command(["--seeds", "0"], capsys)
     assert status == 2
-    assert "seeds: expected a positive integer" in err and not out
+    assert "--seeds: expected an integer >= 1, got 0" in err and not out
