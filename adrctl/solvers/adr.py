@@ -581,7 +581,9 @@ class ADRPlan:
     def feasible(self, x0: Any, tol: float = 1e-9) -> bool:
         """Whether every constraint can be met from `x0` at time t0.
 
-        Relative test: `infeasibility(x0) <= tol * (1 + ||H_0||_F ||x0|| + ||h_0||)`.
+        Relative test: `infeasibility(x0) <= tol * (1 + ||H_0||_F ||x0|| + ||h_0||)`; the
+        `1 +` makes it absolute for data below about `tol` in size (contradicting rows of
+        1e-10 count as feasible with the default `tol`).
         """
         x0 = check_array("x0", x0, self._xshape)
         tol = check_number(

@@ -187,7 +187,6 @@ class SafetyLayer:
         self._far: float | None = None
         if action_set is not None and action_set.is_box:
             self._far = FAR * max(action_set.scale, action_set.bounding_box().radius)
-        self._warm: tuple[int, FloatArray] | None = None  # (t, plan) of the last lookahead
         self._no_p = readonly(np.zeros((plan.nu, 0)))
         self._shape = (plan.nu,)
         self._xshape = (plan.nx,)
@@ -251,6 +250,12 @@ class SafetyLayer:
         where `s` is the action set's scale (`ActionSet.scale`, 1 without a set): the plan's
         moves are as large as the set, and so is the round-off of their residual (a safe
         action of 5e9 in `Box(-1e10, 1e10)` leaves 2e-6 of it).
+
+        Two limits of this test: the size leaves out the action coefficients `Na`, so with
+        coefficients far above the state rows (1e8 against 1) the round-off of `Na a` can pass
+        the threshold and a reachable stage reads "infeasible" (scale the actions); and the
+        `1 +` makes it absolute for data below about `tol` in size (rows of 1e-10 that
+        contradict each other by 1e-10 count as met).
         """
         k = t - self.t0
         size = self._size[k] if 0 <= k < self.horizon else 1.0
@@ -330,7 +335,9 @@ class SafetyLayer:
             P = plan.P[k] if ranked else self._no_p
             proj = projector.project(a_hat, P, weights=plan.S[k] if ranked else None)
             action = proj.action
-            violation = plan.stage_violation(t, x, action)
+            # Outside the stages (at the terminal time above all) no action moves the rows
+            # left: the violation is the residual to go, as on the inside path.
+            violation = plan.stage_violation(t, x, action) if inside else plan.residual_to_go(t, x)
             status = "projected" if proj.found else "failed"
             solver, fell_back = proj.solver, proj.fell_back
             attempts = proj.levels[0].attempts + proj.levels[1].attempts
@@ -339,12 +346,8 @@ class SafetyLayer:
         return Correction(action, status, violation, violation, solver, fell_back, attempts)
 
     def _lookahead(self, look: Lookahead, t: int, x: FloatArray, a: FloatArray) -> Correction:
-        warm = self._warm
-        start = None
-        if warm is not None and warm[0] == t - 1 and warm[1].shape[0] == look.moves + 1:
-            start = warm[1][1:].ravel()  # the previous plan without its executed move
         try:
-            sol = look.solve_unchecked(x, a, start)
+            sol = look.solve_unchecked(x, a, None)
         except SolverError as exc:
             # No plan in the set: the one-step correction still gives an action in it.
             step = self._one_step(t, x, a)

@@ -450,3 +450,22 @@ def test_huge_inputs_on_half_unbounded_and_huge_boxes_stay_finite_and_in_the_set
     assert huge.bounding_box().radius == pytest.approx(np.sqrt(5) * 1e300, rel=1e-15)
     c = SafetyLayer(dyn, lc, huge, lookahead=lookahead).correct(0, np.zeros(4), np.full(5, big))
     assert np.isfinite(c.action).all() and huge.contains(c.action, tol=1e291)
+
+
+def test_one_step_at_the_terminal_time_reports_the_terminal_residual_inside_or_outside_the_set():
+    """At the terminal time no action moves the terminal rows: the violation is the residual
+    to go whether or not the policy's action lies in the set (the projected path reported 0
+    and "projected")."""
+    from adrctl.models.linear import LinearConstraints, LinearDynamics
+    from adrctl.solvers import Box, SafetyLayer
+
+    dynamics = LinearDynamics(np.eye(1), np.eye(1))
+    none = [np.zeros((0, 1))] * 2
+    constraints = LinearConstraints(none, none, [np.zeros(0)] * 2, np.eye(1), np.array([-3.0]))
+    x = np.array([2.0])  # the terminal row x - 3 = 0 is missed by 1
+    free = SafetyLayer(dynamics, constraints)
+    bounded = SafetyLayer(dynamics, constraints, Box(-1, 1, (1,)), lookahead=False)
+    for layer in (free, bounded):
+        for a in (0.5, 5.0):  # inside the box, and outside it (the projected path)
+            c = layer.correct(2, x, np.array([a]))
+            assert (c.status, c.violation, c.violation_to_go) == ("infeasible", 1.0, 1.0), (a, c)
