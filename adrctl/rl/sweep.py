@@ -258,8 +258,13 @@ def config_tag(overrides: Mapping[str, Any]) -> str:
 
 
 def _short(value: Any) -> str:
+    """A value for a folder name: a float in 4 digits where that is exact, else in full.
+
+    Two sampled values that agree in 4 digits must not share a folder.
+    """
     if isinstance(value, float):
-        return f"{value:.4g}"
+        text = f"{value:.4g}"
+        return text if float(text) == value else repr(value)
     return str(value)
 
 

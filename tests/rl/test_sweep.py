@@ -324,3 +324,9 @@ def test_resume_of_a_folder_without_a_sweep_warns_and_starts_it(
             load_sweep(tmp_path / "sweep.toml"), tmp_path / "o", resume=True, plot=False
         )
     assert result.complete
+
+
+def test_config_folders_keep_sampled_floats_apart_and_typed_ones_short() -> None:
+    assert config_tag({"ddpg.actor_lr": 1e-3}) == "ddpg.actor_lr=0.001"
+    close = [config_tag({"ddpg.tau": v}) for v in (0.0123451, 0.0123454)]
+    assert close == ["ddpg.tau=0.0123451", "ddpg.tau=0.0123454"]  # 4 digits would merge them
