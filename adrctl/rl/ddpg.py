@@ -527,10 +527,10 @@ class DDPG:
             self.obs_dim, self.act_dim, cfg.buffer_size, safety=cfg.safety == "in-actor"
         )
         self.safety_layer: ADRLayer | None = None
+        """In-actor mode: the ADRLayer whose `M_t` the update uses (built from the first plan)."""
         #: In-actor, after `load_state_dict`: (t0, horizon, nu, MT) of the saved layer, which
         #: the first plan attached must match (the buffer's offsets were stored under them).
         self._saved_maps: tuple[int, int, int, torch.Tensor] | None = None
-        """In-actor mode: the ADRLayer whose `M_t` the update uses (built from the first plan)."""
         self._checked_plan: Any = None
         self._actor_params = list(self.actor.parameters())
         self._numpy_weights: list[NDArray[np.float32]] = []
@@ -806,7 +806,8 @@ class DDPG:
         """In-actor: the action maps `M_t` the buffer's transitions were stored under."""
         layer = self.safety_layer
         if layer is not None:
-            return {"t0": layer.t0, "horizon": layer.horizon, "nu": layer.nu, "MT": layer.MT}
+            MT = layer.MT.detach().clone()
+            return {"t0": layer.t0, "horizon": layer.horizon, "nu": layer.nu, "MT": MT}
         if self._saved_maps is not None:
             t0, horizon, nu, MT = self._saved_maps
             return {"t0": t0, "horizon": horizon, "nu": nu, "MT": MT}
