@@ -35,15 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def command(args: argparse.Namespace) -> int:
     """Run `adrctl sweep`; print the per-config table. Exit 0 done, 1 incomplete, 2 bad input."""
     try:
-        from adrctl.errors import ConfigError
         from adrctl.rl.sweep import check_ray_settings, load_sweep, run_sweep
 
         sweep = load_sweep(args.file)
-        try:  # the same checks as run_sweep's, named by their options
-            check_ray_settings(sweep, args.address, args.num_cpus)
-        except ConfigError as exc:
-            text = str(exc).replace("address:", "--address:", 1).replace("num_cpus", "--num-cpus")
-            raise ConfigError(text) from exc
+        # run_sweep's own checks, first here so that the messages name the options
+        check_ray_settings(sweep, args.address, args.num_cpus, ("--address", "--num-cpus"))
         out = args.out or Path("sweeps") / args.file.stem
         result = run_sweep(
             sweep,

@@ -527,26 +527,36 @@ def run_sweep(
 _ADDRESS = re.compile(r"^(auto|(ray://)?[A-Za-z0-9_.\-\[\]:]+:[0-9]{1,5})$")
 
 
-def check_ray_settings(sweep: SweepSpec, address: str | None, num_cpus: int | None) -> None:
+def check_ray_settings(
+    sweep: SweepSpec,
+    address: str | None,
+    num_cpus: int | None,
+    names: tuple[str, str] = ("address", "num_cpus"),
+) -> None:
     """Refuse Ray settings under which the sweep could not start, before Ray starts.
+
+    `names`: how the messages name `address` and `num_cpus` (the command line passes its
+    options, ``--address`` and ``--num-cpus``).
 
     Raises:
         ConfigError: see `run_sweep`.
     """
+    address_name, cpus_name = names
     if address is not None:
         if not isinstance(address, str) or not _ADDRESS.match(address):
             raise ConfigError(
-                f"address: expected auto, ray://host:port or host:port, got {address!r}"
+                f"{address_name}: expected auto, ray://host:port or host:port, got {address!r}"
             )
         return
     if num_cpus is None:
         return
     if isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1:
-        raise ConfigError(f"num_cpus: expected an integer >= 1, got {num_cpus!r}")
+        raise ConfigError(f"{cpus_name}: expected an integer >= 1, got {num_cpus!r}")
     if float(sweep.cpus_per_trial) > num_cpus:
         raise ConfigError(
             f"cpus_per_trial: {sweep.cpus_per_trial:g} CPUs per trial, but the local Ray has "
-            f"{num_cpus} (num_cpus): no trial could start; lower cpus_per_trial or raise num_cpus"
+            f"{num_cpus} ({cpus_name}): no trial could start; lower cpus_per_trial or raise "
+            f"{cpus_name}"
         )
 
 
