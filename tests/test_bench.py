@@ -345,12 +345,12 @@ def test_online_agreement_reports_a_nan_action_as_inf():
     assert got["exact"] == 0.0
 
 
-def test_lookahead_largest_difference_keeps_a_nan_wherever_it_is():
-    from adrctl.bench.lookahead import _largest
+def test_largest_difference_keeps_a_nan_wherever_it_is():
+    from adrctl.bench.figure import largest
 
-    assert math.isnan(_largest([np.array([0.0, 1.0]), np.array([np.nan, 0.5])]))
-    assert _largest([np.array([0.0, 1.0]), np.array([3.0])]) == 3.0
-    assert _largest([]) == 0.0
+    assert math.isnan(largest([np.array([0.0, 1.0]), np.array([np.nan, 0.5])]))
+    assert largest([np.array([0.0, 1.0]), np.array([3.0])]) == 3.0
+    assert largest([]) == 0.0
 
 
 def test_bounded_daqp_target_does_not_count_a_time_with_failed_calls():

@@ -24,16 +24,14 @@ from __future__ import annotations
 import math
 import os
 import statistics
-import sys
 import warnings
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import qpsolvers
 
+from adrctl._stdout import stdout_fd_to
 from adrctl._validation import FloatArray
 from adrctl.bench._timing import Method, compare, time_chunks
 from adrctl.bench.figure import Figure, FigureResult, Sizes, SummaryRow, Table, Target
@@ -76,26 +74,6 @@ def _violation(a: FloatArray) -> float:
     return float(max(0.0, np.max(a - 1.0), np.max(-a)))
 
 
-@contextmanager
-def _quiet_stdout() -> Iterator[None]:
-    """Silence the C-level stdout (osqp prints "Polishing not needed" despite verbose=False)."""
-    sys.stdout.flush()
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real file descriptor (captured)
-        yield
-        return
-    saved = os.dup(fd)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, fd)
-        yield
-    finally:
-        os.dup2(saved, fd)
-        os.close(saved)
-        os.close(devnull)
-
-
 @dataclass(frozen=True)
 class BoundedConfig:
     """Sizes of the bounded-projection figure."""
@@ -129,7 +107,7 @@ def measure(config: BoundedConfig) -> dict[str, Any]:
 
         return call
 
-    with warnings.catch_warnings(), _quiet_stdout():
+    with warnings.catch_warnings(), stdout_fd_to(os.devnull):
         warnings.simplefilter("ignore")
         warm = {b: caller(b) for b in installed}
         for i in range(min(count, 8)):  # warm-up: per-stage caches, imports

@@ -11,7 +11,7 @@ typed fields. See `adrctl.bench` for how the figures are found and run.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, is_dataclass
 from typing import Any, Generic, Literal, TypeVar
 
@@ -168,6 +168,17 @@ def jsonable(obj: Any) -> Any:
     return value if math.isfinite(value) else None
 
 
+def largest(differences: Sequence[Any]) -> float:
+    """The largest entry of the arrays `differences`: NaN if any entry is NaN, 0 if none.
+
+    For agreement checks: Python's `max` would drop a NaN that does not come first, and a
+    failed method's NaN must show.
+    """
+    if not differences:
+        return 0.0
+    return float(np.max(np.concatenate([np.ravel(d) for d in differences])))
+
+
 def worst(values: Mapping[str, float | None], lower_is_better: bool) -> tuple[float, str]:
     """The worst value over named problems (max when lower is better) and its name."""
     found = [(v, name) for name, v in values.items() if v is not None and not math.isnan(v)]
@@ -188,5 +199,6 @@ __all__ = [
     "Table",
     "Target",
     "jsonable",
+    "largest",
     "worst",
 ]

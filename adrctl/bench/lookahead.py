@@ -34,7 +34,15 @@ import numpy as np
 
 from adrctl._validation import FloatArray
 from adrctl.bench._timing import time_chunks
-from adrctl.bench.figure import Figure, FigureResult, Sizes, SummaryRow, Table, Target
+from adrctl.bench.figure import (
+    Figure,
+    FigureResult,
+    Sizes,
+    SummaryRow,
+    Table,
+    Target,
+    largest,
+)
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.action_sets import Box
 from adrctl.solvers.safety import SafetyLayer
@@ -204,13 +212,6 @@ def ddpg_share(episodes: int, seed: int = 0) -> dict[str, float]:
     }
 
 
-def _largest(differences: list[Any]) -> float:
-    """The largest entry of the arrays `differences`: NaN if any entry is NaN, 0 if none."""
-    if not differences:
-        return 0.0
-    return float(np.max(np.concatenate([np.ravel(d) for d in differences])))
-
-
 def measure(config: LookaheadConfig) -> dict[str, Any]:
     """The figure's record: per-call times, agreement with the lookahead, DDPG share."""
     samples = station_samples(config.episodes, config.seed)
@@ -222,7 +223,7 @@ def measure(config: LookaheadConfig) -> dict[str, Any]:
     }
     times = time_chunks(functions, samples, chunks=config.chunks)
     # np.max, not max: a failed filter's NaN must show (Python's max drops a later NaN).
-    mpc_dev = _largest(
+    mpc_dev = largest(
         [np.abs(mpc_filter(s) - ref) for s, ref in zip(samples, reference, strict=True)]
     )
     # CasADi: a subset of samples, each with its own Opti (built before timing).
@@ -242,7 +243,7 @@ def measure(config: LookaheadConfig) -> dict[str, Any]:
         paired.append((time.perf_counter() - t1) / casadi_times[-1])
         ref = s.layer.correct(s.t, s.x, s.a).action
         casadi_devs.append(np.abs(got - ref))
-    casadi_dev = _largest(casadi_devs)
+    casadi_dev = largest(casadi_devs)
     med = {name: statistics.median(v) for name, v in times.items()}
     pairs = [
         lk / mp for lk, mp in zip(times["lookahead"], times["mpc_qpsolvers"], strict=True) if mp

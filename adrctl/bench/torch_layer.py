@@ -43,7 +43,15 @@ from typing import Any
 import numpy as np
 
 from adrctl.bench._timing import Method, compare
-from adrctl.bench.figure import Figure, FigureResult, Sizes, SummaryRow, Table, Target
+from adrctl.bench.figure import (
+    Figure,
+    FigureResult,
+    Sizes,
+    SummaryRow,
+    Table,
+    Target,
+    largest,
+)
 from adrctl.bench.problems import keep_straight_problem, random_problem
 from adrctl.solvers.adr import ADRPlan
 
@@ -133,14 +141,12 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
                     "layer_over_bare_function": tm.ratio("layer", "bare_function"),
                     "autograd_floor_over_layer": tm.ratio("autograd_floor", "layer"),
                 },
-                "agreement": float(  # np.max: a NaN anywhere shows
-                    np.max(
-                        [
-                            np.max(np.abs(got - ref)),
-                            np.max(np.abs(got_rows - ref_rows)),
-                            np.max(np.abs(grad_a.numpy() - grad_ref)),
-                        ]
-                    )
+                "agreement": largest(
+                    [
+                        np.abs(got - ref),
+                        np.abs(got_rows - ref_rows),
+                        np.abs(grad_a.numpy() - grad_ref),
+                    ]
                 ),
                 "bare_agreement": float(np.max(np.abs(got_bare - ref))),
             }

@@ -8,10 +8,11 @@ import json
 import math
 import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from adrctl._stdout import stdout_fd_to
 from adrctl.bench import BenchRun, Table, figure_names, run_benchmarks
 from adrctl.bench.machine import describe
 from adrctl.errors import AdrctlError, ConfigError
@@ -105,27 +106,6 @@ def format_table(run: BenchRun, *, markdown: bool = False) -> str:
     return "\n".join(lines)
 
 
-@contextlib.contextmanager
-def _stdout_to_stderr() -> Iterator[None]:
-    """Send what the libraries print to stdout (from C too) to stderr, for the time of the run.
-
-    `--json` then prints one JSON object and nothing else (IPOPT's banner, solver logs).
-    """
-    sys.stdout.flush()
-    try:
-        saved = os.dup(1)
-    except OSError:  # no file descriptor 1 (an embedding host): nothing to protect
-        yield
-        return
-    try:
-        os.dup2(2, 1)
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `adrctl bench`."""
     names = ",".join(figure_names())
@@ -213,7 +193,7 @@ def command(args: argparse.Namespace) -> int:
     def progress(text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
-    with _stdout_to_stderr() if args.json else contextlib.nullcontext():
+    with stdout_fd_to(2) if args.json else contextlib.nullcontext():  # C output too
         run = run_benchmarks(size, figures, threads=args.threads, progress=progress)
     text = json.dumps(run.to_json(), indent=1, allow_nan=False)
     try:
