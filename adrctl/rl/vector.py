@@ -47,9 +47,11 @@ Autoreset. gymnasium's default `NEXT_STEP` mode ignores the action sent right af
 episode ended (the env resets instead): that row is not corrected, its action is sent
 unchanged and its `info` is the single wrapper's reset info (status "reset", zero actions,
 `violation_to_go` from the new state). `DISABLED` mode resets through
-`reset(options={"reset_mask": ...})`. `SAME_STEP` mode is refused (`ConfigError`).
-SB3 resets inside `step_wait`: the step's info is the terminal step's, the reset info goes to
-`reset_infos`.
+`reset(options={"reset_mask": ...})`. In `SAME_STEP` mode the envs that ended were reset
+inside the step: their layers are planned from the new state right after it, the final step's
+keys go to `info["final_info"]` (masked to those envs) and the top level holds their reset
+info, as with an `ADRSafetyWrapper` inside each sub-env. SB3 resets inside `step_wait`: the
+step's info is the terminal step's, the reset info goes to `reset_infos`.
 """
 
 from __future__ import annotations
@@ -885,8 +887,8 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
 
     Args:
         env: a gymnasium `VectorEnv` (`SyncVectorEnv`, `AsyncVectorEnv`, ...) in the
-            `NEXT_STEP` (default) or `DISABLED` autoreset mode, without an action wrapper
-            below this one.
+            `NEXT_STEP` (default), `SAME_STEP` or `DISABLED` autoreset mode, without an
+            action wrapper below this one.
         lookahead, spread, solver, on_failure, bounded, rtol, tol, fallback, solver_options,
             warn_on_miss: as `ADRSafetyWrapper`.
 
@@ -905,8 +907,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             defines `state`, `t`, `dynamics`, `constraints` or `constraints_version`, which
             would hide the base env's; some sub-envs with `constraints_version` and some
             without, in other processes.
-        ConfigError: a bad option value, the `SAME_STEP` autoreset mode, or an
-            `ADRSafetyWrapper` inside a sub-env.
+        ConfigError: a bad option value, or an `ADRSafetyWrapper` inside a sub-env.
         SolverError: an unknown backend name.
         DimensionError: at a step, a non-finite action or state, or a sub-env time `t` that
             is not an integer (naming the sub-env).
@@ -940,12 +941,12 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
                 )
             current = current.env
         mode = str(getattr(env.metadata.get("autoreset_mode"), "value", "NextStep"))
-        if mode not in ("NextStep", "Disabled"):
+        if mode not in ("NextStep", "Disabled", "SameStep"):
             raise ConfigError(
-                f"env: expected the NEXT_STEP or DISABLED autoreset mode, got {mode!r} "
-                "(SAME_STEP resets inside step, after the correction was reported)"
+                f"env: expected the NEXT_STEP, SAME_STEP or DISABLED autoreset mode, got {mode!r}"
             )
         self._next_step = mode == "NextStep"
+        self._same_step = mode == "SameStep"
         base = env.unwrapped
         if isinstance(base, gym.vector.SyncVectorEnv):
             for sub in base.envs:
@@ -1029,12 +1030,54 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             "adr_residual": c.violation,  # a new array per step (constraint_violation is too)
             "qp_status": c.qp_status,
         }
+        if self._same_step:
+            ended = np.logical_or(terminated, truncated)
+            if ended.any():
+                values = self._same_step_reset(info, values, c, ended)
         for j, (key, value) in enumerate(values.items()):
             info[key], info[_MASK_KEYS[key]] = value, masks[j]
         self._autoreset = np.logical_or(terminated, truncated)
         self._any_autoreset = bool(self._autoreset.any())
         self.safety.safety_seconds += perf_counter() - start
         return obs, reward, terminated, truncated, info
+
+    def _same_step_reset(
+        self,
+        info: dict[str, Any],
+        values: dict[str, Any],
+        c: VectorCorrection,
+        ended: NDArray[np.bool_],
+    ) -> dict[str, Any]:
+        """SAME_STEP: the ended envs were reset inside `step`; plan them, move their step values.
+
+        As `ADRSafetyWrapper`s inside the sub-envs give: the final step's keys go to
+        `info["final_info"]` (masked to the ended envs), the top level holds the reset info of
+        the ended envs (status "reset", zero actions, `violation_to_go` of the new state).
+        """
+        rows = np.flatnonzero(ended)
+        _, reset_togo = self.safety.after_reset(rows.tolist())
+        start = perf_counter()
+        final = dict(info.get("final_info") or {})
+        for key, value in values.items():
+            final[key], final[_MASK_KEYS[key]] = value, ended.copy()
+        final["constraint_violation"] = _own_or(
+            dict(info.get("final_info") or {}), "constraint_violation", c.violation, ended
+        )
+        info["final_info"] = final
+        running = ~ended
+        togo = np.array(values["violation_to_go"], dtype=_F64)
+        togo[rows] = reset_togo
+        top = {
+            "policy_action": np.where(running[:, None], c.policy_action, 0.0),
+            "corrected_action": np.where(running[:, None], c.corrected_action, 0.0),
+            "constraint_violation": _own_or(info, "constraint_violation", c.violation, running),
+            "violation_to_go": togo,
+            "safety_status": np.where(running, c.status, "reset").astype(object),
+            "adr_residual": np.where(running, c.violation, 0.0),
+            "qp_status": np.where(running, c.qp_status, "inside").astype(object),
+        }
+        self.safety.safety_seconds += perf_counter() - start
+        return top
 
 
 def _own_or(

@@ -502,6 +502,67 @@ def test_correct_rows_checks_its_inputs():
         layer.correct_rows(0, np.zeros((1, 4)), np.full((1, 5), np.nan))
 
 
+@pytest.mark.filterwarnings("ignore::adrctl.errors.ConstraintMissWarning")  # the (0, 0.05) box
+@pytest.mark.parametrize(
+    ("env_id", "bounds", "mode"),
+    [
+        (TASKS[0], None, "sync"),
+        (TASKS[1], (0.0, 1.0), "sync"),
+        (TASKS[1], (0.0, 0.05), "sync"),  # out of reach: violation_to_go > 0 at the resets
+        (TASKS[1], None, "async"),
+    ],
+)
+def test_same_step_autoreset_gives_the_single_wrappers_final_and_reset_info(env_id, bounds, mode):
+    """SAME_STEP: the ended envs reset inside step; their final step's keys go to
+    `final_info`, their reset keys to the top level, as with a single wrapper in each env."""
+    cls = gym.vector.SyncVectorEnv if mode == "sync" else gym.vector.AsyncVectorEnv
+    same = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+    limits = [None, 17, 11, 23, 9]  # time limits end the episodes at different steps
+    venv = ADRVectorSafetyWrapper(
+        cls([_maker(env_id, bounds, False, max_episode_steps=k) for k in limits], **same)
+    )
+    oracle = gym.vector.SyncVectorEnv(
+        [_maker(env_id, bounds, True, max_episode_steps=k) for k in limits], **same
+    )
+    try:
+        venv.reset(seed=3)
+        oracle.reset(seed=3)
+        rng = np.random.default_rng(1)
+        ended_steps = mixed = 0
+        for step in range(STEPS):
+            a = _actions(rng, bounds)
+            obs, reward, term, trunc, info = venv.step(a)
+            obs_o, reward_o, term_o, trunc_o, info_o = oracle.step(a)
+            np.testing.assert_allclose(obs, obs_o, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(reward, reward_o, rtol=1e-9, atol=1e-9)
+            ended = term | trunc
+            np.testing.assert_array_equal(ended, term_o | trunc_o)
+            _assert_same_step(info, info_o, f"step {step}")
+            if ended.any():
+                ended_steps += 1
+                mixed += not ended.all()
+                rows = np.flatnonzero(ended)
+                assert set(info["safety_status"][rows]) == {"reset"}
+                assert not info["corrected_action"][rows].any()
+                final, final_o = info["final_info"], info_o["final_info"]
+                for key in ("safety_status", "qp_status"):
+                    assert list(final[key][rows]) == list(final_o[key][rows]), (key, step)
+                    np.testing.assert_array_equal(final[f"_{key}"], ended)
+                for key in ("policy_action", "corrected_action", "constraint_violation",
+                            "violation_to_go", "adr_residual"):  # fmt: skip
+                    np.testing.assert_allclose(
+                        final[key][rows], final_o[key][rows], rtol=1e-9, atol=1e-10,
+                        err_msg=f"final_info {key}, step {step}",
+                    )  # fmt: skip
+                assert "reset" not in set(final["safety_status"][rows])
+            else:
+                assert "reset" not in set(info["safety_status"])
+        assert ended_steps >= 5 and mixed >= 5  # envs ending while others run
+    finally:
+        venv.close()
+        oracle.close()
+
+
 # ------------------------------------------------------------------ errors
 
 
@@ -516,11 +577,6 @@ def test_bad_vector_envs_and_options_raise_typed_errors():
     clipped = gym.vector.SyncVectorEnv([lambda: gym.wrappers.ClipAction(gym.make(TASKS[0]))] * 2)
     with pytest.raises(WrapperOrderError, match="ClipAction"):
         ADRVectorSafetyWrapper(clipped)
-    same_step = gym.vector.SyncVectorEnv(
-        [_maker(TASKS[0], None, False)] * 2, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
-    )
-    with pytest.raises(ConfigError, match="SameStep"):
-        ADRVectorSafetyWrapper(same_step)
     twice = gym.vector.SyncVectorEnv([_maker(TASKS[0], None, True)] * 2)
     with pytest.raises(ConfigError, match="without ADRSafetyWrapper"):
         ADRVectorSafetyWrapper(twice)
