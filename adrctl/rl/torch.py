@@ -751,6 +751,8 @@ class ADRLayer(nn.Module):
             if t.device.type == "meta":
                 raise DimensionError("t: expected a tensor with data, got one on the meta device")
             if t.ndim == 0:
+                if torch._C._are_functorch_transforms_active():  # `vmap` over t: no `.item()`
+                    return self._sorted_stages(t.reshape(1).expand(rows))
                 return self._stages_at(int(t), rows)
             if t.shape != (rows,):
                 raise DimensionError(f"t: expected shape ({rows},) or an int, got {tuple(t.shape)}")
@@ -775,7 +777,7 @@ class ADRLayer(nn.Module):
         transformed = _transformed()
         # Time -> slot: `group_of` covers t0 - 1 ... t0 + T; clamping sends the rest to its ends.
         shifted = t.to(device=self._device, dtype=torch.int64) - (self.t0 - 1)
-        stage = self.group_of[shifted.clamp_(0, T + 1)]
+        stage = self.group_of[shifted.clamp(0, T + 1)]  # no in-place op: vmap has no rule
         if len(t) < _GROUPED_ROWS or transformed:  # grouping uses `_RowStages`: no jvp
             return _Stages(
                 [_Group(self.MT[stage], self.KT[stage], self.k[stage], slice(None))], None

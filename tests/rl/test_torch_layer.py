@@ -317,6 +317,26 @@ def test_torch_func_vmap_and_jacrev_give_the_rows_and_the_map_m(plan):
     np.testing.assert_allclose(jac.numpy(), np.broadcast_to(M, (5, *M.shape)), atol=1e-14)
 
 
+@pytest.mark.filterwarnings("error::UserWarning")  # no batching-rule fallback either
+def test_vmap_over_a_time_per_row_gives_each_rows_correction(plan):
+    """vmap with `t` among the mapped inputs: each call sees a 0-d time tensor (no `.item()`
+    under vmap: it used to raise torch's RuntimeError)."""
+    X, A = _batch(plan, 6, seed=9)
+    layer = ADRLayer(plan)
+    ts = torch.tensor([0, 1, 2, plan.horizon - 1, plan.horizon, -1])
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+
+    def one(ti, xi, ai):
+        return layer(ti, xi[None], ai[None])[0]
+
+    rows = torch.func.vmap(one)(ts, x, a)
+    np.testing.assert_allclose(rows.numpy(), _reference(plan, ts.numpy(), X, A), atol=1e-12)
+    jac = torch.func.vmap(torch.func.jacrev(one, argnums=2))(ts, x, a)
+    for i, ti in enumerate(ts.tolist()):
+        want = plan.affine_map(ti).M  # the identity where the rows pass
+        np.testing.assert_allclose(jac[i].numpy(), want, atol=1e-14, err_msg=f"t = {ti}")
+
+
 def test_correct_with_offset_is_forward_with_the_state_part_given(plan, per_row):
     X, A = _batch(plan, 8, seed=7)
     layer = ADRLayer(plan)
