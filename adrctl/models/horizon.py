@@ -97,6 +97,10 @@ class HorizonFunctions:
         self._newton: dict[int, Any] = {}
         self._values: dict[int, Any] = {}
 
+    def terminal(self, x: Any) -> Any:
+        """The terminal rows' residual at the final state `x` (a CasADi DM, (rows[T], 1))."""
+        return self._stage[self.horizon](x, np.zeros(self.model.nu))
+
     def remaining_rows(self, k: int) -> int:
         """Number of constraint rows of the stages k..T."""
         return sum(self.rows[k:])

@@ -21,6 +21,24 @@ ROUND_OFF_RATIO = 64 * float(np.finfo(np.float64).eps)
 """Rows at or below this fraction of the largest row are round-off and are left as they are."""
 
 
+#: Entries below this size cannot overflow the squares of a row norm (of up to 1e6 entries).
+_SQUARE_SAFE = 1e150
+
+
+def _row_norms(M: FloatArray) -> FloatArray:
+    """2-norm of each row of M, also for entries of 1e154 and more (their squares overflow).
+
+    Below `_SQUARE_SAFE` it is `np.linalg.norm(M, axis=1)` bit for bit; above, each row is
+    divided by its largest entry first.
+    """
+    if M.size == 0 or float(np.abs(M).max()) < _SQUARE_SAFE:
+        return np.linalg.norm(M, axis=1)
+    top = np.abs(M).max(axis=1)
+    safe = np.where(top > 0, top, 1.0)
+    with np.errstate(over="ignore"):  # a row whose norm exceeds the float64 maximum: inf
+        return top * np.linalg.norm(M / safe[:, None], axis=1)
+
+
 def _frozen(arr: FloatArray) -> FloatArray:
     arr.setflags(write=False)
     return arr
@@ -219,10 +237,10 @@ class LinearConstraints:
     def row_sizes(self) -> list[FloatArray]:
         """Coefficient 2-norm of each row: `||[Gs_i Ga_i]||` per stage, `||GsT_i||` last."""
         sizes = [
-            np.hypot(np.linalg.norm(gs, axis=1), np.linalg.norm(ga, axis=1))
+            np.hypot(_row_norms(gs), _row_norms(ga))
             for gs, ga in zip(self.Gs, self.Ga, strict=True)
         ]
-        sizes.append(np.linalg.norm(self.GsT, axis=1))
+        sizes.append(_row_norms(self.GsT))
         return sizes
 
     def equilibrate(self) -> Equilibration:

@@ -116,8 +116,8 @@ def _frozen(arr: FloatArray) -> FloatArray:
 
 
 def _fro(arr: FloatArray) -> float:
-    flat = arr.ravel()
-    return math.sqrt(float(flat.dot(flat)))
+    """Frobenius norm without overflow (`norm` scales): rows of 1e154 and more too."""
+    return norm(arr.ravel())
 
 
 def _rescaled(W: FloatArray, A: FloatArray, X: FloatArray) -> FloatArray:
@@ -274,7 +274,7 @@ class ADRPlan:
                 dyn[id(d)] = (
                     Phi,
                     norm_Fs,
-                    math.sqrt(norm_Fs**2 + _fro(d.f1) ** 2 + 1.0),
+                    math.hypot(norm_Fs, _fro(d.f1), 1.0),
                     _fro(d.Fa),
                 )
             Phi, norm_Fs, norm_phi, norm_Fa = dyn[id(d)]

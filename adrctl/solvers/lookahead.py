@@ -191,9 +191,10 @@ class TwoLevelQP:
         # Level 1 in units where its Hessian has norm 2: (1/2) u^T H1 u + (AT1 b)^T u.
         U, s, Vt = np.linalg.svd(A, full_matrices=False)
         top = float(s[0]) if s.size else 0.0
-        w1 = 1.0 / top**2 if top > 0 else 1.0
-        self._H1 = 2.0 * w1 * (A.T @ A)
-        self.AT1 = 2.0 * w1 * A.T
+        # A / top first: 1 / top**2 and A^T A would overflow for entries of 1e154 and more.
+        As = A / top if top > 0 else A
+        self._H1 = 2.0 * (As.T @ As)
+        self.AT1 = (2.0 / top if top > 0 else 2.0) * As.T
         rank = int(np.count_nonzero(s > rank_rtol * top)) if top > 0 else 0
         self.V = np.ascontiguousarray(Vt[:rank])  # level-2 equality rows
         # The exact plan's equality V u = -(U^T b) / s.
@@ -497,7 +498,7 @@ class Lookahead:
         ]
         e = self._e_dynamics + np.concatenate(parts)
         self.e = readonly(e)
-        self._size = 1.0 + math.sqrt(float(np.sum(self.B * self.B) + e.dot(e)))
+        self._size = 1.0 + math.hypot(norm(self.B.ravel()), norm(e))  # no overflow (`norm`)
 
     def retarget(self, constraints: LinearConstraints, *, checked: bool = False) -> Lookahead:
         """The same lookahead for constraints that differ only in `g1`, `g1T`.

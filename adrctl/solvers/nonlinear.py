@@ -66,6 +66,8 @@ from adrctl._validation import (
     check_array,
     check_array_fast,
     check_flag,
+    check_integer,
+    check_number,
     check_time,
     norm,
 )
@@ -440,15 +442,16 @@ class NonlinearSafetyLayer:
         self.functions = HorizonFunctions(model, schedule)
         self.model, self.schedule = model, schedule
         self.nx, self.nu, self.horizon = model.nx, model.nu, schedule.horizon
-        for name, value in (("spread", spread), ("tol", tol), ("step_tol", step_tol)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
-                raise ConfigError(f"{name}: expected a non-negative number, got {value!r}")
-        if not isinstance(trust, (int, float)) or not trust > 0:
-            raise ConfigError(f"trust: expected a positive number, got {trust!r}")
-        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
-            raise ConfigError(f"iterations: expected a positive integer, got {iterations!r}")
-        if not isinstance(rtol, float) or not 0.0 < rtol < 1.0:
-            raise ConfigError(f"rtol: expected a float in (0, 1), got {rtol!r}")
+        # Finite numbers (NaN passed `value < 0` and broke the QPs or the convergence test).
+        spread, tol, step_tol = (
+            check_number(name, value, low=0.0, error=ConfigError)
+            for name, value in (("spread", spread), ("tol", tol), ("step_tol", step_tol))
+        )
+        trust = check_number("trust", trust, low=0.0, low_open=True, error=ConfigError)
+        iterations = check_integer("iterations", iterations, low=1, error=ConfigError)
+        rtol = check_number(
+            "rtol", rtol, low=0.0, high=1.0, low_open=True, high_open=True, error=ConfigError
+        )
         if action_set is not None:
             if not isinstance(action_set, ActionSet):
                 raise ConfigError(
@@ -520,6 +523,9 @@ class NonlinearSafetyLayer:
         T, nu = self.horizon, self.nu
         if not 0 <= k < T or self.functions.remaining_rows(k) == 0:
             self.reset()
+            if k == T and self.functions.rows[T]:  # the terminal rows, as the linear layer
+                res = norm(np.asarray(self.functions.terminal(x), dtype=np.float64).ravel())
+                return _passed(a, "pass" if res <= self.tol else "infeasible", res)
             return _passed(a)
         n = T - k
         if self.action_set is not None:  # huge coordinates first near the set, as the linear

@@ -24,7 +24,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_array_fast, check_flag, check_time
+from adrctl._validation import (
+    FloatArray,
+    check_array,
+    check_array_fast,
+    check_flag,
+    check_time,
+    norm,
+)
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import readonly
@@ -148,14 +155,14 @@ class SafetyLayer:
             )
         self.solver = self.projector.solver if self.projector is not None else solver
         # Per stage: the rows' size behind the "infeasible" threshold, and the lookahead QPs.
-        # `||Ns||^2` depends on the matrices only: shared with `reuse` when its plan was retargeted.
+        # `||Ns||` depends on the matrices only: shared with `reuse` when its plan was retargeted.
+        # Norms without overflow (`norm` scales): rows of 1e154 and more have no finite square.
         shared = reuse is not None and reuse.plan.Ns is plan.Ns
-        self._ns2: list[float] = (
-            reuse._ns2 if reuse is not None and shared else [float(np.sum(N**2)) for N in plan.Ns]
+        self._ns: list[float] = (
+            reuse._ns if reuse is not None and shared else [norm(N.ravel()) for N in plan.Ns]
         )
         self._size = [
-            1.0 + math.sqrt(ns2 + float(n1.dot(n1)))
-            for ns2, n1 in zip(self._ns2, plan.n1, strict=True)
+            1.0 + math.hypot(ns, norm(n1)) for ns, n1 in zip(self._ns, plan.n1, strict=True)
         ]
         # Lookahead QPs per stage, built on first use (`_look`): a stage never reached costs
         # nothing. `_templates` are those of a compatible earlier layer (`reuse`), retargeted.

@@ -49,7 +49,7 @@ from adrctl._validation import FloatArray, check_integer, check_number
 from adrctl.errors import AdrctlError, ConfigError, DimensionError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.kkt import solve_kkt
-from adrctl.solvers.lqr import ConstrainedLQR
+from adrctl.solvers.lqr import ConstrainedLQR, _stage_weights
 from adrctl.solvers.trajectory import Trajectory
 
 MODELS = ("particle", "double-integrator", "random", "quadrotor")
@@ -495,11 +495,7 @@ def validate_builtin(
                 f"got {inject_error!r}"
             )
         return _quadrotor(seeds, seed, rollouts, tolerances)
-    tol = dict(TOLERANCES)
-    for name, value in (tolerances or {}).items():
-        if name not in tol:
-            raise DimensionError(f"tolerances: expected keys among {sorted(tol)}, got {name!r}")
-        tol[name] = check_number(f"tolerances[{name!r}]", value, low=0.0, error=ConfigError)
+    tol = _tolerances(TOLERANCES, tolerances)
 
     worst = dict.fromkeys(TOLERANCES, 0.0)
     notes: list[str] = []
@@ -528,7 +524,7 @@ def _tolerances(defaults: Mapping[str, float], overrides: Mapping[str, float] | 
     for name, value in (overrides or {}).items():
         if name not in tol:
             raise DimensionError(f"tolerances: expected keys among {sorted(tol)}, got {name!r}")
-        tol[name] = float(value)
+        tol[name] = check_number(f"tolerances[{name!r}]", value, low=0.0, error=ConfigError)
     return tol
 
 
@@ -564,7 +560,7 @@ def validate_problem(
         constraints: the `LinearConstraints` over the horizon.
         Q: state cost weight, as for `ConstrainedLQR`.
         R: action cost weight.
-        Qf: terminal state cost weight.
+        Qf: terminal state cost weight; None: Q (the last one when per step).
         x0s: initial states, shape (N, nx) (or one state, (nx,)).
         N: the optional state-action cross term of the cost.
         seed: seed of the random actions of figures (ii) and (iv).
@@ -573,7 +569,9 @@ def validate_problem(
         tolerances: overrides of `TOLERANCES` entries.
 
     Raises:
-        DimensionError: bad shapes, an unknown injection or tolerance name.
+        DimensionError: bad shapes (of the weights too), an unknown injection or tolerance
+            name.
+        ConfigError: a tolerance that is not a number >= 0.
     """
     from adrctl.models.linear import expand_dynamics
 
@@ -588,10 +586,12 @@ def validate_problem(
     steps = expand_dynamics(dynamics, constraints.horizon)
     starts = _initial_states(x0s, constraints.nx)
     tol = _tolerances(TOLERANCES, tolerances)
+    # Bad weights are bad input (DimensionError), not failed figures; Qf=None means Q.
+    Qf = _stage_weights(Q, R, N, Qf, constraints.horizon, constraints.nx, constraints.nu)[3]
     worst = dict.fromkeys(TOLERANCES, 0.0)
     notes: list[str] = []
     for i, x0 in enumerate(starts):
-        problem = Problem(steps, constraints, Q, R, np.asarray(Qf, dtype=np.float64), x0, N=N)
+        problem = Problem(steps, constraints, Q, R, Qf, x0, N=N)
         rng = np.random.default_rng(seed + i)
         figures, seed_notes = _seed_figures(problem, inject_error, rng, rollouts)
         notes.extend(f"x0s[{i}]: {n}" for n in seed_notes)

@@ -11,6 +11,7 @@ import pytest
 from adrctl.errors import ConfigError, DimensionError
 from adrctl.models import (
     ConstraintSchedule,
+    SymbolicModel,
     cartpole,
     cartpole_upright,
     double_integrator,
@@ -18,7 +19,7 @@ from adrctl.models import (
     planar_quadrotor,
     quadrotor_altitude,
 )
-from adrctl.solvers import ADRPlan, Box
+from adrctl.solvers import ADRPlan, Box, SafetyLayer
 from adrctl.solvers.nonlinear import NonlinearityWarning, NonlinearSafetyLayer
 
 H = hover_thrust()
@@ -232,19 +233,47 @@ def test_steps_before_t0_and_after_the_horizon_pass_unchanged():
     m = planar_quadrotor()
     layer = NonlinearSafetyLayer(m, quadrotor_altitude(m), t0=5)
     a = np.array([1.1, 0.9]) * H
-    for t in (0, 4, 25, 30):
+    for t in (0, 4, 26, 30):
         c = layer.correct(t, np.zeros(6), a)
         assert c.status == "pass" and np.array_equal(c.action, a) and c.action is not a
+    # t0 + T = 25, the terminal time: the action passes, the terminal row is measured
+    c = layer.correct(25, np.zeros(6), a)
+    assert np.array_equal(c.action, a) and c.status == "infeasible" and c.violation > 0
     assert layer.correct(5, np.zeros(6), a).status == "exact"
+
+
+def test_the_terminal_time_reports_the_terminal_rows_as_the_linear_layer():
+    """At t = T no action is left: the status and violation are the terminal rows' residual
+    (it was "pass" with violation 0 whatever the state), as `SafetyLayer` on the same data."""
+    x, u = cs.SX.sym("x", 2), cs.SX.sym("u", 1)
+    m = SymbolicModel.discrete(x, u, cs.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * u[0]))
+    for horizon in (3, 0):
+        s = ConstraintSchedule(m, horizon).add(x[0] - 1.0, at="terminal")
+        nonlinear, linear = NonlinearSafetyLayer(m, s), SafetyLayer(m.linearize(), s.linearize())
+        for state, status, residual in (([0.0, 0.0], "infeasible", 1.0), ([1.0, 5.0], "pass", 0.0)):
+            got = nonlinear.correct(horizon, np.array(state), np.array([0.3]))
+            want = linear.correct(horizon, np.array(state), np.array([0.3]))
+            assert (got.status, want.status) == (status, status)
+            assert got.violation == pytest.approx(residual) == want.violation
+            assert got.violation_to_go == got.violation
+            np.testing.assert_array_equal(got.action, [0.3])
 
 
 def test_bad_options_and_inputs_raise_typed_errors():
     m = planar_quadrotor()
     s = quadrotor_altitude(m)
-    with pytest.raises(ConfigError, match="spread: expected a non-negative number"):
+    with pytest.raises(ConfigError, match=r"spread: expected a finite number in \[0, inf\)"):
         NonlinearSafetyLayer(m, s, spread=-1.0)
-    with pytest.raises(ConfigError, match="iterations: expected a positive integer"):
+    with pytest.raises(ConfigError, match=r"iterations: expected an integer >= 1"):
         NonlinearSafetyLayer(m, s, iterations=0)
+    # NaN passed the old `value < 0` test (a bare numpy ValueError in the QPs, or a wrong
+    # "not converged"); numpy numbers are accepted as Python ones
+    for name in ("spread", "tol", "step_tol", "trust", "rtol"):
+        for bad in (float("nan"), float("inf")):
+            with pytest.raises(ConfigError, match=rf"{name}: expected a finite number"):
+                NonlinearSafetyLayer(m, s, **{name: bad})
+    layer = NonlinearSafetyLayer(m, s, iterations=np.int64(5), rtol=np.float32(1e-6))
+    assert layer.iterations == 5 and type(layer.iterations) is int
     with pytest.raises(DimensionError, match="action_set: expected 2 actions"):
         NonlinearSafetyLayer(m, s, Box(0, 1, (3,)))
     with pytest.raises(DimensionError, match=r"a: expected shape \(2,\)"):

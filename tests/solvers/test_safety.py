@@ -469,3 +469,29 @@ def test_one_step_at_the_terminal_time_reports_the_terminal_residual_inside_or_o
         for a in (0.5, 5.0):  # inside the box, and outside it (the projected path)
             c = layer.correct(2, x, np.array([a]))
             assert (c.status, c.violation, c.violation_to_go) == ("infeasible", 1.0, 1.0), (a, c)
+
+
+@pytest.mark.filterwarnings("error")  # no overflow warning either
+@pytest.mark.parametrize("scale", [1e154, 1e200, 1e300])
+@pytest.mark.parametrize("mode", ["unbounded", "one-step", "lookahead"])
+def test_constraint_rows_of_1e154_and_more_are_corrected_as_the_same_rows_of_size_1(scale, mode):
+    """Squares of such rows overflow: their norms were inf, every rank 0, and the layer passed
+    the policy's action with violation 0 (the lookahead raised a bare OverflowError)."""
+    d = LinearDynamics(np.eye(2), np.eye(2))
+    x, a = np.array([0.1, 0.2]), np.array([0.3, 0.7])
+    kwargs: dict = {}
+    if mode != "unbounded":
+        kwargs = {"action_set": Box(-1.0, 1.0, (2,)), "lookahead": mode == "lookahead"}
+
+    def rows(s: float) -> LinearConstraints:
+        return LinearConstraints(
+            [s * np.array([[1.0, 2.0]])], [s * np.array([[1.0, -1.0]])], [s * np.array([0.5])]
+        )
+
+    want = SafetyLayer(d, rows(1.0), **kwargs).correct(0, x, a)
+    got = SafetyLayer(d, rows(scale), **kwargs).correct(0, x, a)
+    assert got.status == want.status and want.status != "pass"
+    np.testing.assert_allclose(got.action, want.action, rtol=0, atol=1e-15)
+    # the constraint x0 + 2 x1 + a0 - a1 + 0.5 = 0 holds for the corrected action
+    assert abs(x[0] + 2 * x[1] + got.action[0] - got.action[1] + 0.5) < 1e-15
+    assert got.violation <= 1e-15 * scale

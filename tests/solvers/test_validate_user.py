@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from adrctl.cli import main
-from adrctl.errors import DimensionError
+from adrctl.errors import ConfigError, DimensionError
 from adrctl.models import (
     ConstraintSchedule,
     SymbolicModel,
@@ -34,6 +34,23 @@ def test_linear_user_problem_passes_every_figure():
     assert report.passed, report.table()
     assert report.seeds == 3 and report.model == "user"
     assert report.figure("adr_fixed_point").value <= 1e-9
+
+
+def test_qf_none_is_q_and_bad_weights_or_tolerances_raise_instead_of_failing_figures():
+    model, schedule = my_cart()
+    dyn, lc, x0s = model.linearize(), schedule.linearize(), np.array([[0.2, -0.1]])
+    Q = np.diag([2.0, 0.5])
+    none = validate(dyn, lc, Q, np.eye(1), None, x0s)  # it failed every figure (Qf a 0-d NaN)
+    same = validate(dyn, lc, Q, np.eye(1), Q, x0s)
+    assert none.passed, none.table()
+    assert [f.value for f in none.figures] == [f.value for f in same.figures]
+    with pytest.raises(DimensionError, match=r"Q.*expected shape \(2, 2\)"):
+        validate(dyn, lc, np.eye(3), np.eye(1), None, x0s)
+    with pytest.raises(DimensionError, match=r"Qf.*expected shape \(2, 2\)"):
+        validate(dyn, lc, Q, np.eye(1), np.eye(3), x0s)
+    for bad in ("abc", float("nan"), -1.0):
+        with pytest.raises(ConfigError, match=r"tolerances\['lqr_kkt_xs'\]"):
+            validate(dyn, lc, Q, np.eye(1), Q, x0s, tolerances={"lqr_kkt_xs": bad})
 
 
 def test_linear_user_problem_fails_on_inconsistent_data():
