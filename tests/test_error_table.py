@@ -16,7 +16,7 @@ import casadi as cs
 import numpy as np
 import pytest
 
-from adrctl.errors import ConfigError, DimensionError, ModelError
+from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
 from adrctl.models import (
     ConstraintSchedule,
     LinearConstraints,
@@ -28,7 +28,16 @@ from adrctl.models import (
     keep_straight,
     particle,
 )
-from adrctl.solvers import ADRPlan, ConstrainedLQR, finite_horizon_lqr, solve_kkt
+from adrctl.models.timeline import constraints_tail, empty_constraints, place_constraints
+from adrctl.solvers import (
+    ADRPlan,
+    Box,
+    ConstrainedLQR,
+    Lookahead,
+    SafetyLayer,
+    finite_horizon_lqr,
+    solve_kkt,
+)
 from adrctl.solvers.validate import physical_problem, random_problem, validate
 
 NAN = float("nan")
@@ -52,6 +61,11 @@ def _xu() -> tuple[Any, Any]:
 def _log_model() -> SymbolicModel:
     x, u = _xu()
     return SymbolicModel.discrete(x, u, cs.log(x))
+
+
+def _one_input_function() -> Any:
+    x = cs.SX.sym("x", 4)
+    return cs.Function("f", [x], [x[0]])
 
 
 def _schedule() -> ConstraintSchedule:
@@ -140,6 +154,21 @@ TABLE: list[tuple[str, Callable[[], Any], type[Exception], str]] = [
     ("random_problem nx zero", lambda: random_problem(0, nx=0), ConfigError, r"^nx: expected an integer >= 1, got 0"),
     ("random_problem nu str", lambda: random_problem(0, nu="3"), ConfigError, r"^nu: expected an integer >= 1, got '3'"),
     ("physical_problem seed str", lambda: physical_problem("particle", "keep-straight", "a"), ConfigError, r"^seed: expected an integer >= 0, got 'a'"),
+    # --- from the hostile-input audit: times, constraint arguments and names checked
+    ("schedule rows t negative", lambda: _schedule().rows(-1), ModelError, r"^t: expected a time step in 0..3 \(horizon\), got -1"),
+    ("schedule rows t float", lambda: _schedule().rows(1.0), ModelError, r"^t: expected an integer time step, got 1.0"),
+    ("schedule add Function arity", lambda: _schedule().add(_one_input_function(), at=1), ModelError, r"^expr: expected a CasADi Function of \(x, u\) with one output, got 1 inputs"),
+    ("plan offset t float", lambda: _plan().offset(0.0), DimensionError, r"^t: expected an integer time step, got 0.0"),
+    ("layer threshold t float", lambda: SafetyLayer(D, LC).threshold(0.5, np.zeros(2)), DimensionError, r"^t: expected an integer time step, got 0.5"),
+    ("layer correct_rows layers None", lambda: SafetyLayer(D, LC).correct_rows(0, np.zeros((1, 2)), np.zeros((1, 2)), layers=[None]), DimensionError, r"^layers: expected a SafetyLayer per row, got NoneType at row 0"),
+    ("layer solver unknown, no set", lambda: SafetyLayer(D, LC, solver="nope"), SolverError, r"^solver: expected a name in qpsolvers.available_solvers"),
+    ("constraints_tail None", lambda: constraints_tail(None, 0), DimensionError, r"^constraints: expected LinearConstraints, got NoneType"),
+    ("place_constraints posted None", lambda: place_constraints(LC, None, 0), DimensionError, r"^posted: expected LinearConstraints, got NoneType"),
+    ("empty_constraints nu negative", lambda: empty_constraints(2, 2, -1), DimensionError, r"^nu: expected an integer >= 0, got -1"),
+    ("empty_constraints horizon negative", lambda: empty_constraints(-2, 2, 2), DimensionError, r"^horizon: expected an integer >= 0, got -2"),
+    ("empty_constraints horizon float", lambda: empty_constraints(2.0, 2, 2), DimensionError, r"^horizon: expected an integer >= 0, got 2.0 \(float\)"),
+    ("lookahead retarget None", lambda: Lookahead(D, LC, Box(-1, 1, (2,))).retarget(None), DimensionError, r"^constraints: expected LinearConstraints, got NoneType"),
+    ("Box bounds 2-D", lambda: Box(np.zeros((1, 3)), np.ones((1, 3))), DimensionError, r"^lower, upper: expected scalars or 1-D bounds, got shapes \(1, 3\) and \(1, 3\)"),
 ]  # fmt: skip
 
 
@@ -191,6 +220,16 @@ def test_regular_linearisations_do_not_warn() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sched.linearize(xs, np.zeros((3, 5)))
+
+
+def test_numpy_numbers_are_accepted_where_python_numbers_are() -> None:
+    # np.float32 tolerances and np.int64 sizes were refused by some entries and not others
+    assert ConstrainedLQR(D, LC, I2, I2, rtol=np.float32(1e-6)).rtol == pytest.approx(1e-6)
+    assert Box(0, 1, (2,)).contains([0.5, 0.5], tol=np.float32(1e-9))
+    from adrctl.solvers import LexicographicProjector
+
+    projector = LexicographicProjector(Box(0, 1, (2,)), tol=np.float32(1e-9), cache_size=np.int64(4))
+    assert projector.tol == pytest.approx(1e-9) and projector._cache_size == 4
 
 
 def test_real_numeric_inputs_are_still_accepted_in_every_form() -> None:

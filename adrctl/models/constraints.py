@@ -116,10 +116,15 @@ class ConstraintSchedule:
         if name is not None and (not isinstance(name, str) or not name):
             raise ModelError(f"name: expected a non-empty string or None, got {name!r}")
         label = name or f"constraint {len(self._entries)}"
+        if isinstance(expr, cs.Function) and (expr.n_in(), expr.n_out()) != (2, 1):
+            raise ModelError(
+                f"expr: expected a CasADi Function of (x, u) with one output, got "
+                f"{expr.n_in()} inputs and {expr.n_out()} outputs ({expr.name()})"
+            )
         if callable(expr) and not isinstance(expr, (cs.SX, cs.MX)):
             try:
                 expr = expr(m.x, m.u)
-            except TypeError as exc:
+            except (TypeError, RuntimeError) as exc:  # RuntimeError: CasADi's (input sizes)
                 raise ModelError(
                     f"expr: expected a CasADi expression or a callable (x, u) -> expression; "
                     f"calling it with (x, u) failed: {exc}"
@@ -156,17 +161,23 @@ class ConstraintSchedule:
 
     def rows(self, t: int) -> int:
         """Number of constraint rows at step `t` (t = horizon: terminal)."""
+        t = self._checked_step(t)
         return sum(e.rows for e in self._entries if t in e.steps)
+
+    def _checked_step(self, t: Any) -> int:
+        """`t` as an int in 0..horizon, else `ModelError`."""
+        if isinstance(t, bool) or not isinstance(t, (int, np.integer)):
+            raise ModelError(f"t: expected an integer time step, got {t!r}")
+        if not 0 <= int(t) <= self.horizon:
+            raise ModelError(f"t: expected a time step in 0..{self.horizon} (horizon), got {t}")
+        return int(t)
 
     def expression(self, t: int) -> Symbolic:
         """The stacked constraint rows at step `t` as one CasADi column in `model.x`, `model.u`.
 
         Rows come in the order they were added; a step without constraint gives a (0, 1) column.
         """
-        if isinstance(t, bool) or not isinstance(t, (int, np.integer)):
-            raise ModelError(f"t: expected an integer time step, got {t!r}")
-        if not 0 <= int(t) <= self.horizon:
-            raise ModelError(f"t: expected a time step in 0..{self.horizon} (horizon), got {t}")
+        t = self._checked_step(t)
         m = self.model
         rows = [e.function(m.x, m.u)[0] for e in self._entries if int(t) in e.steps]
         return cs.vertcat(*rows) if rows else type(m.x)(0, 1)

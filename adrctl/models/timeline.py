@@ -6,15 +6,25 @@ on x_T). Constraints posted mid-episode arrive with their own stage 0 at an abso
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-from adrctl._validation import FloatArray, check_time
+from adrctl._validation import FloatArray, check_integer, check_time
 from adrctl.errors import DimensionError
 from adrctl.models.linear import LinearConstraints
 
 
+def _constraints(name: str, value: Any) -> LinearConstraints:
+    if not isinstance(value, LinearConstraints):
+        raise DimensionError(f"{name}: expected LinearConstraints, got {type(value).__name__}")
+    return value
+
+
 def empty_constraints(horizon: int, nx: int, nu: int) -> LinearConstraints:
     """Constraints with no row at any stage."""
+    horizon = check_integer("horizon", horizon, low=0)
+    nx, nu = check_integer("nx", nx, low=0), check_integer("nu", nu, low=0)
     return LinearConstraints(
         [np.zeros((0, nx))] * horizon,
         [np.zeros((0, nu))] * horizon,
@@ -26,7 +36,7 @@ def empty_constraints(horizon: int, nx: int, nu: int) -> LinearConstraints:
 
 def constraints_tail(constraints: LinearConstraints, t: int) -> LinearConstraints:
     """The stages t..T-1 and the terminal one, as constraints whose stage 0 is absolute time t."""
-    T = constraints.horizon
+    T = _constraints("constraints", constraints).horizon
     t = check_time("t", t, 0, T)
     return constraints.stages_from(t)  # the arrays are read-only copies already: shared
 
@@ -40,9 +50,11 @@ def place_constraints(
     `base`'s terminal one when that is T, otherwise a state-only stage constraint (Ga = 0).
 
     Raises:
-        DimensionError: sizes differ, or `posted` reaches beyond the episode's horizon.
+        DimensionError: not `LinearConstraints`, sizes differ, or `posted` reaches beyond the
+            episode's horizon.
     """
-    T = base.horizon
+    T = _constraints("base", base).horizon
+    _constraints("posted", posted)
     t0 = check_time("t0", t0, 0, T)
     if (posted.nx, posted.nu) != (base.nx, base.nu):
         raise DimensionError(

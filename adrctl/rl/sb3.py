@@ -221,7 +221,7 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         obs = self.venv.reset()
         n = self.num_envs
         _, togo = self.safety.after_reset(list(range(n)))
-        infos = list(getattr(self.venv, "reset_infos", [{} for _ in range(n)]))
+        infos = list(getattr(self.venv.unwrapped, "reset_infos", [{} for _ in range(n)]))
         self.reset_infos = []
         for i in range(n):
             info = dict(infos[i])
@@ -254,7 +254,8 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         done = np.flatnonzero(dones).tolist()
         if done:
             _, togo = self.safety.after_reset(done)
-            reset_infos = list(getattr(self.venv, "reset_infos", [{} for _ in infos]))
+            # the vec env's own: SB3's VecEnvWrappers (VecMonitor, ...) never update theirs
+            reset_infos = list(getattr(self.venv.unwrapped, "reset_infos", [{} for _ in infos]))
             if len(getattr(self, "reset_infos", [])) != self.num_envs:
                 self.reset_infos = [{} for _ in infos]
             for i, value in zip(done, togo, strict=True):

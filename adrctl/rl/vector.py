@@ -554,15 +554,16 @@ class VectorSafety:
                 self._qp_status(batch, rows, qp)
             self._check_missed(batch, rows, layer, t)
         else:
-            keys = self._fams[rows] * (2**31) + self.T[rows]
             executed = A.copy()
             violation, togo = np.zeros(n), np.zeros(n)
             status = np.array(["reset"] * n, dtype=object)
             qp = np.array(["inside"] * n, dtype=object)  # the single wrapper's reset value
-            if rows.size:
-                _, inverse = np.unique(keys, return_inverse=True)
-                order = np.argsort(inverse, kind="stable")
-                groups = np.split(rows[order], np.flatnonzero(np.diff(inverse[order])) + 1)
+            if rows.size:  # groups of equal (plan matrices, t), sorted by both (no packed key)
+                fams, times = self._fams[rows], self.T[rows]
+                order = np.lexsort((times, fams))
+                fams, times = fams[order], times[order]
+                cuts = np.flatnonzero((np.diff(fams) != 0) | (np.diff(times) != 0)) + 1
+                groups = np.split(rows[order], cuts)
         for group in groups:
             i0 = int(group[0])
             layer, t = self.layers[i0], int(self.T[i0])
@@ -954,7 +955,7 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
             read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:
             check_gym_remote_sub_envs(base)
-            read = gym_remote_reader(env)
+            read = gym_remote_reader(base)  # vector wrappers below have no get_attr/call
         self.safety = VectorSafety(
             env.num_envs, env.single_action_space, read, lookahead=lookahead, spread=spread,
             solver=solver, on_failure=on_failure, bounded=bounded, rtol=rtol, tol=tol,

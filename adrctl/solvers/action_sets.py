@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from adrctl._validation import FloatArray, check_array, norm
+from adrctl._validation import FloatArray, check_array, check_number, norm
 from adrctl.errors import DimensionError
 from adrctl.solvers._backends import readonly
 
@@ -174,8 +174,7 @@ class ActionSet:
 
     def contains(self, a: Any, tol: float = 1e-9) -> bool:
         """Whether `a` lies in the set up to `tol` per (unit-normal) constraint row."""
-        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol >= 0.0:
-            raise DimensionError(f"tol: expected a number >= 0, got {tol!r}")
+        tol = check_number("tol", tol, low=0.0)
         return self.violation(a) <= tol
 
     def __and__(self, other: Any) -> ActionSet:
@@ -232,8 +231,13 @@ class Box(ActionSet):
             target = lo.shape
         elif hi.ndim == 1:
             target = hi.shape
-        else:
+        elif lo.ndim == 0 and hi.ndim == 0:
             raise DimensionError("shape: needed when lower and upper are both scalars")
+        else:
+            raise DimensionError(
+                f"lower, upper: expected scalars or 1-D bounds, got shapes {lo.shape} and "
+                f"{hi.shape}"
+            )
         if len(target) != 1 or target[0] < 1:
             raise DimensionError(f"lower, upper: expected 1-D bounds of size >= 1, got {target}")
         for name, arr in (("lower", lo), ("upper", hi)):

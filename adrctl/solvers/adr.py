@@ -416,6 +416,8 @@ class ADRPlan:
 
     def offset(self, t: int) -> FloatArray | None:
         """The affine offset `k` of absolute time `t` (read-only), None where actions pass."""
+        if type(t) is not int:
+            t = check_time("t", t, _TIME_MIN, _TIME_MAX)
         k = t - self.t0
         W = self._W[k] if 0 <= k < self.horizon else None
         return None if W is None else W[:, -1]

@@ -26,7 +26,13 @@ from typing import Any, Literal
 import numpy as np
 import scipy.sparse as spa
 
-from adrctl._validation import FloatArray, check_array, check_array_fast
+from adrctl._validation import (
+    FloatArray,
+    check_array,
+    check_array_fast,
+    check_integer,
+    check_number,
+)
 from adrctl.errors import DimensionError, SolverError
 from adrctl.solvers._backends import (
     DEFAULT_FALLBACK,
@@ -274,17 +280,10 @@ class LexicographicProjector:
         if metric not in ("paper", "residual"):
             raise DimensionError(f"metric: expected 'paper' or 'residual', got {metric!r}")
         self.metric: Metric = metric
-        for name, value in (("tol", tol), ("prox", prox)):
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, (int, float))
-                or not (math.isfinite(value) and value > 0)
-            ):
-                raise DimensionError(f"{name}: expected a positive finite number, got {value!r}")
-        if isinstance(cache_size, bool) or not isinstance(cache_size, int) or cache_size < 1:
-            raise DimensionError(f"cache_size: expected an integer >= 1, got {cache_size!r}")
-        self.tol = float(tol)
-        self.prox = float(prox)
+        # numpy numbers too (np.float32 tolerances, np.int64 sizes)
+        self.tol = check_number("tol", tol, low=0.0, low_open=True)
+        self.prox = check_number("prox", prox, low=0.0, low_open=True)
+        cache_size = check_integer("cache_size", cache_size, low=1)
         self.options: dict[str, dict[str, Any]] = backend_options(chain, solver_options)
         self._cache_size = cache_size
         self._cache: dict[tuple[Any, ...], _Stage] = {}

@@ -510,6 +510,10 @@ class Lookahead:
         Raises:
             DimensionError: `constraints` differ in more than `g1`, `g1T`.
         """
+        if not isinstance(constraints, LinearConstraints):
+            raise DimensionError(
+                f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
+            )
         if not checked and not same_rows(self._rows, constraints):
             raise DimensionError(
                 "constraints: expected the same Gs, Ga, GsT as this lookahead (only g1, g1T "

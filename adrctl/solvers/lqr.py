@@ -417,7 +417,9 @@ def _backward(
 
 
 def _check_rtol(rtol: float) -> float:
-    if not (isinstance(rtol, (int, float)) and 0.0 < float(rtol) < 1.0):
+    """`rtol` as a float in (0, 1); numpy numbers too (as `ADRPlan` takes them)."""
+    ok = isinstance(rtol, (int, float, np.integer, np.floating)) and not isinstance(rtol, bool)
+    if not (ok and 0.0 < float(rtol) < 1.0):
         raise DimensionError(f"rtol: expected a number in (0, 1), got {rtol!r}")
     return float(rtol)
 

@@ -34,7 +34,7 @@ from adrctl._validation import (
 )
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
-from adrctl.solvers._backends import readonly
+from adrctl.solvers._backends import backend_chain, readonly
 from adrctl.solvers.action_sets import FAR, ActionSet
 from adrctl.solvers.adr import DEFAULT_RTOL, ADRPlan
 from adrctl.solvers.correction import (
@@ -153,6 +153,8 @@ class SafetyLayer:
                 tol=tol,
                 solver_options=solver_options,
             )
+        elif reuse is None:  # no QP to run, but a wrong name is wrong with or without a set
+            backend_chain(solver, fallback)
         self.solver = self.projector.solver if self.projector is not None else solver
         # Per stage: the rows' size behind the "infeasible" threshold, and the lookahead QPs.
         # `||Ns||` depends on the matrices only: shared with `reuse` when its plan was retargeted.
@@ -264,6 +266,8 @@ class SafetyLayer:
         `1 +` makes it absolute for data below about `tol` in size (rows of 1e-10 that
         contradict each other by 1e-10 count as met).
         """
+        if type(t) is not int:  # the callers inside pass checked ints
+            t = check_time("t", t, -(2**62), 2**62)
         k = t - self.t0
         size = self._size[k] if 0 <= k < self.horizon else 1.0
         return self.tol * size * max(self._action_size, float(np.abs(x).max(initial=0.0)))
@@ -471,7 +475,14 @@ class SafetyLayer:
                 raise DimensionError(
                     f"layers: expected one layer per row ({rows}), got {len(layers)}"
                 )
-            offsets, h_rows, sizes = self._row_offsets(layers, k)
+            try:
+                offsets, h_rows, sizes = self._row_offsets(layers, k)
+            except AttributeError as exc:  # checked on failure only: a hot path of the wrappers
+                bad = next(i for i, v in enumerate(layers) if not isinstance(v, SafetyLayer))
+                raise DimensionError(
+                    f"layers: expected a SafetyLayer per row, got {type(layers[bad]).__name__} "
+                    f"at row {bad}"
+                ) from exc
         if self.action_set is None:
             actions = plan.correct_batch(t, X, A, offsets)  # checks X and A
             if type(X) is not np.ndarray or X.dtype is not _F64:

@@ -884,3 +884,78 @@ def test_a_tensor_that_requires_grad_is_refused_with_a_typed_error_naming_the_ac
     with pytest.raises(DimensionError, match=r"action: .*Tensor \(.*requires grad"):
         single.step(torch.zeros(5, requires_grad=True))
     assert list(venv.step(torch.zeros(2, 5))[4]["safety_status"]) == ["exact", "exact"]
+
+
+def test_a_vector_wrapper_between_an_async_vector_env_and_the_safety_wrapper_is_read_through():
+    """`RecordEpisodeStatistics` has no `get_attr`/`call` (gymnasium 1.x): the model data was
+    then reported missing; it is read on the vector env underneath."""
+    from gymnasium.wrappers.vector import RecordEpisodeStatistics
+
+    makers = [_maker(TASKS[0], None, False) for _ in range(2)]
+    venv = ADRVectorSafetyWrapper(RecordEpisodeStatistics(gym.vector.AsyncVectorEnv(makers)))
+    oracle = gym.vector.SyncVectorEnv([_maker(TASKS[0], None, True) for _ in range(2)])
+    try:
+        venv.reset(seed=4)
+        oracle.reset(seed=4)
+        rng = np.random.default_rng(2)
+        episodes = 0
+        for step in range(30):  # an autoreset too (26-step episodes)
+            a = _actions(rng, None, 2)
+            info, info_o = venv.step(a)[4], oracle.step(a)[4]
+            _assert_same_step(info, info_o, f"step {step}")
+            episodes += int(np.sum(info.get("_episode", 0)))
+        assert episodes == 2  # the statistics wrapper below saw both episodes end
+    finally:
+        venv.close()
+        oracle.close()
+
+
+class _ResetTag(gym.Wrapper):
+    """A user's wrapper with a key of its own in the reset info."""
+
+    def reset(self, **kwargs: Any) -> Any:
+        obs, info = self.env.reset(**kwargs)
+        return obs, {**info, "episode_tag": 42}
+
+
+def test_the_envs_own_reset_info_comes_through_sb3_vec_env_wrappers_below():
+    """SB3's VecEnvWrappers (VecMonitor, VecNormalize) keep a stale empty `reset_infos`: the
+    env's own reset keys were lost behind them."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    def make() -> gym.Env[Any, Any]:
+        return _ResetTag(gym.make(TASKS[0], action_bounds=None))
+
+    venv = ADRVecEnvWrapper(VecMonitor(DummyVecEnv([make, make])))
+    venv.reset()
+    assert [i["episode_tag"] for i in venv.reset_infos] == [42, 42]
+    assert [i["safety_status"] for i in venv.reset_infos] == ["reset", "reset"]
+    rng = np.random.default_rng(0)
+    for _ in range(26):  # to the first autoreset
+        dones = venv.step(_actions(rng, None, 2))[2]
+    assert dones.all()
+    assert [i["episode_tag"] for i in venv.reset_infos] == [42, 42]
+    venv.close()
+
+
+def test_envs_of_other_plan_matrices_are_never_grouped_by_a_packed_key():
+    """Groups were keyed `family * 2**31 + t`: an env of family 0 at t + 2**31 shared the group
+    of an env of family 1 at t, and the latter passed uncorrected."""
+    from adrctl.rl.vector import VectorSafety, local_reader
+
+    envs = [gym.make(TASKS[0], action_bounds=None).unwrapped for _ in range(2)]
+    for i, env in enumerate(envs):
+        env.reset(seed=i)
+    vx = LinearConstraints(  # "vx = 0.2" from t = 1: other matrices, another family
+        [np.array([[0.0, 0.0, 1.0, 0.0]])] * 25, [np.zeros((1, 5))] * 25,
+        [np.array([-0.2])] * 25, nx=4, nu=5,
+    )  # fmt: skip
+    envs[1].post_constraints(vx, t0=1)
+    safety = VectorSafety(2, envs[0].action_space, local_reader(envs), warn_on_miss=False)
+    safety.after_reset([0, 1])
+    envs[0].t = 2**31 + envs[1].t
+    A = np.ones((2, 5))
+    c = safety.correct(A)
+    want = safety.layers[1].correct(envs[1].t, envs[1].state, A[1])
+    assert c.status[1] == want.status != "pass"
+    np.testing.assert_allclose(c.corrected_action[1], want.action, rtol=0, atol=1e-14)

@@ -582,7 +582,7 @@ def test_bad_projector_arguments_raise_typed_errors():
         LexicographicProjector(D, fallback=("daqp", "nosuchqp"))
     with pytest.raises(DimensionError, match="metric: expected 'paper' or 'residual'"):
         LexicographicProjector(D, metric="euclid")  # type: ignore[arg-type]
-    with pytest.raises(DimensionError, match="tol: expected a positive"):
+    with pytest.raises(DimensionError, match=r"tol: expected a finite number in \(0, inf\)"):
         LexicographicProjector(D, tol=-1.0)
     with pytest.raises(DimensionError, match="action_set: expected a Box"):
         LexicographicProjector(np.ones(3))  # type: ignore[arg-type]
@@ -702,11 +702,11 @@ def test_bad_actions_are_typed_errors_on_the_fast_and_the_qp_path(value, message
         (lambda: Box(0, 1, (2,)) & 3, "other: expected an ActionSet"),
         (lambda: Intersection(Box(0, 1, (2,)), "x"), r"sets\[1\]: expected an ActionSet"),
         (lambda: LexicographicProjector("box"), "action_set: expected a Box"),
-        (lambda: LexicographicProjector(Box(0, 1, (2,)), tol=-1), "tol: expected a positive"),
-        (lambda: LexicographicProjector(Box(0, 1, (2,)), tol=True), "tol: expected a positive"),
+        (lambda: LexicographicProjector(Box(0, 1, (2,)), tol=-1), r"tol: expected a finite"),
+        (lambda: LexicographicProjector(Box(0, 1, (2,)), tol=True), r"tol: expected a finite"),
         (lambda: LexicographicProjector(Box(0, 1, (2,)), cache_size=0), "cache_size"),
         (lambda: LexicographicProjector(Box(0, 1, (2,)), solver="none"), "solver: expected"),
-        (lambda: Box(0, 1, (2,)).contains([0.5, 0.5], tol=-1.0), "tol: expected a number >= 0"),
+        (lambda: Box(0, 1, (2,)).contains([0.5, 0.5], tol=-1.0), r"tol: expected a finite"),
     ],
 )
 def test_bad_set_and_projector_arguments_are_typed_errors_naming_the_argument(make, message):
