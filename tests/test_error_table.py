@@ -228,7 +228,9 @@ def test_numpy_numbers_are_accepted_where_python_numbers_are() -> None:
     assert Box(0, 1, (2,)).contains([0.5, 0.5], tol=np.float32(1e-9))
     from adrctl.solvers import LexicographicProjector
 
-    projector = LexicographicProjector(Box(0, 1, (2,)), tol=np.float32(1e-9), cache_size=np.int64(4))
+    projector = LexicographicProjector(
+        Box(0, 1, (2,)), tol=np.float32(1e-9), cache_size=np.int64(4)
+    )
     assert projector.tol == pytest.approx(1e-9) and projector._cache_size == 4
 
 
