@@ -256,8 +256,9 @@ def reference_claims(
     For every run of a method with "adr" in its name, a random policy is replayed on the
     run's last 10 % of episodes (`random_reference`, the same starts). Two rows per (task,
     method): whether the trained violation stays at or below the random policy's (median over
-    seeds of the mean), and whether it equals the smallest violation reachable within the
-    action set in every one of those episodes (within 1e-6).
+    seeds of the mean, to within `ADR_TOLERANCE`: on keep straight both are round-off), and
+    whether it equals the smallest violation reachable within the action set in every one of
+    those episodes (within 1e-6).
     """
     runs_by_key = {(log.task, log.method, log.seed): log for log in find_runs(out_dir)}
     claims: list[Claim] = []
@@ -280,7 +281,8 @@ def reference_claims(
         claims.append(
             Claim(
                 task,
-                f"beyond the paper: {method} trained violation at or below a random policy's",
+                f"beyond the paper: {method} trained violation at or below a random policy's "
+                f"(to within {ADR_TOLERANCE:g})",
                 "(not in the paper)",
                 f"last 10 %: {trained_m:.4g} vs random policy {random_m:.4g} on the same "
                 f"episodes ({n} seeds)",
