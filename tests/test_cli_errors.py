@@ -171,7 +171,25 @@ CASES: list[tuple[str, list[str], int, str]] = [
         "train no workers, several seeds",
         [*TRAIN, "--seeds", "0-2", "--workers", "0", "--out", "{RUNS}"],
         2,
-        r"workers: expected an integer >= 1, got 0",
+        r"^adrctl train: --workers: expected an integer >= 1, got 0",
+    ),
+    (
+        "reproduce empty out",
+        ["reproduce", "--quick", "--out", ""],
+        2,
+        r"^adrctl reproduce: --out: expected a folder, got an empty path ''",
+    ),
+    (
+        "demo empty out",
+        ["demo", "--out", ""],
+        2,
+        r"^adrctl demo: --out: expected a folder, got an empty path ''",
+    ),
+    (
+        "train empty out",
+        [*TRAIN, "--out", ""],
+        2,
+        r"^adrctl train: --out: expected a folder, got an empty path ''",
     ),
     (
         "train bad gamma, several seeds",
@@ -316,6 +334,15 @@ def test_a_bad_command_line_is_one_line_with_its_exit_status(
     assert not list(tmp_path.glob("runs/**/progress.csv"))  # nothing ran
 
 
+def test_bad_workers_are_refused_before_the_out_folder_is_made(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "new"
+    status, _, err = _run_main([*TRAIN, "--workers", "0", "--out", str(out)], capsys)
+    assert status == 2 and "--workers" in err
+    assert not out.exists()
+
+
 def test_an_existing_run_without_resume_is_refused_before_any_run(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -323,7 +350,7 @@ def test_an_existing_run_without_resume_is_refused_before_any_run(
     assert _run_main(argv, capsys)[0] == 0
     status, out, err = _run_main([*TRAIN, "--seeds", "0-2", "--out", str(tmp_path)], capsys)
     assert status == 2 and out == "" and len(err.strip().splitlines()) == 1
-    assert re.search(r"seed0 already holds a run; pass resume=True \(--resume\)", err)
+    assert re.search(r"seed0 already holds a run; pass --resume to continue it", err)
     assert not (tmp_path / "keep-straight" / "ddpg" / "seed2" / "progress.csv").exists()
 
 
@@ -338,7 +365,11 @@ def test_a_full_disk_is_one_line_with_exit_1(
     status, _, err = _run_main([*TRAIN, "--out", str(tmp_path), "--resume"], capsys)
     lines = err.strip().splitlines()
     assert (status, len(lines)) == (1, 1), err
-    assert re.search(r"adrctl train: no space left on device.*; free space and run again", lines[0])
+    assert re.search(
+        rf"adrctl train: no space left on device writing {re.escape(str(run))}; free space and "
+        "run again",
+        lines[0],
+    )
 
 
 def _rows(path: Path) -> int:

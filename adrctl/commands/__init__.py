@@ -177,6 +177,8 @@ def check_output_dir(option: str, path: str | os.PathLike[str]) -> Path:
     Raises:
         ConfigError: naming `option`, when the folder cannot be made or written to.
     """
+    if not str(path).strip():
+        raise ConfigError(f"{option}: expected a folder, got an empty path {str(path)!r}")
     folder = Path(path)
     if folder.exists() and not folder.is_dir():
         raise ConfigError(f"{option}: expected a folder, got the file {str(folder)!r}")

@@ -57,8 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--out",
-        type=Path,
-        default=Path("demo-output"),
+        default="demo-output",
         help="runs and plot [directory] (default: %(default)s)",
     )
     parser.add_argument("--no-train", action="store_true", help="stop after the validation")
@@ -70,7 +69,7 @@ def _training(args: argparse.Namespace) -> tuple[str, Path, float]:
     from adrctl.rl.plots import plot_runs
     from adrctl.rl.runs import find_runs, summarize
 
-    runs = args.out / "runs"
+    runs = Path(args.out) / "runs"
     methods = ["ddpg", "ddpg+adr"]
     run_many(
         "keep-straight",
@@ -98,7 +97,7 @@ def _training(args: argparse.Namespace) -> tuple[str, Path, float]:
         )
         if s.method == "ddpg+adr":
             worst_adr = s.max_violation
-    png = plot_runs(runs, args.out / "keep-straight.png", task="keep-straight")
+    png = plot_runs(runs, Path(args.out) / "keep-straight.png", task="keep-straight")
     return "\n".join(lines), png, worst_adr
 
 

@@ -36,7 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 @reports_errors("reproduce")
 def command(args: argparse.Namespace) -> int:
     """Run `adrctl reproduce`; print the claims table and the elapsed time."""
-    out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
+    default = "runs/reproduce-quick" if args.quick else "runs/reproduce"
+    out = default if args.out is None else args.out
     check_output_dir("--out", out)
     report = reproduce(
         out,

@@ -8,15 +8,13 @@ import json
 import shlex
 from pathlib import Path
 
-from adrctl.commands import report_error
+from adrctl.commands import check_output_dir, report_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `adrctl sweep`."""
     parser.add_argument("file", type=Path, help="sweep file (TOML: [base], [grid], [sample])")
-    parser.add_argument(
-        "--out", type=Path, default=None, help="sweep folder (default: sweeps/<file name>)"
-    )
+    parser.add_argument("--out", default=None, help="sweep folder (default: sweeps/<file name>)")
     parser.add_argument(
         "--address",
         default=None,
@@ -40,7 +38,9 @@ def command(args: argparse.Namespace) -> int:
         sweep = load_sweep(args.file)
         # run_sweep's own checks, first here so that the messages name the options
         check_ray_settings(sweep, args.address, args.num_cpus, ("--address", "--num-cpus"))
-        out = args.out or Path("sweeps") / args.file.stem
+        out = check_output_dir(
+            "--out", Path("sweeps") / args.file.stem if args.out is None else args.out
+        )
         result = run_sweep(
             sweep,
             out,
@@ -68,14 +68,14 @@ def command(args: argparse.Namespace) -> int:
         extra = f"; figure: {result.figure}" if result.figure else ""
         print(f"\nsweep in {result.out_dir}; table: {result.summary_path}{extra}")
     if not result.complete:
-        out = f" --out {shlex.quote(str(args.out))}" if args.out is not None else ""
+        again = f" --out {shlex.quote(str(args.out))}" if args.out is not None else ""
         failed = (
             f"{len(result.errors)} trials failed ({result.errors[0]}); " if result.errors else ""
         )
         report_error(
             "sweep",
             RuntimeError(
-                f"incomplete: {failed}continue with: adrctl sweep {args.file}{out} --resume"
+                f"incomplete: {failed}continue with: adrctl sweep {args.file}{again} --resume"
             ),
         )
         return 1

@@ -14,7 +14,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from adrctl.commands import check_output_dir, option_names, reports_errors
+from adrctl.commands import check_int, check_output_dir, option_names, reports_errors
 from adrctl.errors import ConfigError
 from adrctl.rl.experiment import RunsFailedError, RunSpec, run_specs
 from adrctl.rl.methods import METHODS, get_method
@@ -190,6 +190,7 @@ def command(args: argparse.Namespace) -> int:
     SIGTERM, with every run stopped at a checkpoint for ``--resume``.
     """
     specs = specs_from_args(args)
+    check_int("--workers", args.workers, 1)  # before --out is made
     check_output_dir("--out", args.out)
     try:
         dirs = run_specs(
@@ -199,6 +200,9 @@ def command(args: argparse.Namespace) -> int:
         if exc.finished:
             _print_summary(args, exc.finished)
         raise
+    except FileExistsError as exc:  # the API's advice in the command line's words
+        text = str(exc).replace("pass resume=True (--resume)", "pass --resume")
+        raise FileExistsError(text) from None
     _print_summary(args, dirs)
     return 0
 

@@ -187,7 +187,14 @@ def run_spec(
         learner = make_learner(spec, env, seed)
         with run_lock(directory), stop_on_signals():
             _check_existing(directory, resume)  # again, now that no one else writes
-            _train(spec, seed, directory, meta, learner, env, resume, progress, fsync, on_episode)
+            try:
+                _train(
+                    spec, seed, directory, meta, learner, env, resume, progress, fsync, on_episode
+                )
+            except OSError as exc:  # a write's error names no file: name the run folder
+                if exc.filename is not None or exc.errno is None:
+                    raise
+                raise OSError(exc.errno, exc.strerror, str(directory)) from exc
     finally:
         env.close()
         torch.set_num_threads(old_threads)
@@ -212,14 +219,70 @@ def _check_existing(directory: Path, resume: bool) -> None:
         raise _existing_run_error(directory)
 
 
+def _flat(value: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested config as {"ddpg.batch_size": 32, ...} (lists and other values are leaves)."""
+    if not isinstance(value, dict):
+        return {prefix: value}
+    out: dict[str, Any] = {}
+    for key, item in value.items():
+        out.update(_flat(item, f"{prefix}.{key}" if prefix else str(key)))
+    return out
+
+
+def setup_mismatch(path: Path, expected: dict[str, Any], found: dict[str, Any]) -> str | None:
+    """None for two run configs of the same setup, else a message naming the fields that differ.
+
+    With this run's and the checkpoint's values, at most 8 fields (`same_setup` decides).
+    """
+    want, have = _flat(same_setup(expected)), _flat(same_setup(found))
+    if want == have:
+        return None
+    keys = sorted(k for k in want.keys() | have.keys() if want.get(k, _NO) != have.get(k, _NO))
+    shown = ", ".join(
+        f"{k.removeprefix('spec.')}: {_shown(want.get(k, _NO))} here, "
+        f"{_shown(have.get(k, _NO))} in the checkpoint"
+        for k in keys[:8]
+    )
+    more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""
+    return (
+        f"{path}: the checkpoint was written by another setup ({shown}{more}); resume with "
+        "the run's own settings or choose another out_dir"
+    )
+
+
+_NO: Any = object()
+"""Marks a field that one of two configs lacks (`setup_mismatch`)."""
+
+
+def _shown(value: Any) -> str:
+    return "(absent)" if value is _NO else repr(value)
+
+
+def check_resumable(directory: Path, spec: RunSpec, seed: int, resume: bool) -> None:
+    """Refuse a run folder that cannot be (re)started.
+
+    That is an existing run without `resume`, or, with it, a checkpoint that is damaged
+    (`read_header`) or of another setup.
+
+    Raises:
+        FileExistsError: a run without `resume`.
+        CheckpointError: a damaged, truncated or foreign checkpoint, naming the file.
+        ConfigError: a checkpoint of another setup, naming the fields that differ.
+    """
+    _check_existing(directory, resume)
+    ckpt = directory / "checkpoint.pt"
+    if resume and ckpt.exists():
+        message = setup_mismatch(ckpt, run_config(spec, seed), read_header(ckpt)["meta"])
+        if message is not None:
+            raise ConfigError(message)
+
+
 def _checkpoint_for(path: Path, meta: dict[str, Any]) -> Checkpoint:
     """The verified checkpoint at `path`, refused unless it was written by the same setup."""
     ckpt = read_checkpoint(path)
-    if same_setup(ckpt.meta) != same_setup(meta):
-        raise ConfigError(
-            f"{path}: the checkpoint was written by another setup; "
-            f"expected {meta}, found {ckpt.meta}"
-        )
+    message = setup_mismatch(path, meta, ckpt.meta)
+    if message is not None:
+        raise ConfigError(message)
     return ckpt
 
 
@@ -553,16 +616,7 @@ def _check_jobs(jobs: Sequence[RunJob]) -> list[RunJob]:
             raise ConfigError(f"{directory}: two runs of the same task, method and seed")
         seen.add(directory)
         with run_lock(directory):  # creates the folder: a bad --out fails here
-            _check_existing(directory, job.resume)
-            ckpt = directory / "checkpoint.pt"
-            if job.resume and ckpt.exists():
-                meta = run_config(job.spec, job.seed)
-                found = read_header(ckpt)["meta"]
-                if same_setup(found) != same_setup(meta):
-                    raise ConfigError(
-                        f"{ckpt}: the checkpoint was written by another setup; "
-                        f"expected {meta}, found {found}"
-                    )
+            check_resumable(directory, job.spec, job.seed, job.resume)
     return checked
 
 

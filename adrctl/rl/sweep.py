@@ -58,8 +58,17 @@ from typing import Any
 
 import numpy as np
 
+from adrctl._validation import check_integer, check_number
 from adrctl.errors import ConfigError
-from adrctl.rl.runs import RunSummary, find_runs, logged_rows, read_json_object, run_dir, summarize
+from adrctl.rl._procs import check_unlocked
+from adrctl.rl.runs import (
+    RunSummary,
+    find_runs,
+    logged_rows,
+    read_json_object,
+    run_dir,
+    summarize,
+)
 from adrctl.rl.spec import RunSpec, read_toml
 
 INSTALL_HINT = 'Ray Tune is not installed; pip install "adrctl[sweep]"'
@@ -67,6 +76,9 @@ INSTALL_HINT = 'Ray Tune is not installed; pip install "adrctl[sweep]"'
 
 SAMPLERS: tuple[str, ...] = ("uniform", "loguniform", "randint", "choice")
 """Distributions of the ``[sample]`` table."""
+
+MAX_TRIALS = 100_000
+"""Most trials (configs x seeds) of one sweep: every config is listed before Tune starts."""
 
 _TOP_KEYS = (
     "name",
@@ -102,6 +114,15 @@ class SweepSpec:
     """CPUs Tune reserves per trial."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.base, RunSpec):
+            raise ConfigError(f"base: expected a RunSpec, got {type(self.base).__name__}")
+        for key in ("grid", "sample"):
+            value = getattr(self, key)
+            if not isinstance(value, Mapping):
+                raise ConfigError(
+                    f"{key}: expected a table (a mapping of fields), got {value!r} "
+                    f"({type(value).__name__})"
+                )
         for key, values in self.grid.items():
             if not isinstance(values, list) or not values:
                 raise ConfigError(
@@ -125,21 +146,35 @@ class SweepSpec:
         for key in [*self.grid, *self.sample]:  # every field must exist in a RunSpec
             example = self.grid[key][0] if key in self.grid else _example(self.sample[key])
             self.base.replace(**{key: example})
-        if isinstance(self.num_samples, bool) or int(self.num_samples) < 1:
-            raise ConfigError(f"num_samples: expected an integer >= 1, got {self.num_samples!r}")
-        if int(self.num_samples) > 1 and not self.sample:
+        check_integer("num_samples", self.num_samples, low=1, error=ConfigError)
+        if self.num_samples > 1 and not self.sample:
             raise ConfigError(
                 f"num_samples: {self.num_samples} draws need [sample] fields; without them every "
                 "draw is the same config (repeat a config through base.seeds)"
             )
-        if isinstance(self.sample_seed, bool) or not isinstance(self.sample_seed, int):
-            raise ConfigError(f"sample_seed: expected an integer, got {self.sample_seed!r}")
-        if self.max_concurrent is not None and int(self.max_concurrent) < 1:
+        check_integer("sample_seed", self.sample_seed, low=0, error=ConfigError)
+        if self.max_concurrent is not None:
+            check_integer("max_concurrent", self.max_concurrent, low=1, error=ConfigError)
+        check_number(
+            "cpus_per_trial", self.cpus_per_trial, low=0.0, low_open=True, error=ConfigError
+        )
+        if (
+            not isinstance(self.name, str)
+            or not self.name.strip()
+            or self.name in (".", "..")
+            or any(c in self.name for c in "/\\")
+        ):
             raise ConfigError(
-                f"max_concurrent: expected an integer >= 1, got {self.max_concurrent!r}"
+                f"name: expected a non-empty name without '/' (a folder under tune/), "
+                f"got {self.name!r}"
             )
-        if not float(self.cpus_per_trial) > 0:
-            raise ConfigError(f"cpus_per_trial: expected > 0, got {self.cpus_per_trial!r}")
+        count = self.num_samples * math.prod(len(v) for v in self.grid.values())
+        if count * len(self.base.seeds) > MAX_TRIALS:
+            raise ConfigError(
+                f"num_samples and grid: {count} configs x {len(self.base.seeds)} seeds = "
+                f"{count * len(self.base.seeds)} trials, expected at most {MAX_TRIALS} in one "
+                "sweep; split it into several sweeps"
+            )
 
 
 def _example(dist: Mapping[str, Any]) -> Any:
@@ -158,17 +193,26 @@ def load_sweep(path: str | os.PathLike[str]) -> SweepSpec:
             raise ConfigError(f"{p}: unknown key {key!r}; expected one of {', '.join(_TOP_KEYS)}")
     if "base" not in data:
         raise ConfigError(f"{p}: expected a [base] table (a run spec)")
+    for key in ("base", "grid", "sample"):
+        if key in data and not isinstance(data[key], Mapping):
+            raise ConfigError(
+                f"{p}: {key}: expected a table ([{key}]), got {data[key]!r} "
+                f"({type(data[key]).__name__})"
+            )
     base = RunSpec.from_dict(data["base"], where=f"{p} [base]")
-    return SweepSpec(
-        base=base,
-        grid=dict(data.get("grid", {})),
-        sample=dict(data.get("sample", {})),
-        name=str(data.get("name", p.stem)),
-        num_samples=int(data.get("num_samples", 1)),
-        sample_seed=data.get("sample_seed", 0),
-        max_concurrent=data.get("max_concurrent"),
-        cpus_per_trial=float(data.get("cpus_per_trial", 1.0)),
-    )
+    try:
+        return SweepSpec(
+            base=base,
+            grid=dict(data.get("grid", {})),
+            sample=dict(data.get("sample", {})),
+            name=data.get("name", p.stem),
+            num_samples=data.get("num_samples", 1),
+            sample_seed=data.get("sample_seed", 0),
+            max_concurrent=data.get("max_concurrent"),
+            cpus_per_trial=data.get("cpus_per_trial", 1.0),
+        )
+    except ConfigError as exc:
+        raise ConfigError(f"{p}: {exc}") from None
 
 
 def draw_samples(sweep: SweepSpec) -> list[dict[str, Any]]:
@@ -202,6 +246,8 @@ def _draw(rng: np.random.Generator, name: str, kind: str, args: list[Any]) -> An
     ):
         raise ConfigError(f"{name}: {kind} expects [low, high], two numbers, got {args!r}")
     low, high = args
+    if not (math.isfinite(low) and math.isfinite(high)):
+        raise ConfigError(f"{name}: {kind} expects finite bounds, got {args!r}")
     if kind == "randint":
         if not (isinstance(low, int) and isinstance(high, int) and low < high):
             raise ConfigError(f"{name}: randint expects integers low < high, got {args!r}")
@@ -300,10 +346,7 @@ def _trial(config: dict[str, Any]) -> None:
     seed = int(config["seed"])
     spec = base.replace(**overrides, seeds=[seed])
     out = Path(config["out_dir"]) / "runs" / config_tag(overrides)
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / f"overrides.json.{seed}.tmp"  # one writer per seed; same content for all
-    tmp.write_text(json.dumps(overrides, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, out / "overrides.json")
+    _write_overrides(out, overrides, seed)
 
     def report(episode: int, stats: Any) -> None:
         tune.report(
@@ -336,6 +379,9 @@ class ConfigSummary:
     """(25 %, median, 75 %) across seeds of the mean per-episode violation sum."""
     max_violation: float
     """Largest per-episode violation sum over all seeds."""
+    complete: bool = True
+    """Every run logged all the episodes its config.json asks for, and (with the sweep's
+    seeds given to `summarize_sweep`) every seed has a run."""
 
 
 @dataclass(frozen=True)
@@ -360,8 +406,14 @@ def _quartiles(values: Sequence[float]) -> tuple[float, float, float]:
     return (q[0], statistics.median(v), q[2])
 
 
-def summarize_sweep(out_dir: str | os.PathLike[str]) -> list[ConfigSummary]:
-    """Median and quartiles across seeds per config, from the run folders under ``runs/``."""
+def summarize_sweep(
+    out_dir: str | os.PathLike[str], seeds: Sequence[int] | None = None
+) -> list[ConfigSummary]:
+    """Median and quartiles across seeds per config, from the run folders under ``runs/``.
+
+    `seeds`: the sweep's seeds; a config that lacks a run of one of them is not `complete`
+    (None: only partial runs make a config incomplete).
+    """
     root = Path(out_dir) / "runs"
     if not root.is_dir():
         raise FileNotFoundError(f"out_dir: expected a sweep folder with runs/, got {out_dir}")
@@ -391,6 +443,8 @@ def summarize_sweep(out_dir: str | os.PathLike[str]) -> list[ConfigSummary]:
                 mean_return=_quartiles([s.mean_return for s in sums]),
                 mean_violation=_quartiles([s.mean_violation for s in sums]),
                 max_violation=max(s.max_violation for s in sums),
+                complete=not any(log.incomplete for log in logs)
+                and (seeds is None or set(seeds) <= set(by_seed)),
             )
         )
     return configs
@@ -408,8 +462,9 @@ def sweep_markdown(configs: Sequence[ConfigSummary]) -> str:
         return f"{q[1]:{spec}} [{q[0]:{spec}}, {q[2]:{spec}}]"
 
     for c in configs:
+        tag = c.tag if c.complete else f"{c.tag} (incomplete)"
         lines.append(
-            f"| {c.tag} | {len(c.seeds)} | {fmt(c.final_return, '.4g')} | "
+            f"| {tag} | {len(c.seeds)} | {fmt(c.final_return, '.4g')} | "
             f"{fmt(c.mean_return, '.4g')} | {fmt(c.mean_violation, '.3g')} | "
             f"{c.max_violation:.3g} |"
         )
@@ -454,6 +509,8 @@ def run_sweep(
     check_grid(sweep)
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
+    if resume:  # damaged checkpoints and other setups fail here, before Ray starts
+        _check_run_folders(sweep, out)
     storage = out / "tune"
     experiment = storage / sweep.name
     started_here = False
@@ -503,14 +560,21 @@ def run_sweep(
             )
         grid = tuner.fit()
         errors = [_error_line(grid[i]) for i in range(len(grid)) if grid[i].error is not None]
+        tune_finished = not errors and grid.num_terminated == len(grid)
     finally:
         if started_here:
             ray.shutdown()
-    if resume and not errors:
+    if resume and tune_finished:  # not after an interrupt: those trials resume with Tune
         _finish_damaged_runs(sweep, out)
-    complete = not errors and _finished_runs(out) == _trial_count(sweep)
-    configs = summarize_sweep(out) if (out / "runs").is_dir() else []
+    finished, total = _finished_runs(out), _trial_count(sweep)
+    complete = not errors and finished == total
+    configs = summarize_sweep(out, seeds=sweep.base.seeds) if (out / "runs").is_dir() else []
     markdown = sweep_markdown(configs)
+    if not complete:
+        markdown = (
+            f"**Incomplete sweep: {finished} of {total} runs finished**; the rows marked "
+            "(incomplete) hold partial or missing runs. Continue it with `--resume`.\n\n" + markdown
+        )
     summary_path = out / "summary.md"
     summary_path.write_text(markdown)
     (out / "summary.json").write_text(
@@ -560,11 +624,50 @@ def check_ray_settings(
         )
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
 def _error_line(result: Any) -> str:
-    """One line naming a failed trial's config and seed, and its error."""
+    """One line naming a failed trial's config and seed, and its error.
+
+    The error is the trial's own exception (`cause` of Ray's `RayTaskError`, whose own text is
+    Ray's wrapper: the remote function, a PID and colour codes), by type and first line.
+    """
     config = result.config or {}
-    text = (str(result.error).strip().splitlines() or ["error"])[0][:300]
+    error = result.error
+    cause = getattr(error, "cause", None)
+    if isinstance(cause, BaseException):
+        error = cause
+    lines = _ANSI.sub("", str(error)).strip().splitlines()
+    text = f"{type(error).__name__}: {lines[0][:300]}" if lines else type(error).__name__
     return f"{config.get('overrides')} seed {config.get('seed')}: {text}"
+
+
+def _check_run_folders(sweep: SweepSpec, out: Path) -> None:
+    """On resume, before Ray starts: every existing run folder of the sweep can resume.
+
+    Raises:
+        RunLockedError: a live process writes one of them.
+        CheckpointError: a damaged, truncated or foreign checkpoint, naming the file.
+        ConfigError: a checkpoint of another setup, naming the fields that differ.
+    """
+    from adrctl.rl.experiment import check_resumable
+
+    for overrides in configs(sweep):
+        for seed in sweep.base.seeds:
+            spec = sweep.base.replace(**overrides, seeds=[seed])
+            d = run_dir(out / "runs" / config_tag(overrides), spec.env, spec.method, seed)
+            if d.is_dir():
+                check_unlocked(d)
+                check_resumable(d, spec, seed, resume=True)
+
+
+def _write_overrides(tag_dir: Path, overrides: Mapping[str, Any], seed: int) -> None:
+    """The config's ``overrides.json`` (atomic; one writer per seed, the same content)."""
+    tag_dir.mkdir(parents=True, exist_ok=True)
+    tmp = tag_dir / f"overrides.json.{seed}.tmp"
+    tmp.write_text(json.dumps(dict(overrides), indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, tag_dir / "overrides.json")
 
 
 def _trial_count(sweep: SweepSpec) -> int:
@@ -574,24 +677,22 @@ def _trial_count(sweep: SweepSpec) -> int:
 
 
 def _finish_damaged_runs(sweep: SweepSpec, out: Path) -> None:
-    """On resume: runs that Tune counts as finished but whose progress.csv lost rows.
+    """On resume, once Tune has finished every trial: runs that lost rows or their folder.
 
-    Tune never reruns a finished trial, so such a run (a log cut short or deleted after the
-    sweep) is resumed here in this process, as `adrctl train --resume` does: from its
-    checkpoint, which restores the logged rows (`ProgressRepairedWarning`), or from the start
-    when it has none.
+    Tune never reruns a finished trial, so such a run (a log cut short, a run folder or a
+    config's folder deleted after the sweep) is resumed here in this process, as `adrctl
+    train --resume` does: from its checkpoint, which restores the logged rows
+    (`ProgressRepairedWarning`), or from the start when it has none.
     """
     from adrctl.rl.experiment import run_spec
 
-    runs = out / "runs"
-    if not runs.is_dir():
-        return
-    for tag_dir in sorted(p for p in runs.iterdir() if (p / "overrides.json").exists()):
-        overrides = read_json_object(tag_dir / "overrides.json", "the trial's overrides")
+    for overrides in configs(sweep):
+        tag_dir = out / "runs" / config_tag(overrides)
         for seed in sweep.base.seeds:
             spec = sweep.base.replace(**overrides, seeds=[seed])
             d = run_dir(tag_dir, spec.env, spec.method, seed)
-            if d.is_dir() and logged_rows(d / "progress.csv") < spec.episodes:
+            if logged_rows(d / "progress.csv") < spec.episodes:
+                _write_overrides(tag_dir, overrides, seed)
                 run_spec(spec, seed, tag_dir, resume=True, progress=False)
 
 

@@ -11,6 +11,7 @@ import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ import torch
 import adrctl.rl  # noqa: F401  (registers the environments)
 from adrctl.commands import reproduce as reproduce_cmd
 from adrctl.commands import train as train_cmd
+from adrctl.errors import ConfigError
 from adrctl.rl.checkpoint import read_checkpoint
 from adrctl.rl.ddpg import DDPGConfig
 from adrctl.rl.experiment import RunSpec, parse_seeds, run_experiment, run_many, run_specs
@@ -161,10 +163,17 @@ def test_existing_run_needs_resume(tmp_path: Path) -> None:
 
 def test_resume_rejects_a_checkpoint_of_another_setup(tmp_path: Path) -> None:
     run_experiment("keep-straight", "ddpg", 0, 2, tmp_path, config=FAST, progress=False)
-    with pytest.raises(ValueError, match="another setup"):
-        run_experiment(
-            "keep-straight", "ddpg", 0, 4, tmp_path, resume=True, progress=False, config=None
-        )
+    default = DDPGConfig()
+    for run in (run_experiment, run_many):
+        seed: Any = [0] if run is run_many else 0
+        with pytest.raises(ConfigError, match="another setup") as err:
+            run("keep-straight", "ddpg", seed, 4, tmp_path, resume=True, progress=False)
+        message = str(err.value)
+        # Each differing field is named with both values; the fields that agree are not.
+        for name in ("batch_size", "learning_starts", "update_every", "buffer_size"):
+            here, there = getattr(default, name), getattr(FAST, name)
+            assert f"ddpg.{name}: {here!r} here, {there!r} in the checkpoint" in message
+        assert "actor_lr" not in message and "checkpoint.pt" in message
 
 
 @pytest.mark.parametrize(

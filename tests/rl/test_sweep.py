@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
+import shutil
 import signal
 import statistics
 import subprocess
@@ -15,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from adrctl.errors import ConfigError
+from adrctl.errors import CheckpointError, ConfigError
 from adrctl.rl.experiment import RunSpec, run_spec
 from adrctl.rl.methods import NoUpdatesWarning
 from adrctl.rl.runs import CSV_COLUMNS, ProgressRepairedWarning, find_runs, summarize
@@ -133,6 +135,15 @@ def test_tiny_sweep_writes_run_folders_reports_to_tune_and_summarizes_seeds(
         again = run_sweep(sweep, tmp_path / "out", resume=True, plot=False)
     assert again.complete
     assert _sweep_rows(tmp_path / "out") == oracle
+    # A finished trial's run folder, and a whole config's folder (its overrides.json too),
+    # deleted after the sweep: the resume reruns them (they stayed missing before).
+    runs = tmp_path / "out" / "runs"
+    shutil.rmtree(sorted(runs.glob("*/*/*/seed1"))[0])
+    shutil.rmtree(runs / "ddpg.actor_lr=0.01")
+    assert not again.summary_path.read_text().startswith("**Incomplete")
+    again = run_sweep(sweep, tmp_path / "out", resume=True, plot=False)
+    assert again.complete and [len(c.seeds) for c in again.configs] == [2, 2]
+    assert _sweep_rows(tmp_path / "out") == oracle
 
 
 def _wait_until_quiet(out: Path, seconds: float = 2.0) -> None:
@@ -185,6 +196,120 @@ def test_a_killed_sweep_resumes_with_tune_restore_to_the_same_runs(
     result = run_sweep(sweep, out, resume=True, plot=False)
     assert result.complete
     assert _sweep_rows(out) == _direct(sweep, tmp_path / "direct")
+
+
+@pytest.mark.parametrize(
+    ("text", "pattern"),
+    [
+        ("num_samples = [1]", r"num_samples: expected an integer >= 1, got \[1\]"),
+        ('num_samples = "abc"', r"num_samples: expected an integer >= 1, got 'abc'"),
+        ("num_samples = 2.7", r"num_samples: expected an integer >= 1, got 2\.7"),
+        ("num_samples = 1000000000", r"1000000000 configs x 2 seeds = .* at most 100000"),
+        ("cpus_per_trial = [1]", r"cpus_per_trial: expected .*got \[1\]"),
+        ('cpus_per_trial = "x"', r"cpus_per_trial: expected .*got 'x'"),
+        ("max_concurrent = 1.5", r"max_concurrent: expected an integer >= 1, got 1\.5"),
+        ("max_concurrent = true", r"max_concurrent: expected an integer >= 1, got True"),
+        ('max_concurrent = "a"', r"max_concurrent: expected an integer >= 1, got 'a'"),
+        ("sample_seed = -1", r"sample_seed: expected an integer >= 0, got -1"),
+        ("name = 5", r"name: expected a non-empty name without '/'.*got 5"),
+        ('name = "../up"', r"name: expected a non-empty name without '/'"),
+        ("grid = [1, 2]", r"grid: expected a table \(\[grid\]\), got \[1, 2\]"),
+        ("sample = 5", r"sample: expected a table \(\[sample\]\), got 5"),
+        (
+            '[sample]\n"ddpg.tau" = { uniform = [0.01, inf] }',
+            r"sample\.ddpg\.tau: uniform expects finite bounds",
+        ),
+    ],
+)
+def test_malformed_sweep_files_name_the_key_and_the_value(
+    text: str, pattern: str, tmp_path: Path
+) -> None:
+    """Each was a raw TypeError, an unnamed conversion message or silently accepted before."""
+    base = SWEEP.format(episodes=2).replace('[grid]\n"ddpg.actor_lr" = [1e-2, 1e-3]\n', "")
+    if text.startswith("["):
+        body = base + text + "\n"
+    else:  # a top-level key goes before the first table
+        body = base.replace('name = "tiny"\n', f'name = "tiny"\n{text}\n')
+        if text.startswith("name"):
+            body = body.replace('name = "tiny"\n', "", 1)
+    if text.startswith("num_samples") and "[1]" not in text and "abc" not in text:
+        body += '[sample]\n"ddpg.tau" = { uniform = [0.01, 0.02] }\n'
+    (tmp_path / "sweep.toml").write_text(body)
+    with pytest.raises(ConfigError, match=pattern) as err:
+        load_sweep(tmp_path / "sweep.toml")
+    assert str(err.value).startswith(str(tmp_path / "sweep.toml"))
+
+
+def test_an_empty_out_is_refused_not_taken_for_the_current_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from adrctl.cli import main
+
+    (tmp_path / "sweep.toml").write_text(SWEEP.format(episodes=2))
+    monkeypatch.chdir(tmp_path)
+    assert main(["sweep", "sweep.toml", "--out", ""]) == 2
+    assert "--out: expected a folder, got an empty path ''" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sweep.toml"]  # nothing written
+
+
+def test_resume_over_a_damaged_checkpoint_fails_naming_it_before_ray_starts(
+    tmp_path: Path,
+) -> None:
+    """Before, the trial failed inside Ray and the error line was Ray's wrapper text."""
+    (tmp_path / "sweep.toml").write_text(SWEEP.format(episodes=3))
+    sweep = load_sweep(tmp_path / "sweep.toml")
+    out = tmp_path / "out"
+    overrides = {"ddpg.actor_lr": 0.01}
+    spec = sweep.base.replace(**overrides, seeds=[0])
+    d = run_spec(spec, 0, out / "runs" / config_tag(overrides), progress=False)
+    ckpt = d / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match=re.escape(str(ckpt))):
+        run_sweep(sweep, out, resume=True, plot=False)
+    assert not (out / "tune").exists()  # Tune never started
+
+
+def test_a_failed_trials_line_is_its_own_error_without_rays_wrapper() -> None:
+    from ray.exceptions import RayTaskError
+    from ray.tune import Result
+
+    from adrctl.rl.sweep import _error_line
+
+    cause = CheckpointError("/runs/seed0/checkpoint.pt: truncated or padded")
+    error = RayTaskError("ImplicitFunc.train", "Traceback (most recent call last):\n  ...", cause)
+    assert "\x1b[" in str(error)  # Ray's own text: colour codes, the remote function, a PID
+    result = Result(
+        metrics={"config": {"overrides": {}, "seed": 0}}, checkpoint=None, error=error, path="/x"
+    )
+    assert _error_line(result) == (
+        "{} seed 0: CheckpointError: /runs/seed0/checkpoint.pt: truncated or padded"
+    )
+
+
+def test_the_summary_of_an_interrupted_sweep_marks_its_partial_configs(tmp_path: Path) -> None:
+    """A run stopped mid-way and a seed that never ran make their config incomplete."""
+    from adrctl.rl.sweep import summarize_sweep, sweep_markdown
+
+    spec = RunSpec(episodes=4, seeds=[0], ddpg=RunSpec().ddpg)
+    run_spec(spec, 0, tmp_path / "runs" / "base", progress=False)
+
+    class StopError(Exception):
+        pass
+
+    def stop_after_two(episode: int, stats: object) -> None:
+        if episode == 1:
+            raise StopError
+
+    with pytest.raises(StopError):
+        run_spec(spec, 1, tmp_path / "runs" / "base", progress=False, on_episode=stop_after_two)
+    (config,) = summarize_sweep(tmp_path)
+    assert config.seeds == (0, 1) and not config.complete  # seed 1 logged 2 of 4
+    assert "| base (incomplete) | 2 |" in sweep_markdown([config])
+    run_spec(spec, 1, tmp_path / "runs" / "base", resume=True, progress=False)
+    (config,) = summarize_sweep(tmp_path)
+    assert config.complete and "| base | 2 |" in sweep_markdown([config])
+    (config,) = summarize_sweep(tmp_path, seeds=[0, 1, 2])  # seed 2 never ran
+    assert not config.complete
 
 
 def test_sweep_files_name_unknown_keys_and_fields() -> None:
