@@ -186,6 +186,12 @@ CASES: list[tuple[str, list[str], int, str]] = [
         r"^adrctl demo: --out: expected a folder, got an empty path ''",
     ),
     (
+        "train absurd episodes",
+        [*TRAIN, "--episodes", "99999999999999999999999", "--out", "{RUNS}"],
+        2,
+        r"^adrctl train: --episodes: expected at most 1_000_000_000, got 99_999_999_",
+    ),
+    (
         "train empty out",
         [*TRAIN, "--out", ""],
         2,

@@ -69,6 +69,7 @@ from adrctl.rl.runs import (
     ProgressRepairedWarning,
     logged_rows,
     progress_line,
+    read_json_object,
     restore_progress,
     run_dir,
     setup_of,
@@ -201,6 +202,27 @@ def run_spec(
     return directory
 
 
+def _repair_config(directory: Path, recorded: dict[str, Any]) -> None:
+    """Rewrite a missing, unreadable or foreign config.json from the checkpoint's record of it.
+
+    Warns (`ProgressRepairedWarning`) when it does; a readable one of the same setup is kept.
+    """
+    path = directory / "config.json"
+    try:
+        found = read_json_object(path)
+        if setup_mismatch(path, recorded, found) is None:
+            return
+        why = "of another setup than the checkpoint"
+    except ConfigError as exc:
+        why = "missing" if not path.exists() else f"unreadable ({exc.__cause__ or exc})"
+    _write_config(directory, recorded)
+    warnings.warn(
+        f"{path}: {why}; rewritten from the checkpoint's record of the run",
+        ProgressRepairedWarning,
+        stacklevel=4,
+    )
+
+
 def _warn_restart(csv_path: Path, ckpt_path: Path) -> None:
     """Warn that a resumed run with logged episodes and no checkpoint starts over."""
     logged = logged_rows(csv_path)
@@ -318,12 +340,14 @@ def _train(
             warnings.warn(repaired, ProgressRepairedWarning, stacklevel=3)
         if episodes > done:
             _write_config(directory, meta)  # the episode count has grown
-        elif episodes < done:  # config.json keeps the run's own count, which the logs hold
-            warnings.warn(
-                f"{directory}: the run already has {done} episodes, more than the {episodes} "
-                "asked for; nothing to do (its files are left as they are)",
-                stacklevel=3,
-            )
+        else:
+            _repair_config(directory, ckpt.meta)
+            if episodes < done:  # config.json keeps the run's own count, which the logs hold
+                warnings.warn(
+                    f"{directory}: the run already has {done} episodes, more than the "
+                    f"{episodes} asked for; nothing to do (its files are left as they are)",
+                    stacklevel=3,
+                )
     else:
         if resume:
             _warn_restart(csv_path, ckpt_path)

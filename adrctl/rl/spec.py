@@ -119,9 +119,15 @@ def _seeds(value: Any) -> tuple[int, ...]:
     return tuple(seeds)
 
 
+MAX_EPISODES = 10**9
+"""Most episodes of one run (and checkpoint interval): far beyond any run, below overflow."""
+
+
 def _positive_int(name: str, value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ConfigError(f"{name}: expected an integer >= 1, got {value!r}")
+    if value > MAX_EPISODES:
+        raise ConfigError(f"{name}: expected at most {MAX_EPISODES:_}, got {value:_}")
     return int(value)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -25,7 +26,7 @@ from adrctl.rl.checkpoint import read_checkpoint
 from adrctl.rl.ddpg import DDPGConfig
 from adrctl.rl.experiment import RunSpec, parse_seeds, run_experiment, run_many, run_specs
 from adrctl.rl.reproduce import QUICK_SETUP, ReproduceSetup, check_claims, reproduce
-from adrctl.rl.runs import CSV_COLUMNS, find_runs, run_dir, summarize
+from adrctl.rl.runs import CSV_COLUMNS, ProgressRepairedWarning, find_runs, run_dir, summarize
 
 FULL = os.environ.get("ADRCTL_EXPERIMENT", "").lower() == "full"
 
@@ -159,6 +160,28 @@ def test_existing_run_needs_resume(tmp_path: Path) -> None:
         run_experiment("keep-straight", "ddpg", 0, 2, tmp_path, config=FAST, progress=False)
     with pytest.raises(FileExistsError, match="resume"):
         run_many("keep-straight", "ddpg", [0], 2, tmp_path, config=FAST, progress=False)
+
+
+@pytest.mark.parametrize("damage", ["garbage", "deleted", "another setup"])
+def test_resume_of_a_finished_run_rewrites_a_damaged_config_from_its_checkpoint(
+    damage: str, tmp_path: Path
+) -> None:
+    """config.json was rewritten only when the episode count grew: damaged, it stayed so."""
+    directory = run_experiment("keep-straight", "ddpg", 0, 2, tmp_path, config=FAST, progress=False)
+    path = directory / "config.json"
+    original = path.read_text()
+    if damage == "garbage":
+        path.write_text("{not json")
+    elif damage == "deleted":
+        path.unlink()
+    else:
+        path.write_text(original.replace('"batch_size": 32', '"batch_size": 64'))
+    with pytest.warns(ProgressRepairedWarning, match="rewritten from the checkpoint"):
+        run_experiment(
+            "keep-straight", "ddpg", 0, 2, tmp_path, config=FAST, resume=True, progress=False
+        )
+    assert json.loads(path.read_text()) == json.loads(original)
+    assert summarize(find_runs(tmp_path)[0]).episodes == 2
 
 
 def test_resume_rejects_a_checkpoint_of_another_setup(tmp_path: Path) -> None:
