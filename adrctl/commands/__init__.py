@@ -118,6 +118,8 @@ def _message(exc: BaseException) -> str:
         }.get(disk.errno or 0, "free space and run again")
         return f"{os.strerror(disk.errno or 0).lower()}{where}; {advice}"
     text = " ".join(str(exc).split())
+    # the library's advice in the command line's words
+    text = text.replace("pass resume=True (--resume)", "pass --resume")
     return text or type(exc).__name__
 
 

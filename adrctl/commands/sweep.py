@@ -52,12 +52,6 @@ def command(args: argparse.Namespace) -> int:
     except ImportError as exc:  # Ray is an optional extra
         report_error("sweep", exc)
         return 2
-    except FileExistsError as exc:  # the API's advice in the command line's words
-        report_error(
-            "sweep",
-            FileExistsError(str(exc).replace("pass resume=True (--resume)", "pass --resume")),
-        )
-        return 2
     except (ValueError, OSError) as exc:
         report_error("sweep", exc)
         return 2

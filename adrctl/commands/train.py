@@ -200,9 +200,6 @@ def command(args: argparse.Namespace) -> int:
         if exc.finished:
             _print_summary(args, exc.finished)
         raise
-    except FileExistsError as exc:  # the API's advice in the command line's words
-        text = str(exc).replace("pass resume=True (--resume)", "pass --resume")
-        raise FileExistsError(text) from None
     _print_summary(args, dirs)
     return 0
 

@@ -51,7 +51,7 @@ import os
 import re
 import statistics
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -168,12 +168,13 @@ class SweepSpec:
                 f"name: expected a non-empty name without '/' (a folder under tune/), "
                 f"got {self.name!r}"
             )
-        count = self.num_samples * math.prod(len(v) for v in self.grid.values())
-        if count * len(self.base.seeds) > MAX_TRIALS:
+        trials = _trial_count(self)
+        if trials > MAX_TRIALS:
+            seeds = len(self.base.seeds)
             raise ConfigError(
-                f"num_samples and grid: {count} configs x {len(self.base.seeds)} seeds = "
-                f"{count * len(self.base.seeds)} trials, expected at most {MAX_TRIALS} in one "
-                "sweep; split it into several sweeps"
+                f"num_samples and grid: {trials // seeds} configs x {seeds} seeds = {trials} "
+                f"trials, expected at most {MAX_TRIALS} in one sweep; split it into several "
+                "sweeps"
             )
 
 
@@ -653,13 +654,21 @@ def _check_run_folders(sweep: SweepSpec, out: Path) -> None:
     """
     from adrctl.rl.experiment import check_resumable
 
+    for _, _, seed, spec, d in _sweep_runs(sweep, out):
+        if d.is_dir():
+            check_unlocked(d)
+            check_resumable(d, spec, seed, resume=True)
+
+
+def _sweep_runs(
+    sweep: SweepSpec, out: Path
+) -> Iterator[tuple[dict[str, Any], Path, int, RunSpec, Path]]:
+    """Every (config, seed) of the sweep: overrides, config folder, seed, spec, run folder."""
     for overrides in configs(sweep):
+        tag_dir = out / "runs" / config_tag(overrides)
         for seed in sweep.base.seeds:
             spec = sweep.base.replace(**overrides, seeds=[seed])
-            d = run_dir(out / "runs" / config_tag(overrides), spec.env, spec.method, seed)
-            if d.is_dir():
-                check_unlocked(d)
-                check_resumable(d, spec, seed, resume=True)
+            yield overrides, tag_dir, seed, spec, run_dir(tag_dir, spec.env, spec.method, seed)
 
 
 def _write_overrides(tag_dir: Path, overrides: Mapping[str, Any], seed: int) -> None:
@@ -671,6 +680,7 @@ def _write_overrides(tag_dir: Path, overrides: Mapping[str, Any], seed: int) -> 
 
 
 def _trial_count(sweep: SweepSpec) -> int:
+    """Trials of the sweep: configs (grid points x draws) x seeds."""
     return (
         sweep.num_samples * len(sweep.base.seeds) * math.prod(len(v) for v in sweep.grid.values())
     )
@@ -686,14 +696,10 @@ def _finish_damaged_runs(sweep: SweepSpec, out: Path) -> None:
     """
     from adrctl.rl.experiment import run_spec
 
-    for overrides in configs(sweep):
-        tag_dir = out / "runs" / config_tag(overrides)
-        for seed in sweep.base.seeds:
-            spec = sweep.base.replace(**overrides, seeds=[seed])
-            d = run_dir(tag_dir, spec.env, spec.method, seed)
-            if logged_rows(d / "progress.csv") < spec.episodes:
-                _write_overrides(tag_dir, overrides, seed)
-                run_spec(spec, seed, tag_dir, resume=True, progress=False)
+    for overrides, tag_dir, seed, spec, d in _sweep_runs(sweep, out):
+        if logged_rows(d / "progress.csv") < spec.episodes:
+            _write_overrides(tag_dir, overrides, seed)
+            run_spec(spec, seed, tag_dir, resume=True, progress=False)
 
 
 def _finished_runs(out: Path) -> int:

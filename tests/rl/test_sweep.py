@@ -252,6 +252,18 @@ def test_an_empty_out_is_refused_not_taken_for_the_current_folder(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sweep.toml"]  # nothing written
 
 
+def test_a_sweep_folder_in_use_needs_resume_in_the_command_lines_words(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], ray_address: str
+) -> None:
+    from adrctl.cli import main
+
+    (tmp_path / "sweep.toml").write_text(SWEEP.format(episodes=2))
+    (tmp_path / "out" / "tune" / "tiny").mkdir(parents=True)  # what an earlier sweep leaves
+    assert main(["sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "already holds a sweep; pass --resume to" in err
+
+
 def test_resume_over_a_damaged_checkpoint_fails_naming_it_before_ray_starts(
     tmp_path: Path,
 ) -> None:
