@@ -26,6 +26,7 @@ each run after its episode at a fresh checkpoint (`RunInterrupted`), a second on
 from __future__ import annotations
 
 import concurrent.futures as cf
+import errno
 import json
 import multiprocessing as mp
 import os
@@ -192,14 +193,18 @@ def run_spec(
                 _train(
                     spec, seed, directory, meta, learner, env, resume, progress, fsync, on_episode
                 )
-            except OSError as exc:  # a write's error names no file: name the run folder
-                if exc.filename is not None or exc.errno is None:
+            except OSError as exc:  # a full disk's write error names no file: name the run
+                if exc.filename is not None or exc.errno not in _DISK_ERRNOS:
                     raise
                 raise OSError(exc.errno, exc.strerror, str(directory)) from exc
     finally:
         env.close()
         torch.set_num_threads(old_threads)
     return directory
+
+
+_DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO})
+"""Write errors of the device (not of the run): `run_spec` names the run folder in them."""
 
 
 def _repair_config(directory: Path, recorded: dict[str, Any]) -> None:
