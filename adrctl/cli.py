@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -50,6 +51,18 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _modules_from_cwd() -> None:
+    """Let `module:EnvId` and `--import` find a module of the current folder.
+
+    As `python -m` does; a console script has its own folder on `sys.path`, not the current
+    one. The folder is appended, so it never shadows an installed package; spawned workers get the
+    same `sys.path`, and so do Ray's workers (Ray passes them the driver's).
+    """
+    here = os.getcwd()
+    if "" not in sys.path and here not in sys.path:
+        sys.path.append(here)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the `adrctl` command line; returns the exit status.
 
@@ -60,6 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from adrctl._warnings import one_line_warnings
     from adrctl.commands import exit_status, report_error, sigterm_interrupts
 
+    _modules_from_cwd()
     args_in = list(sys.argv[1:] if argv is None else argv)
     selected = next((a for a in args_in if not a.startswith("-")), None)
     name = selected if selected in COMMANDS else None

@@ -229,8 +229,9 @@ class LinearConstraints:
         first = dynamics if isinstance(dynamics, LinearDynamics) else (steps[0] if steps else None)
         if first is not None and (first.nx, first.nu) != (self.nx, self.nu):
             raise DimensionError(
-                f"dynamics: expected nx={self.nx}, nu={self.nu} as the constraints, "
-                f"got nx={first.nx}, nu={first.nu}"
+                f"dynamics and constraints: the constraints' matrices are for nx={self.nx}, "
+                f"nu={self.nu} (Gs has {self.nx} columns, Ga {self.nu}), the dynamics for "
+                f"nx={first.nx}, nu={first.nu}; one of the two has the wrong size"
             )
         return steps
 

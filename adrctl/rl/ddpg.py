@@ -90,6 +90,34 @@ _SAME_MAP_TOL = 1e-12
 _RNG_SALT = 0xDD96
 
 
+def in_actor_plan(env: gym.Env[Any, Any]) -> Any:
+    """The `ADRPlan` of the `ADRSafetyWrapper` in `env` (reset), which in-actor safety applies.
+
+    Raises:
+        ConfigError: no safety wrapper in `env`, its nonlinear layer (no plan), or no reset yet.
+    """
+    try:
+        plan = env.get_wrapper_attr("plan")
+    except AttributeError as exc:
+        raise ConfigError(
+            'env: safety="in-actor" needs ADRSafetyWrapper on the environment (its plan), '
+            f"found none in {env}"
+        ) from exc
+    if plan is None:
+        try:  # ADRSafetyWrapper's nonlinear layer, None for linear models
+            nonlinear = env.get_wrapper_attr("nonlinear") is not None
+        except AttributeError:
+            nonlinear = False
+        if nonlinear:
+            raise ConfigError(
+                'env: safety="in-actor" needs a linear model (one ADR plan per episode, '
+                "whose affine map ADRLayer applies); this env's safety wrapper runs the "
+                'nonlinear layer: use DDPGConfig(safety="wrapper") (method ddpg+adr)'
+            )
+        raise ConfigError("env: the safety wrapper has no plan yet; reset the env first")
+    return getattr(plan, "plan", plan)  # a SafetyLayer holds its ADRPlan as `.plan`
+
+
 @dataclass(frozen=True)
 class DDPGConfig:
     """Hyperparameters of `DDPG`; defaults are the paper's (Appendix C) and MADDPG's."""
@@ -724,26 +752,7 @@ class DDPG:
         Raises:
             ConfigError: no safety wrapper with a plan in `env`.
         """
-        try:
-            plan = env.get_wrapper_attr("plan")
-        except AttributeError as exc:
-            raise ConfigError(
-                'env: safety="in-actor" needs ADRSafetyWrapper on the environment (its plan), '
-                f"found none in {env}"
-            ) from exc
-        if plan is None:
-            try:  # ADRSafetyWrapper's nonlinear layer, None for linear models
-                nonlinear = env.get_wrapper_attr("nonlinear") is not None
-            except AttributeError:
-                nonlinear = False
-            if nonlinear:
-                raise ConfigError(
-                    'env: safety="in-actor" needs a linear model (one ADR plan per episode, '
-                    "whose affine map ADRLayer applies); this env's safety wrapper runs the "
-                    'nonlinear layer: use DDPGConfig(safety="wrapper") (method ddpg+adr)'
-                )
-            raise ConfigError("env: the safety wrapper has no plan yet; reset the env first")
-        plan = getattr(plan, "plan", plan)  # a SafetyLayer holds its ADRPlan as `.plan`
+        plan = in_actor_plan(env)
         self.attach_plan(plan)
         zeros = np.zeros(self.act_dim)
         base = env.unwrapped

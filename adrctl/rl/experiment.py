@@ -43,7 +43,7 @@ import torch
 from tqdm import tqdm
 
 from adrctl import _warnings
-from adrctl.errors import CheckpointError, ConfigError
+from adrctl.errors import AdrctlError, CheckpointError, ConfigError
 from adrctl.rl._procs import (
     RunInterrupted,
     RunLockedError,
@@ -62,6 +62,7 @@ from adrctl.rl.methods import (
     cleanup_side_files,
     get_method,
     make_learner,
+    preflight_learner,
     warn_if_no_updates,
 )
 from adrctl.rl.methods import make_env as make_spec_env
@@ -81,6 +82,7 @@ from adrctl.rl.spec import (
     VARIANTS,
     RunSpec,
     env_id,
+    error_place,
     import_modules,
     parse_seeds,
 )
@@ -634,7 +636,7 @@ def _check_jobs(jobs: Sequence[RunJob]) -> list[RunJob]:
             built[key] = _gym_spec(job.spec)
             env = make_spec_env(job.spec, built[key])
             try:
-                make_learner(job.spec, env, job.seed)
+                preflight_learner(job.spec, env, job.seed)
             finally:
                 env.close()
         checked.append(RunJob(job.spec, job.seed, job.out_dir, job.resume, built[key]))
@@ -775,7 +777,11 @@ def _raise_failed(
 ) -> None:
     """Raise one `RunsFailedError` naming every failed run and its error (none: return)."""
     if errors:
-        names = "; ".join(f"{name}: {type(exc).__name__}: {exc}" for name, exc in errors)
+        names = "; ".join(
+            f"{name}: {type(exc).__name__}: {exc}"
+            + ("" if isinstance(exc, AdrctlError) else error_place(exc))  # a bug: say where
+            for name, exc in errors
+        )
         raise RunsFailedError(
             f"run_many: {len(errors)} of {total} runs failed: {names}", finished
         ) from errors[0][1]

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from adrctl.errors import ConfigError
-from adrctl.rl.ddpg import DDPG, EpisodeStats, run_episode
+from adrctl.rl.ddpg import DDPG, EpisodeStats, in_actor_plan, run_episode
 from adrctl.rl.spec import TASKS, RunSpec, env_id, import_modules
 
 Algorithm = Literal["ddpg", "sb3-td3", "sb3-sac"]
@@ -435,6 +435,23 @@ def make_learner(spec: RunSpec, env: gym.Env, seed: int) -> Learner:
     return SB3Learner(spec, env, seed, method.algorithm)
 
 
+def preflight_learner(spec: RunSpec, env: gym.Env, seed: int) -> Learner:
+    """The spec's learner on `env`, after one reset of it: checks before any run starts.
+
+    The reset makes the safety wrapper plan (constraint shapes, the state and `t` are read),
+    and in-actor safety checks that the wrapper has a plan (a linear model). `env` is for the
+    check only: close it afterwards.
+
+    Raises:
+        ModelError, DimensionError, ConfigError: what the first episode would raise there.
+    """
+    env.reset(seed=seed)
+    learner = make_learner(spec, env, seed)
+    if isinstance(learner, DDPGLearner) and learner.agent.config.safety == "in-actor":
+        in_actor_plan(env)
+    return learner
+
+
 def warn_if_no_updates(spec: RunSpec, learner: Learner, env: gym.Env) -> None:
     """Warn (`NoUpdatesWarning`) when the run's warm-up outlasts the run."""
     steps = episode_steps(env)
@@ -476,6 +493,7 @@ __all__ = [
     "get_method",
     "make_env",
     "make_learner",
+    "preflight_learner",
     "register_method",
     "safety_options",
     "set_env_rng_state",

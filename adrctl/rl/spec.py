@@ -29,6 +29,7 @@ import dataclasses
 import importlib
 import json
 import os
+import re
 import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -302,12 +303,44 @@ def load_spec(path: str | os.PathLike[str], **overrides: Any) -> RunSpec:
 
 
 def import_modules(modules: Iterable[str]) -> None:
-    """Import each module (they register envs or methods); a missing one is a `ConfigError`."""
+    """Import each module (they register envs or methods).
+
+    Raises:
+        ConfigError: a path instead of a module name, a missing module, or an error raised
+            while importing it (its type, message and place: file and line).
+    """
     for name in modules:
+        if not isinstance(name, str) or not name or "/" in name or name.endswith(".py"):
+            raise ConfigError(
+                f"imports: expected a module name such as 'own_task' (its folder current or on "
+                f"PYTHONPATH), got {name!r}"
+            )
         try:
             importlib.import_module(name)
         except ImportError as exc:
             raise ConfigError(f"imports: cannot import {name!r}: {exc}") from exc
+        except Exception as exc:  # a bug in the module: say where
+            raise ConfigError(
+                f"imports: importing {name!r} raised {type(exc).__name__}: {exc}{error_place(exc)}"
+            ) from exc
+
+
+def error_place(exc: BaseException) -> str:
+    """Where `exc` was raised, " (at file:line)"; "" for a SyntaxError (its message says).
+
+    That is its innermost frame, or the last frame of the traceback that a process pool's
+    worker sent with it.
+    """
+    if isinstance(exc, SyntaxError) and exc.filename:
+        return ""
+    remote = getattr(exc.__cause__, "tb", None)  # concurrent.futures' _RemoteTraceback
+    if isinstance(remote, str):
+        frames = re.findall(r'File "([^"]+)", line (\d+)', remote)
+        return f" (at {frames[-1][0]}:{frames[-1][1]})" if frames else ""
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return "" if tb is None else f" (at {tb.tb_frame.f_code.co_filename}:{tb.tb_lineno})"
 
 
 def env_id(env: str, imports: Iterable[str] = ()) -> str:
@@ -324,7 +357,8 @@ def env_id(env: str, imports: Iterable[str] = ()) -> str:
     raise ConfigError(
         f"env: expected one of {', '.join(TASKS)}, a registered gymnasium id or "
         f"'module:EnvId', got {env!r}; if a module registers it, pass --import MODULE "
-        "(imports = [...] in a config file) or write it as 'module:EnvId'"
+        "(imports = [...] in a run file, in [base] of a sweep file) or write it as "
+        "'module:EnvId'"
     )
 
 
@@ -334,6 +368,7 @@ __all__ = [
     "VARIANTS",
     "RunSpec",
     "env_id",
+    "error_place",
     "import_modules",
     "load_spec",
     "parse_seeds",

@@ -281,13 +281,13 @@ def check_grid(sweep: SweepSpec) -> None:
     Bad names, options and wrappers fail here, and a config whose warm-up outlasts its run
     warns here (`NoUpdatesWarning`), in the driver, where the user sees it.
     """
-    from adrctl.rl.methods import make_env, make_learner, warn_if_no_updates
+    from adrctl.rl.methods import make_env, preflight_learner, warn_if_no_updates
 
     for overrides in configs(sweep):
         spec = sweep.base.replace(**overrides)
         env = make_env(spec)
         try:
-            warn_if_no_updates(spec, make_learner(spec, env, spec.seeds[0]), env)
+            warn_if_no_updates(spec, preflight_learner(spec, env, spec.seeds[0]), env)
         finally:
             env.close()
 
@@ -420,7 +420,8 @@ def summarize_sweep(
         raise FileNotFoundError(f"out_dir: expected a sweep folder with runs/, got {out_dir}")
     configs = []
     for tag_dir in sorted(p for p in root.iterdir() if p.is_dir()):
-        logs = find_runs(tag_dir)
+        found = find_runs(tag_dir)
+        logs = [log for log in found if len(log.episode)]  # a run that failed at once: none
         if not logs:
             continue
         by_seed: dict[int, RunSummary] = {}
@@ -444,7 +445,8 @@ def summarize_sweep(
                 mean_return=_quartiles([s.mean_return for s in sums]),
                 mean_violation=_quartiles([s.mean_violation for s in sums]),
                 max_violation=max(s.max_violation for s in sums),
-                complete=not any(log.incomplete for log in logs)
+                complete=len(logs) == len(found)
+                and not any(log.incomplete for log in logs)
                 and (seeds is None or set(seeds) <= set(by_seed)),
             )
         )

@@ -364,11 +364,32 @@ class VectorSafety:
             versions = self._read_versions(None)
             states, times = read("state", None), read("t", None)
         self._store_state(states, times)
-        self.read_seconds += perf_counter() - start
+        stale: list[int] = []
         if versions is not None and versions != self._versions:
             stale = [i for i, (v, w) in enumerate(zip(versions, self._versions, strict=True))
                      if v != w]  # fmt: skip
-            self._build(stale)
+        if isinstance(read, LocalReader) and self._vrows is not None:
+            stale += self._replaced(read, versions)
+        self.read_seconds += perf_counter() - start
+        if stale:
+            self._build(sorted(set(stale)))
+
+    def _replaced(self, read: LocalReader, versions: list[Any] | None) -> list[int]:
+        """In-process envs without `constraints_version` whose model objects were replaced.
+
+        That is their `constraints` or `dynamics` object since their layer was planned, as
+        `ADRSafetyWrapper` checks.
+        """
+        out = []
+        for i, base in enumerate(read.bases):
+            planned = self._planned[i]
+            if (
+                (versions is None or versions[i] is None)
+                and planned is not None
+                and (base.constraints is not planned[0] or base.dynamics is not planned[1])
+            ):
+                out.append(i)
+        return out
 
     def _store_state(self, states: list[Any], times: list[Any]) -> None:
         """`X` (N, nx) float64 and the times (`T`) from the envs' `state` and `t`."""

@@ -181,7 +181,8 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
       actions), kept unchanged; otherwise the layer's `Correction.violation`;
     - `"violation_to_go"`: `Correction.violation_to_go`, the smallest total violation of the
       remaining constraints reachable from the state (within the bounds in lookahead mode);
-      at reset the same from the initial state;
+      at reset the same from the initial state (NaN with the nonlinear layer, which knows it
+      only after a correction);
     - `"safety_status"`: `Correction.status` ("pass", "exact", "inside", "projected",
       "lookahead", "infeasible", "failed"), "reset" in the reset info;
     - deprecated, kept for 0.1 code: `"adr_residual"` (`Correction.violation`, the plan's
@@ -267,10 +268,15 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         model_data = _nonlinear_model(base)
         missing = [name for name in _REQUIRED if not hasattr(base, name)]
         if missing and model_data is None:
+            if hasattr(base, "model") or hasattr(base, "schedule"):  # meant as a nonlinear env
+                needed = ("model", "schedule", "state", "t")
+                missing = [name for name in needed if not hasattr(base, name)]
+            else:
+                needed = _REQUIRED
             raise ModelError(
-                f"env: expected env.unwrapped to provide {', '.join(_REQUIRED)} "
-                f"(the model-based safety layer reads them); {type(base).__name__} lacks "
-                f"{', '.join(missing)}"
+                f"env: expected env.unwrapped to provide {', '.join(needed)} (the model-based "
+                "safety layer reads them; a nonlinear env gives model and schedule instead of "
+                f"dynamics and constraints); {type(base).__name__} lacks {', '.join(missing)}"
             )
         space = env.action_space
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
@@ -418,7 +424,13 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         if layer is None:
             raise ResetNeededError("ADRSafetyWrapper: call reset() before step()")
         base = self._base
-        if getattr(base, "constraints_version", None) != self._version:
+        version = getattr(base, "constraints_version", None)
+        planned = self._planned
+        if version != self._version or (
+            version is None  # no version: a new constraints or dynamics object re-plans
+            and planned is not None
+            and (base.constraints is not planned[0] or base.dynamics is not planned[1])  # type: ignore[attr-defined]
+        ):
             self._build_layer()
             layer = self.layer
             if layer is None:  # pragma: no cover - set by _build_layer

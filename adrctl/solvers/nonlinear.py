@@ -39,7 +39,8 @@ Each step, real-time-iteration style:
 
 Statuses: "pass" (no constraint the remaining actions affect, action unchanged), "exact"
 (residual <= tol), "infeasible" (the steps converged to a least-squares point whose residual
-exceeds tol: nothing reachable does better on the linearisation), "not converged" (stopped by
+exceeds tol: nothing reachable does better on the linearisation; a local verdict, other moves
+may still meet the constraints), "not converged" (stopped by
 `iterations` with a residual above tol), "failed" (a QP failed on every backend; the last
 prediction is kept, never clipped).
 

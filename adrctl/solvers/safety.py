@@ -209,12 +209,19 @@ class SafetyLayer:
         Returns a `NonlinearSafetyLayer` (`adrctl.solvers.nonlinear`): the same
         `correct(t, x, a) -> Correction` contract, with `nonlinear_residual`, `iterations` and
         status "not converged" (`Correction.nonlinear`). `options` are its keyword arguments
-        (`spread`, `iterations`, `tol`, `solver`, ...); `lookahead` is accepted and ignored
-        (the nonlinear layer always plans the remaining moves).
+        (`spread`, `iterations`, `tol`, `solver`, ...); `lookahead=True` is accepted (the
+        nonlinear layer always plans the remaining moves).
+
+        Raises:
+            ConfigError: `lookahead=False`: the nonlinear layer has no one-step mode.
         """
         from adrctl.solvers.nonlinear import NonlinearSafetyLayer
 
-        options.pop("lookahead", None)
+        if "lookahead" in options and check_flag("lookahead", options.pop("lookahead")) is False:
+            raise ConfigError(
+                "lookahead: expected True for a nonlinear model (the nonlinear layer always "
+                "plans the remaining moves; it has no one-step mode), got False"
+            )
         return NonlinearSafetyLayer(model, schedule, action_set, **options)
 
     # -- helpers ------------------------------------------------------------------------------

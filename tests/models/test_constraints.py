@@ -420,7 +420,11 @@ def test_check_dynamics_expands_and_checks_sizes() -> None:
     assert lc.check_dynamics(dyn) == [dyn, dyn]
     other = LinearDynamics(Fs=2 * np.eye(2), Fa=np.ones((2, 1)))
     assert lc.check_dynamics([dyn, other]) == [dyn, other]
-    with pytest.raises(DimensionError, match=r"^dynamics: expected nx=2, nu=1 as the constraints"):
+    with pytest.raises(
+        DimensionError,
+        match=r"^dynamics and constraints: the constraints' matrices are for nx=2, nu=1 \(Gs has "
+        r"2 columns, Ga 1\), the dynamics for nx=3, nu=1",
+    ):
         lc.check_dynamics(LinearDynamics(Fs=np.eye(3), Fa=np.ones((3, 1))))
     with pytest.raises(DimensionError, match=r"^dynamics: expected one LinearDynamics or a list"):
         lc.check_dynamics([dyn])

@@ -6,6 +6,7 @@ import argparse
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -434,7 +435,15 @@ def test_a_failing_run_is_reported_after_the_others_finish(
     spec = RunSpec(
         env="Failing-v0", method="ddpg", seeds=(0, 1, 2), episodes=3, imports=("failing_env_mod",)
     )
-    with pytest.raises(RuntimeError, match=r"1 of 3 runs failed: Failing-v0/ddpg/seed2"):
+    # The user's bug is named with its place in the user's module (a worker's traceback).
+    line = _FAILING_ENV.splitlines().index(
+        next(x for x in _FAILING_ENV.splitlines() if "seed 2 is broken" in x)
+    )
+    where = re.escape(f"(at {tmp_path / 'failing_env_mod.py'}:{line + 1})")
+    with pytest.raises(
+        RuntimeError,
+        match=r"1 of 3 runs failed: Failing-v0/ddpg/seed2: RuntimeError: seed 2 is broken " + where,
+    ):
         run_specs(spec, tmp_path / "runs", workers=2, progress=False)
     for seed in (0, 1):
         assert len(_results(run_dir(tmp_path / "runs", "Failing-v0", "ddpg", seed))) == 3

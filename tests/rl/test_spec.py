@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import shutil
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -159,6 +163,48 @@ def test_import_option_registers_a_plain_id_in_every_worker(tmp_path: Path, own_
     argv += ["--seeds", "0-1", "--episodes", "2", "--out", str(tmp_path), "--no-progress"]
     assert main(argv) == 0
     assert len(find_runs(tmp_path)) == 4
+
+
+def test_the_console_script_finds_a_module_of_the_current_folder(tmp_path: Path) -> None:
+    """The README's `adrctl train --env own_task:Line-v0` from own_task.py's folder: a console
+    script has its own folder on sys.path, not the current one (it said "No module named")."""
+    shutil.copy(ROOT / "examples" / "own_task.py", tmp_path)
+    script = Path(sys.executable).parent / "adrctl"
+    argv = [str(script), "train", "--env", "own_task:Line-v0", "--method", "ddpg+adr"]
+    argv += ["--seeds", "0-1", "--episodes", "2", "--workers", "2", "--no-progress"]
+    argv += ["--set", "ddpg.learning_starts=20", "--out", "runs"]
+    done = subprocess.run(
+        argv,
+        cwd=tmp_path,
+        env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    logs = find_runs(tmp_path / "runs")
+    assert len(logs) == 2 and all(log.max_violation.max() <= 1e-12 for log in logs)
+
+
+@pytest.mark.parametrize(
+    ("source", "pattern"),
+    [
+        ("def broken(:\n", r"imports: importing 'broken_mod' raised SyntaxError: .*broken_mod\.py"),
+        (
+            "\n\nraise RuntimeError('boom')\n",
+            r"imports: importing 'broken_mod' raised RuntimeError: boom \(at .*broken_mod\.py:3\)",
+        ),
+    ],
+)
+def test_an_error_inside_a_users_module_names_it_and_its_place(
+    source: str, pattern: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A SyntaxError was a traceback (exit 1), a RuntimeError did not say which module."""
+    (tmp_path / "broken_mod.py").write_text(source)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ConfigError, match=pattern):
+        run_specs(RunSpec(env="broken_mod:Env-v0"), tmp_path / "runs", progress=False)
+    with pytest.raises(ConfigError, match=r"expected a module name such as 'own_task'.*'\./x'"):
+        run_specs(RunSpec(env="./x:Env-v0"), tmp_path / "runs", progress=False)
 
 
 def test_an_unknown_env_names_the_fixes(tmp_path: Path) -> None:

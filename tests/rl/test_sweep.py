@@ -240,6 +240,29 @@ def test_malformed_sweep_files_name_the_key_and_the_value(
     assert str(err.value).startswith(str(tmp_path / "sweep.toml"))
 
 
+def test_a_sweep_of_a_module_in_the_current_folder_runs_from_the_console_script(
+    tmp_path: Path,
+) -> None:
+    """The driver found no module of the current folder (Ray's workers get its sys.path)."""
+    root = Path(__file__).resolve().parents[2]
+    shutil.copy(root / "examples" / "own_task.py", tmp_path)
+    (tmp_path / "s.toml").write_text(
+        'name = "own"\n[base]\nenv = "own_task:Line-v0"\nmethod = "ddpg+adr"\nseeds = [0]\n'
+        "episodes = 2\n[base.ddpg]\nlearning_starts = 20\n"
+    )
+    script = Path(sys.executable).parent / "adrctl"
+    done = subprocess.run(
+        [str(script), "sweep", "s.toml", "--out", "sw", "--no-plot"],
+        cwd=tmp_path,
+        env={k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "RAY_ADDRESS")},
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    (log,) = find_runs(tmp_path / "sw" / "runs" / "base")
+    assert len(log.returns) == 2 and log.max_violation.max() <= 1e-12
+
+
 def test_an_empty_out_is_refused_not_taken_for_the_current_folder(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -467,3 +490,37 @@ def test_config_folders_keep_sampled_floats_apart_and_typed_ones_short() -> None
     assert config_tag({"ddpg.actor_lr": 1e-3}) == "ddpg.actor_lr=0.001"
     close = [config_tag({"ddpg.tau": v}) for v in (0.0123451, 0.0123454)]
     assert close == ["ddpg.tau=0.0123451", "ddpg.tau=0.0123454"]  # 4 digits would merge them
+
+
+def test_a_run_that_failed_before_its_first_episode_leaves_its_config_incomplete(
+    tmp_path: Path,
+) -> None:
+    """Before, its header-only progress.csv made the summary raise "no episodes logged", which
+    hid the trial's own error and wrote no summary at all."""
+    import gymnasium as gym
+
+    from adrctl.rl.envs.keep_straight import KeepStraightEnv
+    from adrctl.rl.sweep import summarize_sweep, sweep_markdown
+
+    class FailsForSeed1(KeepStraightEnv):  # type: ignore[misc]
+        def reset(self, *, seed: int | None = None, options: object = None) -> object:
+            if seed is not None:
+                self.first_seed = seed
+            return super().reset(seed=seed, options=options)
+
+        def step(self, action: object) -> object:
+            if getattr(self, "first_seed", None) == 1:
+                raise ValueError("a bug in the user's step")
+            return super().step(action)
+
+    gym.register("FailsForSeed1-v0", entry_point=FailsForSeed1, max_episode_steps=26)
+    try:
+        spec = RunSpec(env="FailsForSeed1-v0", method="ddpg", episodes=2, seeds=[0])
+        run_spec(spec, 0, tmp_path / "runs" / "base", progress=False)
+        with pytest.raises(ValueError, match="a bug in the user's step"):
+            run_spec(spec, 1, tmp_path / "runs" / "base", progress=False)
+    finally:
+        gym.registry.pop("FailsForSeed1-v0")
+    (config,) = summarize_sweep(tmp_path, seeds=[0, 1])
+    assert config.seeds == (0,) and not config.complete
+    assert "| base (incomplete) | 1 |" in sweep_markdown([config])

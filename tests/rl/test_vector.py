@@ -959,3 +959,60 @@ def test_envs_of_other_plan_matrices_are_never_grouped_by_a_packed_key():
     want = safety.layers[1].correct(envs[1].t, envs[1].state, A[1])
     assert c.status[1] == want.status != "pass"
     np.testing.assert_allclose(c.corrected_action[1], want.action, rtol=0, atol=1e-14)
+
+
+class _SwapEnv(gym.Env[np.ndarray, np.ndarray]):
+    """A point with no constraint at first; at t = 3 its `constraints` object is replaced by
+    one that asks x + y = 0 at x_4 and x_5. It has no `constraints_version`."""
+
+    horizon = 8
+
+    def __init__(self) -> None:
+        from adrctl.models.linear import LinearDynamics
+
+        self.dynamics = LinearDynamics(Fs=np.eye(2), Fa=np.eye(2), f1=np.zeros(2))
+        self.constraints = self._rows(())
+        self.action_space = gym.spaces.Box(-10.0, 10.0, (2,))
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,))
+        self.t, self.state = 0, np.zeros(2)
+
+    def _rows(self, stages: tuple[int, ...]) -> LinearConstraints:
+        on = [t in stages for t in range(self.horizon)]
+        return LinearConstraints(
+            Gs=[np.ones((1, 2)) if c else np.zeros((0, 2)) for c in on],
+            Ga=[np.zeros((1 if c else 0, 2)) for c in on],
+            g1=[np.zeros(1 if c else 0) for c in on],
+        )
+
+    def reset(self, *, seed: int | None = None, options: Any = None) -> Any:
+        super().reset(seed=seed)
+        self.t, self.state = 0, self.np_random.uniform(-0.2, 0.2, 2)
+        self.constraints = self._rows(())
+        return self.state.astype(np.float32), {}
+
+    def step(self, action: Any) -> Any:
+        self.state = self.state + np.asarray(action, dtype=np.float64)
+        self.t += 1
+        if self.t == 3:
+            self.constraints = self._rows((4, 5))
+        return self.state.astype(np.float32), 0.0, False, self.t >= self.horizon, {}
+
+
+def test_constraints_replaced_mid_episode_without_a_version_are_planned_from_then_on() -> None:
+    """Before, the plan of the old constraints stayed in use silently (violation 0.88)."""
+    rng = np.random.default_rng(0)
+    single = ADRSafetyWrapper(_SwapEnv())
+    single.reset(seed=1)
+    on_line = []
+    for _ in range(6):
+        single.step(rng.uniform(-1, 1, 2))
+        if single.unwrapped.t in (4, 5):
+            on_line.append(abs(float(np.sum(single.unwrapped.state))))
+    assert len(on_line) == 2 and max(on_line) <= 1e-12, on_line
+    venv = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([_SwapEnv] * 3))
+    venv.reset(seed=1)
+    bases = [e.unwrapped for e in venv.unwrapped.envs]
+    for _ in range(6):
+        venv.step(rng.uniform(-1, 1, (3, 2)))
+        if bases[0].t in (4, 5):
+            assert max(abs(float(np.sum(b.state))) for b in bases) <= 1e-12

@@ -239,6 +239,16 @@ def test_an_action_wrapper_above_the_safety_layer_is_fine():
     assert _worst(steps)[0] <= TOL
 
 
+def test_a_nonlinear_env_without_t_is_told_what_a_nonlinear_env_needs():
+    class NoTime(gym.Env):
+        model, schedule, state = object(), object(), np.zeros(2)
+        action_space = gym.spaces.Box(-1.0, 1.0, (2,))
+        observation_space = gym.spaces.Box(-1.0, 1.0, (2,))
+
+    with pytest.raises(ModelError, match=r"provide model, schedule, state, t .*lacks t$"):
+        ADRSafetyWrapper(NoTime())
+
+
 def test_env_without_model_data_is_rejected():
     with pytest.raises(ModelError, match="dynamics, constraints, state, t"):
         ADRSafetyWrapper(gym.make("Pendulum-v1"))
