@@ -675,7 +675,7 @@ def test_actions_near_the_float64_maximum_are_corrected_without_overflow(task):
 def test_construction_rejects_mismatched_sizes_and_bad_options():
     lc = LinearConstraints([np.zeros((1, 2))], [np.ones((1, 1))], [np.zeros(1)])
     good = LinearDynamics(np.eye(2), np.ones((2, 1)))
-    with pytest.raises(DimensionError, match=r"dynamics: expected nx=2, nu=1"):
+    with pytest.raises(DimensionError, match=r"dynamics and constraints: .* for nx=2, nu=1"):
         ADRPlan(LinearDynamics(np.eye(3), np.ones((3, 1))), lc)
     with pytest.raises(
         DimensionError, match=r"dynamics: expected one LinearDynamics or a list of 1"
