@@ -343,6 +343,7 @@ class SB3Learner:
             train_freq=(1, "episode"),
             **options,
         )
+        self._quiet_logger()
         self._stats: dict[str, float] = {}
 
         learner = self
@@ -361,6 +362,17 @@ class SB3Learner:
                 return True
 
         self.callback = _Stats()
+
+    def _quiet_logger(self) -> None:
+        """A logger with no output and no folder, unless the options ask for TensorBoard.
+
+        SB3's default logger (verbose 0) makes an empty ``SB3-<date>`` folder in the temporary
+        directory at every `learn`, that is at every episode here.
+        """
+        if getattr(self.model, "tensorboard_log", None) is None:
+            from stable_baselines3.common.logger import Logger
+
+            self.model.set_logger(Logger(folder=None, output_formats=[]))
 
     def episode(self, seed: int | None) -> EpisodeStats:
         """One episode: `learn` for one step with an episode-long rollout, then its updates."""
@@ -405,6 +417,7 @@ class SB3Learner:
         from stable_baselines3.common.vec_env import DummyVecEnv
 
         self.model = self.cls.load(directory / payload["model_file"], env=None, device="cpu")
+        self._quiet_logger()
         self.model.load_replay_buffer(directory / payload["buffer_file"])
         # A fresh vector env: the first one holds the seed for its first reset.
         self.venv = DummyVecEnv([lambda: self.recorder])

@@ -390,6 +390,8 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         info = dict(info)
         x = np.asarray(self._base.state, dtype=_F64)  # type: ignore[attr-defined]
         t = int(self._base.t)  # type: ignore[attr-defined]
+        if layer is not None:
+            _check_state(x, layer.nx)
         togo = 0.0 if layer is None else layer.violation_to_go(t, x)
         zeros = np.zeros(self.nu)
         info["policy_action"] = zeros
@@ -448,6 +450,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             return a, layer.correct(t, x, a)
         except DimensionError:
             check_array("action", a, self._shape)  # name the action if it is the culprit
+            _check_state(x, layer.nx)  # or the env's state
             raise
         except SolverError:
             if self.on_failure == "raise" or not isinstance(layer, SafetyLayer):
@@ -514,6 +517,11 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             ConstraintMissWarning,
             stacklevel=3,
         )
+
+
+def _check_state(x: Any, nx: int) -> None:
+    """Refuse an env state of the wrong shape or non-finite, naming `env.unwrapped.state`."""
+    check_array("env.unwrapped.state", x, (nx,))
 
 
 def _nonlinear_model(base: Any) -> tuple[Any, Any] | None:

@@ -217,6 +217,24 @@ def test_an_unknown_env_names_the_fixes(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- Stable-Baselines3
 
 
+def test_sb3_runs_leave_no_logger_folder_per_episode(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SB3's default logger made an empty SB3-<date> folder in the temp dir at every learn()."""
+    import tempfile
+
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    sb3 = {"learning_starts": 52, "batch_size": 32, "policy_kwargs": {"net_arch": [16]}}
+    spec = RunSpec(method="sb3-td3+adr", episodes=4, checkpoint_every=2, sb3=sb3)
+    run_spec(spec, 0, tmp_path / "runs", progress=False)
+    more = spec.replace(episodes=6)  # resumed from the checkpoint: a loaded model
+    run_spec(more, 0, tmp_path / "runs", resume=True, progress=False)
+    assert len(find_runs(tmp_path / "runs")[0].returns) == 6
+    assert sorted(p.name for p in scratch.iterdir() if p.name.startswith("SB3-")) == []
+
+
 @pytest.mark.parametrize("method", ["sb3-sac+adr", "sb3-td3"])
 def test_sb3_methods_write_the_run_layout_and_resume_exactly(tmp_path: Path, method) -> None:
     sb3 = {"learning_starts": 52, "batch_size": 32, "policy_kwargs": {"net_arch": [32, 32]}}

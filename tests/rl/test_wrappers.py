@@ -611,11 +611,27 @@ def test_bad_actions_and_states_raise_naming_the_argument_at_every_stage(bounds,
         env.correct(np.full(5, 1, dtype=np.int64))[1].action, env.correct(np.ones(5))[1].action
     )
     env.unwrapped.state = np.array([0.0, np.nan, 0.0, 0.0])
-    with pytest.raises(DimensionError, match="x: expected finite"):
+    with pytest.raises(DimensionError, match=r"^env\.unwrapped\.state: expected finite"):
         env.step(np.full(5, 0.5))
     env.unwrapped.state = np.zeros(3)
-    with pytest.raises(DimensionError, match=r"x: expected shape \(4,\)"):
+    with pytest.raises(DimensionError, match=r"^env\.unwrapped\.state: expected shape \(4,\)"):
         env.step(np.full(5, 0.5))
+
+
+def test_a_state_of_the_wrong_shape_at_reset_names_the_envs_state():
+    from adrctl.rl.envs.keep_straight import KeepStraightEnv
+
+    class Column(KeepStraightEnv):
+        def reset(self, *, seed=None, options=None):
+            out = super().reset(seed=seed, options=options)
+            self.state = self.state.reshape(4, 1)
+            return out
+
+    env = ADRSafetyWrapper(Column())
+    with pytest.raises(
+        DimensionError, match=r"^env\.unwrapped\.state: expected shape \(4,\), got \(4, 1\)"
+    ):
+        env.reset(seed=0)
 
 
 def test_huge_finite_actions_pass_unchanged_where_nothing_is_constrained():
