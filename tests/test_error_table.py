@@ -23,11 +23,17 @@ from adrctl.models import (
     LinearDynamics,
     SymbolicModel,
     cartpole,
+    cartpole_upright,
     double_integrator,
     intermediate_station,
     keep_straight,
     particle,
+    planar_quadrotor,
+    quadrotor_altitude,
 )
+from adrctl.models.codegen import compile_functions
+from adrctl.models.horizon import HorizonFunctions
+from adrctl.models.quadrotor import hover_thrust
 from adrctl.models.timeline import constraints_tail, empty_constraints, place_constraints
 from adrctl.solvers import (
     ADRPlan,
@@ -63,6 +69,21 @@ def _log_model() -> SymbolicModel:
     return SymbolicModel.discrete(x, u, cs.log(x))
 
 
+def _repeated_x_model() -> SymbolicModel:
+    x = cs.SX.sym("x", 2)
+    return SymbolicModel.discrete(cs.vertcat(x, x[0]), cs.SX.sym("u"), cs.SX.zeros(3))
+
+
+def _nan_affine_model() -> SymbolicModel:
+    x, u = _xu()
+    return SymbolicModel.discrete(x, u, x + NAN)
+
+
+def _quadrotor_functions() -> HorizonFunctions:
+    m = planar_quadrotor()
+    return HorizonFunctions(m, quadrotor_altitude(m))
+
+
 def _one_input_function() -> Any:
     x = cs.SX.sym("x", 4)
     return cs.Function("f", [x], [x[0]])
@@ -75,9 +96,9 @@ def _schedule() -> ConstraintSchedule:
 # (id, call, exact exception type, regex on the message)
 TABLE: list[tuple[str, Callable[[], Any], type[Exception], str]] = [
     # --- models: parameters validated at construction
-    ("particle dt str", lambda: particle(dt="0.1"), ModelError, r"^dt: expected a positive value, got '0.1' \(str\)$"),
-    ("particle dt bool", lambda: particle(dt=True), ModelError, r"^dt: expected a positive value, got True"),
-    ("particle mass str", lambda: particle(mass="1"), ModelError, r"^mass: expected a positive value"),
+    ("particle dt str", lambda: particle(dt="0.1"), ModelError, r"^dt: expected a finite positive value, got '0.1' \(str\)$"),
+    ("particle dt bool", lambda: particle(dt=True), ModelError, r"^dt: expected a finite positive value, got True"),
+    ("particle mass str", lambda: particle(mass="1"), ModelError, r"^mass: expected a finite positive value"),
     ("particle damping str", lambda: particle(damping="0"), ModelError, r"^damping: expected a value in \[0, 1\)"),
     ("particle damping nan", lambda: particle(damping=NAN), ModelError, r"^damping: expected a value in \[0, 1\), got nan"),
     ("particle sensitivity None", lambda: particle(sensitivity=None), ModelError, r"^sensitivity: expected a finite value, got None"),
@@ -85,10 +106,27 @@ TABLE: list[tuple[str, Callable[[], Any], type[Exception], str]] = [
     ("particle variant list", lambda: particle(variant=["openai"]), ModelError, r"^variant: expected one of"),
     ("cartpole gravity nan", lambda: cartpole(gravity=NAN), ModelError, r"^gravity: expected a finite value, got nan"),
     ("cartpole gravity str", lambda: cartpole(gravity="9.81"), ModelError, r"^gravity: expected a finite value"),
-    ("cartpole cart_mass str", lambda: cartpole(cart_mass="1"), ModelError, r"^cart_mass: expected a positive value"),
-    ("cartpole cart_mass inf", lambda: cartpole(cart_mass=float("inf")), ModelError, r"^cart_mass: expected a positive value, got inf"),
-    ("cartpole pole_length None", lambda: cartpole(pole_length=None), ModelError, r"^pole_length: expected a positive value"),
-    ("cartpole dt str", lambda: cartpole(dt="0.1"), ModelError, r"^dt: expected a positive value"),
+    ("cartpole cart_mass str", lambda: cartpole(cart_mass="1"), ModelError, r"^cart_mass: expected a finite positive value"),
+    ("cartpole cart_mass inf", lambda: cartpole(cart_mass=float("inf")), ModelError, r"^cart_mass: expected a finite positive value, got inf"),
+    ("cartpole pole_length None", lambda: cartpole(pole_length=None), ModelError, r"^pole_length: expected a finite positive value"),
+    ("cartpole dt str", lambda: cartpole(dt="0.1"), ModelError, r"^dt: expected a finite positive value"),
+    ("quadrotor gravity str", lambda: planar_quadrotor(gravity="9.81"), ModelError, r"^gravity: expected a finite value >= 0 \[m/s\^2\], got '9.81' \(str\)$"),
+    ("quadrotor gravity nan", lambda: planar_quadrotor(gravity=NAN), ModelError, r"^gravity: expected a finite value >= 0 \[m/s\^2\], got nan$"),
+    ("quadrotor mass inf", lambda: planar_quadrotor(mass=float("inf")), ModelError, r"^mass: expected a finite positive value, got inf$"),
+    ("quadrotor inertia 0", lambda: planar_quadrotor(inertia=0), ModelError, r"^inertia: expected a finite positive value, got 0$"),
+    ("hover_thrust mass negative", lambda: hover_thrust(-1.0), ModelError, r"^mass: expected a finite positive value, got -1.0$"),
+    ("hover_thrust gravity str", lambda: hover_thrust(0.5, "9.81"), ModelError, r"^gravity: expected a finite value >= 0"),
+    ("quadrotor_altitude not a model", lambda: quadrotor_altitude("q"), ModelError, r"^model: expected a planar quadrotor SymbolicModel, got str$"),
+    ("cartpole_upright not a model", lambda: cartpole_upright(None), ModelError, r"^model: expected a cart-pole SymbolicModel, got NoneType$"),
+    ("quadrotor_altitude level beyond horizon", lambda: quadrotor_altitude(planar_quadrotor(), horizon=4), ModelError, r"^level: expected time steps in 0..4 \(horizon\), got 5$"),
+    ("keep_straight steps beyond horizon", lambda: keep_straight(particle(), horizon=3), ModelError, r"^steps: expected time steps in 0..3 \(horizon\), got 4$"),
+    ("SymbolicModel x repeats a symbol", _repeated_x_model, ModelError, r"^x: expected distinct symbols, got x_0 more than once$"),
+    ("SymbolicModel MX u repeats a symbol", lambda: SymbolicModel.discrete(cs.MX.sym("x", 2), cs.vertcat(*[cs.MX.sym("u")] * 2), cs.MX.zeros(2)), ModelError, r"^u: expected distinct symbols, got a symbol more than once$"),
+    ("SymbolicModel affine x_next NaN", _nan_affine_model, ModelError, r"^x_next: the affine step of the model 'model' has a NaN or infinite coefficient"),
+    ("HorizonFunctions.values k beyond", lambda: _quadrotor_functions().values(25), ModelError, r"^k: expected a start stage in 0..19, got 25$"),
+    ("HorizonFunctions.newton k str", lambda: _quadrotor_functions().newton("0"), ModelError, r"^k: expected an integer start stage in 0..19, got '0'$"),
+    ("HorizonFunctions.terminal x shape", lambda: _quadrotor_functions().terminal(np.zeros(3)), DimensionError, r"^x: expected shape \(6,\), got \(3,\)"),
+    ("compile_functions flags str", lambda: compile_functions([[_one_input_function()]], name="t", flags="-O2"), ConfigError, r"^flags: expected a sequence of compiler flags such as \['-O2'\], got '-O2'$"),
     ("double_integrator dt str", lambda: double_integrator(dt="0.1"), ModelError, r"^dt: expected a positive time step"),
     ("double_integrator dt None", lambda: double_integrator(dt=None), ModelError, r"^dt: expected a positive time step, got None"),
     ("SymbolicModel name int", lambda: SymbolicModel.discrete(*_xu(), _xu()[0], name=3), ModelError, r"^name: expected a non-empty string, got 3"),

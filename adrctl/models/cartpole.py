@@ -10,7 +10,7 @@ from adrctl._validation import check_number
 from adrctl.errors import ModelError
 from adrctl.models.symbolic import SymbolicModel
 
-POSITIVE = "a positive value"
+POSITIVE = "a finite positive value"
 
 
 def cartpole_ode(

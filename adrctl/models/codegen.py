@@ -13,7 +13,7 @@ expression graph in the same order of operations; the tests compare them) and is
 times faster on large functions such as the nonlinear layer's Newton functions; the one-time
 build takes seconds to minutes: about 30 s of compiler time for the planar quadrotor's 60
 functions at `-O1` (T = 20, 0.2 M CasADi instructions, most in the Newton functions), and it
-grows quickly with the horizon (the cart-pole task over T = 50 has 9.6 M instructions, about
+grows quickly with the horizon (the cart-pole task over T = 50 has 10.6 M instructions, about
 half an hour). `CompileTimeWarning` says so before a build above `LARGE_INSTRUCTIONS`.
 
 The cache directory is `$ADRCTL_CACHE/casadi`, else `$XDG_CACHE_HOME/adrctl/casadi`, else
@@ -126,9 +126,13 @@ def compile_functions(
         `{function name: compiled casadi.Function}`.
 
     Raises:
-        ConfigError: no C compiler.
+        ConfigError: no C compiler, or `flags` not a list or tuple of strings.
         ModelError: duplicate names, or the compiler failed (its last lines are in the message).
     """
+    if not isinstance(flags, (list, tuple)) or not all(isinstance(f, str) for f in flags):
+        raise ConfigError(
+            f"flags: expected a sequence of compiler flags such as ['-O2'], got {flags!r}"
+        )
     names = [f.name() for group in groups for f in group]
     if len(set(names)) != len(names):
         raise ModelError(f"compile: function names must be unique, got {names}")

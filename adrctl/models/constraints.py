@@ -25,6 +25,7 @@ from adrctl.models.symbolic import (
     as_expression,
     free_symbols,
     function_name,
+    is_affine,
 )
 
 Expression = Symbolic | Callable[[Symbolic, Symbolic], Symbolic]
@@ -66,6 +67,11 @@ class ConstraintSchedule:
 
     Stage t (0..T-1) constrains (x_t, u_t); the terminal stage (t = T) constrains x_T alone.
     Several constraints at one stage are stacked in the order they were added.
+
+    Objects built from a schedule use the constraints it has at that moment: the data of
+    `linearize()`, and the nonlinear layer (`HorizonFunctions`), which raises a `ModelError` if
+    `add` is called on its schedule later (build a new layer then). `version` counts the
+    constraints added.
     """
 
     def __init__(self, model: SymbolicModel, horizon: int) -> None:
@@ -76,6 +82,11 @@ class ConstraintSchedule:
         self.model = model
         self.horizon = int(horizon)
         self._entries: list[_Entry] = []
+
+    @property
+    def version(self) -> int:
+        """The number of constraints added so far (`add` is the only change a schedule has)."""
+        return len(self._entries)
 
     def _steps(self, at: int | Iterable[int] | str) -> tuple[int, ...]:
         T = self.horizon
@@ -143,7 +154,6 @@ class ConstraintSchedule:
                 f"{label}: a terminal constraint (t = {self.horizon}) may depend on x only, "
                 "not on u"
             )
-        xu = cs.vertcat(m.x, m.u)
         fun = cs.Function(
             function_name(m.name, label),
             [m.x, m.u],
@@ -151,7 +161,7 @@ class ConstraintSchedule:
             ["x", "u"],
             ["g", "Gs", "Ga"],
         )
-        self._entries.append(_Entry(label, steps, int(g.size1()), bool(cs.is_linear(g, xu)), fun))
+        self._entries.append(_Entry(label, steps, int(g.size1()), is_affine(g, m.x, m.u), fun))
         return self
 
     @property

@@ -38,6 +38,7 @@ from typing import Any
 import casadi as cs
 import numpy as np
 
+from adrctl._validation import check_array
 from adrctl.errors import ModelError
 from adrctl.models.codegen import compile_functions
 from adrctl.models.constraints import ConstraintSchedule
@@ -46,7 +47,7 @@ from adrctl.models.symbolic import SymbolicModel, function_name
 #: Functions up to this many instructions are rebuilt with common subexpressions eliminated
 #: (CasADi's `cse` option: about 15 % fewer instructions, the same values). CSE costs about
 #: 10-20 µs per instruction to build, ten times the plain build, so larger functions are kept
-#: as built: the cart-pole's (T = 50) Newton function of stage 0 has 657,000 instructions and
+#: as built: the cart-pole's (T = 50) Newton function of stage 0 has 569,000 instructions and
 #: took 10.7 s with CSE against 1.0 s without, its first episode about 10 minutes in all. Every
 #: function of the quadrotor task (at most 24,190) is below the limit.
 CSE_MAX_INSTRUCTIONS = 50_000
@@ -84,6 +85,7 @@ class HorizonFunctions:
                 f"schedule: built on another model object ({schedule.model!r}), not on {model!r}"
             )
         self.model, self.schedule = model, schedule
+        self.version = schedule.version
         self.horizon = T = schedule.horizon
         self.rows = [schedule.rows(t) for t in range(T + 1)]
         x, u = model.x, model.u
@@ -97,8 +99,32 @@ class HorizonFunctions:
         self._newton: dict[int, Any] = {}
         self._values: dict[int, Any] = {}
 
+    def check_current(self) -> None:
+        """Raise `ModelError` if constraints were added to the schedule after these functions.
+
+        The functions hold the rows the schedule had when they were built; a later `add` would
+        otherwise be ignored silently.
+        """
+        if self.schedule.version != self.version:
+            raise ModelError(
+                f"schedule: {self.schedule.version - self.version} constraint(s) were added "
+                f"after this layer was built (it has the first {self.version}); build a new "
+                "layer from the schedule to use them"
+            )
+
+    def _start(self, k: Any) -> int:
+        """`k` as an int start stage in 0..T-1 (Python or numpy integer), else `ModelError`."""
+        if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)):
+            raise ModelError(
+                f"k: expected an integer start stage in 0..{self.horizon - 1}, got {k!r}"
+            )
+        if not 0 <= int(k) < self.horizon:
+            raise ModelError(f"k: expected a start stage in 0..{self.horizon - 1}, got {int(k)}")
+        return int(k)
+
     def terminal(self, x: Any) -> Any:
         """The terminal rows' residual at the final state `x` (a CasADi DM, (rows[T], 1))."""
+        x = check_array("x", x, (self.model.nx,))
         return self._stage[self.horizon](x, np.zeros(self.model.nu))
 
     def remaining_rows(self, k: int) -> int:
@@ -107,8 +133,7 @@ class HorizonFunctions:
 
     def residual(self, k: int) -> Any:
         """The function `(x, U) -> (c, J, X)` for start stage `k` (0 <= k < T); see module doc."""
-        if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < self.horizon:
-            raise ModelError(f"k: expected a start stage in 0..{self.horizon - 1}, got {k!r}")
+        k = self._start(k)
         fun = self._cache.get(k)
         if fun is None:
             fun = self._cache[k] = self._build(k)
@@ -120,11 +145,13 @@ class HorizonFunctions:
         Structural (from the Jacobian's sparsity), as an index array: the rows of stage k's
         state constraints, for one, depend on no remaining action.
         """
+        k = self._start(k)
         self.residual(k)
         return self._live[k]
 
     def values(self, k: int) -> Any:
         """The function `(x, U) -> (c, X)` for start stage `k`: residual and states only."""
+        k = self._start(k)
         fun = self._values.get(k)
         if fun is None:
             x, U = cs.SX.sym("x", self.model.nx), cs.SX.sym("U", self.model.nu * (self.horizon - k))
@@ -139,6 +166,7 @@ class HorizonFunctions:
 
     def newton(self, k: int) -> Any:
         """The function `(x, U, lam) -> (c, J, X, L)` for start stage `k`; see module doc."""
+        k = self._start(k)
         fun = self._newton.get(k)
         if fun is None:
             res = self.residual(k)

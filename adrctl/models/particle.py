@@ -20,7 +20,7 @@ from adrctl.errors import ModelError
 from adrctl.models.symbolic import SymbolicModel
 
 VARIANTS = ("openai", "mpe2")
-POSITIVE = "a positive value"
+POSITIVE = "a finite positive value"
 
 
 def particle(

@@ -17,6 +17,7 @@ from typing import Literal
 
 import casadi as cs
 
+from adrctl._validation import check_number
 from adrctl.errors import ModelError
 from adrctl.models.symbolic import SymbolicModel
 
@@ -26,10 +27,25 @@ INERTIA = 0.01
 GRAVITY = 9.81
 DT = 0.05
 
+POSITIVE = "a finite positive value"
+GRAVITY_RANGE = "a finite value >= 0 [m/s^2]"
+
+
+def _mass(mass: float) -> float:
+    return check_number("mass", mass, low=0.0, low_open=True, error=ModelError, expected=POSITIVE)
+
+
+def _gravity(gravity: float) -> float:
+    return check_number("gravity", gravity, low=0.0, error=ModelError, expected=GRAVITY_RANGE)
+
 
 def hover_thrust(mass: float = MASS, gravity: float = GRAVITY) -> float:
-    """Thrust per rotor [N] that holds the quadrotor level at rest: `m g / 2`."""
-    return mass * gravity / 2.0
+    """Thrust per rotor [N] that holds the quadrotor level at rest: `m g / 2`.
+
+    Raises:
+        ModelError: `mass` not a finite positive number, or `gravity` not finite and >= 0.
+    """
+    return _mass(mass) * _gravity(gravity) / 2.0
 
 
 def planar_quadrotor_ode(
@@ -61,13 +77,20 @@ def planar_quadrotor(
     inertia: float = INERTIA,
     gravity: float = GRAVITY,
 ) -> SymbolicModel:
-    """Nonlinear planar quadrotor discretised with `method` over `dt` [s] (thrusts held)."""
-    for name, value in (("mass", mass), ("arm", arm), ("inertia", inertia)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-            raise ModelError(f"{name}: expected a positive value, got {value!r}")
+    """Nonlinear planar quadrotor discretised with `method` over `dt` [s] (thrusts held).
+
+    Raises:
+        ModelError: `mass`, `arm` or `inertia` not a finite positive number, `gravity` not
+            finite and >= 0, or a bad `dt` or `method`.
+    """
+    mass, gravity = _mass(mass), _gravity(gravity)
+    arm = check_number("arm", arm, low=0.0, low_open=True, error=ModelError, expected=POSITIVE)
+    inertia = check_number(
+        "inertia", inertia, low=0.0, low_open=True, error=ModelError, expected=POSITIVE
+    )
     x = cs.SX.sym("x", 6)
     u = cs.SX.sym("u", 2)
-    xdot = planar_quadrotor_ode(x, u, float(mass), float(arm), float(inertia), float(gravity))
+    xdot = planar_quadrotor_ode(x, u, mass, arm, inertia, gravity)
     return SymbolicModel.continuous(x, u, xdot, dt=dt, method=method, name="planar_quadrotor")
 
 

@@ -54,9 +54,26 @@ def function_name(*parts: str) -> str:
     return text if text[:1].isalpha() else f"f_{text}".rstrip("_")
 
 
+def _check_distinct(name: str, sym: Symbolic) -> None:
+    """Raise `ModelError` if an entry of the column symbol `sym` appears more than once."""
+    if sum(int(p.numel()) for p in cs.symvar(sym)) == int(sym.numel()):
+        return
+    if isinstance(sym, cs.SX):
+        seen: dict[int, int] = {}
+        for i in range(sym.size1()):
+            seen[_symbol_key(sym[i])] = seen.get(_symbol_key(sym[i]), 0) + 1
+        twice = sorted({str(sym[i]) for i in range(sym.size1()) if seen[_symbol_key(sym[i])] > 1})
+        raise ModelError(
+            f"{name}: expected distinct symbols, got {', '.join(twice)} more than once"
+        )
+    raise ModelError(f"{name}: expected distinct symbols, got a symbol more than once")
+
+
 def check_inputs(x: Symbolic, u: Symbolic) -> tuple[int, int]:
     """Return `(nx, nu)` of the column symbols `x`, `u`: one CasADi type, no shared entry."""
     nx, nu = check_symbol("x", x), check_symbol("u", u)
+    _check_distinct("x", x)
+    _check_distinct("u", u)
     if type(x) is not type(u):
         raise ModelError(
             f"u: expected a CasADi {type(x).__name__} symbol like x, got {type(u).__name__}"
@@ -66,6 +83,39 @@ def check_inputs(x: Symbolic, u: Symbolic) -> tuple[int, int]:
     if shared:
         raise ModelError(f"u: shares symbols with x: {', '.join(shared)}")
     return nx, nu
+
+
+#: CasADi operations that are constant or affine on pieces only: their Jacobian can be constant
+#: (`cs.is_linear` then says True) while the expression jumps between pieces (`sign`, `floor`,
+#: `fmod`, `if_else`, comparisons, logic, `fmin`/`fmax`, ...).
+_PIECEWISE_OPS = frozenset(
+    getattr(cs, name)
+    for name in (
+        "OP_SIGN", "OP_FLOOR", "OP_CEIL", "OP_FMOD", "OP_REMAINDER", "OP_IF_ELSE_ZERO",
+        "OP_LT", "OP_LE", "OP_EQ", "OP_NE", "OP_NOT", "OP_AND", "OP_OR", "OP_COPYSIGN",
+        "OP_FMIN", "OP_FMAX", "OP_FABS",
+    )
+    if hasattr(cs, name)
+)  # fmt: skip
+
+
+def is_affine(expr: Symbolic, x: Symbolic, u: Symbolic) -> bool:
+    """Whether `expr` is affine in (x, u) everywhere, so its linear data at 0 are exact.
+
+    CasADi's `is_linear` checks that the Jacobian is constant, which piecewise operations
+    (`sign`, `floor`, `fmod`, `if_else`, ...) also pass: an expression that uses any of them
+    counts as nonlinear here and is linearised at the point asked for. An MX expression that
+    cannot be expanded to SX (calls of external functions, say) counts as nonlinear too.
+    """
+    if not cs.is_linear(expr, cs.vertcat(x, u)):
+        return False
+    fun = cs.Function("affine_check", [x, u], [expr])
+    if isinstance(expr, cs.MX):
+        try:
+            fun = fun.expand()
+        except RuntimeError:
+            return False
+    return not any(fun.instruction_id(k) in _PIECEWISE_OPS for k in range(fun.n_instructions()))
 
 
 def _holds_casadi(value: Any) -> bool:
@@ -132,7 +182,8 @@ class SymbolicModel:
         x_next: the step expression in `x`, `u`.
         name: the model's name (prefix of its CasADi functions).
         dt: the time step [s], or None for a model given in discrete time.
-        is_linear: whether the step is affine in (x, u), so its linear data are exact everywhere.
+        is_linear: whether the step is affine in (x, u), so its linear data are exact everywhere
+            (`is_affine`: a constant Jacobian and no piecewise operation such as `sign`).
     """
 
     def __init__(
@@ -148,8 +199,7 @@ class SymbolicModel:
         if extra:
             raise ModelError(f"x_next: depends on symbols other than x and u: {', '.join(extra)}")
         self.x, self.u, self.x_next, self.name, self.dt = x, u, x_next, str(name), dt
-        xu = cs.vertcat(x, u)
-        self.is_linear = bool(cs.is_linear(x_next, xu))
+        self.is_linear = is_affine(x_next, x, u)
         self._step = cs.Function(
             function_name(self.name, "step"), [x, u], [x_next], ["x", "u"], ["x_next"]
         )
@@ -161,8 +211,15 @@ class SymbolicModel:
             ["x_next", "Fs", "Fa"],
         )
         self._exact: LinearDynamics | None = None
-        if self.is_linear:
-            self._exact = self._evaluate(np.zeros(self.nx), np.zeros(self.nu))
+        if self.is_linear:  # affine: its data are finite everywhere or nowhere
+            try:
+                self._exact = self._evaluate(np.zeros(self.nx), np.zeros(self.nu))
+            except ModelError as exc:
+                what = str(exc).rsplit("(", 1)[-1].rstrip(")")
+                raise ModelError(
+                    f"x_next: the affine step of the model {self.name!r} has a NaN or infinite "
+                    f"coefficient ({what})"
+                ) from None
 
     @classmethod
     def discrete(

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import check_array
+from adrctl._validation import check_array, check_number
 from adrctl.errors import ModelError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.symbolic import SymbolicModel
@@ -20,9 +20,26 @@ from adrctl.models.symbolic import SymbolicModel
 EPISODE_LENGTH = 26
 
 
-def _check_particle(model: SymbolicModel) -> None:
+def _check_model(model: Any, what: str) -> None:
     if not isinstance(model, SymbolicModel):
-        raise ModelError(f"model: expected a particle SymbolicModel, got {type(model).__name__}")
+        raise ModelError(f"model: expected a {what} SymbolicModel, got {type(model).__name__}")
+
+
+def _add(
+    schedule: ConstraintSchedule, expr: Any, at: Any, name: str, argument: str
+) -> ConstraintSchedule:
+    """`schedule.add(expr, at=at, name=name)`; an error about `at` names the task's `argument`."""
+    try:
+        return schedule.add(expr, at=at, name=name)
+    except ModelError as exc:
+        text = str(exc)
+        if argument == "at" or not text.startswith("at: "):
+            raise
+        raise ModelError(f"{argument}: {text[4:]}") from None
+
+
+def _check_particle(model: SymbolicModel) -> None:
+    _check_model(model, "particle")
     if model.nx != 4:
         raise ModelError(
             f"model: expected a particle model with state [px, py, vx, vy], got nx={model.nx}"
@@ -34,7 +51,7 @@ def keep_straight(
 ) -> ConstraintSchedule:
     """Keep it straight: `v_y = 0` at the given steps (default t = 1…5, the first five moves)."""
     _check_particle(model)
-    return ConstraintSchedule(model, horizon).add(model.x[3], at=steps, name="keep_straight")
+    return _add(ConstraintSchedule(model, horizon), model.x[3], steps, "keep_straight", "steps")
 
 
 def intermediate_station(
@@ -68,16 +85,15 @@ def quadrotor_altitude(
 
     Defaults: reach 1 m at t = 20 (1 s with dt = 0.05 s) and fly level at t = 5…10.
     """
+    _check_model(model, "planar quadrotor")
     if model.nx != 6 or model.nu != 2:
         raise ModelError(
             "model: expected a planar quadrotor with state [px, pz, theta, vx, vz, omega] and "
             f"two thrusts, got nx={model.nx}, nu={model.nu}"
         )
-    if isinstance(altitude, bool) or not isinstance(altitude, (int, float, np.floating)):
-        raise ModelError(f"altitude: expected a real number [m], got {altitude!r}")
-    schedule = ConstraintSchedule(model, horizon)
-    schedule.add(model.x[2], at=level, name="level")
-    return schedule.add(model.x[1] - float(altitude), at="terminal", name="altitude")
+    altitude = check_number("altitude", altitude, error=ModelError, expected="a real number [m]")
+    schedule = _add(ConstraintSchedule(model, horizon), model.x[2], level, "level", "level")
+    return schedule.add(model.x[1] - altitude, at="terminal", name="altitude")
 
 
 def cartpole_upright(model: SymbolicModel, horizon: int = CARTPOLE_HORIZON) -> ConstraintSchedule:
@@ -85,6 +101,7 @@ def cartpole_upright(model: SymbolicModel, horizon: int = CARTPOLE_HORIZON) -> C
 
     Meant for starts near upright; the default T = 50 is 1 s with dt = 0.02 s.
     """
+    _check_model(model, "cart-pole")
     if model.nx != 4 or model.nu != 1:
         raise ModelError(
             "model: expected a cart-pole with state [x, theta, xdot, thetadot] and one force, "

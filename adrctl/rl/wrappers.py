@@ -206,11 +206,14 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         solver: the primary qpsolvers backend.
         on_failure: when no QP backend can give an action in the bounds, "raise" a
             `SolverError`, or "unbounded": execute ADR's unbounded action (outside the bounds)
-            with status "failed".
+            with status "failed" (with the nonlinear layer: its last plan, which has no
+            unbounded counterpart, with status "failed").
         bounded: keep actions in the action space's bounds; default: when it has a finite bound.
         rtol: rank tolerance of the layer's plan; None (default): the layer's own (1e-12 for
             the linear ADR plan, 1e-10 for the nonlinear layer).
-        tol: feasibility tolerance of the layer (`SafetyLayer`).
+        tol: feasibility tolerance of the layer (`SafetyLayer`); for the nonlinear layer its
+            residual tolerance `||c|| <= tol` ("exact"). 1e-9 for both here (the nonlinear
+            layer's own default, used directly, is 1e-10).
         fallback: backends tried after `solver` (None: the installed defaults; (): none).
         solver_options: per-backend settings merged over the defaults.
         projector_options: deprecated spelling of `fallback`, `tol`, `metric`, `solver_options`
@@ -314,6 +317,11 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
                     "(no `model` and `schedule` on env.unwrapped)"
                 )
         if model_data is not None:
+            if projector_options is not None and "metric" in projector_options:
+                raise ConfigError(
+                    "projector_options: 'metric' is an option of the linear layer's projection; "
+                    "the nonlinear layer (an environment with `model` and `schedule`) has none"
+                )
             layer_options = {**self._options, **(nonlinear_options or {})}
             if spread is None:
                 layer_options.pop("spread")
@@ -416,7 +424,8 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             raise ModelError(
                 "ADRSafetyWrapper: a wrapper with the nonlinear layer cannot be pickled or "
                 "copied (its CasADi functions do not pickle); wrap a copy of the environment "
-                "anew: ADRSafetyWrapper(copy.deepcopy(wrapper.env))"
+                "anew, which starts a new episode: w = ADRSafetyWrapper("
+                "copy.deepcopy(wrapper.env)); w.reset()"
             )
         return dict(self.__dict__)
 
@@ -447,7 +456,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         x = base.state  # type: ignore[attr-defined]
         t = base.t  # type: ignore[attr-defined]
         try:
-            return a, layer.correct(t, x, a)
+            c = layer.correct(t, x, a)
         except DimensionError:
             check_array("action", a, self._shape)  # name the action if it is the culprit
             _check_state(x, layer.nx)  # or the env's state
@@ -458,6 +467,14 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             unbounded = layer.plan.correct(t, x, a)
             violation = layer.plan.residual_to_go(t, np.asarray(x, dtype=_F64))
             return a, Correction(unbounded, "failed", violation, violation, None, True)
+        if c.status == "failed" and self.on_failure == "raise" and layer is self.nonlinear:
+            # The nonlinear layer reports a failed QP as a status (its last plan, in the set).
+            raise SolverError(
+                f"ADRSafetyWrapper: the nonlinear layer's QPs failed on every backend at t = {t} "
+                f"(attempts: {list(c.attempts)}); on_failure='unbounded' executes its last plan "
+                "with status 'failed' instead"
+            )
+        return a, c
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Correct `action` (never modified) and step the environment with the float64 result."""

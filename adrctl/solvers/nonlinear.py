@@ -37,12 +37,19 @@ Each step, real-time-iteration style:
    residual `||c(x, U)||` is <= `tol`. The last quarter of `iterations` only restores the
    constraints (Gauss-Newton steps towards the nearest feasible prediction).
 
-Statuses: "pass" (no constraint the remaining actions affect, action unchanged), "exact"
+Statuses: "pass" (no constraint the remaining actions affect: the action unchanged, inside the
+set), "projected" (the same with a set, the action outside it: its projection onto the set,
+as the linear layer's), "exact"
 (residual <= tol), "infeasible" (the steps converged to a least-squares point whose residual
 exceeds tol: nothing reachable does better on the linearisation; a local verdict, other moves
 may still meet the constraints), "not converged" (stopped by
 `iterations` with a residual above tol), "failed" (a QP failed on every backend; the last
-prediction is kept, never clipped).
+prediction is kept, never clipped). When the start of a step (the shifted previous prediction,
+inside the set) already met the constraints, a step that ends "infeasible" or "not converged"
+returns that start instead, as "exact": the layer never returns worse than a feasible plan it
+has. The moves stay in the set to the QP backends' tolerance, not exactly: under thrusts of
+±1e6 on the quadrotor task, 55 of 600 moves lay outside the box, by 4.8e-9 at most (a thrust
+of -4.8e-9 at the zero bound).
 
 Spreading (`spread > 0`, the default here) distributes a correction over the remaining moves, so
 each move stays small and the linearisation valid; `spread = 0` leaves the whole correction to the
@@ -76,9 +83,10 @@ from adrctl.errors import ConfigError, DimensionError, ModelError, SolverError
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.horizon import Evaluator, HorizonFunctions
 from adrctl.models.symbolic import SymbolicModel
-from adrctl.solvers._backends import backend_chain, backend_options
+from adrctl.solvers._backends import backend_chain, backend_options, readonly
 from adrctl.solvers.action_sets import ActionSet
 from adrctl.solvers.correction import Correction, NonlinearDetails
+from adrctl.solvers.lexqp import LexicographicProjector
 from adrctl.solvers.lookahead import TwoLevelQP
 
 DEFAULT_SPREAD = 1.0
@@ -465,6 +473,9 @@ class NonlinearSafetyLayer:
                 )
         self._chain = backend_chain(solver, fallback)
         self._options = backend_options(self._chain, solver_options)
+        self._solver_options = solver_options
+        self._projector: LexicographicProjector | None = None
+        self._no_p = readonly(np.zeros((model.nu, 0)))
         self.solver = self._chain[0]
         self.action_set = action_set
         self.spread, self.iterations, self.tol = float(spread), iterations, float(tol)
@@ -516,8 +527,10 @@ class NonlinearSafetyLayer:
 
         Raises:
             DimensionError: a non-integer `t`, wrong shapes or non-finite `x` or `a`.
+            ModelError: constraints were added to the schedule after the layer was built.
         """
         t = check_time("t", t, 0, 2**62)
+        self.functions.check_current()
         x = check_array_fast("x", x, (self.nx,))
         a = check_array_fast("a", a, (self.nu,)).copy()  # returned as the action when passing
         k = t - self.t0
@@ -526,8 +539,8 @@ class NonlinearSafetyLayer:
             self.reset()
             if k == T and self.functions.rows[T]:  # the terminal rows, as the linear layer
                 res = norm(np.asarray(self.functions.terminal(x), dtype=np.float64).ravel())
-                return _passed(a, "pass" if res <= self.tol else "infeasible", res)
-            return _passed(a)
+                return self._passed(a, "pass" if res <= self.tol else "infeasible", res)
+            return self._passed(a)
         n = T - k
         if self.action_set is not None:  # huge coordinates first near the set, as the linear
             a = self.action_set.bring_near(a)  # layer does (`FAR` set sizes; keeps QP data finite)
@@ -574,7 +587,9 @@ class NonlinearSafetyLayer:
             self.reset()
             res = total(c)
             status = "pass" if res <= self.tol else "infeasible"
-            return _passed(a, status, res, n)
+            return self._passed(a, status, res, n)
+        # The start (inside the set): returned instead of a worse end if it met the constraints.
+        start_U, start_eval, start_res = U, evaluation, total(c)
         newton = self._evaluator(k, kind="newton")
         curvature: FloatArray | None = None
         self._last = None
@@ -720,6 +735,11 @@ class NonlinearSafetyLayer:
         res = total(c)
         if status == "not converged" and res <= self.tol:
             status = "exact"
+        if status in ("infeasible", "not converged") and start_res <= self.tol:
+            # The steps left a prediction that met the constraints (a penalty too small for the
+            # bounds' multipliers, say): never return worse than it.
+            U, c, res, to_go, status = start_U, start_eval.c, start_res, start_res, "exact"
+            self._last = start_eval if start_eval.x_next is not None else None
         if outside and status != "failed":
             warnings.warn(
                 "NonlinearSafetyLayer: a re-plan left the region where the linear prediction "
@@ -744,6 +764,52 @@ class NonlinearSafetyLayer:
             planned=prediction.copy(),
             nonlinear=NonlinearDetails(res, it, lin_error, outside),
         )
+
+    def _passed(
+        self, a: FloatArray, status: str = "pass", res: float = 0.0, n: int = 0
+    ) -> Correction:
+        """The policy's action passed, projected onto the set first when it lies outside.
+
+        As the linear layer: a step that no constraint constrains still keeps the action in
+        the set ("projected"; "failed" if no backend could project it, the action then left
+        as it is).
+        """
+        projector = self._set_projector()
+        if projector is None:
+            return _passed(a, status, res, n)
+        a = self.action_set.bring_near(a) if self.action_set is not None else a
+        if projector.gap(a) <= projector.tol:
+            return _passed(a, status, res, n)
+        proj = projector.project(a, self._no_p)
+        found = proj.found
+        action = proj.action if found else a
+        if status == "pass":
+            status = "projected" if found else "failed"
+        attempts = proj.levels[0].attempts + proj.levels[1].attempts
+        return Correction(
+            action=action,
+            status=status,
+            violation=res,
+            violation_to_go=res,
+            solver=proj.solver,
+            fell_back=proj.fell_back,
+            attempts=attempts,
+            planned=np.tile(action, (n, 1)),
+            nonlinear=NonlinearDetails(res, 0, 0.0, False),
+        )
+
+    def _set_projector(self) -> LexicographicProjector | None:
+        """The Euclidean projection onto the action set (built at first use); None: no set."""
+        if self.action_set is None:
+            return None
+        if self._projector is None:
+            self._projector = LexicographicProjector(
+                self.action_set,
+                self._chain[0],
+                fallback=self._chain[1:],
+                solver_options=self._solver_options,
+            )
+        return self._projector
 
     def __repr__(self) -> str:
         return (

@@ -207,7 +207,7 @@ def test_cartpole_upright_linearisation_is_unstable_and_hanging_is_not() -> None
 
 @pytest.mark.parametrize("arg", ["cart_mass", "pole_mass", "pole_length"])
 def test_cartpole_rejects_non_positive_parameters(arg: str) -> None:
-    with pytest.raises(ModelError, match=rf"^{arg}: expected a positive value, got 0"):
+    with pytest.raises(ModelError, match=rf"^{arg}: expected a finite positive value, got 0"):
         cartpole(**{arg: 0.0})  # type: ignore[arg-type]
 
 

@@ -94,15 +94,15 @@ def test_openai_moves_the_position_in_the_same_step_and_mpe2_does_not() -> None:
 def test_variant_and_parameters_are_checked() -> None:
     with pytest.raises(ModelError, match=r"^variant: expected one of \('openai', 'mpe2'\)"):
         particle("pettingzoo")  # type: ignore[arg-type]
-    with pytest.raises(ModelError, match=r"^dt: expected a positive value, got 0.0"):
+    with pytest.raises(ModelError, match=r"^dt: expected a finite positive value, got 0.0"):
         particle(dt=0.0)
-    with pytest.raises(ModelError, match=r"^mass: expected a positive value, got -1.0"):
+    with pytest.raises(ModelError, match=r"^mass: expected a finite positive value, got -1.0"):
         particle(mass=-1.0)
     with pytest.raises(ModelError, match=r"^damping: expected a value in \[0, 1\), got 1.0"):
         particle(damping=1.0)
     with pytest.raises(ModelError, match=r"^damping: expected a value in \[0, 1\), got nan"):
         particle(damping=float("nan"))
-    with pytest.raises(ModelError, match=r"^dt: expected a positive value, got inf"):
+    with pytest.raises(ModelError, match=r"^dt: expected a finite positive value, got inf"):
         particle(dt=float("inf"))
     with pytest.raises(ModelError, match=r"^sensitivity: expected a finite value, got nan"):
         particle(sensitivity=float("nan"))

@@ -49,7 +49,7 @@ def test_ode_matches_the_rigid_body_equations():
 
 
 def test_bad_quadrotor_parameters_raise_model_error():
-    with pytest.raises(ModelError, match="mass: expected a positive value"):
+    with pytest.raises(ModelError, match="mass: expected a finite positive value"):
         planar_quadrotor(mass=0.0)
 
 

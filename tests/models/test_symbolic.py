@@ -12,7 +12,13 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from adrctl.errors import DimensionError, ModelError
-from adrctl.models import LinearDynamics, SymbolicModel, double_integrator, particle
+from adrctl.models import (
+    ConstraintSchedule,
+    LinearDynamics,
+    SymbolicModel,
+    double_integrator,
+    particle,
+)
 
 FAST = settings(max_examples=30, deadline=None)
 
@@ -164,6 +170,44 @@ def test_linear_models_linearize_reproduces_step_everywhere(name: str, data: st.
         np.testing.assert_allclose(
             lin.Fs @ xv + lin.Fa @ av + lin.f1, m.step(xv, av), rtol=0, atol=1e-12
         )
+
+
+def _piecewise_models() -> dict[str, tuple[SymbolicModel, list[float], list[float]]]:
+    """Models whose Jacobian is constant on pieces (CasADi's `is_linear` says True)."""
+    x, u = cs.SX.sym("x", 2), cs.SX.sym("u", 1)
+    coulomb = cs.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * (u[0] - 2.0 * cs.sign(x[1])))
+    th, w = cs.SX.sym("th"), cs.SX.sym("w")
+    wrap = cs.fmod(th + 0.1 * w, 2 * np.pi)
+    xm, um = cs.MX.sym("x", 1), cs.MX.sym("u", 1)
+    switch = xm[0] + cs.sign(xm[0]) + um[0]
+    return {
+        "coulomb_sign": (SymbolicModel.discrete(x, u, coulomb), [0.0, 1.0], [0.0]),
+        "angle_fmod": (SymbolicModel.discrete(th, w, wrap), [7.0], [0.0]),
+        "mx_sign": (SymbolicModel.discrete(xm, um, switch), [-2.0], [0.0]),
+    }
+
+
+@pytest.mark.parametrize("name", ["coulomb_sign", "angle_fmod", "mx_sign"])
+def test_piecewise_models_are_linearised_at_the_point_not_at_zero(name: str) -> None:
+    # sign and fmod have a constant Jacobian on each piece; the data taken at 0 mispredicted
+    # the step at the point by 0.2, 2 pi and 1
+    m, x_bar, a_bar = _piecewise_models()[name]
+    assert cs.is_linear(m.x_next, cs.vertcat(m.x, m.u))  # CasADi's test alone is fooled
+    assert not m.is_linear
+    lin = m.linearize(x_bar, a_bar)
+    np.testing.assert_allclose(lin.step(x_bar, a_bar), m.step(x_bar, a_bar), rtol=0, atol=1e-12)
+    with pytest.raises(ModelError, match="nonlinear; linearize needs a point"):
+        m.linearize()
+
+
+def test_a_piecewise_constraint_needs_a_trajectory_and_is_taken_there() -> None:
+    m = double_integrator(1, dt=0.1)
+    sched = ConstraintSchedule(m, 2).add(m.x[0] - cs.if_else(m.x[1] > 0, 1.0, -1.0), at=1)
+    assert not sched.is_linear
+    xs, us = np.array([[0.0, 1.0], [0.0, -1.0], [0.0, 0.0]]), np.zeros((2, 1))
+    lc = sched.linearize(xs, us)
+    # at x = (0, -1) the row is x0 + 1: residual +1 (the data at 0 gave -1)
+    np.testing.assert_allclose(lc.Gs[1] @ xs[1] + lc.g1[1], [1.0], atol=1e-14)
 
 
 def test_affine_model_linear_data_are_its_matrices() -> None:

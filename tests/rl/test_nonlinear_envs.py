@@ -176,3 +176,88 @@ def test_a_wrapper_with_the_nonlinear_layer_refuses_copies_with_a_typed_error():
     again = ADRSafetyWrapper(copy.deepcopy(wrapper.env))  # the advice of the message
     again.reset(seed=0)
     assert again.step(np.full(2, 2.0))[4]["safety_status"] in ("exact", "inside", "lookahead")
+
+
+class _Altitude(NonlinearTaskEnv):
+    """A user's task with constructor arguments (one required)."""
+
+    def __init__(self, altitude, level=(5,)):
+        from adrctl.models import planar_quadrotor, quadrotor_altitude
+
+        m = planar_quadrotor()
+        task = quadrotor_altitude(m, altitude, level=level)
+        super().__init__(m, task, 0.0, 4 * hover_thrust())
+
+    def _start(self):
+        return np.zeros(6)
+
+    def _reward(self, x, a, t_next):
+        return 0.0
+
+
+@pytest.mark.parametrize("copier", ["deepcopy", "pickle"])
+def test_a_copy_of_a_user_task_env_rebuilds_its_own_task_and_keeps_the_episode(copier):
+    # the copy re-ran __init__ without arguments: the default task (altitude 1 m) silently,
+    # or a TypeError for a required argument
+    import copy
+
+    env = _Altitude(2.0, level=(3, 4))
+    env.reset(seed=0)
+    env.step(np.full(2, hover_thrust()))
+    twin = copy.deepcopy(env) if copier == "deepcopy" else pickle.loads(pickle.dumps(env))
+    at_two = np.array([0.0, 2.0, 0.0, 0.0, 0.0, 0.0])
+    assert twin.violation(20, at_two) == env.violation(20, at_two) == 0.0
+    assert twin.schedule.rows(3) == 1 and twin.schedule.rows(5) == 0
+    assert twin.t == env.t == 1
+    np.testing.assert_array_equal(twin.state, env.state)
+    a = np.array([3.0, 2.0])
+    np.testing.assert_array_equal(twin.step(a)[0], env.step(a)[0])
+
+
+def test_a_base_task_env_built_from_casadi_objects_refuses_copies_with_a_typed_error():
+    import copy
+
+    from adrctl.errors import ModelError
+    from adrctl.models import planar_quadrotor, quadrotor_altitude
+
+    m = planar_quadrotor()
+    env = NonlinearTaskEnv(m, quadrotor_altitude(m), 0.0, 10.0)
+    for copier in (copy.deepcopy, pickle.dumps):
+        with pytest.raises(ModelError, match=r"^NonlinearTaskEnv: cannot be pickled or copied"):
+            copier(env)
+
+
+def test_reset_options_that_are_not_a_mapping_are_named():
+    from adrctl.errors import ModelError
+
+    env = gym.make("adrctl/PlanarQuadrotor-v0").unwrapped
+    with pytest.raises(ModelError, match=r"^options: expected a mapping .* got list$"):
+        env.reset(options=[1, 2])
+
+
+def test_a_failed_qp_of_the_nonlinear_layer_raises_unless_unbounded_is_asked_for():
+    from adrctl.errors import SolverError
+
+    def wrapped(on_failure):
+        env = ADRSafetyWrapper(
+            gym.make("adrctl/PlanarQuadrotor-v0"), fallback=(), on_failure=on_failure,
+            solver_options={"daqp": {"iter_limit": 1}},
+        )  # fmt: skip
+        env.reset(seed=0)
+        return env
+
+    with pytest.raises(SolverError, match="nonlinear layer's QPs failed on every backend at t = 0"):
+        wrapped("raise").step(np.array([1e6, 0.0]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        info = wrapped("unbounded").step(np.array([1e6, 0.0]))[4]
+    assert info["safety_status"] == "failed"
+
+
+def test_the_projection_metric_is_refused_for_the_nonlinear_layer():
+    with pytest.raises(
+        ConfigError, match=r"^projector_options: 'metric' is an option of the linear"
+    ):
+        ADRSafetyWrapper(
+            gym.make("adrctl/PlanarQuadrotor-v0"), projector_options={"metric": "euclidean"}
+        )

@@ -8,7 +8,7 @@ import casadi as cs
 import numpy as np
 import pytest
 
-from adrctl.errors import ConfigError, DimensionError
+from adrctl.errors import ConfigError, DimensionError, ModelError
 from adrctl.models import (
     ConstraintSchedule,
     SymbolicModel,
@@ -278,3 +278,61 @@ def test_bad_options_and_inputs_raise_typed_errors():
         NonlinearSafetyLayer(m, s, Box(0, 1, (3,)))
     with pytest.raises(DimensionError, match=r"a: expected shape \(2,\)"):
         NonlinearSafetyLayer(m, s).correct(0, np.zeros(6), np.zeros(3))
+
+
+def test_constraints_added_after_the_layer_was_built_are_refused_not_ignored():
+    # the layer holds the schedule's rows at construction; a later `add` was ignored silently
+    m = planar_quadrotor()
+    sched = quadrotor_altitude(m)
+    layer = SafetyLayer.from_model(m, sched)
+    before = layer.correct(0, np.zeros(6), np.full(2, H))
+    assert before.status in ("exact", "projected")
+    sched.add(m.x[0] - 0.2, at=1, name="px")
+    with pytest.raises(ModelError, match=r"^schedule: 1 constraint\(s\) were added after"):
+        layer.correct(0, np.zeros(6), np.full(2, H))
+    fresh = SafetyLayer.from_model(m, sched)  # a new layer uses them
+    c = fresh.correct(0, np.zeros(6), np.full(2, H))
+    assert abs(m.step(np.zeros(6), c.action)[0] - 0.2) <= 1e-8
+
+
+def test_a_step_no_constraint_depends_on_still_keeps_the_action_in_the_set():
+    # after the last stage constraint (and before the remaining ones can be affected) the
+    # layer passed the policy's action unchanged, far outside the box, as "pass"
+    m = planar_quadrotor()
+    sched = ConstraintSchedule(m, 20).add(m.x[2], at=5)
+    box = Box(0.0, 4 * H, (2,))
+    layer = SafetyLayer.from_model(m, sched, box)
+    for t in (5, 10, 20, 25):
+        c = layer.correct(t, np.zeros(6), np.array([1e6, -50.0]))
+        assert c.status == "projected"
+        np.testing.assert_allclose(c.action, [4 * H, 0.0], rtol=0, atol=1e-9)
+    inside = layer.correct(10, np.zeros(6), np.array([1.0, 2.0]))
+    assert inside.status == "pass"
+    np.testing.assert_array_equal(inside.action, [1.0, 2.0])
+
+
+def test_a_feasible_previous_plan_is_never_given_up_for_an_infeasible_end():
+    # seed 25 under +-1e6 thrusts: at t = 9 the steps ended "infeasible" (level missed by
+    # 0.086 at t = 10, altitude by 0.041) although the shifted previous plan met everything
+    import gymnasium as gym
+
+    import adrctl.rl  # noqa: F401 - registers the environments
+
+    env = gym.make("adrctl/PlanarQuadrotor-v0").unwrapped
+    m, sched = env.model, env.schedule
+    lo, hi = env.action_space.low.astype(float), env.action_space.high.astype(float)
+    layer = SafetyLayer.from_model(m, sched, Box(lo, hi), tol=1e-9)
+    env.reset(seed=25)
+    x = env.state.copy()
+    rng = np.random.default_rng(25)
+    xs, statuses = [x], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NonlinearityWarning)
+        for t in range(20):
+            c = layer.correct(t, x, rng.choice([-1.0, 1.0], size=2) * 1e6)
+            statuses.append(c.status)
+            x = m.step(x, c.action)
+            xs.append(x)
+    X = np.array(xs)
+    assert set(statuses) == {"exact"}
+    assert abs(X[20, 1] - 1.0) <= 1e-8 and np.abs(X[5:11, 2]).max() <= 1e-8

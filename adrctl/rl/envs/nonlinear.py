@@ -7,6 +7,8 @@ Each environment steps its CasADi `SymbolicModel` (RK4) and exposes the model an
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -43,6 +45,8 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
+    _init_call: tuple[tuple[Any, ...], dict[str, Any]]
+    """The arguments of the instance's `__init__` (subclasses), for copies."""
 
     def __init__(
         self,
@@ -92,9 +96,14 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
         """Start an episode; `options={"state": x0}` fixes the start (no other key).
 
         Raises:
-            ModelError: an option other than "state".
+            ModelError: `options` not a mapping, or an option other than "state".
         """
         super().reset(seed=seed)
+        if options is not None and not isinstance(options, Mapping):
+            raise ModelError(
+                "options: expected a mapping such as {'state': x0} or None, "
+                f"got {type(options).__name__}"
+            )
         unknown = sorted(set(options or {}) - {"state"})
         if unknown:
             raise ModelError(f"options: expected the key 'state' only, got {unknown}")
@@ -120,15 +129,46 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
         info = {"constraint_violation": violation, "constrained": stage}
         return self._observation(), reward, False, self.t >= self.horizon, info
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Record the arguments of each subclass's `__init__`, so a copy rebuilds the same task."""
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is None:
+            return
+
+        @functools.wraps(init)
+        def recording(self: NonlinearTaskEnv, *args: Any, **kw: Any) -> None:
+            if "_init_call" not in self.__dict__:  # the outermost call: the instance's class
+                self._init_call = (args, dict(kw))
+            init(self, *args, **kw)
+
+        cls.__init__ = recording  # type: ignore[method-assign]
+
     def __getstate__(self) -> dict[str, Any]:
-        # CasADi symbols do not pickle: the model and task are rebuilt from the class.
+        """The state for `pickle` and `copy.deepcopy`: the model and task are rebuilt.
+
+        CasADi symbols do not pickle, so a copy calls the class's `__init__` again with the
+        arguments it was built with (recorded for subclasses; they must pickle themselves),
+        then restores the episode (state, time, random generator).
+
+        Raises:
+            ModelError: an instance of `NonlinearTaskEnv` itself (built from a model and a
+                schedule, which do not pickle): subclass it with an `__init__` that builds them.
+        """
+        if "_init_call" not in self.__dict__:
+            raise ModelError(
+                f"{type(self).__name__}: cannot be pickled or copied: it was built from CasADi "
+                "objects (model, schedule) directly; subclass NonlinearTaskEnv with an "
+                "__init__ that builds them, and the copy rebuilds them from its arguments"
+            )
         state = dict(self.__dict__)
         for name in ("model", "schedule", "_rows"):
             state.pop(name, None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        type(self).__init__(self)  # type: ignore[call-arg]
+        args, kw = state["_init_call"]
+        type(self).__init__(self, *args, **kw)
         self.__dict__.update(state)
 
 
