@@ -36,10 +36,13 @@ and document:
 - ``terminated`` stops bootstrapping, ``truncated`` (the 26-step time limit) does not.
 
 The replay buffer stores the *executed* action by default (``store="executed"``): with a
-safety layer the environment runs the corrected action, and the critic must learn the
-value of what was executed, Q(s, a_executed); storing the raw policy action
-(``store="policy"``, Stable-Baselines3's behaviour) teaches it the value of actions that
-never ran. `run_episode` passes ``info["corrected_action"]`` when present.
+safety layer the environment runs the corrected action, and the critic learns the value of
+what was executed, Q(s, a_executed), which in-actor training needs (its actor loss and target
+pass the actor's action through the layer). Storing the raw policy action
+(``store="policy"``, Stable-Baselines3's behaviour and that of the ``sb3-*+adr`` methods) is
+consistent too: the correction then counts as part of the environment, and the critic learns
+Q(s, a_policy) of the wrapped environment. `run_episode` passes ``info["corrected_action"]``
+when present.
 
 Training through the safety layer (``safety="in-actor"``): with ``ADRSafetyWrapper`` on the
 environment, the actor's output also passes through `adrctl.rl.torch.ADRLayer` inside the

@@ -326,8 +326,10 @@ class SB3Learner:
         if cls is TD3:
             sigma = options.pop("action_noise", 0.1)
             if isinstance(sigma, int | float) and not isinstance(sigma, bool):
-                half = (env.action_space.high - env.action_space.low) / 2.0  # type: ignore[attr-defined]
-                options["action_noise"] = NormalActionNoise(np.zeros_like(half), sigma * half)
+                # SB3 adds the noise in its scaled action space [-1, 1] (half-width 1), then
+                # maps back to the box: sigma there is sigma half-widths in the env's units.
+                n = int(np.asarray(env.action_space.low).size)  # type: ignore[attr-defined]
+                options["action_noise"] = NormalActionNoise(np.zeros(n), np.full(n, float(sigma)))
             else:
                 raise ConfigError(f"sb3.action_noise: expected a number σ, got {sigma!r}")
         self.recorder = _ResetRecorder(env)

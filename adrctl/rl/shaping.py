@@ -3,10 +3,12 @@
 On the intermediate-station task the env declares its shaping (see `RewardShapingWrapper`):
 
 The station penalty r_pass (paid on the step that reaches x_12 only) is replaced by the
-potential-based reward of Ng et al. (1999), `r_F,t = r_pass(s_t) − r_pass(s_{t−1})` for
-t = 1…12 with `φ(s_0) = 0`, and 0 afterwards; s_t is the state after t steps. The sum of r_F
-over t = 1…12 telescopes to r_pass(s_12), the original penalty: the undiscounted return is
-unchanged, only its timing is.
+potential-based reward in the paper's form (after Ng et al., 1999, without their discount),
+`r_F,t = r_pass(s_t) − r_pass(s_{t−1})` for t = 1…12 with `φ(s_0) = 0`, and 0 afterwards;
+s_t is the state after t steps. The sum of r_F over t = 1…12 telescopes to r_pass(s_12), the
+original penalty: the undiscounted return is unchanged, only its timing is. The discounted
+return DDPG optimises (γ = 0.95) is not: on one station episode the discounted sum of r_F was
+-10,008 against -6,125 for the discounted r_pass it replaces.
 """
 
 from __future__ import annotations
@@ -31,7 +33,13 @@ class RewardShapingWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordCons
     - ``shaping_potential(x) -> float``: φ of a state (float64 array) [reward units];
     - ``shaping_until`` (optional int): the last step t that is shaped (default: every step);
     - ``shaping_term`` (optional str): the key of ``info["reward_terms"]`` that the shaping
-      replaces (default: none, the shaping is added to the reward, Ng et al.'s form).
+      replaces (default: none, the shaping is added to the reward).
+
+    This is the paper's form (Appendix B.2): undiscounted differences, φ(s_0) = 0, no reset of
+    φ at termination. Over an episode it sums to φ of the last shaped state. It is not Ng et
+    al.'s policy-invariant `γ φ(s') − φ(s)` for a learner that discounts (γ < 1, DDPG's 0.95):
+    added to a reward, it can change which policy is optimal (the first step's φ(s_1) alone,
+    say, weighs more than later ones).
 
     `IntermediateStationEnv` declares φ = r_pass of the state, until = 12 (the station step)
     and the term "pass": the paper's baseline. The state s_t is read from

@@ -268,6 +268,40 @@ def test_sb3_options_the_runner_sets_are_refused() -> None:
     env.close()
 
 
+@pytest.mark.parametrize(("bounds", "half"), [(None, 0.5), ((-2.0, 3.0), 2.5)])
+def test_sb3_td3_explores_with_sigma_times_the_half_width(bounds, half) -> None:
+    # SB3 adds the noise in its scaled space [-1, 1]: sigma * half there gave sigma * half^2
+    # in the env's units (0.025 on Box(0, 1), 0.625 on Box(-2, 3), against 0.05 and 0.25)
+    from adrctl.rl.methods import make_learner
+
+    opts = {} if bounds is None else {"action_bounds": bounds}
+    sb3 = {"learning_starts": 0, "gradient_steps": 0, "action_noise": 0.1}
+    spec = RunSpec(env="keep-straight", method="sb3-td3", episodes=1, env_options=opts, sb3=sb3)
+    env = make_env(spec)
+    learner = make_learner(spec, env, 0)
+    executed: list[np.ndarray] = []
+    step = env.step
+
+    def recording(a):
+        executed.append(np.array(a, dtype=float))
+        return step(a)
+
+    env.step = recording  # type: ignore[method-assign]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(4):
+            learner.episode(0 if not executed else None)
+    buffer = learner.model.replay_buffer
+    n = buffer.pos
+    deterministic = learner.model.predict(buffer.observations[:n, 0], deterministic=True)[0]
+    noise = np.array(executed[:n]) - deterministic
+    low, high = env.action_space.low, env.action_space.high
+    inside = (np.array(executed[:n]) > low + 1e-6) & (np.array(executed[:n]) < high - 1e-6)
+    std = noise[inside].std()  # away from the bounds, where SB3 clips
+    assert 0.85 * 0.1 * half <= std <= 1.15 * 0.1 * half
+    env.close()
+
+
 def test_the_registry_holds_the_methods_of_issue_12() -> None:
     assert set(METHODS) >= {
         "ddpg",
