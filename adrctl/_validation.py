@@ -183,7 +183,12 @@ def check_number(
         value, (int, float, np.integer, np.floating)
     ):
         raise error(f"{name}: expected {expected}, got {value!r} ({type(value).__name__})")
-    number = float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # an int beyond the float range
+        raise error(
+            f"{name}: expected {expected}, got an integer of {int(value).bit_length()} bits"
+        ) from None
     ok = np.isfinite(number)
     if ok and low is not None:
         ok = number > low if low_open else number >= low

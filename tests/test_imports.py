@@ -58,3 +58,14 @@ def test_package_exposes_its_version() -> None:
     assert done.returncode == 0, done.stderr
     parts = done.stdout.strip().split(".")
     assert len(parts) >= 2 and all(p.isdigit() for p in parts[:2])
+
+
+def test_the_documented_import_paths_of_moved_names_hold() -> None:
+    # the changelog promises STATUSES from adrctl.solvers (it was missing), and the module of
+    # adrctl.rl.reproduce (whose attribute is the function) through a from-import
+    from adrctl.rl.reproduce import check_claims, claims_markdown  # noqa: F401
+    from adrctl.solvers import STATUSES
+    from adrctl.solvers.correction import STATUSES as HOME
+
+    assert STATUSES is HOME and "not converged" in STATUSES
+    assert callable(check_claims)

@@ -25,10 +25,11 @@ numbers, about ten times faster evaluations of the Newton functions, a one-time 
 `casadi.Function.map` is not used, by measurement: `adrctl bench --only nonlinear` times the
 stage-0 linearisation of the quadrotor task both ways. The stage Jacobians `(A_j, B_j)` of a
 `Function.map` (after a `Function.mapaccum` rollout, in one MX function through the same buffer
-interface) take about three times the condensed function's single call, and chaining them into
-the condensed sensitivities in numpy, which every iteration would need, makes it about twelve
-times (14 against 181 us at load 1.5; the constraint rows not even applied). The condensed SX
-function does that chaining inside CasADi.
+interface) take two to two and a half times the condensed function's single call, and chaining
+them into the condensed sensitivities in numpy, which every iteration would need, makes it 8-10
+times (14.9 against 114 us in the stored full bench run, 13.3 against 128 us in a quick one;
+the constraint rows not even applied). The condensed SX function does that chaining inside
+CasADi.
 """
 
 from __future__ import annotations

@@ -63,6 +63,7 @@ from adrctl.rl.methods import (
     get_method,
     make_learner,
     preflight_learner,
+    setup_check,
     warn_if_no_updates,
 )
 from adrctl.rl.methods import make_env as make_spec_env
@@ -634,11 +635,12 @@ def _check_jobs(jobs: Sequence[RunJob]) -> list[RunJob]:
         key = json.dumps(job.spec.replace(seeds=[0]).to_dict(), sort_keys=True, default=str)
         if key not in built:
             built[key] = _gym_spec(job.spec)
-            env = make_spec_env(job.spec, built[key])
-            try:
-                preflight_learner(job.spec, env, job.seed)
-            finally:
-                env.close()
+            with setup_check(job.spec):
+                env = make_spec_env(job.spec, built[key])
+                try:
+                    preflight_learner(job.spec, env, job.seed)
+                finally:
+                    env.close()
         checked.append(RunJob(job.spec, job.seed, job.out_dir, job.resume, built[key]))
     seen: set[Path] = set()
     for job in checked:

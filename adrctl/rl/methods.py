@@ -45,9 +45,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from adrctl.errors import ConfigError
+from adrctl.errors import AdrctlError, ConfigError
 from adrctl.rl.ddpg import DDPG, EpisodeStats, in_actor_plan, run_episode
-from adrctl.rl.spec import TASKS, RunSpec, env_id, import_modules
+from adrctl.rl.spec import TASKS, RunSpec, env_id, error_place, import_modules
 
 Algorithm = Literal["ddpg", "sb3-td3", "sb3-sac"]
 WrapperKind = Literal["none", "adr", "shaping"]
@@ -467,6 +467,25 @@ def preflight_learner(spec: RunSpec, env: gym.Env, seed: int) -> Learner:
     return learner
 
 
+@contextlib.contextmanager
+def setup_check(spec: RunSpec) -> Any:
+    """Errors of the user's code in the setup checks as a `ConfigError` with their place.
+
+    Around building the env, its reset and the learner before any run: a bug there (an
+    exception that is not adrctl's, such as a `RuntimeError` in the env's `__init__`) is
+    bad input of the command, exit 2, named with its file and line like one at import time.
+    """
+    try:
+        yield
+    except AdrctlError:
+        raise
+    except Exception as exc:
+        raise ConfigError(
+            f"env {spec.env!r}: the setup check (building it, one reset, the learner) raised "
+            f"{type(exc).__name__}: {exc}{error_place(exc)}"
+        ) from exc
+
+
 def warn_if_no_updates(spec: RunSpec, learner: Learner, env: gym.Env) -> None:
     """Warn (`NoUpdatesWarning`) when the run's warm-up outlasts the run."""
     steps = episode_steps(env)
@@ -512,5 +531,6 @@ __all__ = [
     "register_method",
     "safety_options",
     "set_env_rng_state",
+    "setup_check",
     "warn_if_no_updates",
 ]

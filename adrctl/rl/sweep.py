@@ -281,15 +281,16 @@ def check_grid(sweep: SweepSpec) -> None:
     Bad names, options and wrappers fail here, and a config whose warm-up outlasts its run
     warns here (`NoUpdatesWarning`), in the driver, where the user sees it.
     """
-    from adrctl.rl.methods import make_env, preflight_learner, warn_if_no_updates
+    from adrctl.rl.methods import make_env, preflight_learner, setup_check, warn_if_no_updates
 
     for overrides in configs(sweep):
         spec = sweep.base.replace(**overrides)
-        env = make_env(spec)
-        try:
-            warn_if_no_updates(spec, preflight_learner(spec, env, spec.seeds[0]), env)
-        finally:
-            env.close()
+        with setup_check(spec):
+            env = make_env(spec)
+            try:
+                warn_if_no_updates(spec, preflight_learner(spec, env, spec.seeds[0]), env)
+            finally:
+                env.close()
 
 
 def config_tag(overrides: Mapping[str, Any]) -> str:

@@ -2,6 +2,7 @@
 
 from adrctl.solvers.action_sets import ActionSet, Box, Intersection, Polytope
 from adrctl.solvers.adr import ADRPlan
+from adrctl.solvers.correction import STATUSES
 from adrctl.solvers.kkt import solve_kkt
 from adrctl.solvers.lexqp import LexicographicProjector, Projection
 from adrctl.solvers.lookahead import Lookahead, LookaheadSolution
@@ -18,6 +19,7 @@ from adrctl.solvers.trajectory import Trajectory
 from adrctl.solvers.validate import validate
 
 __all__ = [
+    "STATUSES",
     "ADRPlan",
     "ActionSet",
     "BoundedCorrection",

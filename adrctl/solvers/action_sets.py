@@ -145,15 +145,30 @@ class ActionSet:
         return self._bbox
 
     def bring_near(self, a: FloatArray) -> FloatArray:
-        """`a` with coordinates beyond `FAR` set sizes outside the bounding box moved there.
+        """`a` moved to within `FAR` set sizes of the bounding box where it lies further out.
 
-        Returns a new array; unbounded coordinates are untouched. QPs see only such inputs, so
-        their data stays finite and well scaled up to the float64 maximum. The Euclidean
-        projection onto a box (separable, 1-Lipschitz per coordinate) is exactly unchanged by
-        it; `a` must be a float64 array of shape (nu,).
+        Returns a new array. A box (or a set unbounded somewhere) clips those coordinates,
+        unbounded ones untouched: the Euclidean projection onto a box (separable, 1-Lipschitz
+        per coordinate) is exactly unchanged by it. Other bounded sets move the action towards
+        the bounding box's centre along its direction, which keeps the projection's limit (the
+        set's point furthest in that direction). QPs see only such inputs, so their data stays
+        finite and well scaled up to the float64 maximum. `a`: float64, shape (nu,) or (N, nu).
         """
         lo, hi = self._near()
-        return np.minimum(np.maximum(a, lo), hi)
+        box = self.bounding_box()
+        if self.is_box or not box.bounded:
+            return np.minimum(np.maximum(a, lo), hi)
+        # A bounded non-box set: move a far action towards the bounding box's centre along
+        # its own direction (clipping each coordinate would turn that direction, and with it
+        # the projection: (1e9, 2e9) onto the triangle a1 + a2 <= 1, a >= 0 gave (0.5, 0.5)
+        # instead of (0, 1)). Actions already in the region are returned as they are.
+        c = box.center
+        d = a - c
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_hi = np.where(d > 0, (hi - c) / d, np.inf)
+            t_lo = np.where(d < 0, (lo - c) / d, np.inf)
+        t = np.minimum(t_hi, t_lo).min(axis=-1, keepdims=True)
+        return np.where(t < 1.0, c + np.minimum(t, 1.0) * d, a)
 
     def _near(self) -> tuple[FloatArray, FloatArray]:
         near = self._near_region

@@ -213,8 +213,10 @@ class ADRPlan:
         steps = constraints.check_dynamics(dynamics)
         if isinstance(rtol, bool) or not isinstance(rtol, (int, float, np.floating)):
             raise DimensionError(f"rtol: expected a float in (0, 1), got {rtol!r}")
-        if not 0.0 < float(rtol) < 1.0:
-            raise DimensionError(f"rtol: expected a float in (0, 1), got {rtol!r}")
+        if not 0.0 < float(min(rtol, 1)) < 1.0:  # min: ints beyond the float range
+            bits = int(rtol).bit_length() if isinstance(rtol, int) else 0
+            shown = f"an integer of {bits} bits" if bits > 64 else repr(rtol)
+            raise DimensionError(f"rtol: expected a float in (0, 1), got {shown}")
         self.rtol = float(rtol)
         self.t0 = check_time("t0", t0, _TIME_MIN, _TIME_MAX)
         if self.t0 < 0:

@@ -217,11 +217,13 @@ class LexicographicProjector:
     origin (the origin itself when the box holds it) in units
     of `sigma = max(max|a_hat - centre|, gap)`, capped at 100 half-diagonals of the box when
     D is bounded, so backend tolerances are relative to the problem and never grow with the input
-    beyond the set's own size. Coordinates of `a_hat` farther than `1e6` set sizes beyond the
-    bounding box are first moved to that distance (this keeps every QP's data finite and well
-    scaled up to the float64 maximum; for the Euclidean projection onto a box, r = 0, the
-    result is unchanged (to round-off) since the projection is separable and 1-Lipschitz; in
-    general it changes only for inputs whose clipped coordinates cancel in `P^T a_hat`). For an
+    beyond the set's own size. An `a_hat` farther than `1e6` set sizes beyond the bounding box
+    is first moved to that distance (`ActionSet.bring_near`: per coordinate for a box, along
+    its direction from the box's centre for other bounded sets). This keeps every QP's data
+    finite and well scaled up to the float64 maximum; for the Euclidean projection onto a box,
+    r = 0, the result is unchanged (to round-off) since the projection is separable and
+    1-Lipschitz, and for other sets it keeps the projection's limit along that direction;
+    with r > 0 the level-1 residual `P^T a_hat` of such an input changes with it. For an
     unbounded D the units are not capped (the answer may be as large as the input).
 
     Acceptance. A backend's point is accepted only if it violates no row of D by more than

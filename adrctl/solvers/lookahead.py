@@ -158,8 +158,14 @@ class TwoLevelQP:
     for. Without it a state of 1e160 (a diverged simulation) drove every backend to its
     iteration limit, about 95 s per call, and from about 1e40 all of them failed. Measured on
     the paper's two tasks from states up to 1e8: the capped plan's violation is the uncapped
-    one's to 5e-15 relative, its actions to 4e-8. The violation reported is always that of
-    the true `b`.
+    one's to 5e-15 relative, its actions to 4e-8. That does not hold for every problem: where
+    the linear term is nearly orthogonal to a face of D, the quadratic term still decides the
+    position along it, and the capped plan is another near-minimiser (measured on a random
+    problem with a 2-move box 0.28 wide: from a state of 1.1e4 the first move was 0.029 off,
+    from 1.1e6 0.079 off, with violations 2.6e-6 and 5.4e-6 above the minimum: 1.2e-10 and
+    2.5e-12 relative). Raising the cap to 1e4 already made daqp fail on diverged states of the tests
+    (a fallback to clarabel), so it stays. The violation reported is always that of the true
+    `b`.
 
     Args:
         A: the residual's matrix, shape (rows, m * nu).
@@ -395,7 +401,8 @@ class Lookahead:
             `solve` must not be called).
 
     Raises:
-        DimensionError: mismatched sizes, a bad `spread` or `tol`.
+        DimensionError: mismatched sizes.
+        ConfigError: a bad `spread` or `tol`.
         SolverError: an unknown backend name.
     """
 
@@ -601,18 +608,24 @@ def same_rows(a: LinearConstraints, b: LinearConstraints) -> bool:
     return all(p is q or (p.shape == q.shape and np.array_equal(p, q)) for p, q in pairs)
 
 
-def check_weight(name: str, value: Any) -> float:
+def check_weight(name: str, value: Any, expected: str = "a finite number >= 0") -> float:
     """`value` as a finite float >= 0, else a `ConfigError` naming `name`."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ConfigError(f"{name}: expected a finite number >= 0, got {value!r}")
-    if not (math.isfinite(float(value)) and float(value) >= 0.0):
-        raise ConfigError(f"{name}: expected a finite number >= 0, got {value!r}")
-    return float(value)
+        raise ConfigError(f"{name}: expected {expected}, got {value!r}")
+    try:
+        number = float(value)
+    except OverflowError:  # an int beyond the float range
+        raise ConfigError(
+            f"{name}: expected {expected}, got an integer of {int(value).bit_length()} bits"
+        ) from None
+    if not (math.isfinite(number) and number >= 0.0):
+        raise ConfigError(f"{name}: expected {expected}, got {value!r}")
+    return number
 
 
 def check_positive(name: str, value: Any) -> float:
     """`value` as a finite float > 0, else a `ConfigError` naming `name`."""
-    out = check_weight(name, value)
+    out = check_weight(name, value, "a finite number > 0")
     if out == 0.0:
         raise ConfigError(f"{name}: expected a finite number > 0, got {value!r}")
     return out

@@ -127,8 +127,9 @@ class SafetyLayer:
         check_flag("lookahead", lookahead)
         self.spread = check_weight("spread", spread)
         self.tol = check_positive("tol", tol)
-        if metric not in ("paper", "residual"):
-            raise ConfigError(f"metric: expected 'paper' or 'residual', got {metric!r}")
+        if not isinstance(metric, str) or metric not in ("paper", "residual"):
+            shown = repr(metric) if isinstance(metric, str) else type(metric).__name__
+            raise ConfigError(f"metric: expected 'paper' or 'residual', got {shown}")
         source: ADRPlan | None = None if reuse is None else reuse.plan
         self.plan: ADRPlan = _plan(dynamics, constraints, rtol, t0, source)
         plan = self.plan
@@ -192,10 +193,13 @@ class SafetyLayer:
             "exact" if k < plan.horizon and plan.rank[k] > 0 else "pass"
             for k in range(plan.horizon + 1)
         ]
-        # Boxes: actions within FAR set sizes of the box need no `bring_near` (`correct`).
+        # Boxes: actions within FAR set sizes of the box need no `bring_near` (`correct`); the
+        # size is the one `ActionSet.bring_near` uses (the scale alone for a box unbounded
+        # somewhere, whose radius is infinite: actions were then never brought near).
         self._far: float | None = None
         if action_set is not None and action_set.is_box:
-            self._far = FAR * max(action_set.scale, action_set.bounding_box().radius)
+            box = action_set.bounding_box()
+            self._far = FAR * max(action_set.scale, box.radius if box.bounded else 0.0)
         self._no_p = readonly(np.zeros((plan.nu, 0)))
         self._shape = (plan.nu,)
         self._xshape = (plan.nx,)
@@ -410,7 +414,9 @@ class SafetyLayer:
         """The smallest total violation of the remaining constraints reachable from `x` at `t`.
 
         Within the set in lookahead mode (level 1 of the lookahead); otherwise the plan's
-        `||H x + h||`, which ignores the set (the one-step mode plans nothing ahead).
+        `||H x + h||`, which ignores the set (the one-step mode plans nothing ahead). NaN when
+        level 1 fails on every backend (an ill-conditioned problem; `correct` then falls back
+        to the one-step correction, status "failed"): unknown, never a guess.
         """
         t = check_time("t", t, -(2**62), 2**62)
         x = check_array("x", x, self._xshape)
@@ -420,7 +426,10 @@ class SafetyLayer:
             return self.plan.residual_to_go(t, x)
         centre = self.action_set.bounding_box().center if self.action_set is not None else None
         a = np.zeros(self.nu) if centre is None else centre.copy()
-        return look.solve(x, a).violation_to_go
+        try:
+            return look.solve(x, a).violation_to_go
+        except SolverError:
+            return math.nan
 
     def violation_to_go_rows(self, t: int, X: Any) -> FloatArray:
         """`violation_to_go(t, X[i])` for N rows `X` (N, nx), float64 (N,).

@@ -539,3 +539,36 @@ def test_reproduce_writes_the_claims_table_and_keeps_adr_exact(
     plain = [s for s in summaries if s.task == "keep-straight" and s.method == "ddpg"]
     assert plain and all(s.final_violation > 1e-6 for s in plain)
     assert all(np.isfinite(s.mean_return) for s in summaries)
+
+
+_BROKEN_INIT_ENV = textwrap.dedent(
+    """
+    import gymnasium as gym
+
+
+    class BrokenInit(gym.Env):
+        def __init__(self):
+            raise RuntimeError("boom in __init__")
+
+
+    gym.register("BrokenInit-v0", entry_point=f"{__name__}:BrokenInit")
+    """
+)
+
+
+def test_a_bug_in_the_env_during_the_setup_check_is_bad_input_with_its_place(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # it was "boom in __init__" alone, exit 1, although the setup check runs before any run
+    (tmp_path / "broken_init_mod.py").write_text(_BROKEN_INIT_ENV)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = RunSpec(env="BrokenInit-v0", method="ddpg", episodes=2, imports=("broken_init_mod",))
+    line = _BROKEN_INIT_ENV.splitlines().index('        raise RuntimeError("boom in __init__")')
+    where = re.escape(f"(at {tmp_path / 'broken_init_mod.py'}:{line + 1})")
+    with pytest.raises(
+        ConfigError,
+        match=r"^env 'BrokenInit-v0': the setup check \(building it, one reset, the learner\) "
+        r"raised RuntimeError: boom in __init__ " + where + "$",
+    ):
+        run_specs(spec, tmp_path / "runs", workers=1, progress=False)
+    assert not (tmp_path / "runs").exists()

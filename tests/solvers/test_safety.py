@@ -495,3 +495,83 @@ def test_constraint_rows_of_1e154_and_more_are_corrected_as_the_same_rows_of_siz
     # the constraint x0 + 2 x1 + a0 - a1 + 0.5 = 0 holds for the corrected action
     assert abs(x[0] + 2 * x[1] + got.action[0] - got.action[1] + 0.5) < 1e-15
     assert got.violation <= 1e-15 * scale
+
+
+def _terminal_problem(seed: int = 3) -> tuple[list[LinearDynamics], LinearConstraints]:
+    rng = np.random.default_rng(seed)
+    nx, nu, T = 3, 3, 4
+    dyns = [
+        LinearDynamics(
+            np.eye(nx) + 0.2 * rng.standard_normal((nx, nx)),
+            rng.standard_normal((nx, nu)),
+            0.1 * rng.standard_normal(nx),
+        )
+        for _ in range(T)
+    ]
+    none = ([np.zeros((0, nx))] * T, [np.zeros((0, nu))] * T, [np.zeros(0)] * T)
+    return dyns, LinearConstraints(*none, rng.standard_normal((2, nx)) / 2, rng.standard_normal(2))
+
+
+@pytest.mark.parametrize("lookahead", [True, False])
+def test_huge_actions_are_brought_near_a_box_unbounded_somewhere(lookahead):
+    # the threshold was FAR times the box's radius, infinite here: 1e300 reached the QPs raw
+    # ("failed" with a wrong action, or a SolverError) while bring_near(1e300) was solved
+    dyns, cons = _terminal_problem()
+    box = Box([0.2, -1.0, -np.inf], [0.2, 1.0, 0.5])
+    layer = SafetyLayer(dyns, cons, box, lookahead=lookahead)
+    x = np.random.default_rng(0).standard_normal(3)
+    a = np.array([1e300, -1e300, 1e300])
+    for k in range(3):
+        got, near = layer.correct(k, x, a), layer.correct(k, x, box.bring_near(a))
+        assert got.status == near.status != "failed"
+        np.testing.assert_array_equal(got.action, near.action)
+        assert box.contains(got.action)
+
+
+def test_a_huge_action_keeps_its_direction_towards_a_polytope():
+    # clipping each coordinate turned (1e9, 2e9) into the direction (1, 1): its projection onto
+    # the triangle a1 + a2 <= 1, a >= 0 came out (0.5, 0.5) instead of the vertex (0, 1)
+    tri = Polytope(np.array([[1.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]), np.array([1.0, 0.0, 0.0]))
+    nothing = LinearConstraints([np.zeros((0, 2))], [np.zeros((0, 2))], [np.zeros(0)])
+    dyn = LinearDynamics(np.eye(2), np.eye(2))
+    for lookahead in (True, False):
+        layer = SafetyLayer(dyn, nothing, tri, lookahead=lookahead)
+        for a in ([1e9, 2e9], [1e300, 2e300], [1e5, 2e5]):
+            np.testing.assert_allclose(layer.correct(0, np.zeros(2), a).action, [0, 1], atol=1e-9)
+    near = tri.bring_near(np.array([[1e9, 2e9], [0.3, 0.2]]))  # rows; one already near
+    np.testing.assert_array_equal(near[1], [0.3, 0.2])
+    d = near[0] - tri.bounding_box().center
+    assert d[1] / d[0] == pytest.approx((2e9 - 0.5) / (1e9 - 0.5), rel=1e-12)
+
+
+def test_a_failed_level_one_leaves_the_violation_to_go_unknown_not_raised():
+    dyns, cons = _terminal_problem()
+    layer = SafetyLayer(
+        dyns, cons, Box(-1.0, 1.0, (3,)), fallback=(), solver_options={"daqp": {"iter_limit": 1}}
+    )
+    x = 50.0 * np.random.default_rng(1).standard_normal(3)
+    assert layer.correct(0, x, np.zeros(3)).status == "failed"
+    assert math.isnan(layer.violation_to_go(0, x))
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        (
+            {"spread": 10**400},
+            r"^spread: expected a finite number >= 0, got an integer of 1329 bits$",
+        ),
+        ({"tol": 10**400}, r"^tol: expected a finite number > 0, got an integer of 1329 bits$"),
+        ({"tol": -1.0}, r"^tol: expected a finite number > 0, got -1.0$"),
+        ({"metric": np.ones((2, 2))}, r"^metric: expected 'paper' or 'residual', got ndarray$"),
+    ],
+)
+def test_hostile_numbers_and_types_are_typed_one_line_errors(options, match):
+    dyn = LinearDynamics(np.eye(2), np.eye(2))
+    cons = LinearConstraints([np.eye(2)], [np.eye(2)], [np.ones(2)])
+    with pytest.raises(ConfigError, match=match):
+        SafetyLayer(dyn, cons, Box(-1, 1, (2,)), **options)
+    with pytest.raises(
+        DimensionError, match=r"^rtol: expected a float in \(0, 1\), got an integer"
+    ):
+        SafetyLayer(dyn, cons, Box(-1, 1, (2,)), rtol=10**400)
