@@ -69,6 +69,11 @@ def _log_model() -> SymbolicModel:
     return SymbolicModel.discrete(x, u, cs.log(x))
 
 
+def _no_rows() -> LinearConstraints:
+    z = [np.zeros((0, 2))] * 5
+    return LinearConstraints(z, z, [np.zeros(0)] * 5, nx=2, nu=2)
+
+
 def _repeated_x_model() -> SymbolicModel:
     x = cs.SX.sym("x", 2)
     return SymbolicModel.discrete(cs.vertcat(x, x[0]), cs.SX.sym("u"), cs.SX.zeros(3))
@@ -205,6 +210,9 @@ TABLE: list[tuple[str, Callable[[], Any], type[Exception], str]] = [
     ("empty_constraints nu negative", lambda: empty_constraints(2, 2, -1), DimensionError, r"^nu: expected an integer >= 0, got -1"),
     ("empty_constraints horizon negative", lambda: empty_constraints(-2, 2, 2), DimensionError, r"^horizon: expected an integer >= 0, got -2"),
     ("empty_constraints horizon float", lambda: empty_constraints(2.0, 2, 2), DimensionError, r"^horizon: expected an integer >= 0, got 2.0 \(float\)"),
+    ("ConstrainedLQR Q asymmetric small", lambda: ConstrainedLQR(D, LC, 1e-11 * np.array([[1.0, 1.8], [0.0, 1.0]]), 1e-11 * I2), ModelError, r"^Q: expected a symmetric matrix, found max \|Q - Q'\| = 1.8e-11$"),
+    ("validate inject constraint without rows", lambda: validate(D, _no_rows(), I2, I2, I2, np.array([[1.0, 0.0]]), inject_error="constraint"), ConfigError, r"^inject_error: 'constraint' shifts a constraint row, and this problem has none"),
+    ("validate inject dynamics with Fa = 0", lambda: validate(LinearDynamics(I2, np.zeros((2, 2))), _no_rows(), I2, I2, I2, np.zeros((1, 2)), inject_error="dynamics"), ConfigError, r"^inject_error: 'dynamics' scales Fa, and this problem has no step"),
     ("lookahead retarget None", lambda: Lookahead(D, LC, Box(-1, 1, (2,))).retarget(None), DimensionError, r"^constraints: expected LinearConstraints, got NoneType"),
     ("Box bounds 2-D", lambda: Box(np.zeros((1, 3)), np.ones((1, 3))), DimensionError, r"^lower, upper: expected scalars or 1-D bounds, got shapes \(1, 3\) and \(1, 3\)"),
 ]  # fmt: skip

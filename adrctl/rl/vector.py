@@ -61,7 +61,7 @@ import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from operator import attrgetter
+from operator import attrgetter, is_not
 from time import perf_counter
 from typing import Any, Literal
 
@@ -281,6 +281,8 @@ class VectorSafety:
         n = self.num_envs
         self.layers: list[SafetyLayer | None] = [None] * n
         self._planned: list[tuple[Any, Any, int] | None] = [None] * n
+        self._planned_lc: list[Any] = [None] * n  # the planned objects, for `_replaced`
+        self._planned_dyn: list[Any] = [None] * n
         self._keys: list[bytes | None] = [None] * n
         self._cache: dict[bytes, SafetyLayer] = {}
         self._families: dict[bytes, SafetyLayer] = {}  # by matrices key: a layer to retarget
@@ -368,28 +370,30 @@ class VectorSafety:
         if versions is not None and versions != self._versions:
             stale = [i for i, (v, w) in enumerate(zip(versions, self._versions, strict=True))
                      if v != w]  # fmt: skip
-        if isinstance(read, LocalReader) and self._vrows is not None:
-            stale += self._replaced(read, versions)
+        if isinstance(read, LocalReader):
+            stale += self._replaced(read)
         self.read_seconds += perf_counter() - start
         if stale:
             self._build(sorted(set(stale)))
 
-    def _replaced(self, read: LocalReader, versions: list[Any] | None) -> list[int]:
-        """In-process envs without `constraints_version` whose model objects were replaced.
+    def _replaced(self, read: LocalReader) -> list[int]:
+        """In-process envs whose `constraints` or `dynamics` object was replaced since planned.
 
-        That is their `constraints` or `dynamics` object since their layer was planned, as
-        `ADRSafetyWrapper` checks.
+        As `ADRSafetyWrapper` checks, with or without `constraints_version` (a new object
+        re-plans even when the version was not incremented). Two C-level passes over the envs
+        when nothing was replaced.
         """
-        out = []
-        for i, base in enumerate(read.bases):
-            planned = self._planned[i]
-            if (
-                (versions is None or versions[i] is None)
-                and planned is not None
-                and (base.constraints is not planned[0] or base.dynamics is not planned[1])
-            ):
-                out.append(i)
-        return out
+        bases = read.bases
+        lcs, dyns = [b.constraints for b in bases], [b.dynamics for b in bases]
+        if not (
+            any(map(is_not, lcs, self._planned_lc)) or any(map(is_not, dyns, self._planned_dyn))
+        ):
+            return []
+        return [
+            i
+            for i, (lc, dyn, planned) in enumerate(zip(lcs, dyns, self._planned, strict=True))
+            if planned is not None and (lc is not planned[0] or dyn is not planned[1])
+        ]
 
     def _store_state(self, states: list[Any], times: list[Any]) -> None:
         """`X` (N, nx) float64 and the times (`T`) from the envs' `state` and `t`."""
@@ -448,11 +452,18 @@ class VectorSafety:
         changed = False
         for i, lc, dyn, version in zip(idx, constraints, dynamics, versions, strict=True):
             t = int(self.T[i])
-            self._versions[i] = version
+            previous, self._versions[i] = self._versions[i], version
             planned = self._planned[i]
-            if planned is not None and planned[0] is lc and planned[1] is dyn and planned[2] == t:
+            if (
+                planned is not None
+                and planned[0] is lc
+                and planned[1] is dyn
+                and planned[2] == t
+                and version == previous  # a new version: changed in place, re-plan
+            ):
                 continue  # the same constraints from the same step (a new episode of a fixed task)
             self._planned[i] = (lc, dyn, t)
+            self._planned_lc[i], self._planned_dyn[i] = lc, dyn
             changed = True
             if not isinstance(lc, LinearConstraints):
                 raise ModelError(f"env: expected constraints to be LinearConstraints, got {lc!r}")

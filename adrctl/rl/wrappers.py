@@ -362,15 +362,15 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
 
     def _build_layer(self) -> None:
         """Plan the remaining constraints from the current step t (stage 0 = absolute t)."""
+        base = self._base
+        previous, self._version = self._version, getattr(base, "constraints_version", None)
         if self.nonlinear is not None:  # one layer for every episode; it forgets its plan
             self.nonlinear.reset()
             self.layer = self.nonlinear
             return
-        base = self._base
         t = int(base.t)  # type: ignore[attr-defined]
         constraints: LinearConstraints = base.constraints  # type: ignore[attr-defined]
         dynamics: LinearDynamics | Sequence[LinearDynamics] = base.dynamics  # type: ignore[attr-defined]
-        self._version = getattr(base, "constraints_version", None)
         planned = self._planned
         if (
             self.layer is not None
@@ -378,6 +378,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             and planned[0] is constraints
             and planned[1] is dynamics
             and planned[2] == t
+            and self._version == previous  # a new version: changed in place, re-plan
         ):
             return  # the same constraints from the same step (a new episode of a fixed task)
         self._planned = (constraints, dynamics, t)
@@ -438,8 +439,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         version = getattr(base, "constraints_version", None)
         planned = self._planned
         if version != self._version or (
-            version is None  # no version: a new constraints or dynamics object re-plans
-            and planned is not None
+            planned is not None  # a new constraints or dynamics object re-plans, version or not
             and (base.constraints is not planned[0] or base.dynamics is not planned[1])  # type: ignore[attr-defined]
         ):
             self._build_layer()

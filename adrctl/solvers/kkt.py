@@ -100,16 +100,20 @@ def _hessian(
     N: Sequence[FloatArray],
     Qf: FloatArray,
 ) -> sp.csr_matrix:
-    """Sparse symmetric W with cost z' W z."""
+    """Sparse symmetric W with cost z' W z (Q, R, Qf symmetrised: the KKT gradient is 2 W z)."""
+
+    def sym(M: FloatArray) -> FloatArray:
+        return (M + M.T) / 2.0
+
     W = _Triplets((lay.n, lay.n))
     for t in range(lay.T):
         xi, ui = lay.x(t), lay.u(t)
-        W.add(xi.start, xi, Q[t])
-        W.add(ui.start, ui, R[t])
+        W.add(xi.start, xi, sym(Q[t]))
+        W.add(ui.start, ui, sym(R[t]))
         W.add(xi.start, ui, N[t])
         W.add(ui.start, xi, N[t].T)
     xT = lay.x(lay.T)
-    W.add(xT.start, xT, Qf)
+    W.add(xT.start, xT, sym(Qf))
     return W.matrix()
 
 
@@ -245,10 +249,37 @@ def _condition_screen(KKT: sp.csc_matrix, n: int) -> float:
     return cond if np.isfinite(cond) else math.inf
 
 
+_RUIZ_ITERATIONS = 8
+
+KKT_RESIDUAL_LIMIT = 1e-9
+"""Largest relative residual of the dynamics and constraint rows the built-in solve returns."""
+
+
+def _equilibrated(KKT: sp.spmatrix) -> tuple[sp.csc_matrix, FloatArray]:
+    """`S KKT S` with every row's largest entry near 1, and the diagonal of S (Ruiz).
+
+    The scale factors are powers of two, so the scaling itself is exact. Without it, weights
+    of very different sizes (R = 1e12 Q) left the solve off by orders of magnitude with only
+    a LinAlgWarning. The solution of `KKT z = r` is `S y` with `(S KKT S) y = S r`.
+    """
+    M = sp.csr_matrix(KKT)
+    s = np.ones(M.shape[0])
+    for _ in range(_RUIZ_ITERATIONS):
+        r = np.sqrt(np.asarray(abs(M).max(axis=1).todense()).ravel())
+        r[~(r > 0.0)] = 1.0
+        r = np.exp2(np.round(np.log2(r)))
+        if np.all(r == 1.0):
+            break
+        D = sp.diags(1.0 / r)
+        M = D @ M @ D
+        s /= r
+    return sp.csc_matrix(M), s
+
+
 def _kkt_solve(W: sp.spmatrix, A: sp.spmatrix, b: FloatArray, n: int) -> FloatArray:
-    """Sparse LU solve of the KKT system with independent rows, refined once."""
-    KKT = _kkt_matrix(W, A)
-    rhs = np.concatenate([np.zeros(n), b])
+    """Sparse LU solve of the equilibrated KKT system with independent rows, refined once."""
+    KKT, s = _equilibrated(_kkt_matrix(W, A))
+    rhs = s * np.concatenate([np.zeros(n), b])
     singular = SolverError(
         "solve_kkt: the reduced KKT matrix is singular; R + (terms of Q) must be "
         "positive definite on the null space of the constraints"
@@ -273,7 +304,7 @@ def _kkt_solve(W: sp.spmatrix, A: sp.spmatrix, b: FloatArray, n: int) -> FloatAr
         sol += lu.solve(rhs - KKT @ sol)  # one step of iterative refinement
     if not np.isfinite(sol).all():
         raise SolverError("solve_kkt: the KKT solve returned non-finite values")
-    return np.asarray(sol, dtype=np.float64)
+    return np.asarray(s * sol, dtype=np.float64)
 
 
 def _well_conditioned_solve(
@@ -286,14 +317,14 @@ def _well_conditioned_solve(
     singular and its estimate huge, and the caller then runs the dense rank-revealing path.
     Only a matrix that passes is factorised (SuperLU may crash on a singular one).
     """
-    KKT = _kkt_matrix(W, A)
+    KKT, s = _equilibrated(_kkt_matrix(W, A))
     if _condition_screen(KKT, n) > KKT_CONDITION_LIMIT:
         return None
     try:
         lu = spla.splu(KKT)
     except RuntimeError:
         return None
-    rhs = np.concatenate([np.zeros(n), b_dyn, bG])
+    rhs = s * np.concatenate([np.zeros(n), b_dyn, bG])
     sol = lu.solve(rhs)
     sol += lu.solve(rhs - KKT @ sol)
     if not np.isfinite(sol).all():
@@ -303,7 +334,7 @@ def _well_conditioned_solve(
     size = float(np.abs(rhs).sum())
     if float(spla.norm(KKT, 1)) * float(np.abs(sol).sum()) > KKT_CONDITION_LIMIT * size:
         return None
-    return np.asarray(sol, dtype=np.float64)
+    return np.asarray(s * sol, dtype=np.float64)
 
 
 DENSE_CONVEXITY_LIMIT = 3000
@@ -475,6 +506,12 @@ def solve_kkt(
         if worst > tol * scale:
             residual = _min_violation(G_red, d_red, G_scale, rtol)
             bad = [labels[i] for i in dropped[np.abs(viol) > tol * scale]]
+            if residual <= tol * scale:  # the rows can all hold: the backend was inaccurate
+                raise SolverError(
+                    f"solver {used!r}: its solution misses the rows (t, row) {bad[:5]} by "
+                    f"{worst:.3g}, although they are consistent (smallest reachable violation "
+                    f"{residual:.3g}): the backend is not accurate enough here"
+                )
             raise InfeasibleError(
                 f"constraints: inconsistent rows (t, row) {bad[:5]}; the smallest reachable "
                 f"violation is {residual:.3g}",
@@ -495,6 +532,18 @@ def solve_kkt(
     kkt_residual = float(
         max(np.abs(stationarity).max(initial=0.0), np.abs(primal).max(initial=0.0))
     )
+    if solver is None:  # the built-in solve: never return a point it did not solve for
+        z_size = float(np.abs(z).max(initial=0.0))
+        b_size = float(np.abs(np.concatenate([b_dyn, bG])).max(initial=0.0))
+        primal_scale = 1.0 + float(abs(A_full).max()) * z_size + b_size
+        relative = float(np.abs(primal).max(initial=0.0)) / primal_scale
+        if not relative <= KKT_RESIDUAL_LIMIT:
+            raise SolverError(
+                f"solve_kkt: the KKT system is too ill-conditioned for float64 here (relative "
+                f"residual {relative:.3g} of the dynamics and constraints, limit "
+                f"{KKT_RESIDUAL_LIMIT:g}); weights of very different sizes (R and Q apart by "
+                "1e10, say) do this: ConstrainedLQR solves the same problem stage by stage"
+            )
 
     xs = np.vstack([z[lay.x(t)] for t in range(T + 1)])
     us = np.vstack([z[lay.u(t)] for t in range(T)]) if T else np.zeros((0, nu))

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as spa
 
-from adrctl._validation import FloatArray, check_array, norm
+from adrctl._validation import FloatArray, check_array, check_number, norm
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers._backends import (
@@ -610,25 +610,14 @@ def same_rows(a: LinearConstraints, b: LinearConstraints) -> bool:
 
 def check_weight(name: str, value: Any, expected: str = "a finite number >= 0") -> float:
     """`value` as a finite float >= 0, else a `ConfigError` naming `name`."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ConfigError(f"{name}: expected {expected}, got {value!r}")
-    try:
-        number = float(value)
-    except OverflowError:  # an int beyond the float range
-        raise ConfigError(
-            f"{name}: expected {expected}, got an integer of {int(value).bit_length()} bits"
-        ) from None
-    if not (math.isfinite(number) and number >= 0.0):
-        raise ConfigError(f"{name}: expected {expected}, got {value!r}")
-    return number
+    return check_number(name, value, low=0.0, error=ConfigError, expected=expected)
 
 
 def check_positive(name: str, value: Any) -> float:
     """`value` as a finite float > 0, else a `ConfigError` naming `name`."""
-    out = check_weight(name, value, "a finite number > 0")
-    if out == 0.0:
-        raise ConfigError(f"{name}: expected a finite number > 0, got {value!r}")
-    return out
+    return check_number(
+        name, value, low=0.0, low_open=True, error=ConfigError, expected="a finite number > 0"
+    )
 
 
 __all__ = [

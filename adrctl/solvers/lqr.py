@@ -124,7 +124,7 @@ def _check_symmetric(name: str, M: FloatArray, symmetric: bool) -> None:
         return
     gap = float(np.max(np.abs(M - M.T))) if M.size else 0.0
     scale = float(np.max(np.abs(M))) if M.size else 0.0
-    if gap > 1e-10 * max(scale, 1.0):
+    if gap > 1e-10 * scale:  # relative: weights of 1e-11 with a 1e-11 asymmetry are refused
         raise ModelError(
             f"{name}: expected a symmetric matrix, found max |{name} - {name}'| = {gap:.3g}"
         )

@@ -318,6 +318,8 @@ class SafetyLayer:
             out = plan.correct(t, x, a)  # checks t, x and a
             if type(x) is not np.ndarray or x.dtype is not _F64:
                 x = check_array("x", x, self._xshape)
+            if type(t) is not int:  # numpy integers: int8 arithmetic would wrap below
+                t = int(t)
             k = t - self.t0
             if not 0 <= k <= self.horizon:
                 return Correction(out, "pass", 0.0, 0.0)

@@ -265,6 +265,11 @@ def _perturbed(
     if inject is None:
         return dyn, lc
     if inject == "dynamics":
+        if not any(np.any(d.Fa) for d in dyn[: lc.horizon]):
+            raise ConfigError(
+                "inject_error: 'dynamics' scales Fa, and this problem has no step with a "
+                "nonzero Fa: nothing would change (the figures could not fail)"
+            )
         return [LinearDynamics(d.Fs, 1.01 * d.Fa, d.f1) for d in dyn], lc
     g1 = [np.array(g) for g in lc.g1]
     g1T = np.array(lc.g1T)
@@ -273,8 +278,12 @@ def _perturbed(
             g1[t][0] += 0.1
             break
     else:
-        if g1T.size:
-            g1T[0] += 0.1
+        if not g1T.size:
+            raise ConfigError(
+                "inject_error: 'constraint' shifts a constraint row, and this problem has "
+                "none: nothing would change (the figures could not fail)"
+            )
+        g1T[0] += 0.1
     perturbed = LinearConstraints(list(lc.Gs), list(lc.Ga), g1, lc.GsT, g1T, nx=lc.nx, nu=lc.nu)
     return dyn, perturbed
 
@@ -479,8 +488,9 @@ def validate_builtin(
         raise DimensionError(
             f"inject_error: expected None or one of {INJECTIONS}, got {inject_error!r}"
         )
-    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+    if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 1:
         raise DimensionError(f"seeds: expected a positive integer, got {seeds!r}")
+    seeds = int(seeds)
     check_integer("seed", seed, low=0, error=ConfigError)
     check_integer("rollouts", rollouts, low=1, error=ConfigError)
     if tolerances is not None and not isinstance(tolerances, Mapping):
@@ -571,7 +581,8 @@ def validate_problem(
     Raises:
         DimensionError: bad shapes (of the weights too), an unknown injection or tolerance
             name.
-        ConfigError: a tolerance that is not a number >= 0.
+        ConfigError: a tolerance that is not a number >= 0, or an `inject_error` that would
+            change nothing (no constraint row, or no nonzero Fa).
     """
     from adrctl.models.linear import expand_dynamics
 

@@ -1016,3 +1016,38 @@ def test_constraints_replaced_mid_episode_without_a_version_are_planned_from_the
         venv.step(rng.uniform(-1, 1, (3, 2)))
         if bases[0].t in (4, 5):
             assert max(abs(float(np.sum(b.state))) for b in bases) <= 1e-12
+
+
+def test_vector_in_place_changes_and_new_objects_re_plan_as_the_single_wrapper():
+    # both the in-place change announced at every reset and a new object without a version
+    # increment were ignored by the (constraints, dynamics, t) shortcut
+    from test_wrappers import _H, _InPlaceTargetEnv  # tests/rl is on the path (no package)
+
+    from adrctl.models.timeline import place_constraints
+
+    venv = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([_InPlaceTargetEnv] * 3))
+    venv.reset(seed=0)
+    bases = [e.unwrapped for e in venv.unwrapped.envs]
+    for _ in range(3):
+        for _ in range(_H):
+            venv.step(np.zeros((3, 2)))
+        for b in bases:
+            np.testing.assert_allclose(b.state, b.target, rtol=0, atol=1e-12)
+        venv.step(np.zeros((3, 2)))  # the next-step autoreset
+    rng = np.random.default_rng(0)
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv(
+            [lambda: gym.make("adrctl/KeepStraight-v0", action_bounds=None)] * 2
+        )
+    )
+    venv.reset(seed=0)
+    bases = [e.unwrapped for e in venv.unwrapped.envs]
+    for _ in range(3):
+        venv.step(rng.uniform(0, 1, (2, 5)))
+    posted = LinearConstraints([], [], [], np.array([[1.0, 0, 0, 0]]), np.array([-0.5]), nx=4, nu=5)
+    for b in bases:
+        b.constraints = place_constraints(b.constraints, posted, 10)
+    for _ in range(3, 10):
+        info = venv.step(rng.uniform(0, 1, (2, 5)))[4]
+    np.testing.assert_allclose([b.state[0] for b in bases], 0.5, rtol=0, atol=1e-12)
+    assert list(info["safety_status"]) == ["exact", "exact"]

@@ -795,3 +795,89 @@ def test_reset_info_carries_the_step_keys_in_vector_envs():
         assert {*keys, "safety_status"} <= set(step)
     finally:
         vec.close()
+
+
+_H = 6
+
+
+class _InPlaceTargetEnv(gym.Env):
+    """x' = x + a; terminal x_T = target, a new target written into `g1T` in place at every
+    reset and announced with `constraints_version`, as the README asks for in-place changes."""
+
+    def __init__(self):
+        from adrctl.models import LinearDynamics
+
+        self.dynamics = LinearDynamics(Fs=np.eye(2), Fa=np.eye(2), f1=np.zeros(2))
+        z = [np.zeros((0, 2))] * _H
+        self.constraints = LinearConstraints(z, z, [np.zeros(0)] * _H, np.eye(2), np.zeros(2))
+        self.constraints_version = 0
+        self.action_space = gym.spaces.Box(-np.inf, np.inf, (2,))
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,))
+        self.t, self.state, self.target = 0, np.zeros(2), np.zeros(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.state = 0, np.zeros(2)
+        self.target = self.np_random.uniform(-1, 1, 2)
+        g1T = -self.target
+        g1T.setflags(write=False)
+        self.constraints.g1T = g1T
+        self.constraints_version += 1
+        return self.state.copy(), {}
+
+    def step(self, a):
+        self.state = self.state + np.asarray(a, float)
+        self.t += 1
+        return self.state.copy(), 0.0, False, self.t >= _H, {}
+
+
+def test_an_in_place_change_announced_at_reset_is_planned_every_episode():
+    # the (constraints, dynamics, t) shortcut skipped the re-plan when the change came at the
+    # step of the last plan (every reset at t = 0): from episode 2 on the old target was met
+    env = ADRSafetyWrapper(_InPlaceTargetEnv())
+    for episode in range(3):
+        env.reset(seed=episode)
+        for _ in range(_H):
+            info = env.step(np.zeros(2))[4]
+        u = env.unwrapped
+        np.testing.assert_allclose(u.state, u.target, rtol=0, atol=1e-12)
+        assert info["safety_status"] == "exact"
+
+
+def test_a_new_constraints_object_re_plans_also_in_an_env_with_a_version():
+    # particle envs have constraints_version; assigning a new object without incrementing it
+    # was ignored (the README says a new object re-plans)
+    from adrctl.models.timeline import place_constraints
+
+    rng = np.random.default_rng(0)
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0", action_bounds=None))
+    env.reset(seed=0)
+    u = env.unwrapped
+    for _ in range(3):
+        env.step(rng.uniform(0, 1, 5))
+    posted = LinearConstraints(
+        [], [], [], np.array([[1.0, 0, 0, 0]]), np.array([-0.5]), nx=4, nu=5
+    )  # p_x = 0.5, posted on the time line as the terminal row of a tail from t0 = 10
+    u.constraints = place_constraints(u.constraints, posted, 10)
+    for _ in range(3, 10):
+        info = env.step(rng.uniform(0, 1, 5))[4]
+    assert u.t == 10 and abs(u.state[0] - 0.5) <= 1e-12
+    assert info["safety_status"] == "exact" and env.plan.t0 == 3
+
+
+def test_a_constant_version_of_a_nonlinear_env_keeps_the_layers_prediction():
+    # the nonlinear branch never recorded the version: the layer was reset at every step
+    calls = {"n": 0}
+    env = ADRSafetyWrapper(gym.make("adrctl/PlanarQuadrotor-v0"))
+    env.unwrapped.constraints_version = 0
+    reset = env.nonlinear.reset
+
+    def counting():
+        calls["n"] += 1
+        reset()
+
+    env.nonlinear.reset = counting
+    env.reset(seed=0)
+    for _ in range(20):
+        env.step(np.full(2, 2.0))
+    assert calls["n"] == 1

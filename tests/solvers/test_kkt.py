@@ -244,3 +244,43 @@ def test_badly_scaled_rows_give_the_same_solution_and_multipliers_for_the_rows_a
     grad = lagrangian_gradient(dataclasses.replace(p, constraints=scaled), sol)
     terms = max(1.0, float(np.abs(sol.xs).max()), float(np.abs(sol.us).max(initial=0.0)))
     assert np.abs(grad).max() <= 1e-8 * terms
+
+
+def _terminal_lq() -> tuple[LinearDynamics, LinearConstraints, np.ndarray]:
+    d = LinearDynamics(np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.0], [0.1]]))
+    T = 3
+    lc = LinearConstraints(
+        [np.zeros((0, 2))] * T, [np.zeros((0, 1))] * T, [np.zeros(0)] * T,
+        np.array([[1.0, 0.0]]), np.array([0.0]), nx=2, nu=1,
+    )  # fmt: skip
+    return d, lc, np.array([1.0, 0.0])
+
+
+def test_weights_far_apart_are_solved_exactly_or_refused_never_returned_wrong():
+    # R = 1e12 Q gave actions 14x off with states that broke the dynamics by 5.2 (only a
+    # LinAlgWarning); the KKT matrix is now equilibrated and the result's residual checked
+    from adrctl.solvers import ConstrainedLQR
+
+    d, lc, x0 = _terminal_lq()
+    Q = np.eye(2)
+    for r in (1e4, 1e8):
+        R = r * np.eye(1)
+        ref = ConstrainedLQR(d, lc, Q, R).rollout(x0)
+        got = solve_kkt(d, lc, Q, R, None, x0)
+        scale = float(np.abs(ref.us).max())
+        assert float(np.abs(got.us - ref.us).max()) <= 1e-10 * scale
+    for r in (1e10, 1e12):
+        with pytest.raises(SolverError, match="too ill-conditioned for float64"):
+            solve_kkt(d, lc, Q, r * np.eye(1), None, x0)
+
+
+def test_an_inaccurate_backend_is_a_solver_error_not_infeasible_rows():
+    # osqp's default accuracy missed consistent rows by 1e-3 and was reported as
+    # InfeasibleError ("inconsistent rows ... smallest reachable violation 6.93e-15")
+    p = random_problem(0)
+    try:
+        out = solve_kkt(p.dynamics, p.constraints, p.Q, p.R, p.Qf, p.x0, solver="osqp")
+    except SolverError as exc:
+        assert "not accurate enough" in str(exc)
+    else:
+        assert out.extras["solver"] == "osqp"

@@ -575,3 +575,16 @@ def test_hostile_numbers_and_types_are_typed_one_line_errors(options, match):
         DimensionError, match=r"^rtol: expected a float in \(0, 1\), got an integer"
     ):
         SafetyLayer(dyn, cons, Box(-1, 1, (2,)), rtol=10**400)
+
+
+@pytest.mark.filterwarnings("error")  # no numpy overflow warning either
+def test_small_numpy_integer_times_do_not_wrap_without_a_set():
+    # t - t0 was computed in the time's own dtype: int8(5) - 300 raised OverflowError, and
+    # int8(-120) - t0 wrapped around (with overflow warnings)
+    dyn = LinearDynamics(np.eye(2), np.eye(2))
+    cons = LinearConstraints([np.eye(2)], [np.eye(2)], [np.ones(2)])
+    a = np.array([0.3, -0.2])
+    for t, t0 in ((np.int8(5), 300), (np.uint8(5), 300), (np.int8(-120), 10)):
+        c = SafetyLayer(dyn, cons, t0=t0).correct(t, np.zeros(2), a)
+        assert c.status == "pass" and c.violation == 0.0
+        np.testing.assert_array_equal(c.action, a)

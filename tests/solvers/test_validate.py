@@ -131,3 +131,9 @@ def test_bad_arguments_are_rejected_by_name(capsys):
     status, out, err = run_command(["--seeds", "0"], capsys)
     assert status == 2
     assert "--seeds: expected an integer >= 1, got 0" in err and not out
+
+
+def test_numpy_integer_seeds_are_accepted_like_seed():
+    # seeds=np.int64(2) was refused ("expected a positive integer") while seed took numpy ints
+    r = validate(model="particle", task="keep-straight", seeds=np.int64(2))
+    assert r.passed

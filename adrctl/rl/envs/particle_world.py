@@ -51,8 +51,9 @@ class ParticleWorldEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
             goal: the goal position (float64, shape (2,)).
             constraints: the episode's constraints posted so far, on the absolute time line
                 (horizon 26); `info["constraint_violation"]` is measured against them.
-            constraints_version: incremented whenever `constraints` changes (reset or post), so a
-                safety layer knows when to rebuild its plan.
+            constraints_version: incremented whenever `constraints` becomes another object (a
+                reset with other constraints, or a post), so a safety layer knows when to
+                rebuild its plan; a reset to the same read-only constraints leaves it.
             constraints_posted_at: the step `t` at which `constraints` last changed.
     """
 
@@ -146,8 +147,9 @@ class ParticleWorldEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
 
     def _set_constraints(self, constraints: LinearConstraints) -> None:
         reuse = constraints is self.constraints and bool(self._check_rows)
+        if constraints is not self.constraints:  # the same read-only object is no change
+            self.constraints_version += 1
         self.constraints = constraints
-        self.constraints_version += 1
         self.constraints_posted_at = self.t
         if not reuse:  # the same (read-only) constraints as before: keep their row index
             self._index_rows()
