@@ -4,9 +4,11 @@
 functions with the same names, inputs and outputs: CasADi's `CodeGenerator` writes one C file
 per group, the system C compiler builds the files in parallel (one process per core) and links
 them into one shared library, and `casadi.external` loads each function from it. The library
-is cached under a key that is the SHA-256 of the generated sources, the compiler's version, its
-flags and the CasADi version, so a model and schedule are compiled once per machine; later
-calls load the cached library in milliseconds.
+is cached under a key that is the SHA-256 of the generated sources, the compiler's command (with
+its arguments) and version, its flags and the CasADi version, so a model and schedule are
+compiled once per machine; later calls load the cached library in milliseconds. Each library
+has a `.sha256` sidecar written after it; a library whose checksum does not match (truncated,
+damaged, another file under its name) or that has no sidecar is rebuilt, never loaded.
 
 Compiled evaluation returns the same numbers as CasADi's virtual machine (both evaluate the same
 expression graph in the same order of operations; the tests compare them) and is about ten
@@ -74,7 +76,10 @@ def find_compiler() -> list[str]:
     """
     env = os.environ.get("CC")
     if env:
-        words = shlex.split(env)
+        try:
+            words = shlex.split(env)
+        except ValueError as exc:  # an unbalanced quote
+            raise ConfigError(f"CC: expected a shell word list, got {env!r} ({exc})") from None
         if words and shutil.which(words[0]):
             return words
         raise ConfigError(f"CC: expected a C compiler on the PATH, got {env!r}")
@@ -89,8 +94,13 @@ def find_compiler() -> list[str]:
 
 
 def _version(compiler: list[str]) -> str:
+    """The compiler's identity in the cache key: its whole command and its version line.
+
+    The command's arguments count (`CC="gcc -ffast-math"` builds other code than `gcc`).
+    """
     out = subprocess.run([*compiler, "--version"], capture_output=True, text=True, check=False)
-    return out.stdout.splitlines()[0] if out.stdout else " ".join(compiler)
+    first = out.stdout.splitlines()[0] if out.stdout else ""
+    return f"{shlex.join(compiler)}\0{first}"
 
 
 def _run(command: list[str]) -> subprocess.Popen[str]:
@@ -100,8 +110,43 @@ def _run(command: list[str]) -> subprocess.Popen[str]:
 def _check(proc: subprocess.Popen[str], what: str) -> None:
     output, _ = proc.communicate()
     if proc.returncode != 0:
-        tail = "\n".join(output.splitlines()[-12:])
-        raise ModelError(f"compile: the C compiler failed on {what}:\n{tail}")
+        tail = "\n".join(output.splitlines()[-12:]) or "(no output)"
+        command = shlex.join(str(a) for a in proc.args)  # type: ignore[union-attr]
+        raise ModelError(
+            f"compile: the C compiler failed on {what} (exit status {proc.returncode}; "
+            f"{command[:300]}):\n{tail}"
+        )
+
+
+def _checksum(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _intact(library: Path) -> bool:
+    """Whether `library` is the file its build wrote: its sidecar `.sha256` matches it.
+
+    A truncated library crashed the process when loaded (SIGBUS), and a foreign or damaged
+    one was loaded silently; neither passes here (the caller rebuilds it).
+    """
+    sidecar = library.with_name(library.name + ".sha256")
+    try:
+        return library.is_file() and sidecar.read_text().strip() == _checksum(library)
+    except OSError:
+        return False
+
+
+def _writable_cache(directory: Path) -> None:
+    """Raise `ConfigError` unless `directory` can hold the library (checked before a build)."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".probe-"):
+            pass
+    except OSError as exc:
+        raise ConfigError(
+            f"compile: the cache folder {str(directory)!r} cannot be written "
+            f"({exc.strerror or exc}); set ADRCTL_CACHE to a writable folder, or pass "
+            "compile=False"
+        ) from None
 
 
 def compile_functions(
@@ -153,7 +198,8 @@ def compile_functions(
             digest.update(path.read_bytes())
             sources.append(path)
         library = directory / f"{name}_{digest.hexdigest()[:24]}.so"
-        if not library.exists():
+        if not _intact(library):
+            _writable_cache(directory)
             if size > LARGE_INSTRUCTIONS:
                 warnings.warn(
                     f"compile: {size:,} CasADi instructions to compile, about "
@@ -187,11 +233,16 @@ def _build(
             proc.wait()
     library.parent.mkdir(parents=True, exist_ok=True)
     partial = library.with_name(f".{library.name}.{os.getpid()}.tmp")
+    sidecar = library.with_name(library.name + ".sha256")
     try:
         _check(_run([*compiler, "-shared", "-o", str(partial), *map(str, objects)]), library.name)
+        sum_partial = sidecar.with_name(f".{sidecar.name}.{os.getpid()}.tmp")
+        sum_partial.write_text(_checksum(partial) + "\n")
         os.replace(partial, library)
+        os.replace(sum_partial, sidecar)  # last: a library without its sidecar is rebuilt
     finally:
         partial.unlink(missing_ok=True)
+        sidecar.with_name(f".{sidecar.name}.{os.getpid()}.tmp").unlink(missing_ok=True)
 
 
 __all__ = [

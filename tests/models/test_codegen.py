@@ -149,3 +149,62 @@ def test_a_large_build_warns_before_it_starts(cache, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # cached: no build, no warning
         compile_functions([[f]], name="demo")
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "foreign", "no_sidecar"])
+def test_a_damaged_cached_library_is_rebuilt_never_loaded(cache, damage):
+    # a truncated library crashed the process when loaded (SIGBUS) on every later run, an
+    # empty one raised CasADi's RuntimeError for ever, a foreign one gave its numbers silently
+    x = cs.SX.sym("x")
+    compile_functions([[cs.Function("k", [x], [3 * x])]], name="other")
+    compile_functions([[cs.Function("k", [x], [2 * x])]], name="demo")
+    (library,) = cache.glob("demo_*.so")
+    (foreign,) = cache.glob("other_*.so")
+    good = library.read_bytes()
+    if damage == "truncated":
+        library.write_bytes(good[: len(good) // 2])
+    elif damage == "empty":
+        library.write_bytes(b"")
+    elif damage == "foreign":
+        library.write_bytes(foreign.read_bytes())
+    else:
+        library.with_name(library.name + ".sha256").unlink()
+    out = compile_functions([[cs.Function("k", [x], [2 * x])]], name="demo")
+    assert float(out["k"](2.0)) == 4.0
+    assert library.with_name(library.name + ".sha256").read_text().strip()
+
+
+def test_the_compilers_arguments_are_part_of_the_cache_key(cache, tmp_path, monkeypatch):
+    # CC="gcc -Dcasadi_real=float" and CC=gcc shared one library (only the version line and
+    # the flags were in the key): the second was served the first's wrong numbers
+    cc, log = _logging_compiler(tmp_path)
+    x = cs.SX.sym("x")
+    f = cs.Function("k", [x], [x / 3])
+    monkeypatch.setenv("CC", f"{cc} -DADRCTL_TEST_MARK=1")
+    compile_functions([[f]], name="demo")
+    monkeypatch.setenv("CC", cc)
+    log.write_text("")
+    compile_functions([[f]], name="demo")
+    assert any("-c" in line.split() for line in log.read_text().splitlines())  # rebuilt
+    assert len(list(cache.glob("demo_*.so"))) == 2
+
+
+def test_an_unwritable_cache_and_a_bad_cc_are_typed_errors_before_any_build(
+    cache, tmp_path, monkeypatch
+):
+    x = cs.SX.sym("x")
+    f = cs.Function("k", [x], [x + 2])
+    cache.parent.mkdir(parents=True)
+    cache.write_text("a file where the folder should be")
+    with pytest.raises(ConfigError, match=r"^compile: the cache folder .* cannot be written"):
+        compile_functions([[f]], name="demo")
+    monkeypatch.setenv("CC", "'gcc")
+    with pytest.raises(ConfigError, match=r"^CC: expected a shell word list, got \"'gcc\""):
+        compile_functions([[f]], name="demo")
+    failing = tmp_path / "silentcc"
+    failing.write_text("#!/bin/sh\nexit 3\n")
+    failing.chmod(failing.stat().st_mode | stat.S_IXUSR)
+    monkeypatch.setenv("CC", str(failing))
+    cache.unlink()
+    with pytest.raises(ModelError, match=r"(?s)exit status 3; .*silentcc.*\(no output\)"):
+        compile_functions([[f]], name="demo")
