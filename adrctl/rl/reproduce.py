@@ -7,6 +7,7 @@ markdown table and one figure per task.
 
 from __future__ import annotations
 
+import math
 import os
 import statistics
 import time
@@ -80,8 +81,9 @@ QUICK_SETUP: dict[str, ReproduceSetup] = {
 
 
 def _median(values: Iterable[float]) -> float:
+    """The median; NaN when there is none or a value is NaN (sorting NaN depends on order)."""
     v = list(values)
-    return float(statistics.median(v)) if v else float("nan")
+    return float(statistics.median(v)) if v and not any(map(math.isnan, v)) else math.nan
 
 
 def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
@@ -100,7 +102,7 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
     adr = pick(ks, "ddpg+adr")
     text = "DDPG+ADR violation at round-off level in every episode of training"
     if adr:
-        worst = max(s.max_violation for s in adr)
+        worst = float(np.max([s.max_violation for s in adr]))  # NaN-propagating, any order
         found = f"max {worst:.3g} over {sum(s.episodes for s in adr)} episodes, {len(adr)} seeds"
         claims.append(Claim(ks, text, "~1e-16", found, worst <= ADR_TOLERANCE))
     else:
@@ -109,7 +111,7 @@ def check_claims(summaries: Sequence[RunSummary]) -> list[Claim]:
     plain = pick(ks, "ddpg")
     text = "DDPG never reaches round-off level (min violation of an episode)"
     if plain:
-        best = min(s.min_violation for s in plain)
+        best = float(np.min([s.min_violation for s in plain]))  # NaN-propagating
         exact = sum(s.exact_episodes for s in plain)
         total = sum(s.episodes for s in plain)
         found = f"min {best:.3g}; {exact} of {total} episodes <= {ADR_TOLERANCE:g}"
@@ -379,8 +381,14 @@ def reproduce(
     figures = [plot_runs(out, out / f"{task}.png", task=task) for task in chosen]
     claims = check_claims(summaries) + reference_claims(out, summaries, variant=variant)
     elapsed = time.perf_counter() - started
+    def episodes_text(task: str, planned: int) -> str:
+        # the runs' own counts where they differ from the setup's (resumed longer runs)
+        found = sorted({s.episodes for s in summaries if s.task == task} - {planned})
+        return f"{planned} episodes" + (f" (runs of {found} found)" if found else "")
+
     setup_text = "; ".join(
-        f"{task}: {', '.join(s.methods)} x {len(s.seeds)} seeds x {s.episodes} episodes"
+        f"{task}: {', '.join(s.methods)} x {len(s.seeds)} seeds x "
+        f"{episodes_text(task, s.episodes)}"
         + ("" if s.config == DDPGConfig() else f" ({s.config})")
         for task, s in chosen.items()
     )

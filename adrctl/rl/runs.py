@@ -278,7 +278,11 @@ def read_run(directory: str | os.PathLike[str]) -> RunLog | None:
 
 @dataclass(frozen=True)
 class RunSummary:
-    """Summary numbers of one run ("last 10 %": the last tenth of its episodes, at least one)."""
+    """Summary numbers of one run ("last 10 %": its last `n // 10` episodes, at least one).
+
+    `max_violation` here is the largest per-episode violation *sum*; the CSV column of the
+    same name is the largest single step of one episode. A NaN in the log stays NaN here.
+    """
 
     task: str
     method: str

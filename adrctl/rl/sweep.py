@@ -401,6 +401,9 @@ class SweepResult:
 
 
 def _quartiles(values: Sequence[float]) -> tuple[float, float, float]:
+    """(q1, median, q3); all NaN when a value is NaN (sorting NaN depends on the order)."""
+    if any(map(math.isnan, values)):
+        return (math.nan, math.nan, math.nan)
     v = sorted(values)
     if len(v) == 1:
         return (v[0], v[0], v[0])
@@ -445,7 +448,7 @@ def summarize_sweep(
                 final_return=_quartiles([s.final_return for s in sums]),
                 mean_return=_quartiles([s.mean_return for s in sums]),
                 mean_violation=_quartiles([s.mean_violation for s in sums]),
-                max_violation=max(s.max_violation for s in sums),
+                max_violation=float(np.max([s.max_violation for s in sums])),  # NaN kept
                 complete=len(logs) == len(found)
                 and not any(log.incomplete for log in logs)
                 and (seeds is None or set(seeds) <= set(by_seed)),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import re
 import signal
@@ -572,3 +573,32 @@ def test_a_bug_in_the_env_during_the_setup_check_is_bad_input_with_its_place(
     ):
         run_specs(spec, tmp_path / "runs", workers=1, progress=False)
     assert not (tmp_path / "runs").exists()
+
+
+def test_a_nan_episode_gives_the_same_claims_and_quartiles_in_any_order() -> None:
+    # Python's max() and statistics.median dropped or misplaced a NaN that was not first: a
+    # claim said "max 4.62e-14 ... reproduced" over a run with an unknown (NaN) violation
+    import dataclasses
+    import itertools
+
+    from adrctl.rl.runs import RunSummary
+    from adrctl.rl.sweep import _quartiles
+
+    def run(seed: int, worst: float, mean: float) -> RunSummary:
+        return RunSummary(
+            task="keep-straight", method="ddpg+adr", seed=seed, episodes=25,
+            mean_return=mean, final_return=mean, mean_violation=worst, final_violation=worst,
+            min_violation=worst, max_violation=worst, exact_episodes=25, wall_time=1.0,
+        )  # fmt: skip
+
+    runs = [run(0, 4.6e-14, -32.26), run(1, float("nan"), float("nan")), run(2, 3.6e-14, -30.59)]
+    plain = [dataclasses.replace(r, method="ddpg", mean_return=-2000.0) for r in runs]
+    seen = set()
+    for order in itertools.permutations(runs):
+        claims = check_claims([*order, *plain])
+        first = next(c for c in claims if "round-off level in every episode" in c.claim)
+        assert first.found.startswith("max nan") and first.reproduced is False
+        seen.add(tuple(c.found for c in claims))
+        quartiles = _quartiles([r.mean_return for r in order])
+        assert all(math.isnan(q) for q in quartiles)
+    assert len(seen) == 1  # the same table whatever the order
