@@ -381,6 +381,7 @@ def reproduce(
     figures = [plot_runs(out, out / f"{task}.png", task=task) for task in chosen]
     claims = check_claims(summaries) + reference_claims(out, summaries, variant=variant)
     elapsed = time.perf_counter() - started
+
     def episodes_text(task: str, planned: int) -> str:
         # the runs' own counts where they differ from the setup's (resumed longer runs)
         found = sorted({s.episodes for s in summaries if s.task == task} - {planned})
