@@ -62,14 +62,23 @@ METHOD_LABELS = {
 
 
 def smooth_curve(values: np.ndarray, window: int) -> np.ndarray:
-    """Trailing moving average; the first entries average what is there so far."""
+    """Trailing moving average; the first entries average what is there so far.
+
+    A NaN or infinite entry makes the windows that contain it NaN (unknown), and only those:
+    through the running sum it used to blank every later point of the curve.
+    """
     v = np.asarray(values, dtype=np.float64)
     if window <= 1 or v.size == 0:
         return v.copy()
-    c = np.cumsum(np.insert(v, 0, 0.0))
+    bad = ~np.isfinite(v)
+    c = np.cumsum(np.insert(np.where(bad, 0.0, v), 0, 0.0))
     n = np.arange(1, v.size + 1)
     lo = np.maximum(0, n - window)
-    return (c[n] - c[lo]) / (n - lo)
+    out = (c[n] - c[lo]) / (n - lo)
+    if bad.any():
+        hits = np.cumsum(np.insert(bad, 0, False))
+        out[(hits[n] - hits[lo]) > 0] = np.nan
+    return out
 
 
 def seed_quantiles(curves: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -88,6 +88,18 @@ def test_smoothing_is_a_trailing_moving_average() -> None:
     np.testing.assert_array_equal(smooth_curve(x, 1), x)
 
 
+def test_a_non_finite_episode_blanks_only_the_windows_that_hold_it() -> None:
+    # the running sum carried one NaN (or inf) to every later point of the seed's curve
+    for bad in (np.nan, np.inf):
+        x = np.arange(20.0)
+        x[5] = bad
+        out = smooth_curve(x, 3)
+        assert np.flatnonzero(np.isnan(out)).tolist() == [5, 6, 7]
+        clean = np.arange(20.0)
+        np.testing.assert_allclose(out[8:], smooth_curve(clean, 3)[8:], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(out[:5], smooth_curve(clean, 3)[:5], rtol=0, atol=1e-12)
+
+
 def test_seed_quantiles_use_the_seeds_that_reached_each_episode() -> None:
     med, lo, hi = seed_quantiles([np.array([1.0, 2.0, 3.0]), np.array([3.0, 4.0])])
     np.testing.assert_allclose(med, [2.0, 3.0, 3.0])
