@@ -234,15 +234,15 @@ def _build(
     library.parent.mkdir(parents=True, exist_ok=True)
     partial = library.with_name(f".{library.name}.{os.getpid()}.tmp")
     sidecar = library.with_name(library.name + ".sha256")
+    sum_partial = sidecar.with_name(f".{sidecar.name}.{os.getpid()}.tmp")
     try:
         _check(_run([*compiler, "-shared", "-o", str(partial), *map(str, objects)]), library.name)
-        sum_partial = sidecar.with_name(f".{sidecar.name}.{os.getpid()}.tmp")
         sum_partial.write_text(_checksum(partial) + "\n")
         os.replace(partial, library)
         os.replace(sum_partial, sidecar)  # last: a library without its sidecar is rebuilt
     finally:
         partial.unlink(missing_ok=True)
-        sidecar.with_name(f".{sidecar.name}.{os.getpid()}.tmp").unlink(missing_ok=True)
+        sum_partial.unlink(missing_ok=True)
 
 
 __all__ = [

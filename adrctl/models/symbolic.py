@@ -9,6 +9,7 @@ exact (`f1 = f(0, 0)`), whatever the point.
 from __future__ import annotations
 
 import re
+from collections import Counter
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -59,10 +60,9 @@ def _check_distinct(name: str, sym: Symbolic) -> None:
     if sum(int(p.numel()) for p in cs.symvar(sym)) == int(sym.numel()):
         return
     if isinstance(sym, cs.SX):
-        seen: dict[int, int] = {}
-        for i in range(sym.size1()):
-            seen[_symbol_key(sym[i])] = seen.get(_symbol_key(sym[i]), 0) + 1
-        twice = sorted({str(sym[i]) for i in range(sym.size1()) if seen[_symbol_key(sym[i])] > 1})
+        entries = [sym[i] for i in range(sym.size1())]
+        counts = Counter(_symbol_key(e) for e in entries)
+        twice = sorted({str(e) for e in entries if counts[_symbol_key(e)] > 1})
         raise ModelError(
             f"{name}: expected distinct symbols, got {', '.join(twice)} more than once"
         )

@@ -211,13 +211,10 @@ class ADRPlan:
                 f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
             )
         steps = constraints.check_dynamics(dynamics)
-        if isinstance(rtol, bool) or not isinstance(rtol, (int, float, np.floating)):
-            raise DimensionError(f"rtol: expected a float in (0, 1), got {rtol!r}")
-        if not 0.0 < float(min(rtol, 1)) < 1.0:  # min: ints beyond the float range
-            bits = int(rtol).bit_length() if isinstance(rtol, int) else 0
-            shown = f"an integer of {bits} bits" if bits > 64 else repr(rtol)
-            raise DimensionError(f"rtol: expected a float in (0, 1), got {shown}")
-        self.rtol = float(rtol)
+        self.rtol = check_number(
+            "rtol", rtol, low=0.0, high=1.0, low_open=True, high_open=True,
+            expected="a float in (0, 1)",
+        )  # fmt: skip
         self.t0 = check_time("t0", t0, _TIME_MIN, _TIME_MAX)
         if self.t0 < 0:
             raise DimensionError(f"t0: expected an absolute time step >= 0, got {self.t0}")

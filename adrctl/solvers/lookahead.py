@@ -608,9 +608,9 @@ def same_rows(a: LinearConstraints, b: LinearConstraints) -> bool:
     return all(p is q or (p.shape == q.shape and np.array_equal(p, q)) for p, q in pairs)
 
 
-def check_weight(name: str, value: Any, expected: str = "a finite number >= 0") -> float:
+def check_weight(name: str, value: Any) -> float:
     """`value` as a finite float >= 0, else a `ConfigError` naming `name`."""
-    return check_number(name, value, low=0.0, error=ConfigError, expected=expected)
+    return check_number(name, value, low=0.0, error=ConfigError, expected="a finite number >= 0")
 
 
 def check_positive(name: str, value: Any) -> float:

@@ -777,7 +777,7 @@ class NonlinearSafetyLayer:
         projector = self._set_projector()
         if projector is None:
             return _passed(a, status, res, n)
-        a = self.action_set.bring_near(a) if self.action_set is not None else a
+        a = projector.action_set.bring_near(a)
         if projector.gap(a) <= projector.tol:
             return _passed(a, status, res, n)
         proj = projector.project(a, self._no_p)
