@@ -143,6 +143,24 @@ def test_figures_record_agreement_of_the_compared_methods(tiny_json):
             assert size["bare_agreement"] < 1e-12
 
 
+def test_the_torch_figures_function_floor_computes_nothing_and_passes_the_gradient(tiny_json):
+    import torch
+
+    from adrctl.bench.torch_layer import _nop_function
+
+    nop = _nop_function()
+    A = torch.randn(7, 3, dtype=torch.float64, requires_grad=True)
+    G = torch.randn(7, 3, dtype=torch.float64)
+    out = nop(A)
+    assert out.shape == A.shape and out.data_ptr() != A.data_ptr()
+    (grad,) = torch.autograd.grad(out, A, G)
+    assert torch.equal(grad, G)
+    for row in tiny_json["figures"]["torch_layer"]["record"].values():  # timed beside the layer
+        for size in row["sizes"].values():
+            assert size["median_us"]["function_floor"] > 0
+            assert size["ratios"]["function_floor_over_layer"] > 0
+
+
 def test_run_benchmarks_refuses_unknown_sizes_figures_and_threads():
     with pytest.raises(ConfigError, match="size: expected one of"):
         run_benchmarks("huge")

@@ -14,6 +14,11 @@ Compared side by side at each N (torch on the bench's thread count, float64):
   without autograd: the floor of the layer's CPU path;
 - `autograd_floor`: `torch.autograd.grad(A * 1.0, A, G)`, a differentiable torch operation
   with next to no arithmetic: autograd's fixed cost per forward + backward (graph, engine);
+- `function_floor`: `torch.autograd.grad(nop(A), A, G)` with a custom `torch.autograd.Function`
+  that computes nothing (forward: an uninitialised tensor of A's shape; backward: the
+  gradient passed through): the fixed cost of any layer written as a custom autograd
+  function (Python `apply` and `backward`, the engine, `torch.autograd.grad`'s own checks),
+  before a single multiply-add;
 - `bare_function`: a custom `torch.autograd.Function` that computes the layer's products in
   numpy (`a M^T + x K^T + k` forward, `g M` backward) with no checks, no stage lookup and no
   caches: the least a layer built on torch autograd and numpy's products costs here.
@@ -26,7 +31,9 @@ checks and the split into two products plus an addition.
 
 When `bare_function` alone misses the target, no autograd layer with these products can meet
 it on the machine: the bound is then autograd's fixed cost plus numpy's products, not the
-layer's own work (its checks and caches are `layer` over `bare_function`).
+layer's own work (its checks and caches are `layer` over `bare_function`). `function_floor`
+says how much of the target's time per call (N / 50 M, 82 µs at 4,096 rows) is left for the
+arithmetic at all.
 
 Reported as actions per second (N / time of forward + backward). The target (>= 50 M actions/s
 at 4,096 rows) is checked on the paper's keep-straight task (nu = 5, nx = 4); on the random
@@ -95,6 +102,7 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
         generator = torch.Generator().manual_seed(0)
         rows: dict[str, Any] = {}
         bare = _bare_function(amap)
+        nop = _nop_function()
         for n in config.sizes:
             X = torch.from_numpy(rng.standard_normal((n, plan.nx)))
             A = torch.from_numpy(rng.standard_normal((n, plan.nu))).requires_grad_(True)
@@ -105,7 +113,7 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
             env.update({"Y": Y, "WT": WT, "np": np, "y": Y.detach().numpy(), "g": G.numpy()})
             env.update({"wt": WT.numpy(), "w": np.ascontiguousarray(WT.numpy().T)})
             bias = np.tile(amap.k, (n, 1))
-            env.update({"bare": bare, "bias": bias})
+            env.update({"bare": bare, "bias": bias, "nop": nop})
             methods = {
                 "layer": Method("torch.autograd.grad(layer(t, X, A), A, G)", env),
                 "layer_rows": Method("torch.autograd.grad(layer(ts, X, A), A, G)", env),
@@ -113,6 +121,7 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
                 "numpy_gemm": Method("np.matmul(y, wt), np.matmul(g, w)", env),
                 "autograd_floor": Method("torch.autograd.grad(A * 1.0, A, G)", env),
                 "bare_function": Method("torch.autograd.grad(bare(A, X, bias), A, G)", env),
+                "function_floor": Method("torch.autograd.grad(nop(A), A, G)", env),
             }
             tm = compare(methods, rounds=config.rounds, batch_seconds=config.batch_seconds)
             m = min(n, 64)
@@ -140,6 +149,7 @@ def measure(config: TorchLayerConfig) -> dict[str, Any]:
                     "layer_over_numpy_gemm": tm.ratio("layer", "numpy_gemm"),
                     "layer_over_bare_function": tm.ratio("layer", "bare_function"),
                     "autograd_floor_over_layer": tm.ratio("autograd_floor", "layer"),
+                    "function_floor_over_layer": tm.ratio("function_floor", "layer"),
                 },
                 "agreement": largest(
                     [
@@ -190,6 +200,25 @@ def _bare_function(amap: Any) -> Any:
     return Bare.apply
 
 
+def _nop_function() -> Any:
+    """`apply` of a custom autograd function that computes nothing (the bench's floor).
+
+    Forward: an uninitialised tensor of the input's shape; backward: the gradient unchanged.
+    """
+    import torch
+
+    class Nop(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx: Any, a: Any) -> Any:
+            return a.new_empty(a.shape)
+
+        @staticmethod
+        def backward(ctx: Any, g: Any) -> Any:
+            return g
+
+    return Nop.apply
+
+
 def run(config: TorchLayerConfig) -> FigureResult:
     """The torch-layer figure: measure, then its ratios, target, table and summary."""
     record = measure(config)
@@ -203,7 +232,7 @@ def run(config: TorchLayerConfig) -> FigureResult:
             ratios.update({f"{name}.N{size}.{key}": v for key, v in row["ratios"].items()})
             rows.append(
                 (name, size, aps["layer"], aps["layer_rows"], aps["gemm"], aps["numpy_gemm"],
-                 aps["autograd_floor"], aps["bare_function"],
+                 aps["autograd_floor"], aps["function_floor"], aps["bare_function"],
                  row["ratios"]["layer_over_gemm"], row["ratios"]["layer_rows_over_gemm"],
                  row["ratios"]["layer_over_bare_function"], row["agreement"])
             )  # fmt: skip
@@ -219,6 +248,7 @@ def run(config: TorchLayerConfig) -> FigureResult:
             )
         )
     top = record[TARGET_PROBLEM]["sizes"][n]
+    budget = int(n) / TARGET_ACTIONS_PER_S * 1e6  # the target's time per call [µs]
     target = Target(
         "torch_layer_throughput",
         f"ADRLayer forward + backward >= 50 M actions/s at {n} rows on the CPU "
@@ -231,17 +261,21 @@ def run(config: TorchLayerConfig) -> FigureResult:
         f"{top['actions_per_s']['layer_rows'] / 1e6:.3g} M actions/s; a bare autograd "
         f"function with the same numpy products {top['actions_per_s']['bare_function'] / 1e6:.3g}"
         f" M actions/s, autograd's fixed cost alone {top['median_us']['autograd_floor']:.3g} µs "
-        f"({top['actions_per_s']['autograd_floor'] / 1e6:.3g} M)"
+        f"({top['actions_per_s']['autograd_floor'] / 1e6:.3g} M); a custom autograd function "
+        f"that computes nothing {top['median_us']['function_floor']:.3g} µs "
+        f"({top['actions_per_s']['function_floor'] / 1e6:.3g} M), which leaves "
+        f"{budget - top['median_us']['function_floor']:.3g} µs of the target's {budget:.3g} µs "
+        "per call for the layer's checks and its three products"
         + (
             ", itself below the target in this run (every layer on torch autograd pays it)"
-            if top["actions_per_s"]["autograd_floor"] < TARGET_ACTIONS_PER_S
+            if top["actions_per_s"]["function_floor"] < TARGET_ACTIONS_PER_S
             else ""
         ),
     )
     table = Table(
         ("problem", "N", "layer", "layer, t per row", "torch GEMM", "numpy GEMM",
-         "autograd floor", "bare function", "layer / GEMM", "rows / GEMM", "layer / bare",
-         "max diff"),
+         "autograd floor", "function floor", "bare function", "layer / GEMM", "rows / GEMM",
+         "layer / bare", "max diff"),
         tuple(rows),
         caption="Forward + backward, actions/s (float64, gradient in the actions):",
     )  # fmt: skip
