@@ -204,6 +204,18 @@ def _numpy_ready(*values: torch.Tensor | None) -> bool:
     return True
 
 
+_is_legacy_batched = getattr(torch._C._functorch, "is_legacy_batchedtensor", lambda value: False)
+
+
+def _numpy_grad(grad: torch.Tensor) -> bool:
+    """Whether a backward's incoming gradient can go through numpy.
+
+    Not under transforms (as `_numpy_ready`), nor for the batched gradients of
+    `torch.autograd.grad(..., is_grads_batched=True)` (legacy batched tensors, no storage).
+    """
+    return _numpy_ready(grad) and not _is_legacy_batched(grad)
+
+
 def _dense(name: str, value: torch.Tensor) -> torch.Tensor:
     """`value` as a strided tensor: sparse layouts made dense, nested tensors refused."""
     if value.is_nested:
@@ -338,7 +350,7 @@ class _RowStages(torch.autograd.Function):
         groups, order = ctx.stages
         grad_a = grad_x = None
         maps = _group_arrays(ctx.stages)
-        if maps is not None and not torch.is_grad_enabled() and _numpy_ready(grad):
+        if maps is not None and not torch.is_grad_enabled() and _numpy_grad(grad):
             # numpy on the CPU; under `create_graph` torch's below, differentiable itself.
             g_all = _array(grad)
             rows = _array(order)
@@ -399,7 +411,7 @@ class _NumpyShared(torch.autograd.Function):
         group: _Group = ctx.group
         arrays = group.arrays
         grad_a = grad_x = None
-        if torch.is_grad_enabled() or arrays is None or not _numpy_ready(grad):
+        if torch.is_grad_enabled() or arrays is None or not _numpy_grad(grad):
             if need_a:
                 grad_a = grad.mm(group.MT.T)
             if need_x:
@@ -412,6 +424,36 @@ class _NumpyShared(torch.autograd.Function):
                 if need_x:
                     grad_x = torch.from_numpy(np.matmul(g, arrays.K))
         return None, grad_a, grad_x, (grad if need_offset else None), None, None
+
+
+class _Passed(torch.autograd.Function):
+    """Rows that all pass: `a` copied (or the zero offset), with a zero gradient in `x`.
+
+    Where every row passes (M = I, K = 0, k = 0) the result does not involve `x`; recorded
+    when `x` needs a gradient, so that `d/dx` is zero there as on the paths that correct some
+    rows, instead of autograd's "not used in the graph" (see `_passed`).
+    """
+
+    @staticmethod
+    def forward(ctx: Any, a: torch.Tensor | None, x: torch.Tensor, nu: int) -> torch.Tensor:
+        ctx.x_shape = x.shape
+        return a.clone() if a is not None else x.new_zeros(len(x), nu)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        need_a, need_x, _ = ctx.needs_input_grad
+        return (grad if need_a else None), (grad.new_zeros(ctx.x_shape) if need_x else None), None
+
+
+def _passed(a: torch.Tensor | None, x: torch.Tensor | None, nu: int) -> torch.Tensor:
+    """The result where every row passes: a copy of `a` (bit for bit) or zeros (an offset)."""
+    if x is not None and x.requires_grad and torch.is_grad_enabled() and not _transformed():
+        return _Passed.apply(a, x, nu)
+    if a is not None:
+        return a.clone()
+    if x is None:
+        raise DimensionError("the correction needs `a` or `x`")  # internal misuse
+    return x.new_zeros(len(x), nu)
 
 
 def _correct_rows(
@@ -673,7 +715,9 @@ class ADRLayer(nn.Module):
         Fast then precise: a plain strided tensor of the layer's dtype, device and shape
         returns at once; anything else goes through the checks that name what is wrong (or
         cast it). A sparse tensor is made dense (`to_dense`, differentiable); a nested one is
-        refused. Finiteness is checked apart, by `_check_finite`.
+        refused. Finiteness is checked apart, by `_check_finite`, except that a cast to a
+        narrower dtype (float64 to float16) which overflows finite entries is refused here,
+        with the range (with `check_finite`).
         """
         if (
             type(value) is torch.Tensor
@@ -701,7 +745,22 @@ class ADRLayer(nn.Module):
             raise DimensionError(
                 f"{name}: expected shape ({expected[0]}, {width}), got {tuple(value.shape)}"
             )
-        return value if value.dtype == self._dtype else value.to(self._dtype)
+        if value.dtype == self._dtype:
+            return value
+        cast = value.to(self._dtype)
+        if (
+            self.check_finite
+            and torch.finfo(self._dtype).max < torch.finfo(value.dtype).max
+            and not torch._C._are_functorch_transforms_active()
+            and not bool(torch.isfinite(cast).all())
+            and bool(torch.isfinite(value).all())
+        ):
+            raise DimensionError(
+                f"{name}: expected entries within the range of the layer's dtype {self._dtype} "
+                f"(|value| <= {torch.finfo(self._dtype).max:.6g}), found "
+                f"{float(value.detach().abs().max()):.6g}"
+            )
+        return cast
 
     def _views(
         self, a: torch.Tensor | None, x: torch.Tensor | None, offset: torch.Tensor | None
@@ -827,8 +886,12 @@ class ADRLayer(nn.Module):
 
         A same-shape add of the repeated bias is about 4x faster on the CPU than broadcasting
         `k_j`, and torch's `addmm` with a bias is slower still; the repeats are cached (a few
-        sizes per stage).
+        sizes per stage). Under a `torch.func` transform or forward-mode AD nothing is cached
+        (a tensor made there belongs to the transform) and `k_j` is broadcast.
         """
+        if _transformed():  # tensors made here are the transform's: neither cached nor numpy
+            MT, KT, k = self._stages[j]
+            return _Stages([_Group(MT, KT, k, slice(None))], None)
         key = (j, rows)
         stages = self._bias.get(key)
         if stages is None:
@@ -894,7 +957,7 @@ class ADRLayer(nn.Module):
                 if check is not None:
                     self._check_finite(*check, views=views)
                 # The plan passes actions unchanged here, bit for bit.
-                return a.clone() if group is None else _correct(group, a, x, None)
+                return _passed(a, x, self.nu) if group is None else _correct(group, a, x, None)
             if torch.is_grad_enabled() and (a.requires_grad or x.requires_grad):
                 return _NumpyShared.apply(group, a, x, None, views, check)
             out = _numpy_correct(group.arrays, *views)
@@ -906,7 +969,7 @@ class ADRLayer(nn.Module):
         """The state part of the correction, `K_t x + k_t`, shape (N, nu)."""
         x = self._tensor("x", x, self.nx, None)
         out = self._corrected(t, None, x, None, (("x", x),))
-        return x.new_zeros(len(x), self.nu) if out is None else out
+        return _passed(None, x, self.nu) if out is None else out
 
     def correct_with_offset(
         self, t: int | torch.Tensor, a: torch.Tensor, offset: torch.Tensor
@@ -945,7 +1008,7 @@ class ADRLayer(nn.Module):
             return self._forward_numpy(t, rows, x, a)
         out = self._corrected(t, a, x, None, (("a", a), ("x", x)))
         # None: the plan passes actions unchanged here, bit for bit.
-        return a.clone() if out is None else out
+        return _passed(a, x, self.nu) if out is None else out
 
 
 __all__ = ["ADRLayer"]

@@ -634,3 +634,96 @@ def test_a_time_tensor_on_the_meta_device_is_a_dimension_error(plan):
     with pytest.raises(DimensionError, match="t: expected a tensor with data, got one on the meta"):
         ADRLayer(plan)(torch.zeros(3, dtype=torch.int64, device="meta"), torch.from_numpy(X),
                        torch.from_numpy(A))  # fmt: skip
+
+
+def _wrapped(value) -> bool:
+    return torch.is_tensor(value) and torch._C._functorch.is_functorch_wrapped_tensor(value)
+
+
+@pytest.mark.parametrize("transform", ["jacrev", "jacfwd"])
+def test_torch_func_on_a_fresh_layer_gives_the_maps_and_keeps_nothing_of_the_transform(
+    plan, transform
+):
+    """A transform as the very first call (nothing cached yet), at a stage with k_t != 0 where
+    there is one: the Jacobians are M_t and K_t row by row, and afterwards the layer holds no
+    tensor of the transform (it deep-copies and pickles, as a target network needs)."""
+    import copy
+    import pickle
+
+    X, A = _batch(plan, 8, seed=11)
+    stages = [k for k in range(plan.horizon) if plan.rank[k] > 0]
+    t = next((k for k in stages if np.any(plan.affine_map(k).k != 0)), stages[0])
+    layer = ADRLayer(plan)
+    x, a = torch.from_numpy(X), torch.from_numpy(A)
+    jac = getattr(torch.func, transform)
+    amap = plan.affine_map(t)
+    ja = jac(lambda aa: layer(t, x, aa))(a)  # (8, nu, 8, nu): M_t on the diagonal blocks
+    jx = jac(lambda xx: layer(t, xx, a))(x)
+    eye = np.eye(len(A))
+    np.testing.assert_allclose(ja.numpy(), np.einsum("ij,kl->ikjl", eye, amap.M), atol=1e-14)
+    np.testing.assert_allclose(jx.numpy(), np.einsum("ij,kl->ikjl", eye, amap.K), atol=1e-14)
+    kept = [v for stages_ in layer._bias.values() for g in stages_.groups for v in g]
+    assert not any(_wrapped(v) for v in kept)
+    for other in (copy.deepcopy(layer), pickle.loads(pickle.dumps(layer))):
+        np.testing.assert_allclose(
+            other(t, x, a).numpy(), _reference(plan, [t] * len(A), X, A), atol=1e-12
+        )
+
+
+def test_batched_gradients_give_each_vector_times_m(plan, per_row):
+    """`torch.autograd.grad(..., is_grads_batched=True)` (what `jacobian(vectorize=True)` and
+    `gradcheck(check_batched_grad=True)` use): each batch of the gradient is `G_i M_t`, on the
+    numpy path too (its batched gradients have no storage)."""
+    X, A = _batch(plan, 6, seed=12)
+    layer = ADRLayer(plan)
+    t = next(k for k in range(plan.horizon) if plan.rank[k] > 0)
+    M = plan.affine_map(t).M
+    G = torch.randn(3, 6, plan.nu, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    for times in (t, torch.tensor([t, 0, t, plan.horizon, t, t + 1])):
+        a = torch.from_numpy(A).requires_grad_(True)
+        out = layer(times, torch.from_numpy(X), a)
+        (got,) = torch.autograd.grad(out, a, G, is_grads_batched=True)
+        ms = [plan.affine_map(int(s)).M for s in torch.as_tensor(times).expand(6).tolist()]
+        want = np.stack(
+            [np.stack([g @ m for g, m in zip(Gi, ms, strict=True)]) for Gi in G.numpy()]
+        )
+        np.testing.assert_allclose(got.numpy(), want, atol=1e-13)
+        if isinstance(times, int):
+            np.testing.assert_allclose(got.numpy(), G.numpy() @ M, atol=1e-13)
+
+
+def test_where_every_row_passes_the_gradient_in_the_state_is_zero_on_every_path(plan, per_row):
+    """d/dx = K_t = 0 where the plan passes: a zero gradient, whatever the path (a shared
+    time, a time per row, `offset`), never autograd's "not used in the graph"."""
+    X, A = _batch(plan, 5, seed=13)
+    layer = ADRLayer(plan)
+    rank0 = [k for k in range(plan.horizon) if plan.rank[k] == 0]
+    passing = [*rank0[:1], plan.horizon + 3, -1]
+    for times in [*passing, torch.full((5,), passing[0])]:
+        for a_grad in (False, True):
+            x = torch.from_numpy(X).requires_grad_(True)
+            a = torch.from_numpy(A).requires_grad_(a_grad)
+            out = layer(times, x, a)
+            assert out.requires_grad and torch.equal(out.detach(), a.detach())
+            grads = torch.autograd.grad(out.sum(), [x, a] if a_grad else [x])
+            assert torch.equal(grads[0], torch.zeros_like(x))
+            if a_grad:
+                assert torch.equal(grads[1], torch.ones_like(a))
+        x = torch.from_numpy(X).requires_grad_(True)
+        (gx,) = torch.autograd.grad(layer.offset(times, x).sum(), x)
+        assert torch.equal(gx, torch.zeros_like(x))
+
+
+def test_entries_beyond_a_narrow_layer_dtype_are_refused_with_the_range(plan):
+    layer = ADRLayer(plan, dtype=torch.float16)
+    X, A = _batch(plan, 3)
+    X[1, 0] = 1e5  # finite in float64, inf in float16
+    with pytest.raises(
+        DimensionError,
+        match=r"x: expected entries within the range of the "
+        r"layer's dtype torch.float16 \(\|value\| <= 65504\), found 100000",
+    ):
+        layer(0, torch.from_numpy(X), torch.from_numpy(A))
+    X[1, 0] = np.inf  # non-finite input: the finiteness message
+    with pytest.raises(DimensionError, match="x: expected finite entries"):
+        layer(0, torch.from_numpy(X), torch.from_numpy(A))
