@@ -185,8 +185,8 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         _check_chain(venv)
         base = venv.unwrapped
         if isinstance(base, DummyVecEnv):  # in this process: read on `unwrapped`
-            for sub in base.envs:
-                check_sub_env(sub)
+            for i, sub in enumerate(base.envs):
+                check_sub_env(sub, i, "ADRVecEnvWrapper", "venv")
             _check_action_spaces(venv, [sub.action_space for sub in base.envs])
             read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:

@@ -85,6 +85,7 @@ from adrctl.rl.wrappers import (
     QP_STATUS,
     ADRSafetyWrapper,
     check_no_action_wrapper_below,
+    dynamics_probe,
     safety_settings,
 )
 from adrctl.solvers.action_sets import Box
@@ -183,15 +184,31 @@ def _check_actions(A: FloatArray) -> None:
 
 
 def _state_matrix(states: list[Any], n: int, nx: int) -> FloatArray:
-    """The states as a float64 (n, nx) array, or a `ModelError` naming what is wrong."""
-    try:
-        X = np.array(states, dtype=_F64)
-    except (TypeError, ValueError) as exc:
-        raise ModelError(f"env: expected every state to be a real array of {nx} entries") from exc
+    """The states as a float64 (n, nx) array, or a `DimensionError` naming the sub-env.
+
+    The message names the first sub-env whose state is not a real array of shape (nx,), as
+    the single wrapper names `env.unwrapped.state`.
+    """
+    for i, state in enumerate(states):
+        try:
+            x = np.asarray(state)
+        except (TypeError, ValueError, RuntimeError):
+            x = None
+        real = x is not None and x.dtype.kind in "fiu"
+        if x is None or not real or x.shape != (nx,):
+            if x is not None and real:
+                found = f"shape {x.shape}"
+            elif isinstance(state, np.ndarray):
+                found = f"dtype {state.dtype}"
+            else:
+                found = type(state).__name__
+            raise DimensionError(
+                f"env: sub-env {i}: state: expected a real array of shape ({nx},), got {found}"
+            )
+    X = np.array(states, dtype=_F64)
     if X.shape != (n, nx):
-        raise ModelError(
-            f"env: expected every state to be a real array of {nx} entries, got the states "
-            f"of {n} envs as shape {X.shape}"
+        raise DimensionError(
+            f"env: expected the states of {n} envs, shape ({n}, {nx}), got shape {X.shape}"
         )
     return X
 
@@ -407,12 +424,8 @@ class VectorSafety:
         if X is None or X.shape != (n * nx,) or max(map(len, states)) != nx:
             X = _state_matrix(states, n, nx)
         elif X.dtype is not _F64:
-            if X.dtype.kind not in "fiu":
-                raise ModelError(
-                    f"env: expected every state to be a real array of {nx} entries, "
-                    f"got dtype {X.dtype}"
-                )
-            X = X.astype(_F64)
+            # Not real: `_state_matrix` names the sub-env.
+            X = X.astype(_F64) if X.dtype.kind in "fiu" else _state_matrix(states, n, nx)
         self.X = X.reshape(n, nx)
         if len(times) != n:
             raise ModelError(f"env: expected {n} times t, got {len(times)}")
@@ -431,7 +444,11 @@ class VectorSafety:
         return self._T
 
     def _canonical(self, dynamics: Any) -> Any:
-        """The same dynamics object for equal values (layers then share lookahead matrices)."""
+        """The same dynamics object for equal values (layers then share lookahead matrices).
+
+        The table is emptied when it outgrows the envs (`_regroup`), so that dynamics drawn
+        anew every episode do not accumulate; only the sharing with older layers is lost.
+        """
         if isinstance(dynamics, LinearDynamics):
             arrays = (dynamics.Fs, dynamics.Fa, dynamics.f1)
             key = b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)
@@ -466,7 +483,12 @@ class VectorSafety:
             self._planned_lc[i], self._planned_dyn[i] = lc, dyn
             changed = True
             if not isinstance(lc, LinearConstraints):
-                raise ModelError(f"env: expected constraints to be LinearConstraints, got {lc!r}")
+                raise ModelError(
+                    f"env: sub-env {i}: constraints: expected LinearConstraints, got "
+                    f"{type(lc).__name__}"
+                )
+            if not isinstance(dyn, LinearDynamics):
+                dynamics_probe(f"env: sub-env {i}: dynamics", dyn)
             steps = self._canonical(dyn if isinstance(dyn, LinearDynamics) else list(dyn)[t:])
             tail = constraints_tail(lc, t)
             matrices, key = _digest(steps, tail, t)
@@ -488,6 +510,8 @@ class VectorSafety:
         """Drop the unused layers; the layer codes and plan-matrices tokens used for grouping."""
         used = set(self._keys)
         self._cache = {k: v for k, v in self._cache.items() if k in used}
+        if len(self._same) > 2 * self.num_envs + 16:  # dynamics of earlier episodes
+            self._same.clear()  # (new values per episode: domain randomisation)
         alive = {id(layer) for layer in self.layers}
         self._families = {k: v for k, v in self._families.items() if id(v) in alive}
         codes = {id(layer): c for c, layer in enumerate(self._cache.values())}
@@ -560,11 +584,9 @@ class VectorSafety:
             raise ResetNeededError("vector safety wrapper: call reset() before step()")
         everyone = active is None or bool(np.all(active))
         if type(actions) is np.ndarray and actions.dtype.kind in "fiu" and actions.shape == (n, nu):
-            A = actions.astype(_F64)  # always a copy
-            if not everyone:  # the rows not corrected are checked too (the others below)
-                _check_actions(A)
+            A = actions.astype(_F64)  # always a copy; finiteness checked on the corrected rows
         else:
-            A = check_array("actions", actions, (n, nu), copy=True)
+            A = check_array("actions", actions, (n, nu), finite=everyone, copy=True)
         self._read_state()
         act = self._all if everyone else np.asarray(active, dtype=bool)
         rows = self._rows if everyone else np.flatnonzero(act)
@@ -604,7 +626,7 @@ class VectorSafety:
             try:
                 batch = self._correct_group(layer, t, group, A)
             except DimensionError:
-                _check_actions(A)
+                _check_actions(np.where(act[:, None], A, 0.0))  # the rows env i executes
                 _check_states(self.X)
                 raise
             executed[group] = batch.actions
@@ -752,20 +774,28 @@ def local_reader(bases: Sequence[Any]) -> LocalReader:
     return LocalReader(bases)
 
 
-def check_sub_env(env: gym.Env[Any, Any]) -> None:
-    """Raise if an in-process sub-env cannot sit below a vector safety wrapper.
+def check_sub_env(
+    env: gym.Env[Any, Any],
+    index: int = 0,
+    wrapper: str = "ADRVectorSafetyWrapper",
+    arg: str = "env",
+) -> None:
+    """Raise if sub-env `index` cannot sit below the vector safety wrapper `wrapper`.
+
+    `arg` is the vector env's argument name in the messages ("venv" for SB3's wrapper).
 
     Raises:
         WrapperOrderError: an action wrapper in its chain (it would re-break the constraints).
         ConfigError: an `ADRSafetyWrapper` in its chain (every action would be corrected twice).
     """
-    check_no_action_wrapper_below(env)
+    check_no_action_wrapper_below(env, wrapper, f"{arg}: sub-env {index}")
     current: Any = env
     while isinstance(current, gym.Wrapper):
         if isinstance(current, ADRSafetyWrapper):
             raise ConfigError(
-                "env: expected sub-envs without ADRSafetyWrapper (the vector wrapper corrects "
-                "every action itself), found one; wrap the vector env or its sub-envs, not both"
+                f"{arg}: sub-env {index}: expected no ADRSafetyWrapper in its chain (the vector "
+                "wrapper corrects every action itself); wrap the vector env or its sub-envs, not "
+                "both"
             )
         current = current.env
 
@@ -795,7 +825,7 @@ def check_remote_sub_env(env: gym.Env[Any, Any], index: int) -> None:
         ModelError: a wrapper defines `state`, `t`, `dynamics`, `constraints` or
             `constraints_version`.
     """
-    check_sub_env(env)
+    check_sub_env(env, index)
     found = shadowing_wrapper(env)
     if found is not None:
         raise ModelError(shadow_message(index, f"its wrapper {found[0]} defines `{found[1]}`"))
@@ -903,6 +933,26 @@ _INFO_KEYS = (
 _MASK_KEYS = {key: f"_{key}" for key in _INFO_KEYS}
 
 
+def _autoreset_mode(env: gym.vector.VectorEnv[Any, Any, Any]) -> str:
+    """The vector env's autoreset mode as "NextStep", "SameStep" or "Disabled".
+
+    `metadata["autoreset_mode"]` is gymnasium's `AutoresetMode` or its value as a string; a
+    vector env without the key autoresets on the next step (gymnasium's default).
+
+    Raises:
+        ConfigError: any other value, named.
+    """
+    raw = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
+    try:
+        return str(gym.vector.AutoresetMode(raw).value)
+    except (ValueError, TypeError):
+        modes = ", ".join(repr(m.value) for m in gym.vector.AutoresetMode)
+        raise ConfigError(
+            f"env.metadata['autoreset_mode']: expected a gymnasium AutoresetMode or one of "
+            f"{modes}, got {raw!r}"
+        ) from None
+
+
 class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
     """`ADRSafetyWrapper` for a gymnasium vector env: one batched correction per step.
 
@@ -973,17 +1023,13 @@ class ADRVectorSafetyWrapper(gym.vector.VectorWrapper):
                     "actions. Apply it above ADRVectorSafetyWrapper instead"
                 )
             current = current.env
-        mode = str(getattr(env.metadata.get("autoreset_mode"), "value", "NextStep"))
-        if mode not in ("NextStep", "Disabled", "SameStep"):
-            raise ConfigError(
-                f"env: expected the NEXT_STEP, SAME_STEP or DISABLED autoreset mode, got {mode!r}"
-            )
+        mode = _autoreset_mode(env)
         self._next_step = mode == "NextStep"
         self._same_step = mode == "SameStep"
         base = env.unwrapped
         if isinstance(base, gym.vector.SyncVectorEnv):
-            for sub in base.envs:
-                check_sub_env(sub)
+            for i, sub in enumerate(base.envs):
+                check_sub_env(sub, i)
             read: Reader = local_reader([sub.unwrapped for sub in base.envs])
         else:
             check_gym_remote_sub_envs(base)

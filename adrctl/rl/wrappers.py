@@ -329,11 +329,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             return
         # Every option is checked now, by the layer itself, on the model without constraints.
         dynamics = base.dynamics  # type: ignore[attr-defined]
-        probe = dynamics if isinstance(dynamics, LinearDynamics) else next(iter(dynamics))
-        if not isinstance(probe, LinearDynamics):
-            raise ModelError(
-                f"env: expected env.unwrapped.dynamics to be LinearDynamics, got {type(probe)}"
-            )
+        probe = dynamics_probe("env.unwrapped.dynamics", dynamics)
         none = LinearConstraints([], [], [], nx=probe.nx, nu=probe.nu)
         self._make_layer(probe, none, 0)
 
@@ -383,6 +379,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             return  # the same constraints from the same step (a new episode of a fixed task)
         self._planned = (constraints, dynamics, t)
         if not isinstance(dynamics, LinearDynamics):
+            dynamics_probe("env.unwrapped.dynamics", dynamics)
             dynamics = list(dynamics)[t:]
         tail = constraints_tail(constraints, t)
         previous = self.layer if isinstance(self.layer, SafetyLayer) else None
@@ -550,19 +547,47 @@ def _nonlinear_model(base: Any) -> tuple[Any, Any] | None:
     return base.model, base.schedule
 
 
-def check_no_action_wrapper_below(env: gym.Env[Any, Any]) -> None:
-    """Raise `WrapperOrderError` if an action wrapper sits between here and the base env."""
+def dynamics_probe(name: str, dynamics: Any) -> LinearDynamics:
+    """The first step of `dynamics` (one `LinearDynamics` or a sequence of them, one per step).
+
+    Raises:
+        ModelError: naming `name`: neither, or a sequence that is empty or holds another type.
+    """
+    if isinstance(dynamics, LinearDynamics):
+        return dynamics
+    try:
+        steps = list(dynamics)
+    except TypeError:
+        found = type(dynamics).__name__
+    else:
+        other = [type(d).__name__ for d in steps if not isinstance(d, LinearDynamics)]
+        if steps and not other:
+            return steps[0]
+        found = f"a sequence holding {other[0]}" if other else "an empty sequence"
+    raise ModelError(
+        f"{name}: expected LinearDynamics or a sequence of them (one per step), got {found}"
+    )
+
+
+def check_no_action_wrapper_below(
+    env: gym.Env[Any, Any], wrapper: str = "ADRSafetyWrapper", where: str = "env"
+) -> None:
+    """Raise `WrapperOrderError` if an action wrapper sits between here and the base env.
+
+    `wrapper` names the safety wrapper above `env` in the message, `where` the argument (for
+    a vector env's sub-env: "env: sub-env 2").
+    """
     chain: list[str] = []
     current: Any = env
     while isinstance(current, gym.Wrapper):
         chain.append(type(current).__name__)
         if isinstance(current, gym.ActionWrapper):
             raise WrapperOrderError(
-                f"env: expected no action wrapper between ADRSafetyWrapper and the base "
+                f"{where}: expected no action wrapper between {wrapper} and the base "
                 f"environment, found {type(current).__name__} in the chain "
                 f"{' -> '.join(chain)} -> {type(current.unwrapped).__name__}; it would change "
-                "the corrected action and re-break the constraints. Apply it above "
-                "ADRSafetyWrapper instead"
+                f"the corrected action and re-break the constraints. Apply it above "
+                f"{wrapper} instead"
             )
         current = current.env
 
@@ -573,5 +598,6 @@ __all__ = [
     "SafetySettings",
     "WrapperOrderError",
     "check_no_action_wrapper_below",
+    "dynamics_probe",
     "safety_settings",
 ]

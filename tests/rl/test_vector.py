@@ -455,7 +455,7 @@ def test_info_arrays_of_a_step_are_not_changed_by_the_next_step():
     venv.close()
 
 
-def test_states_of_the_wrong_size_raise_a_model_error():
+def test_states_of_the_wrong_size_raise_a_dimension_error_naming_the_sub_env():
     """States of 5 and 3 entries (8 = 2 x 4 in all) are not two states of 4."""
     venv = ADRVectorSafetyWrapper(
         gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False) for _ in range(2)])
@@ -463,10 +463,20 @@ def test_states_of_the_wrong_size_raise_a_model_error():
     venv.reset(seed=0)
     base = [sub.unwrapped for sub in venv.unwrapped.envs]
     base[0].state, base[1].state = np.zeros(5), np.zeros(3)
-    with pytest.raises(ModelError, match="4 entries"):
+    with pytest.raises(
+        DimensionError,
+        match=r"env: sub-env 0: state: expected a real array "
+        r"of shape \(4,\), got shape \(5,\)",
+    ):
         venv.step(np.zeros((2, 5), np.float32))
-    base[0].state, base[1].state = np.zeros(4), np.array(["a", "b", "c", "d"])
-    with pytest.raises(ModelError, match="4 entries"):
+    base[0].state = np.zeros(4)
+    with pytest.raises(DimensionError, match=r"sub-env 1: state: .* got shape \(3,\)"):
+        venv.step(np.zeros((2, 5), np.float32))
+    base[1].state = np.array(["a", "b", "c", "d"])
+    with pytest.raises(DimensionError, match=r"sub-env 1: state: .* got dtype <U1"):
+        venv.step(np.zeros((2, 5), np.float32))
+    base[1].state = None
+    with pytest.raises(DimensionError, match=r"sub-env 1: state: .* got NoneType"):
         venv.step(np.zeros((2, 5), np.float32))
     venv.close()
 
@@ -578,9 +588,9 @@ def test_bad_vector_envs_and_options_raise_typed_errors():
     with pytest.raises(WrapperOrderError, match="ClipAction"):
         ADRVectorSafetyWrapper(clipped)
     twice = gym.vector.SyncVectorEnv([_maker(TASKS[0], None, True)] * 2)
-    with pytest.raises(ConfigError, match="without ADRSafetyWrapper"):
+    with pytest.raises(ConfigError, match="env: sub-env 0: expected no ADRSafetyWrapper"):
         ADRVectorSafetyWrapper(twice)
-    with pytest.raises(ConfigError, match="without ADRSafetyWrapper"):
+    with pytest.raises(ConfigError, match="venv: sub-env 0: expected no ADRSafetyWrapper"):
         ADRVecEnvWrapper(DummyVecEnv([_maker(TASKS[0], None, True)] * 2))
     plain = gym.vector.SyncVectorEnv([lambda: gym.make("Pendulum-v1")] * 2)
     with pytest.raises(ModelError, match="dynamics, constraints, state, t"):
@@ -1051,3 +1061,152 @@ def test_vector_in_place_changes_and_new_objects_re_plan_as_the_single_wrapper()
         info = venv.step(rng.uniform(0, 1, (2, 5)))[4]
     np.testing.assert_allclose([b.state[0] for b in bases], 0.5, rtol=0, atol=1e-12)
     assert list(info["safety_status"]) == ["exact", "exact"]
+
+
+class _RandomisedKeepStraight(adrctl.rl.envs.KeepStraightEnv):
+    """A new `LinearDynamics` of other values at every reset (domain randomisation)."""
+
+    def reset(self, *, seed=None, options=None):
+        from adrctl.models.linear import LinearDynamics
+
+        out = super().reset(seed=seed, options=options)
+        d = self.model.linearize()
+        self.dynamics = LinearDynamics(d.Fs, d.Fa * self.np_random.uniform(0.8, 1.2), d.f1)
+        return out
+
+
+def test_dynamics_drawn_anew_every_episode_keep_the_wrappers_tables_bounded():
+    """Every reset brings dynamics of new values: the table that shares equal dynamics
+    between layers stays bounded (it grew by one entry per env-episode), and the corrected
+    actions are still those of a single wrapper on the same env."""
+    n = 4
+
+    def make(single):
+        def f():
+            env = gym.wrappers.TimeLimit(_RandomisedKeepStraight(action_bounds=None), 3)
+            return ADRSafetyWrapper(env) if single else env
+
+        return f
+
+    venv = ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([make(False)] * n))
+    oracle = gym.vector.SyncVectorEnv([make(True)] * n)
+    venv.reset(seed=3)
+    oracle.reset(seed=3)
+    rng = np.random.default_rng(0)
+    sizes = []
+    for _ in range(4 * 60):  # 60 episodes per env
+        a = _actions(rng, None, n)
+        _, _, _, _, info = venv.step(a)
+        _, _, _, _, want = oracle.step(a)
+        ran = info["_corrected_action"]
+        np.testing.assert_allclose(
+            info["corrected_action"][ran], want["corrected_action"][ran], rtol=1e-12, atol=1e-14
+        )
+        sizes.append(len(venv.safety._same))
+    assert max(sizes) <= 2 * n + 16
+    venv.close()
+    oracle.close()
+
+
+@pytest.mark.parametrize("raw", ["SameStep", "NextStep", "Disabled"])
+def test_an_autoreset_mode_given_as_its_string_value_is_that_mode(raw):
+    """`metadata["autoreset_mode"]` as the enum's string value (a third-party vector env)
+    behaves as the enum itself: the same statuses, actions and final infos step by step."""
+    mode = gym.vector.AutoresetMode(raw)
+
+    def wrapped(metadata_value):
+        venv = gym.vector.SyncVectorEnv(
+            [lambda: gym.wrappers.TimeLimit(gym.make(TASKS[0]).unwrapped, 2)] * 2,
+            autoreset_mode=mode,
+        )
+        venv.metadata = {**venv.metadata, "autoreset_mode": metadata_value}
+        return ADRVectorSafetyWrapper(venv)
+
+    got, want = wrapped(raw), wrapped(mode)
+    assert (got._same_step, got._next_step) == (raw == "SameStep", raw == "NextStep")
+    got.reset(seed=0)
+    want.reset(seed=0)
+    for _ in range(5):
+        a = np.full((2, 5), 1.5, np.float32)
+        *_, term, trunc, info = got.step(a)
+        *_, _, _, ref = want.step(a)
+        assert list(info["safety_status"]) == list(ref["safety_status"])
+        np.testing.assert_array_equal(info["corrected_action"], ref["corrected_action"])
+        if "final_info" in ref:
+            np.testing.assert_array_equal(
+                info["final_info"]["corrected_action"], ref["final_info"]["corrected_action"]
+            )
+        if raw == "Disabled" and np.any(term | trunc):
+            got.reset(options={"reset_mask": term | trunc})
+            want.reset(options={"reset_mask": term | trunc})
+    got.close()
+    want.close()
+
+
+@pytest.mark.parametrize("raw", ["bogus", 3, None])
+def test_an_unknown_autoreset_mode_is_a_config_error_naming_the_metadata_key(raw):
+    venv = gym.vector.SyncVectorEnv([_maker(TASKS[0], None, False)] * 2)
+    venv.metadata = {**venv.metadata, "autoreset_mode": raw}
+    with pytest.raises(ConfigError, match=r"env.metadata\['autoreset_mode'\]: expected a "
+                       rf"gymnasium AutoresetMode or one of .*, got {raw!r}"):  # fmt: skip
+        ADRVectorSafetyWrapper(venv)
+    venv.close()
+
+
+def test_a_non_finite_action_in_a_row_the_env_ignores_passes_as_with_single_wrappers():
+    """NEXT_STEP: the action sent after an episode end is ignored by the env (it resets), so
+    a NaN there passes, as through an ADRSafetyWrapper in each sub-env; in a row that steps it
+    is refused, naming that row."""
+
+    def make(single):
+        def f():
+            env = gym.wrappers.TimeLimit(gym.make(TASKS[0], action_bounds=None).unwrapped, 2)
+            return ADRSafetyWrapper(env) if single else env
+
+        return f
+
+    for venv in (
+        ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([make(False)] * 3)),
+        gym.vector.SyncVectorEnv([make(True)] * 3),
+    ):
+        venv.reset(seed=0)
+        for _ in range(2):
+            venv.step(np.zeros((3, 5), np.float32))
+        a = np.zeros((3, 5))
+        a[0, 0] = np.nan  # every env ended: all rows are ignored
+        _, _, _, _, info = venv.step(a)
+        assert list(info["safety_status"]) == ["reset"] * 3
+        a[0, 0], a[2, 1] = 0.0, np.nan  # now every env steps
+        with pytest.raises(DimensionError, match=r"actions?: expected finite"):
+            venv.step(a)
+        venv.close()
+
+
+def test_a_sub_env_with_bad_dynamics_or_constraints_is_named_at_reset():
+    class Bad(adrctl.rl.envs.KeepStraightEnv):
+        def reset(self, *, seed=None, options=None):
+            out = super().reset(seed=seed, options=options)
+            self.dynamics = 3.0
+            return out
+
+    venv = ADRVectorSafetyWrapper(
+        gym.vector.SyncVectorEnv([lambda: gym.make(TASKS[0]).unwrapped, lambda: Bad()])
+    )
+    with pytest.raises(ModelError, match=r"env: sub-env 1: dynamics: expected LinearDynamics "
+                       r"or a sequence of them \(one per step\), got float"):  # fmt: skip
+        venv.reset(seed=0)
+    with pytest.raises(ModelError, match=r"env.unwrapped.dynamics: .* got float"):
+        ADRSafetyWrapper(Bad()).reset(seed=0)
+    from adrctl.rl.wrappers import dynamics_probe
+
+    with pytest.raises(ModelError, match=r"d: .* got a sequence holding float"):
+        dynamics_probe("d", [1.0])
+    with pytest.raises(ModelError, match=r"d: .* got an empty sequence"):
+        dynamics_probe("d", [])
+
+
+def test_an_action_wrapper_in_a_dummy_vec_env_sub_env_is_named_with_its_index():
+    envs = [_maker(TASKS[0], None, False), lambda: gym.wrappers.ClipAction(gym.make(TASKS[0]))]
+    want = r"venv: sub-env 1: expected no action wrapper between ADRVecEnvWrapper and the base"
+    with pytest.raises(WrapperOrderError, match=want + " environment, found ClipAction"):
+        ADRVecEnvWrapper(DummyVecEnv(envs))
