@@ -202,9 +202,17 @@ def test_bad_rl_configuration_raises_config_error_naming_the_field():
     ("field", "value", "message"),
     [
         ("batch_size", 2.5, "batch_size: expected an integer"),
-        ("buffer_size", 0, "buffer_size: expected a positive value"),
+        ("buffer_size", 0, "buffer_size: expected a finite positive value"),
         ("gamma", "0.9", "gamma: expected a number"),
         ("hidden_sizes", 64, "hidden_sizes: expected a tuple"),
+        ("hidden_sizes", (64.5,), "hidden_sizes: expected one or more positive integer widths"),
+        ("hidden_sizes", (99_999_999,), "hidden_sizes: expected widths of at most 65,536"),
+        ("hidden_sizes", (20_000, 20_000), "at most 67,108,864 weights between hidden layers"),
+        ("actor_lr", float("inf"), r"actor_lr: expected a finite positive value, got inf"),
+        ("critic_lr", float("nan"), r"critic_lr: expected a finite positive value, got nan"),
+        ("action_scale", float("inf"), "action_scale: expected a finite positive value"),
+        ("exploration_noise", float("inf"), r"exploration_noise: expected a finite value >= 0"),
+        ("grad_clip", float("inf"), "grad_clip: expected a finite positive value or None"),
     ],
 )
 def test_ddpg_config_rejects_wrong_types_and_sizes(field, value, message):

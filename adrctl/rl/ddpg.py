@@ -68,6 +68,8 @@ thread count is left to the caller (results are bitwise reproducible for a fixed
 
 from __future__ import annotations
 
+import itertools
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
@@ -119,6 +121,12 @@ def in_actor_plan(env: gym.Env[Any, Any]) -> Any:
             )
         raise ConfigError("env: the safety wrapper has no plan yet; reset the env first")
     return getattr(plan, "plan", plan)  # a SafetyLayer holds its ADRPlan as `.plan`
+
+
+#: The widest hidden layer `DDPGConfig.hidden_sizes` accepts.
+MAX_WIDTH = 65_536
+#: The most weights between consecutive hidden layers (2**26: 256 MB per float32 network).
+MAX_HIDDEN_WEIGHTS = 2**26
 
 
 @dataclass(frozen=True)
@@ -184,8 +192,10 @@ class DDPGConfig:
             "action_scale": self.action_scale,
         }
         for name, value in positive.items():
-            if not value > 0:
-                raise ConfigError(f"DDPGConfig.{name}: expected a positive value, got {value!r}")
+            if not (value > 0 and math.isfinite(value)):
+                raise ConfigError(
+                    f"DDPGConfig.{name}: expected a finite positive value, got {value!r}"
+                )
         if not 0.0 <= self.gamma <= 1.0:
             raise ConfigError(f"DDPGConfig.gamma: expected a value in [0, 1], got {self.gamma!r}")
         if not 0.0 < self.tau <= 1.0:
@@ -194,11 +204,14 @@ class DDPGConfig:
             ("exploration_noise", self.exploration_noise),
             ("actor_reg", self.actor_reg),
         ):
-            if not value >= 0:
-                raise ConfigError(f"DDPGConfig.{name}: expected a value >= 0, got {value!r}")
-        if self.grad_clip is not None and not self.grad_clip > 0:
+            if not (value >= 0 and math.isfinite(value)):
+                raise ConfigError(f"DDPGConfig.{name}: expected a finite value >= 0, got {value!r}")
+        if self.grad_clip is not None and not (
+            self.grad_clip > 0 and math.isfinite(self.grad_clip)
+        ):
             raise ConfigError(
-                f"DDPGConfig.grad_clip: expected a positive value or None, got {self.grad_clip!r}"
+                "DDPGConfig.grad_clip: expected a finite positive value or None, "
+                f"got {self.grad_clip!r}"
             )
         if self.learning_starts is not None and (
             isinstance(self.learning_starts, bool)
@@ -228,11 +241,21 @@ class DDPGConfig:
                 'DDPGConfig.store: safety="in-actor" learns from the executed action, expected '
                 f'store="executed", got {self.store!r}'
             )
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-        if not self.hidden_sizes or min(self.hidden_sizes) < 1:
+        widths = self.hidden_sizes
+        if not widths or not all(
+            not isinstance(h, bool) and isinstance(h, (int, np.integer)) and h >= 1 for h in widths
+        ):
             raise ConfigError(
-                "DDPGConfig.hidden_sizes: expected one or more positive widths, "
-                f"got {self.hidden_sizes!r}"
+                "DDPGConfig.hidden_sizes: expected one or more positive integer widths, "
+                f"got {widths!r}"
+            )
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in widths))
+        weights = sum(a * b for a, b in itertools.pairwise(self.hidden_sizes))
+        if max(self.hidden_sizes) > MAX_WIDTH or weights > MAX_HIDDEN_WEIGHTS:
+            raise ConfigError(
+                f"DDPGConfig.hidden_sizes: expected widths of at most {MAX_WIDTH:,} and at most "
+                f"{MAX_HIDDEN_WEIGHTS:,} weights between hidden layers (each network is held "
+                f"four times, with its target and Adam's moments), got {self.hidden_sizes!r}"
             )
 
     @property
