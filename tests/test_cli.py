@@ -128,3 +128,22 @@ def test_the_config_examples_of_the_docs_are_valid_files(tmp_path: Path) -> None
     (tmp_path / "lr.toml").write_text(toml_block((DOCS / "sweep.md").read_text()))
     sweep = load_sweep(tmp_path / "lr.toml")
     assert set(sweep.grid) == {"method", "ddpg.actor_lr"} and set(sweep.sample) == {"ddpg.tau"}
+
+
+def test_json_output_is_strict_json_with_null_for_non_finite_numbers():
+    """`--json` of train, reproduce, sweep and validate: a NaN episode is null, not NaN
+    (which `json.dumps` writes and strict parsers refuse)."""
+    import json
+
+    from adrctl.commands import json_text
+
+    value = {"mean_return": float("nan"), "rows": [1.5, float("inf"), (2, -float("inf"))]}
+    text = json_text(value, indent=2)
+
+    def refuse(name: str) -> None:
+        raise ValueError(name)
+
+    assert json.loads(text, parse_constant=refuse) == {
+        "mean_return": None,
+        "rows": [1.5, None, [2, None]],
+    }

@@ -25,6 +25,8 @@ from __future__ import annotations
 import contextlib
 import errno
 import functools
+import json
+import math
 import os
 import signal
 import sys
@@ -194,11 +196,31 @@ def check_output_dir(option: str, path: str | os.PathLike[str]) -> Path:
     return folder
 
 
+def json_text(value: Any, indent: int | None = None) -> str:
+    """`value` as strict JSON: NaN and infinities become null (`json.dumps` writes NaN).
+
+    A run with a NaN episode (an env that returned one) prints `"mean_return": null`, which
+    every JSON parser reads.
+    """
+
+    def strict(v: Any) -> Any:
+        if isinstance(v, float):
+            return v if math.isfinite(v) else None
+        if isinstance(v, dict):
+            return {k: strict(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [strict(x) for x in v]
+        return v
+
+    return json.dumps(strict(value), indent=indent, allow_nan=False)
+
+
 __all__ = [
     "Interrupted",
     "check_int",
     "check_output_dir",
     "exit_status",
+    "json_text",
     "report_error",
     "reports_errors",
     "sigterm_interrupts",

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import asdict
 
-from adrctl.commands import check_output_dir, reports_errors
+from adrctl.commands import check_output_dir, json_text, reports_errors
 from adrctl.rl.experiment import VARIANTS
 from adrctl.rl.reproduce import reproduce
 
@@ -49,7 +48,7 @@ def command(args: argparse.Namespace) -> int:
     )
     if args.json:
         print(
-            json.dumps(
+            json_text(
                 {
                     "claims": [asdict(c) for c in report.claims],
                     "runs": [asdict(s) for s in report.summaries],

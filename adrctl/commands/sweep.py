@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import shlex
 from pathlib import Path
 
-from adrctl.commands import check_output_dir, report_error
+from adrctl.commands import check_output_dir, json_text, report_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,7 +55,7 @@ def command(args: argparse.Namespace) -> int:
         report_error("sweep", exc)
         return 2
     if args.json:
-        print(json.dumps([dataclasses.asdict(c) for c in result.configs], indent=2))
+        print(json_text([dataclasses.asdict(c) for c in result.configs], indent=2))
     else:
         print(result.summary_path.read_text(), end="")
         extra = f"; figure: {result.figure}" if result.figure else ""

@@ -8,13 +8,12 @@ spec per pair.
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from adrctl.commands import check_int, check_output_dir, option_names, reports_errors
+from adrctl.commands import check_int, check_output_dir, json_text, option_names, reports_errors
 from adrctl.errors import ConfigError
 from adrctl.rl.experiment import RunsFailedError, RunSpec, run_specs
 from adrctl.rl.methods import METHODS, get_method
@@ -149,8 +148,9 @@ def specs_from_args(args: argparse.Namespace) -> list[RunSpec]:
     for key, value in args.safety_option:
         overrides[f"safety.{key}"] = value
     envs, methods = _split(args.env), _split(args.method)
-    if args.config is not None:
-        base = load_spec(args.config)
+    if args.config is not None:  # what the command line does not give, the file must
+        on_line = {"env": envs, "method": methods, "episodes": args.episodes is not None}
+        base = load_spec(args.config, required=[n for n, v in on_line.items() if not v])
     else:
         missing = [f"--{n}" for n, v in (("env", envs), ("method", methods)) if not v] + (
             ["--episodes"] if args.episodes is None else []
@@ -209,7 +209,7 @@ def _print_summary(args: argparse.Namespace, dirs: list[Path]) -> None:
     logs = [read_run(d) for d in dirs]
     summaries = [summarize(log) for log in logs if log is not None]
     if args.json:
-        print(json.dumps([asdict(s) for s in summaries], indent=2))
+        print(json_text([asdict(s) for s in summaries], indent=2))
     else:
         print(summary_table(summaries))
         print(f"\nruns in {Path(args.out)}; plot them with: adrctl plot {args.out} -o fig.png")

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 
-from adrctl.commands import check_int, reports_errors
+from adrctl.commands import check_int, json_text, reports_errors
 from adrctl.errors import ConfigError
 from adrctl.solvers.validate import INJECTIONS, MODELS, TASKS, validate
 
@@ -58,7 +57,7 @@ def command(args: argparse.Namespace) -> int:
         inject_error=args.inject_error,
     )
     if args.json:
-        print(json.dumps(report.to_dict()))
+        print(json_text(report.to_dict()))
     else:
         print(report.table())
     return 0 if report.passed else 1

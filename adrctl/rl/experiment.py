@@ -259,10 +259,14 @@ def _flat(value: Any, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def setup_mismatch(path: Path, expected: dict[str, Any], found: dict[str, Any]) -> str | None:
+def setup_mismatch(
+    path: Path, expected: dict[str, Any], found: dict[str, Any], source: str = "checkpoint"
+) -> str | None:
     """None for two run configs of the same setup, else a message naming the fields that differ.
 
-    With this run's and the checkpoint's values, at most 8 fields (`same_setup` decides).
+    With this run's and the recorded values, at most 8 fields (`same_setup` decides).
+    `source` is where `found` comes from: "checkpoint" or "config.json" (a run without a
+    checkpoint yet).
     """
     want, have = _flat(same_setup(expected)), _flat(same_setup(found))
     if want == have:
@@ -270,13 +274,14 @@ def setup_mismatch(path: Path, expected: dict[str, Any], found: dict[str, Any]) 
     keys = sorted(k for k in want.keys() | have.keys() if want.get(k, _NO) != have.get(k, _NO))
     shown = ", ".join(
         f"{k.removeprefix('spec.')}: {_shown(want.get(k, _NO))} here, "
-        f"{_shown(have.get(k, _NO))} in the checkpoint"
+        f"{_shown(have.get(k, _NO))} in the {source}"
         for k in keys[:8]
     )
     more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""
+    what = "the checkpoint was written by" if source == "checkpoint" else "the run was started with"
     return (
-        f"{path}: the checkpoint was written by another setup ({shown}{more}); resume with "
-        "the run's own settings or choose another out_dir"
+        f"{path}: {what} another setup ({shown}{more}); resume with the run's own settings "
+        "or choose another out_dir"
     )
 
 
@@ -297,7 +302,8 @@ def check_resumable(directory: Path, spec: RunSpec, seed: int, resume: bool) -> 
     Raises:
         FileExistsError: a run without `resume`.
         CheckpointError: a damaged, truncated or foreign checkpoint, naming the file.
-        ConfigError: a checkpoint of another setup, naming the fields that differ.
+        ConfigError: a checkpoint of another setup, or, before the first checkpoint, logged
+            episodes whose config.json records another setup; naming the fields that differ.
     """
     _check_existing(directory, resume)
     ckpt = directory / "checkpoint.pt"
@@ -305,6 +311,29 @@ def check_resumable(directory: Path, spec: RunSpec, seed: int, resume: bool) -> 
         message = setup_mismatch(ckpt, run_config(spec, seed), read_header(ckpt)["meta"])
         if message is not None:
             raise ConfigError(message)
+    elif resume:
+        _check_logged_setup(directory, run_config(spec, seed))
+
+
+def _check_logged_setup(directory: Path, meta: dict[str, Any]) -> None:
+    """Refuse to start over a run with logged episodes and no checkpoint for another setup.
+
+    (Killed before its first checkpoint: the logged episodes are redone, but only by the
+    same setup, which a readable config.json records; a damaged one lets the run start over.)
+
+    Raises:
+        ConfigError: naming the fields that differ.
+    """
+    if not logged_rows(directory / "progress.csv"):
+        return
+    config = directory / "config.json"
+    try:
+        found = read_json_object(config)
+    except ConfigError:
+        return
+    message = setup_mismatch(config, meta, found, "config.json")
+    if message is not None:
+        raise ConfigError(message)
 
 
 def _checkpoint_for(path: Path, meta: dict[str, Any]) -> Checkpoint:
@@ -358,6 +387,7 @@ def _train(
                 )
     else:
         if resume:
+            _check_logged_setup(directory, meta)
             _warn_restart(csv_path, ckpt_path)
         _write_config(directory, meta)
         with open(csv_path, "w", newline="") as f:

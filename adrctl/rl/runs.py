@@ -120,6 +120,8 @@ def setup_of(config: dict[str, Any]) -> dict[str, Any]:
     config.json written before specs existed (no "spec") gives its keys but "seed".
     """
     if "spec" in config:
+        if not isinstance(config["spec"], dict):  # damaged: a setup of its own, never another's
+            return {"env_id": config.get("env_id"), "spec": config["spec"]}
         spec = {k: v for k, v in config["spec"].items() if k not in VOLATILE_FIELDS}
         return {"env_id": config.get("env_id"), **spec}
     return {k: v for k, v in config.items() if k != "seed"}

@@ -282,12 +282,21 @@ def toml_value(text: str) -> Any:
         return text.strip()
 
 
-def load_spec(path: str | os.PathLike[str], **overrides: Any) -> RunSpec:
+def load_spec(
+    path: str | os.PathLike[str], *, required: Iterable[str] = (), **overrides: Any
+) -> RunSpec:
     """Read a `RunSpec` from a TOML file (or a JSON file such as a run's config.json spec).
 
     Args:
         path: the file.
+        required: fields the file must set (or `overrides`), instead of taking their
+            defaults silently (`adrctl train --config` asks for those of env, method and
+            episodes that its command line does not give; "task" counts as "env").
         overrides: fields that replace the file's (dotted names for table fields).
+
+    Raises:
+        ConfigError: an unreadable file, one that sets no field, a required field missing,
+            or a bad field (named).
     """
     p = Path(path)
     if p.suffix.lower() == ".json":
@@ -299,7 +308,14 @@ def load_spec(path: str | os.PathLike[str], **overrides: Any) -> RunSpec:
         data = read_toml(p)
     if not data:  # an empty file would silently run the defaults (keep-straight, ddpg, ...)
         raise ConfigError(f"{p}: the file sets no field; expected at least env and method")
-    return RunSpec.from_dict(_set_dotted(data, overrides), where=str(p))
+    merged = _set_dotted(data, overrides)
+    missing = [k for k in required if k not in merged and not (k == "env" and "task" in merged)]
+    if missing:
+        raise ConfigError(
+            f"{p}: expected {', '.join(missing)} in the file (or on the command line: "
+            f"{', '.join('--' + k for k in missing)}); it sets {', '.join(sorted(merged))}"
+        )
+    return RunSpec.from_dict(merged, where=str(p))
 
 
 def import_modules(modules: Iterable[str]) -> None:

@@ -201,6 +201,46 @@ def test_resume_rejects_a_checkpoint_of_another_setup(tmp_path: Path) -> None:
         assert "actor_lr" not in message and "checkpoint.pt" in message
 
 
+def test_resume_before_the_first_checkpoint_refuses_another_setup_and_keeps_the_logs(
+    tmp_path: Path,
+) -> None:
+    """A run killed before its first checkpoint has logged episodes and a config.json only:
+    resumed with another setup it used to be replaced silently (its logs truncated); it is
+    refused now, naming the fields, and the same setup starts over as before."""
+    directory = run_experiment("keep-straight", "ddpg", 0, 2, tmp_path, config=FAST, progress=False)
+    (directory / "checkpoint.pt").unlink()
+    logs = (directory / "progress.csv").read_text()
+    other = DDPGConfig(**{**FAST.to_dict(), "gamma": 0.5})
+    with pytest.raises(ConfigError, match="another setup") as err:
+        run_experiment(
+            "keep-straight", "ddpg", 0, 3, tmp_path, config=other, resume=True, progress=False
+        )
+    message = str(err.value)
+    assert "config.json: the run was started with another setup" in message
+    assert "ddpg.gamma: 0.5 here, 0.95 in the config.json" in message
+    assert (directory / "progress.csv").read_text() == logs
+    with pytest.warns(UserWarning, match="logged episode"):  # the same setup: redone
+        run_experiment(
+            "keep-straight", "ddpg", 0, 3, tmp_path, config=FAST, resume=True, progress=False
+        )
+    assert summarize(find_runs(tmp_path)[0]).episodes == 3
+
+
+def test_a_config_whose_spec_is_not_an_object_is_repaired_from_the_checkpoint(
+    tmp_path: Path,
+) -> None:
+    directory = run_experiment("keep-straight", "ddpg", 0, 2, tmp_path, config=FAST, progress=False)
+    path = directory / "config.json"
+    original = json.loads(path.read_text())
+    path.write_text(json.dumps({**original, "spec": 5}))
+    assert find_runs(tmp_path)  # read, not a crash
+    with pytest.warns(ProgressRepairedWarning, match="rewritten from the checkpoint"):
+        run_experiment(
+            "keep-straight", "ddpg", 0, 2, tmp_path, config=FAST, resume=True, progress=False
+        )
+    assert json.loads(path.read_text()) == original
+
+
 @pytest.mark.parametrize(
     ("task", "method"),
     [

@@ -343,3 +343,26 @@ def test_shaping_potential_from_the_spec_is_loaded_by_name(tmp_path: Path, monke
     env.close()
     with pytest.raises(ConfigError, match="my_potential:nope"):
         make_env(spec.replace(**{"shaping.potential": "my_potential:nope"}))
+
+
+@pytest.mark.parametrize(
+    ("text", "argv", "missing"),
+    [
+        ("episodes = 2", [], "env, method"),
+        ('env = "keep-straight"', [], "method, episodes"),
+        ('task = "keep-straight"\nmethod = "ddpg"', [], "episodes"),
+        ("episodes = 2", ["--env", "keep-straight"], "method"),
+    ],
+)
+def test_a_config_file_without_env_method_or_episodes_is_refused_unless_given(
+    tmp_path: Path, capsys, text, argv, missing
+) -> None:
+    """The command line needs --env, --method and --episodes; a config file that lacks one of
+    them (and a command line that does not give it) used to run the default silently."""
+    (tmp_path / "run.toml").write_text(text + "\n")
+    out = tmp_path / "runs"
+    cmd = ["train", "--config", str(tmp_path / "run.toml"), "--out", str(out), *argv]
+    assert main([*cmd, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"run.toml: expected {missing} in the file" in err
+    assert not out.exists()
