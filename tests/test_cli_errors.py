@@ -383,6 +383,11 @@ def test_bad_workers_are_refused_before_the_out_folder_is_made(
     status, _, err = _run_main([*TRAIN, "--workers", "0", "--out", str(out)], capsys)
     assert status == 2 and "--workers" in err
     assert not out.exists()
+    status, _, err = _run_main(
+        ["reproduce", "--quick", "--workers", "0", "--out", str(out)], capsys
+    )
+    assert status == 2 and "adrctl reproduce: --workers: expected an integer >= 1, got 0" in err
+    assert not out.exists()
 
 
 def test_an_existing_run_without_resume_is_refused_before_any_run(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import asdict
 
-from adrctl.commands import check_output_dir, json_text, reports_errors
+from adrctl.commands import check_int, check_output_dir, json_text, reports_errors
 from adrctl.rl.experiment import VARIANTS
 from adrctl.rl.reproduce import reproduce
 
@@ -37,6 +37,7 @@ def command(args: argparse.Namespace) -> int:
     """Run `adrctl reproduce`; print the claims table and the elapsed time."""
     default = "runs/reproduce-quick" if args.quick else "runs/reproduce"
     out = default if args.out is None else args.out
+    check_int("--workers", args.workers, 1)  # before --out is made
     check_output_dir("--out", out)
     report = reproduce(
         out,

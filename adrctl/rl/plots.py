@@ -181,7 +181,7 @@ def _linthresh(curves: Sequence[np.ndarray]) -> float:
 
 
 def make_figure(
-    runs_dir: str | os.PathLike[str],
+    runs_dir: str | os.PathLike[str] | Sequence[RunLog],
     *,
     task: str | None = None,
     smooth: int | None = None,
@@ -191,7 +191,7 @@ def make_figure(
 
     Args:
         runs_dir: a run layout ``<task>/<method>/seed<k>/progress.csv`` (any depth) or one
-            task of it.
+            task of it; or the runs already read (`RunLog`s, e.g. `adrctl.rl.runs.read_run`).
         task: the task to plot; None plots every task found, one row of panels each.
         smooth: moving-average window [episodes]; None: 1/50 of the longest run.
         reward_scale: "linear", "symlog", or "auto" (symlog when one curve would hide
@@ -200,7 +200,9 @@ def make_figure(
     Returns:
         A figure with two axes per task, (reward, violation), in row order.
     """
-    logs = find_runs(runs_dir)
+    logs: list[RunLog] = (
+        find_runs(runs_dir) if isinstance(runs_dir, (str, os.PathLike)) else list(runs_dir)
+    )
     if task is not None:
         logs = [log for log in logs if log.task == task]
     empty = [log for log in logs if not len(log.episode)]
@@ -296,7 +298,7 @@ def _method_order(method: str) -> tuple[int, str]:
 
 
 def plot_runs(
-    runs_dir: str | os.PathLike[str],
+    runs_dir: str | os.PathLike[str] | Sequence[RunLog],
     out: str | os.PathLike[str],
     *,
     task: str | None = None,
@@ -306,7 +308,8 @@ def plot_runs(
     """Plot reward and violation learning curves of the runs under `runs_dir` to a file.
 
     Args:
-        runs_dir: a run layout ``<task>/<method>/seed<k>/progress.csv`` or one task of it.
+        runs_dir: a run layout ``<task>/<method>/seed<k>/progress.csv`` or one task of it,
+            or the runs already read (as `make_figure`).
         out: output file, .png, .pdf or .svg (its directory is created).
         task: the task to plot; None plots every task found.
         smooth: moving-average window [episodes]; None: 1/50 of the longest run.
@@ -318,6 +321,11 @@ def plot_runs(
     path = Path(out)
     if path.suffix.lower() not in FORMATS:
         raise ConfigError(f"out: expected a file ending in {', '.join(FORMATS)}, got {path.name!r}")
+    if path.is_dir():
+        raise ConfigError(f"out: expected a file to write, got the folder {str(path)!r}")
+    blocking = next((p for p in (path.parent, *path.parent.parents) if p.is_file()), None)
+    if blocking is not None:
+        raise ConfigError(f"out: cannot make the folder {path.parent}: {blocking} is a file")
     fig = make_figure(runs_dir, task=task, smooth=smooth, reward_scale=reward_scale)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

@@ -19,7 +19,15 @@ import numpy as np
 
 from adrctl.rl.ddpg import DDPGConfig
 from adrctl.rl.experiment import DEFAULT_CHECKPOINT_EVERY, RunSpec, run_jobs, spec_jobs
-from adrctl.rl.runs import ADR_TOLERANCE, RunSummary, find_runs, summarize, summary_table
+from adrctl.rl.runs import (
+    ADR_TOLERANCE,
+    RunLog,
+    RunSummary,
+    find_runs,
+    read_run,
+    summarize,
+    summary_table,
+)
 
 
 @dataclass(frozen=True)
@@ -251,7 +259,11 @@ def random_reference(
 
 
 def reference_claims(
-    out_dir: str | os.PathLike[str], summaries: Sequence[RunSummary], *, variant: str = "openai"
+    out_dir: str | os.PathLike[str],
+    summaries: Sequence[RunSummary],
+    *,
+    variant: str = "openai",
+    logs: Sequence[RunLog] | None = None,
 ) -> list[Claim]:
     """Beyond the paper: each ADR method against a random policy and the bounded minimum.
 
@@ -262,7 +274,8 @@ def reference_claims(
     whether it equals the smallest violation reachable within the action set in every one of
     those episodes (within 1e-6).
     """
-    runs_by_key = {(log.task, log.method, log.seed): log for log in find_runs(out_dir)}
+    runs = find_runs(out_dir) if logs is None else logs  # `logs`: the runs already read
+    runs_by_key = {(log.task, log.method, log.seed): log for log in runs}
     claims: list[Claim] = []
     pairs = sorted({(s.task, s.method) for s in summaries if "adr" in s.method})
     for task, method in pairs:
@@ -370,16 +383,11 @@ def reproduce(
     # Longest runs first, so that the pool does not end on one long run alone.
     jobs = sorted(spec_jobs(specs, out, resume=resume), key=lambda j: -j.spec.episodes)
     run_jobs(jobs, workers=workers, progress=progress)
-    summaries = [
-        summarize(log)
-        for log in find_runs(out)
-        if log.task in chosen
-        and log.method in chosen[log.task].methods
-        and log.seed in chosen[log.task].seeds
-    ]
-    summaries.sort(key=lambda s: (s.task, s.method, s.seed))
-    figures = [plot_runs(out, out / f"{task}.png", task=task) for task in chosen]
-    claims = check_claims(summaries) + reference_claims(out, summaries, variant=variant)
+    # Its own runs only: other runs under `out` (even damaged ones) are none of its business.
+    own = [log for job in jobs if (log := read_run(job.directory)) is not None]
+    summaries = sorted((summarize(log) for log in own), key=lambda s: (s.task, s.method, s.seed))
+    figures = [plot_runs(own, out / f"{task}.png", task=task) for task in chosen]
+    claims = check_claims(summaries) + reference_claims(out, summaries, variant=variant, logs=own)
     elapsed = time.perf_counter() - started
 
     def episodes_text(task: str, planned: int) -> str:

@@ -530,6 +530,23 @@ def test_unknown_names_are_rejected_before_anything_runs(tmp_path: Path) -> None
 
 
 @pytest.mark.experiment
+def test_reproduce_reads_its_own_runs_only_so_a_damaged_foreign_log_changes_nothing(
+    tmp_path: Path,
+) -> None:
+    """A damaged progress.csv of a run that is not part of the setup made `reproduce` fail
+    after all its training; its own runs are read, tabled and plotted now."""
+    foreign = run_dir(tmp_path, "keep-straight", "ddpg+shaping", 7)
+    foreign.mkdir(parents=True)
+    (foreign / "progress.csv").write_text("episode,return\nnot,a,row\n")
+    setup = {"keep-straight": ReproduceSetup(("ddpg",), (0,), 3, FAST)}
+    report = reproduce(tmp_path, setup=setup, workers=1, progress=False)
+    assert [(s.task, s.method, s.seed, s.episodes) for s in report.summaries] == [
+        ("keep-straight", "ddpg", 0, 3)
+    ]
+    assert all(p.exists() and p.stat().st_size > 0 for p in report.figures)
+    assert "seed7" not in report.markdown
+
+
 def test_reproduce_writes_the_claims_table_and_keeps_adr_exact(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -267,3 +267,16 @@ def test_an_incomplete_run_is_drawn_with_a_warning_naming_it_and_its_episode_cou
     # drawn as far as it goes: a line of 3 episodes (its own setup: it has a config.json)
     lengths = sorted(len(line.get_xdata()) for line in _method_lines(fig.axes[0]).values())
     assert lengths[0] == 3 and lengths[-1] == EPISODES
+
+
+def test_an_output_that_is_a_folder_or_below_a_file_is_refused_naming_out(
+    tmp_path: Path, runs
+) -> None:
+    from adrctl.errors import ConfigError
+
+    (tmp_path / "dir.png").mkdir()
+    with pytest.raises(ConfigError, match="out: expected a file to write, got the folder"):
+        plot_runs(tmp_path, tmp_path / "dir.png")
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ConfigError, match=r"out: cannot make the folder .*afile is a file"):
+        plot_runs(tmp_path, tmp_path / "afile" / "sub" / "x.png")
