@@ -162,6 +162,19 @@ CASES: list[tuple[str, list[str], int, str]] = [
         r"DDPGConfig\.buffer_size: expected at least the warm-up of 26624",
     ),
     (
+        "train an option table the method does not use",
+        [*TRAIN, "--set", "sb3.learning_rate=1", "--out", "{RUNS}"],
+        2,
+        r"^adrctl train: --set sb3.learning_rate: the method\(s\) ddpg do not use the \[sb3\] "
+        r"options, so the value would be ignored",
+    ),
+    (
+        "train shaping options without shaping",
+        [*TRAIN, "--set", "shaping.until=5", "--out", "{RUNS}"],
+        2,
+        r"--set shaping.until: the method\(s\) ddpg do not use the \[shaping\] options",
+    ),
+    (
         "train bad checkpoint interval, several seeds",
         [*TRAIN, "--seeds", "0-2", "--checkpoint-every", "0", "--out", "{RUNS}"],
         2,

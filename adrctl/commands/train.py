@@ -173,7 +173,28 @@ def specs_from_args(args: argparse.Namespace) -> list[RunSpec]:
             f"--safety-option: the method(s) {', '.join(names)} run no safety layer (no ADR "
             "wrapper), so the options would be ignored; pick a method with +adr"
         )
+    for key, _ in args.set:  # a table no method of the command uses would be ignored
+        table = key.split(".", 1)[0]
+        if table in _TABLE_USERS and not any(_TABLE_USERS[table](s) for s in specs):
+            names = sorted({spec.method for spec in specs})
+            raise ConfigError(
+                f"--set {key}: the method(s) {', '.join(names)} do not use the [{table}] "
+                "options, so the value would be ignored"
+            )
     return specs
+
+
+def _method(spec: RunSpec) -> Any:
+    return get_method(spec.method, spec.imports)
+
+
+#: The option tables of a spec and whether a spec's method uses them (`--set TABLE.KEY`).
+_TABLE_USERS = {
+    "ddpg": lambda spec: _method(spec).algorithm == "ddpg",
+    "sb3": lambda spec: _method(spec).algorithm != "ddpg",
+    "shaping": lambda spec: _method(spec).wrapper == "shaping",
+    "safety": lambda spec: _method(spec).wrapper == "adr",
+}
 
 
 def _has_safety(spec: RunSpec) -> bool:

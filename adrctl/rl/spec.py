@@ -323,7 +323,9 @@ def import_modules(modules: Iterable[str]) -> None:
 
     Raises:
         ConfigError: a path instead of a module name, a missing module, or an error raised
-            while importing it (its type, message and place: file and line).
+            while importing it (its type, message and place: file and line); also a
+            `SystemExit` there (a script's `sys.exit()` at import), which would end the
+            command with its status and nothing run.
     """
     for name in modules:
         if not isinstance(name, str) or not name or "/" in name or name.endswith(".py"):
@@ -335,7 +337,7 @@ def import_modules(modules: Iterable[str]) -> None:
             importlib.import_module(name)
         except ImportError as exc:
             raise ConfigError(f"imports: cannot import {name!r}: {exc}") from exc
-        except Exception as exc:  # a bug in the module: say where
+        except (Exception, SystemExit) as exc:  # a bug in the module (or its exit): say where
             raise ConfigError(
                 f"imports: importing {name!r} raised {type(exc).__name__}: {exc}{error_place(exc)}"
             ) from exc

@@ -193,6 +193,10 @@ def test_the_console_script_finds_a_module_of_the_current_folder(tmp_path: Path)
             "\n\nraise RuntimeError('boom')\n",
             r"imports: importing 'broken_mod' raised RuntimeError: boom \(at .*broken_mod\.py:3\)",
         ),
+        (  # a script's exit at import ended the command with status 0 and nothing run
+            "import sys\nsys.exit(0)\n",
+            r"imports: importing 'broken_mod' raised SystemExit: 0 \(at .*broken_mod\.py:2\)",
+        ),
     ],
 )
 def test_an_error_inside_a_users_module_names_it_and_its_place(
