@@ -32,6 +32,7 @@ import ast
 import contextlib
 import importlib
 import inspect
+import math
 import os
 import random
 import time
@@ -301,9 +302,9 @@ class SB3Learner:
 
     ``sb3`` options are the algorithm's keyword arguments, except those the runner sets
     (policy "MlpPolicy", seed, verbose 0, device "cpu", ``train_freq=(1, "episode")``);
-    ``gradient_steps`` defaults to -1 (one per environment step). For TD3,
-    ``action_noise`` may be a number σ: Gaussian noise of σ times the action box half-width
-    (default 0.1, TD3's).
+    ``gradient_steps`` defaults to -1 (one per environment step). ``action_noise`` is a
+    finite number σ >= 0: Gaussian noise of σ times the action box half-width (TD3's default
+    0.1; SAC none unless given, as in SB3).
     """
 
     def __init__(self, spec: RunSpec, env: gym.Env, seed: int, algorithm: str) -> None:
@@ -323,15 +324,21 @@ class SB3Learner:
                 raise ConfigError(f"sb3: option {key!r} is set by the runner; remove it")
         _check_options("sb3", options, cls.__init__)
         options.setdefault("gradient_steps", -1)
-        if cls is TD3:
-            sigma = options.pop("action_noise", 0.1)
-            if isinstance(sigma, int | float) and not isinstance(sigma, bool):
-                # SB3 adds the noise in its scaled action space [-1, 1] (half-width 1), then
-                # maps back to the box: sigma there is sigma half-widths in the env's units.
-                n = int(np.asarray(env.action_space.low).size)  # type: ignore[attr-defined]
-                options["action_noise"] = NormalActionNoise(np.zeros(n), np.full(n, float(sigma)))
-            else:
-                raise ConfigError(f"sb3.action_noise: expected a number σ, got {sigma!r}")
+        sigma = options.pop("action_noise", 0.1 if cls is TD3 else None)
+        if sigma is not None:  # SAC explores by its own policy: noise only when asked for
+            if (
+                isinstance(sigma, bool)
+                or not isinstance(sigma, int | float)
+                or not (math.isfinite(sigma) and sigma >= 0)
+            ):
+                raise ConfigError(
+                    f"sb3.action_noise: expected a finite number σ >= 0 (Gaussian noise of σ "
+                    f"action half-widths), got {sigma!r}"
+                )
+            # SB3 adds the noise in its scaled action space [-1, 1] (half-width 1), then
+            # maps back to the box: sigma there is sigma half-widths in the env's units.
+            n = int(np.asarray(env.action_space.low).size)  # type: ignore[attr-defined]
+            options["action_noise"] = NormalActionNoise(np.zeros(n), np.full(n, float(sigma)))
         self.recorder = _ResetRecorder(env)
         self.env = env
         self.venv = DummyVecEnv([lambda: self.recorder])

@@ -169,7 +169,11 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
     With a bounded action space the default is the lookahead correction (`lookahead=True`):
     two QPs over the remaining moves, so that a constraint ahead is approached early enough
     inside the bounds; `lookahead=False` is the paper's one-step correction (Section 5.2).
-    Without bounds it is ADR itself (exact, no QP).
+    Without bounds it is ADR itself (exact, no QP). The QP paths keep the executed action in
+    the bounds to the QP backends' tolerance, not exactly: on the quadrotor, thrusts of -3e-12
+    on `Box(0, .)` in 15 of 800 steps of saturated policies, and of -4.8e-9 under thrusts of
+    ±1e6 (`adrctl.solvers.nonlinear`); they are executed as they are, since clipping would
+    move the constraints by as much.
 
     `info` adds, at every step and at reset:
 

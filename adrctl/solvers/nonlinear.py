@@ -484,6 +484,9 @@ class NonlinearSafetyLayer:
         self._prediction: FloatArray | None = None
         self._predicted_t = -1
         self._last: _Evaluation | None = None  # the final evaluation of the previous step
+        # The warm start a call at time t began with, (t, prediction, last): a repeated call
+        # at the same t (a preview, `ADRSafetyWrapper.correct`, then the step) starts from it.
+        self._previous: tuple[int, FloatArray | None, _Evaluation | None] | None = None
         self._evaluators: dict[tuple[int, str], Evaluator] = {}
         self._weights: dict[int, FloatArray] = {}  # the weights of n remaining moves
         check_flag("compile", compile)
@@ -521,9 +524,13 @@ class NonlinearSafetyLayer:
     def reset(self) -> None:
         """Forget the prediction (the next call starts from the policy action repeated)."""
         self._prediction, self._predicted_t, self._last = None, -1, None
+        self._previous = None
 
     def correct(self, t: int, x: Any, a: Any) -> Correction:
         """Correct the policy action `a` at absolute time `t` and state `x` (see module doc).
+
+        A repeated call at the same `t` (a preview, then the step) starts from the same warm
+        start as the first and, for the same `x` and `a`, returns the same correction.
 
         Raises:
             DimensionError: a non-integer `t`, wrong shapes or non-finite `x` or `a`.
@@ -546,6 +553,11 @@ class NonlinearSafetyLayer:
             a = self.action_set.bring_near(a)  # layer does (`FAR` set sizes; keeps QP data finite)
         fun = self._evaluator(k, kind="residual")
         live = self.functions.live_rows(k)  # None: every row; else the rows the actions affect
+        previous = self._previous
+        if self._predicted_t != t and previous is not None and previous[0] == t:
+            # A second call at the same t: the same start as the first (same result).
+            self._predicted_t, self._prediction, self._last = t, previous[1], previous[2]
+        self._previous = (t, self._prediction, self._last)
         last = self._last
         warm = self._prediction is not None and self._predicted_t == t
         if self._prediction is not None and warm:

@@ -261,3 +261,61 @@ def test_the_projection_metric_is_refused_for_the_nonlinear_layer():
         ADRSafetyWrapper(
             gym.make("adrctl/PlanarQuadrotor-v0"), projector_options={"metric": "euclidean"}
         )
+
+
+def test_a_preview_with_correct_changes_nothing_the_step_then_executes():
+    """`ADRSafetyWrapper.correct` is "what step would do now": with the nonlinear layer it
+    used to consume the warm start, so the step after a preview started cold (thrusts 9 N
+    apart later on). The executed actions are now those of the same run without previews."""
+
+    def run(preview: bool) -> np.ndarray:
+        env = ADRSafetyWrapper(gym.make("adrctl/PlanarQuadrotor-v0"))
+        env.reset(seed=0)
+        rng = np.random.default_rng(1)
+        out = []
+        for _ in range(12):
+            a = rng.uniform(0.0, 9.81, 2)
+            if preview:
+                _, seen = env.correct(a)
+            *_, info = env.step(a)
+            if preview:
+                np.testing.assert_array_equal(seen.action, info["corrected_action"])
+            out.append(info["corrected_action"])
+        env.close()
+        return np.array(out)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        np.testing.assert_array_equal(run(True), run(False))
+
+
+def test_constraints_added_to_the_schedule_after_the_env_was_built_are_measured():
+    """`ConstraintSchedule.add` changes the schedule in place; the env kept the rows of its
+    construction and reported a missed new constraint as met (violation 0, unconstrained)."""
+    env = gym.make("adrctl/PlanarQuadrotor-v0").unwrapped
+    env.schedule.add(env.model.x[0] - 100.0, at=3)  # px = 100 m at t = 3: far out of reach
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, info = env.step(np.full(2, hover_thrust()))
+    assert info["constrained"]
+    assert info["constraint_violation"] == pytest.approx(abs(env.state[0] - 100.0), rel=1e-12)
+
+
+def test_bad_task_env_arguments_are_typed_errors_naming_them():
+    from adrctl.errors import ModelError
+    from adrctl.models import ConstraintSchedule
+
+    model = cartpole()
+    schedule = cartpole_upright(model, 10)
+    with pytest.raises(ModelError, match="schedule: expected a ConstraintSchedule, got str"):
+        NonlinearTaskEnv(model, "x", 0.0, 1.0)
+    with pytest.raises(ModelError, match="schedule: built on another model object"):
+        NonlinearTaskEnv(model, ConstraintSchedule(cartpole(), 10), 0.0, 1.0)
+    with pytest.raises(DimensionError, match=r"low: expected a number or shape \(1,\), got \(3,\)"):
+        NonlinearTaskEnv(model, schedule, np.zeros(3), 1.0)
+    with pytest.raises(DimensionError, match="high: expected finite bounds within float32's"):
+        NonlinearTaskEnv(model, schedule, 0.0, 1e40)
+    with pytest.raises(DimensionError, match="low: expected numbers or infinities, found NaN"):
+        NonlinearTaskEnv(model, schedule, np.nan, 1.0)
+    env = NonlinearTaskEnv(model, schedule, -np.inf, np.inf)
+    assert np.isinf(env.action_space.low).all() and np.isinf(env.action_space.high).all()

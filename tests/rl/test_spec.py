@@ -306,6 +306,37 @@ def test_sb3_td3_explores_with_sigma_times_the_half_width(bounds, half) -> None:
     env.close()
 
 
+@pytest.mark.parametrize("method", ["sb3-td3", "sb3-sac"])
+@pytest.mark.parametrize("sigma", [-1.0, float("nan"), float("inf"), "0.1", True])
+def test_a_bad_sb3_action_noise_is_a_config_error_for_td3_and_sac(method, sigma) -> None:
+    """SAC passed any value to SB3 (an AttributeError inside the run); TD3 took -1, NaN and
+    inf (numpy's error, a NaN action, every action at a bound)."""
+    from adrctl.rl.methods import make_learner
+
+    spec = RunSpec(env="keep-straight", method=method, episodes=1, sb3={"action_noise": sigma})
+    env = make_env(spec)
+    with pytest.raises(ConfigError, match=r"sb3.action_noise: expected a finite number σ >= 0"):
+        make_learner(spec, env, 0)
+    env.close()
+
+
+def test_sac_takes_a_number_as_its_action_noise_and_none_by_default() -> None:
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    from adrctl.rl.methods import make_learner
+
+    for sb3, want in (({}, None), ({"action_noise": 0.2}, 0.2)):
+        spec = RunSpec(env="keep-straight", method="sb3-sac", episodes=1, sb3=sb3)
+        env = make_env(spec)
+        noise = make_learner(spec, env, 0).model.action_noise
+        if want is None:
+            assert noise is None
+        else:
+            assert isinstance(noise, NormalActionNoise)
+            np.testing.assert_array_equal(noise._sigma, np.full(5, want))
+        env.close()
+
+
 def test_the_registry_holds_the_methods_of_issue_12() -> None:
     assert set(METHODS) >= {
         "ddpg",

@@ -17,7 +17,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from adrctl._validation import FloatArray, check_array
-from adrctl.errors import ModelError
+from adrctl.errors import DimensionError, ModelError
 from adrctl.models.cartpole import cartpole
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.quadrotor import hover_thrust, planar_quadrotor
@@ -57,18 +57,39 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
         render_mode: str | None = None,
     ) -> None:
         check_render_mode(render_mode)
+        if not isinstance(model, SymbolicModel):
+            raise ModelError(f"model: expected a SymbolicModel, got {type(model).__name__}")
+        if not isinstance(schedule, ConstraintSchedule):
+            raise ModelError(
+                f"schedule: expected a ConstraintSchedule, got {type(schedule).__name__}"
+            )
+        if schedule.model is not model:
+            raise ModelError(
+                f"schedule: built on another model object ({schedule.model!r}), not on {model!r}"
+            )
         self.render_mode = render_mode
         self.model, self.schedule, self.horizon = model, schedule, schedule.horizon
-        shape = (model.nu,)
         self.action_space = spaces.Box(
-            np.broadcast_to(np.asarray(low, dtype=np.float32), shape).copy(),
-            np.broadcast_to(np.asarray(high, dtype=np.float32), shape).copy(),
-            dtype=np.float32,
+            _bound("low", low, model.nu), _bound("high", high, model.nu), dtype=np.float32
         )
         self.observation_space = spaces.Box(-np.inf, np.inf, (model.nx + 1,), dtype=np.float32)
         self.state: FloatArray | None = None
         self.t = 0
-        self._rows = [_rows_function(model, schedule, t) for t in range(schedule.horizon + 1)]
+        self._rows: list[Any] = []
+        self._rows_version = -1
+        self._current_rows()
+
+    def _current_rows(self) -> list[Any]:
+        """The rows functions per step, rebuilt when constraints were added to the schedule.
+
+        (`ConstraintSchedule.add` changes it in place; the env measures what a safety layer
+        built now would enforce, and a layer built earlier refuses the grown schedule.)
+        """
+        if self._rows_version != self.schedule.version:
+            model, schedule = self.model, self.schedule
+            self._rows = [_rows_function(model, schedule, t) for t in range(self.horizon + 1)]
+            self._rows_version = schedule.version
+        return self._rows
 
     def _start(self) -> FloatArray:
         raise NotImplementedError
@@ -84,7 +105,7 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
 
     def violation(self, t: int, x: FloatArray, a: FloatArray | None = None) -> float:
         """Norm of the constraint rows of step `t` at state `x` (and action `a`, if t < T)."""
-        fun = self._rows[t]
+        fun = self._current_rows()[t]
         if fun is None:
             return 0.0
         u = np.zeros(self.model.nu) if a is None else a
@@ -122,7 +143,7 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
         a = check_array("action", action, (self.model.nu,))
         x_next = self.model.step(self.state, a)
         t_next = self.t + 1
-        stage = self._rows[t_next] is not None
+        stage = self._current_rows()[t_next] is not None
         violation = self.violation(t_next, x_next) if stage else 0.0
         reward = self._reward(x_next, a, t_next)
         self.state, self.t = x_next, t_next
@@ -162,7 +183,7 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
                 "__init__ that builds them, and the copy rebuilds them from its arguments"
             )
         state = dict(self.__dict__)
-        for name in ("model", "schedule", "_rows"):
+        for name in ("model", "schedule", "_rows", "_rows_version"):
             state.pop(name, None)
         return state
 
@@ -170,6 +191,27 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
         args, kw = state["_init_call"]
         type(self).__init__(self, *args, **kw)
         self.__dict__.update(state)
+
+
+def _bound(name: str, value: Any, nu: int) -> NDArray[np.float32]:
+    """An action bound `low`/`high` as float32 (nu,): a number or nu of them, finite or inf.
+
+    Raises:
+        DimensionError: not real, another shape, NaN, or finite beyond float32's range.
+    """
+    bound = check_array(name, value, None, finite=False)
+    if bound.ndim > 1 or bound.size not in (1, nu):
+        raise DimensionError(f"{name}: expected a number or shape ({nu},), got {bound.shape}")
+    bound = np.broadcast_to(bound.reshape(-1), (nu,))
+    if np.isnan(bound).any():
+        raise DimensionError(f"{name}: expected numbers or infinities, found NaN")
+    out = bound.astype(np.float32)
+    if (np.isinf(out) & np.isfinite(bound)).any():
+        raise DimensionError(
+            f"{name}: expected finite bounds within float32's range (the action space's dtype) "
+            f"or infinities, got {bound.tolist()}"
+        )
+    return out
 
 
 def _rows_function(model: SymbolicModel, schedule: ConstraintSchedule, t: int) -> Any:
