@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import shlex
+import sys
 from pathlib import Path
 
 from adrctl.commands import check_output_dir, json_text, report_error
@@ -40,14 +42,15 @@ def command(args: argparse.Namespace) -> int:
         out = check_output_dir(
             "--out", Path("sweeps") / args.file.stem if args.out is None else args.out
         )
-        result = run_sweep(
-            sweep,
-            out,
-            address=args.address,
-            resume=args.resume,
-            num_cpus=args.num_cpus,
-            plot=not args.no_plot,
-        )
+        with contextlib.redirect_stdout(sys.stderr):  # Tune's own lines: never in the table
+            result = run_sweep(
+                sweep,
+                out,
+                address=args.address,
+                resume=args.resume,
+                num_cpus=args.num_cpus,
+                plot=not args.no_plot,
+            )
     except ImportError as exc:  # Ray is an optional extra
         report_error("sweep", exc)
         return 2

@@ -16,7 +16,7 @@ from typing import Any
 from adrctl.commands import check_int, check_output_dir, json_text, option_names, reports_errors
 from adrctl.errors import ConfigError
 from adrctl.rl.experiment import RunsFailedError, RunSpec, run_specs
-from adrctl.rl.methods import METHODS, get_method
+from adrctl.rl.methods import METHODS, TABLES, get_method, uses_table
 from adrctl.rl.runs import read_run, summarize, summary_table
 from adrctl.rl.spec import (
     DEFAULT_CHECKPOINT_EVERY,
@@ -175,26 +175,13 @@ def specs_from_args(args: argparse.Namespace) -> list[RunSpec]:
         )
     for key, _ in args.set:  # a table no method of the command uses would be ignored
         table = key.split(".", 1)[0]
-        if table in _TABLE_USERS and not any(_TABLE_USERS[table](s) for s in specs):
+        if table in TABLES and not any(uses_table(s, table) for s in specs):
             names = sorted({spec.method for spec in specs})
             raise ConfigError(
                 f"--set {key}: the method(s) {', '.join(names)} do not use the [{table}] "
                 "options, so the value would be ignored"
             )
     return specs
-
-
-def _method(spec: RunSpec) -> Any:
-    return get_method(spec.method, spec.imports)
-
-
-#: The option tables of a spec and whether a spec's method uses them (`--set TABLE.KEY`).
-_TABLE_USERS = {
-    "ddpg": lambda spec: _method(spec).algorithm == "ddpg",
-    "sb3": lambda spec: _method(spec).algorithm != "ddpg",
-    "shaping": lambda spec: _method(spec).wrapper == "shaping",
-    "safety": lambda spec: _method(spec).wrapper == "adr",
-}
 
 
 def _has_safety(spec: RunSpec) -> bool:

@@ -127,6 +127,30 @@ for _method in (
     register_method(_method)
 
 
+#: The option tables of a `RunSpec` that only some methods read (`uses_table`).
+TABLES: tuple[str, ...] = ("ddpg", "sb3", "shaping", "safety")
+
+
+def uses_table(spec: RunSpec, table: str) -> bool:
+    """Whether the spec's method reads its `table` options (one of `TABLES`).
+
+    Other tables (env_options, ...) are read by every method.
+
+    `adrctl train --set` and a sweep's grid refuse a table that no method of theirs reads:
+    its values would be recorded and ignored.
+    """
+    method = get_method(spec.method, spec.imports)
+    if table == "ddpg":
+        return method.algorithm == "ddpg"
+    if table == "sb3":
+        return method.algorithm != "ddpg"
+    if table == "shaping":
+        return method.wrapper == "shaping"
+    if table == "safety":
+        return method.wrapper == "adr"
+    return True
+
+
 def get_method(name: str, imports: tuple[str, ...] = ()) -> Method:
     """The registered method `name` (after importing `imports`, which may register it)."""
     import_modules(imports)

@@ -49,7 +49,9 @@ import json
 import math
 import os
 import re
+import signal
 import statistics
+import threading
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -130,7 +132,26 @@ class SweepSpec:
                 )
             if key in ("seeds", "seed"):
                 raise ConfigError(f"grid.{key}: seeds come from base.seeds")
+            seen: list[str] = []
+            for value in values:  # one folder per config: a repeated value is a clash
+                text = json.dumps(value, sort_keys=True)
+                if text in seen or (
+                    isinstance(value, float)
+                    and value.is_integer()
+                    and json.dumps(int(value)) in seen
+                ):
+                    raise ConfigError(
+                        f"grid.{key}: the value {value!r} is given twice (every config of a "
+                        "sweep must differ; repeat a config through base.seeds)"
+                    )
+                seen.append(
+                    json.dumps(int(value))
+                    if isinstance(value, float) and value.is_integer()
+                    else text
+                )
         for key, dist in self.sample.items():
+            if key in ("seeds", "seed"):
+                raise ConfigError(f"sample.{key}: seeds come from base.seeds")
             if not isinstance(dist, Mapping) or len(dist) != 1 or next(iter(dist)) not in SAMPLERS:
                 raise ConfigError(
                     f"sample.{key}: expected one of {{{', '.join(SAMPLERS)} = [...]}}, got {dist!r}"
@@ -146,6 +167,19 @@ class SweepSpec:
         for key in [*self.grid, *self.sample]:  # every field must exist in a RunSpec
             example = self.grid[key][0] if key in self.grid else _example(self.sample[key])
             self.base.replace(**{key: example})
+        from adrctl.rl.methods import TABLES, uses_table
+
+        methods = self.grid.get("method", [self.base.method])
+        for key in [*self.grid, *self.sample]:  # a table no method uses would be ignored
+            table = key.split(".", 1)[0]
+            if table in TABLES and not any(
+                uses_table(self.base.replace(method=m), table) for m in methods
+            ):
+                where = "grid" if key in self.grid else "sample"
+                raise ConfigError(
+                    f"{where}.{key}: the method(s) {', '.join(map(str, methods))} do not use "
+                    f"the [{table}] options, so every config would run the same"
+                )
         check_integer("num_samples", self.num_samples, low=1, error=ConfigError)
         if self.num_samples > 1 and not self.sample:
             raise ConfigError(
@@ -155,8 +189,8 @@ class SweepSpec:
         check_integer("sample_seed", self.sample_seed, low=0, error=ConfigError)
         if self.max_concurrent is not None:
             check_integer("max_concurrent", self.max_concurrent, low=1, error=ConfigError)
-        check_number(
-            "cpus_per_trial", self.cpus_per_trial, low=0.0, low_open=True, error=ConfigError
+        check_number(  # Ray counts resources in steps of 1e-4; below 0.01 Tune fails
+            "cpus_per_trial", self.cpus_per_trial, low=0.01, error=ConfigError
         )
         if (
             not isinstance(self.name, str)
@@ -268,11 +302,31 @@ def configs(sweep: SweepSpec) -> list[dict[str, Any]]:
 
     keys = list(sweep.grid)
     draws = draw_samples(sweep) or [{}]
-    return [
-        {**dict(zip(keys, values, strict=True)), **draw}
-        for values in itertools.product(*(sweep.grid[k] for k in keys))
-        for draw in draws
-    ]
+    out: dict[str, dict[str, Any]] = {}  # a draw repeated (`choice`) is one config, run once
+    for values in itertools.product(*(sweep.grid[k] for k in keys)):
+        for draw in draws:
+            config = {**dict(zip(keys, values, strict=True)), **draw}
+            out.setdefault(json.dumps(config, sort_keys=True), config)
+    return list(out.values())
+
+
+def check_tags(sweep: SweepSpec) -> list[str]:
+    """The folder names (`config_tag`) of the sweep's configs, one per config.
+
+    Raises:
+        ConfigError: two configs whose names coincide ("north east" and "northeast", 1 and
+            1.0 in a sample), naming both.
+    """
+    tags: dict[str, dict[str, Any]] = {}
+    for config in configs(sweep):
+        tag = config_tag(config)
+        if tag in tags:
+            raise ConfigError(
+                f"grid and sample: the configs {tags[tag]} and {config} would share the folder "
+                f"runs/{tag}; make their values differ in more than spaces, '/' or ':'"
+            )
+        tags[tag] = config
+    return list(tags)
 
 
 def check_grid(sweep: SweepSpec) -> None:
@@ -412,18 +466,26 @@ def _quartiles(values: Sequence[float]) -> tuple[float, float, float]:
 
 
 def summarize_sweep(
-    out_dir: str | os.PathLike[str], seeds: Sequence[int] | None = None
+    out_dir: str | os.PathLike[str],
+    seeds: Sequence[int] | None = None,
+    tags: Sequence[str] | None = None,
 ) -> list[ConfigSummary]:
     """Median and quartiles across seeds per config, from the run folders under ``runs/``.
 
     `seeds`: the sweep's seeds; a config that lacks a run of one of them is not `complete`
-    (None: only partial runs make a config incomplete).
+    (None: only partial runs make a config incomplete). `tags`: the configs' folders to read
+    (None: every folder under ``runs/``).
     """
     root = Path(out_dir) / "runs"
     if not root.is_dir():
         raise FileNotFoundError(f"out_dir: expected a sweep folder with runs/, got {out_dir}")
     configs = []
-    for tag_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+    folders = (
+        sorted(p for p in root.iterdir() if p.is_dir())
+        if tags is None
+        else [root / tag for tag in sorted(tags) if (root / tag).is_dir()]
+    )
+    for tag_dir in folders:
         found = find_runs(tag_dir)
         logs = [log for log in found if len(log.episode)]  # a run that failed at once: none
         if not logs:
@@ -513,14 +575,18 @@ def run_sweep(
     ray = _import_ray()
     from ray import tune
 
+    tags = check_tags(sweep)
     check_grid(sweep)
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
+    _check_manifest(sweep, out, tags, resume)
     if resume:  # damaged checkpoints and other setups fail here, before Ray starts
         _check_run_folders(sweep, out)
     storage = out / "tune"
     experiment = storage / sweep.name
     started_here = False
+    terminated: list[int] = []  # SIGTERM during the sweep: Tune stops, then the caller's handler
+    handler = _own_sigterm(terminated)
     if not ray.is_initialized():
         if address is None:
             ray.init(
@@ -533,6 +599,8 @@ def run_sweep(
         else:
             ray.init(address=address, configure_logging=False, log_to_driver=False)
         started_here = True
+    if handler is not None:  # ray.init's own SIGTERM handler exits 15 with a crash dump
+        signal.signal(signal.SIGTERM, handler[0])
     try:
         trainable = tune.with_resources(_trial, {"cpu": float(sweep.cpus_per_trial)})
         if resume and not tune.Tuner.can_restore(str(experiment)):
@@ -565,17 +633,30 @@ def run_sweep(
                 ),
                 run_config=tune.RunConfig(name=sweep.name, storage_path=str(storage), verbose=0),
             )
-        grid = tuner.fit()
-        errors = [_error_line(grid[i]) for i in range(len(grid)) if grid[i].error is not None]
-        tune_finished = not errors and grid.num_terminated == len(grid)
+        try:
+            grid = tuner.fit()
+        except KeyboardInterrupt:
+            if not terminated:
+                raise
+            grid = None  # stopped by SIGTERM: summarised below, then handed on
+        errors = (
+            []
+            if grid is None
+            else [_error_line(grid[i]) for i in range(len(grid)) if grid[i].error is not None]
+        )
+        tune_finished = grid is not None and not errors and grid.num_terminated == len(grid)
     finally:
         if started_here:
             ray.shutdown()
+        if handler is not None:
+            signal.signal(signal.SIGTERM, handler[1])
     if resume and tune_finished:  # not after an interrupt: those trials resume with Tune
         _finish_damaged_runs(sweep, out)
-    finished, total = _finished_runs(out), _trial_count(sweep)
+    finished, total = _finished_runs(out, tags), _trial_count(sweep)
     complete = not errors and finished == total
-    configs = summarize_sweep(out, seeds=sweep.base.seeds) if (out / "runs").is_dir() else []
+    configs = (
+        summarize_sweep(out, seeds=sweep.base.seeds, tags=tags) if (out / "runs").is_dir() else []
+    )
     markdown = sweep_markdown(configs)
     if not complete:
         markdown = (
@@ -591,8 +672,32 @@ def run_sweep(
     if plot and configs:
         from adrctl.rl.plots import plot_runs
 
-        figure = plot_runs(out / "runs", out / "sweep.png")
+        own = [log for tag in tags if (out / "runs" / tag).is_dir()
+               for log in find_runs(out / "runs" / tag)]  # fmt: skip
+        figure = plot_runs(own, out / "sweep.png")
+    if terminated and handler is not None:  # the summary is written: now the caller's way
+        previous = handler[1]
+        if callable(previous):
+            previous(terminated[0], None)
+        raise KeyboardInterrupt(terminated[0])
     return SweepResult(configs, complete, errors, out, summary_path, figure)
+
+
+def _own_sigterm(terminated: list[int]) -> tuple[Any, Any] | None:
+    """(a SIGTERM handler for the sweep, the one it replaces); None off the main thread.
+
+    The handler records the signal and stops Tune as Ctrl-C does (`KeyboardInterrupt`); once
+    the summary is written, `run_sweep` hands the signal to the handler it replaced
+    (`adrctl sweep`: exit 143).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def on_term(signum: int, frame: Any) -> None:
+        terminated.append(signum)
+        raise KeyboardInterrupt(signum)
+
+    return on_term, signal.getsignal(signal.SIGTERM)
 
 
 _ADDRESS = re.compile(r"^(auto|(ray://)?[A-Za-z0-9_.\-\[\]:]+:[0-9]{1,5})$")
@@ -650,6 +755,60 @@ def _error_line(result: Any) -> str:
     return f"{config.get('overrides')} seed {config.get('seed')}: {text}"
 
 
+MANIFEST = "sweep.json"
+"""The sweep a folder holds: its name, seeds and configs (their folder names)."""
+
+
+def _check_manifest(sweep: SweepSpec, out: Path, tags: Sequence[str], resume: bool) -> None:
+    """One sweep per folder: refuse another sweep's folder, else record this one's.
+
+    Raises:
+        ConfigError: `out` holds another sweep (another name, seeds or configs: an edited
+            sweep file too, which Tune would resume with its old configs), or, without a
+            record, run folders of configs this sweep does not have.
+        FileExistsError: the same sweep without `resume`.
+    """
+    path = out / MANIFEST
+    mine = sorted(tags)
+    record: dict[str, Any] = {"name": sweep.name, "seeds": list(sweep.base.seeds), "configs": mine}
+    if path.exists():
+        found = read_json_object(path, "the sweep's record")
+        if found != record:
+            have, want = {str(c) for c in found.get("configs", [])}, set(mine)
+            diffs = [
+                f"{k}: {found.get(k)!r} there, {record[k]!r} here"
+                for k in ("name", "seeds")
+                if found.get(k) != record[k]
+            ]
+            if have != want:
+                diffs.append(
+                    f"configs: {len(want - have)} not in it ({', '.join(sorted(want - have)[:3])})"
+                    f", {len(have - want)} only in it ({', '.join(sorted(have - want)[:3])})"
+                )
+            raise ConfigError(
+                f"out_dir: {out} holds another sweep ({'; '.join(diffs)}); a sweep cannot "
+                "change once started: choose another out_dir"
+            )
+        if not resume:
+            raise FileExistsError(
+                f"{out} already holds this sweep; pass resume=True (--resume) to continue it "
+                "or choose another out_dir"
+            )
+        return
+    runs = out / "runs"
+    foreign = sorted(p.name for p in runs.iterdir() if p.is_dir() and p.name not in tags) if (
+        runs.is_dir()) else []  # fmt: skip
+    if foreign:
+        raise ConfigError(
+            f"out_dir: {runs} holds runs of configs this sweep does not have "
+            f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); choose another "
+            "out_dir"
+        )
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
 def _check_run_folders(sweep: SweepSpec, out: Path) -> None:
     """On resume, before Ray starts: every existing run folder of the sweep can resume.
 
@@ -686,10 +845,15 @@ def _write_overrides(tag_dir: Path, overrides: Mapping[str, Any], seed: int) -> 
 
 
 def _trial_count(sweep: SweepSpec) -> int:
-    """Trials of the sweep: configs (grid points x draws) x seeds."""
-    return (
-        sweep.num_samples * len(sweep.base.seeds) * math.prod(len(v) for v in sweep.grid.values())
-    )
+    """Trials of the sweep: configs (grid points x distinct draws) x seeds.
+
+    The bound of the grid points times the draws first, so that a huge sweep is refused
+    before its configs are listed.
+    """
+    bound = sweep.num_samples * math.prod(len(v) for v in sweep.grid.values())
+    if bound > MAX_TRIALS:
+        return bound * len(sweep.base.seeds)
+    return len(configs(sweep)) * len(sweep.base.seeds)
 
 
 def _finish_damaged_runs(sweep: SweepSpec, out: Path) -> None:
@@ -708,10 +872,11 @@ def _finish_damaged_runs(sweep: SweepSpec, out: Path) -> None:
             run_spec(spec, seed, tag_dir, resume=True, progress=False)
 
 
-def _finished_runs(out: Path) -> int:
-    """Run folders under ``out/runs`` that logged all the episodes of their spec."""
+def _finished_runs(out: Path, tags: Sequence[str]) -> int:
+    """Run folders of the configs `tags` under ``out/runs`` that logged all their episodes."""
     count = 0
-    for config_path in (out / "runs").glob("**/seed*/config.json"):
+    paths = [p for tag in tags for p in (out / "runs" / tag).glob("**/seed*/config.json")]
+    for config_path in paths:
         spec = read_json_object(config_path).get("spec")
         episodes = spec.get("episodes") if isinstance(spec, dict) else None
         if not isinstance(episodes, int):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import re
@@ -524,3 +525,136 @@ def test_a_run_that_failed_before_its_first_episode_leaves_its_config_incomplete
     (config,) = summarize_sweep(tmp_path, seeds=[0, 1])
     assert config.seeds == (0,) and not config.complete
     assert "| base (incomplete) | 1 |" in sweep_markdown([config])
+
+
+def _sweep_file(tmp_path: Path, grid: str, extra: str = "") -> SweepSpec:
+    text = SWEEP.format(episodes=2).replace('"ddpg.actor_lr" = [1e-2, 1e-3]\n', grid + "\n")
+    (tmp_path / "s.toml").write_text(extra + text)
+    return load_sweep(tmp_path / "s.toml")
+
+
+@pytest.mark.parametrize(
+    ("grid", "pattern"),
+    [
+        (
+            '"ddpg.actor_lr" = [1e-3, 1e-3]',
+            r"grid\.ddpg\.actor_lr: the value 0\.001 is given twice",
+        ),
+        (
+            '"ddpg.batch_size" = [32, 32.0]',
+            r"grid\.ddpg\.batch_size: the value 32\.0 is given twice",
+        ),
+        ('"seeds" = [[0], [1]]', r"grid\.seeds: seeds come from base\.seeds"),
+    ],
+)
+def test_a_grid_value_given_twice_is_refused_naming_it(tmp_path: Path, grid, pattern) -> None:
+    """Two equal configs shared one run folder: one trial failed on the other's lock, and
+    the sweep could never finish."""
+    with pytest.raises(ConfigError, match=pattern):
+        _sweep_file(tmp_path, grid)
+
+
+def test_sampled_seeds_and_tiny_cpu_shares_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"sample\.seeds: seeds come from base\.seeds"):
+        _sweep_file(tmp_path, "[sample]\nseeds = { choice = [[0], [1]] }")
+    with pytest.raises(ConfigError, match=r"cpus_per_trial: expected .*0\.01"):
+        _sweep_file(tmp_path, "", extra="cpus_per_trial = 0.00001\n")
+
+
+def test_repeated_draws_are_one_config_and_the_trial_count_says_so(tmp_path: Path) -> None:
+    from adrctl.rl.sweep import _trial_count
+
+    text = SWEEP.format(episodes=2).replace(
+        '[grid]\n"ddpg.actor_lr" = [1e-2, 1e-3]\n',
+        '[sample]\n"ddpg.batch_size" = { choice = [16, 32] }\n',
+    )
+    (tmp_path / "c.toml").write_text("num_samples = 6\n" + text)
+    sweep = load_sweep(tmp_path / "c.toml")
+    draws = [d["ddpg.batch_size"] for d in draw_samples(sweep)]
+    assert len(draws) == 6 and set(draws) == {16, 32}  # repeats among the draws
+    assert sorted(c["ddpg.batch_size"] for c in configs(sweep)) == [16, 32]
+    assert _trial_count(sweep) == 2 * 2  # configs x seeds
+
+
+def test_configs_whose_folder_names_coincide_are_refused_naming_both(tmp_path: Path) -> None:
+    from adrctl.rl.sweep import check_tags
+
+    sweep = _sweep_file(tmp_path, '"env_options.label" = ["north east", "northeast"]')
+    with pytest.raises(ConfigError, match=r"would share the folder runs/env_options\.label="):
+        check_tags(sweep)
+
+
+def test_grid_keys_of_a_table_the_method_does_not_use_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"grid\.sb3\.learning_rate: the method\(s\) ddpg do "
+                       r"not use the \[sb3\] options"):  # fmt: skip
+        _sweep_file(tmp_path, '"sb3.learning_rate" = [1e-3, 1e-4]')
+    sweep = _sweep_file(tmp_path, '"method" = ["ddpg", "sb3-td3"]\n"sb3.learning_rate" = [1e-3]')
+    assert len(configs(sweep)) == 2  # one of the methods reads it
+
+
+def test_a_folder_holds_one_sweep_another_or_an_edited_one_is_refused(tmp_path: Path) -> None:
+    """A second sweep (or the same file edited) in one --out mixed its runs into the first's
+    summary ("3 of 2 runs finished") and never completed."""
+    from adrctl.rl.sweep import _check_manifest, check_tags
+
+    out = tmp_path / "out"
+    out.mkdir()
+    first = _sweep_file(tmp_path, '"ddpg.actor_lr" = [1e-2, 1e-3]')
+    _check_manifest(first, out, check_tags(first), resume=False)
+    assert json.loads((out / "sweep.json").read_text())["name"] == "tiny"
+    _check_manifest(first, out, check_tags(first), resume=True)  # the same sweep resumes
+    with pytest.raises(FileExistsError, match="already holds this sweep"):
+        _check_manifest(first, out, check_tags(first), resume=False)
+    edited = _sweep_file(tmp_path, '"ddpg.actor_lr" = [1e-2, 1e-4]')
+    want = r"holds another sweep \(configs: 1 not in it \(ddpg\.actor_lr=0\.0001\), 1 only in it"
+    with pytest.raises(ConfigError, match=want + r" \(ddpg\.actor_lr=0\.001\)\)"):
+        _check_manifest(edited, out, check_tags(edited), resume=True)
+    renamed = _sweep_file(tmp_path, '"ddpg.actor_lr" = [1e-2, 1e-3]')
+    renamed = dataclasses.replace(renamed, name="other")
+    with pytest.raises(ConfigError, match=r"name: 'tiny' there, 'other' here"):
+        _check_manifest(renamed, out, check_tags(renamed), resume=False)
+    bare = tmp_path / "bare"  # no record (an older sweep): foreign config folders refused
+    (bare / "runs" / "ddpg.actor_lr=0.5").mkdir(parents=True)
+    with pytest.raises(ConfigError, match=r"holds runs of configs this sweep does not have "
+                       r"\(ddpg\.actor_lr=0\.5\)"):  # fmt: skip
+        _check_manifest(first, bare, check_tags(first), resume=True)
+
+
+def test_sigterm_stops_the_sweep_with_143_and_a_summary_and_json_stays_json(
+    tmp_path: Path, ray_address: str
+) -> None:
+    """SIGTERM exited 15 with Ray's crash dump; now Tune stops, the summary is written and the
+    exit status is 143. Tune's own lines never reach stdout, so `--json` parses."""
+    (tmp_path / "sweep.toml").write_text(SWEEP.format(episodes=30))
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable, "-m", "adrctl.cli", "sweep", str(tmp_path / "sweep.toml"),
+        "--out", str(out), "--address", ray_address, "--no-plot",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            logged = [len(_rows(p)) for p in out.glob("runs/*/*/*/seed*/progress.csv")]
+            if any(n >= 5 for n in logged):
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the sweep ended before it could be interrupted"
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=30)
+    assert proc.returncode == 143, err
+    assert "SIGTERM received" not in err
+    assert "Incomplete sweep" in (out / "summary.md").read_text()
+    _wait_until_quiet(out)
+    done = subprocess.run([*cmd, "--resume", "--json"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+
+    def refuse(name: str) -> None:
+        raise ValueError(name)
+
+    rows = json.loads(done.stdout, parse_constant=refuse)
+    assert len(rows) == 2 and all(r["complete"] for r in rows)
