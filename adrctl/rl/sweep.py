@@ -132,23 +132,16 @@ class SweepSpec:
                 )
             if key in ("seeds", "seed"):
                 raise ConfigError(f"grid.{key}: seeds come from base.seeds")
-            seen: list[str] = []
+            seen: set[str] = set()
             for value in values:  # one folder per config: a repeated value is a clash
-                text = json.dumps(value, sort_keys=True)
-                if text in seen or (
-                    isinstance(value, float)
-                    and value.is_integer()
-                    and json.dumps(int(value)) in seen
-                ):
+                whole = isinstance(value, float) and value.is_integer()  # 32.0 is 32
+                text = json.dumps(int(value) if whole else value, sort_keys=True)
+                if text in seen:
                     raise ConfigError(
                         f"grid.{key}: the value {value!r} is given twice (every config of a "
                         "sweep must differ; repeat a config through base.seeds)"
                     )
-                seen.append(
-                    json.dumps(int(value))
-                    if isinstance(value, float) and value.is_integer()
-                    else text
-                )
+                seen.add(text)
         for key, dist in self.sample.items():
             if key in ("seeds", "seed"):
                 raise ConfigError(f"sample.{key}: seeds come from base.seeds")
@@ -672,8 +665,8 @@ def run_sweep(
     if plot and configs:
         from adrctl.rl.plots import plot_runs
 
-        own = [log for tag in tags if (out / "runs" / tag).is_dir()
-               for log in find_runs(out / "runs" / tag)]  # fmt: skip
+        folders = [out / "runs" / tag for tag in tags]
+        own = [log for folder in folders if folder.is_dir() for log in find_runs(folder)]
         figure = plot_runs(own, out / "sweep.png")
     if terminated and handler is not None:  # the summary is written: now the caller's way
         previous = handler[1]
@@ -688,7 +681,7 @@ def _own_sigterm(terminated: list[int]) -> tuple[Any, Any] | None:
 
     The handler records the signal and stops Tune as Ctrl-C does (`KeyboardInterrupt`); once
     the summary is written, `run_sweep` hands the signal to the handler it replaced
-    (`adrctl sweep`: exit 143).
+    (`adrctl sweep`'s: exit 143), or raises `KeyboardInterrupt` when that is no function.
     """
     if threading.current_thread() is not threading.main_thread():
         return None
@@ -796,8 +789,8 @@ def _check_manifest(sweep: SweepSpec, out: Path, tags: Sequence[str], resume: bo
             )
         return
     runs = out / "runs"
-    foreign = sorted(p.name for p in runs.iterdir() if p.is_dir() and p.name not in tags) if (
-        runs.is_dir()) else []  # fmt: skip
+    folders = [p.name for p in runs.iterdir() if p.is_dir()] if runs.is_dir() else []
+    foreign = sorted(set(folders) - set(tags))
     if foreign:
         raise ConfigError(
             f"out_dir: {runs} holds runs of configs this sweep does not have "
