@@ -62,6 +62,22 @@ def _function(name: str, inputs: list[Any], outputs: list[Any], names: tuple[Any
     return fun
 
 
+def check_model_and_schedule(model: Any, schedule: Any) -> None:
+    """Refuse a pair that is not a `SymbolicModel` and a `ConstraintSchedule` built on it.
+
+    Raises:
+        ModelError: naming `model` or `schedule` and what was found.
+    """
+    if not isinstance(model, SymbolicModel):
+        raise ModelError(f"model: expected a SymbolicModel, got {type(model).__name__}")
+    if not isinstance(schedule, ConstraintSchedule):
+        raise ModelError(f"schedule: expected a ConstraintSchedule, got {type(schedule).__name__}")
+    if schedule.model is not model:
+        raise ModelError(
+            f"schedule: built on another model object ({schedule.model!r}), not on {model!r}"
+        )
+
+
 class HorizonFunctions:
     """Rollout, constraint residuals and condensed Jacobians of a schedule, per start stage.
 
@@ -75,16 +91,7 @@ class HorizonFunctions:
     """
 
     def __init__(self, model: SymbolicModel, schedule: ConstraintSchedule) -> None:
-        if not isinstance(model, SymbolicModel):
-            raise ModelError(f"model: expected a SymbolicModel, got {type(model).__name__}")
-        if not isinstance(schedule, ConstraintSchedule):
-            raise ModelError(
-                f"schedule: expected a ConstraintSchedule, got {type(schedule).__name__}"
-            )
-        if schedule.model is not model:
-            raise ModelError(
-                f"schedule: built on another model object ({schedule.model!r}), not on {model!r}"
-            )
+        check_model_and_schedule(model, schedule)
         self.model, self.schedule = model, schedule
         self.version = schedule.version
         self.horizon = T = schedule.horizon
@@ -258,4 +265,4 @@ class Evaluator:
         return self.outputs
 
 
-__all__ = ["Evaluator", "HorizonFunctions"]
+__all__ = ["Evaluator", "HorizonFunctions", "check_model_and_schedule"]

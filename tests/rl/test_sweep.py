@@ -162,6 +162,26 @@ def _wait_until_quiet(out: Path, seconds: float = 2.0) -> None:
         before = now
 
 
+def _signal_midway(cmd: list[str], out: Path, signum: int) -> tuple[int, str]:
+    """Run the sweep command, send `signum` once a run logged 5 episodes: (status, stderr)."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            logged = [len(_rows(p)) for p in out.glob("runs/*/*/*/seed*/progress.csv")]
+            if any(n >= 5 for n in logged):
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the sweep ended before it could be interrupted"
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=30)
+    return proc.returncode, err
+
+
 def test_a_killed_sweep_resumes_with_tune_restore_to_the_same_runs(
     tmp_path: Path, ray_address: str
 ) -> None:
@@ -173,23 +193,7 @@ def test_a_killed_sweep_resumes_with_tune_restore_to_the_same_runs(
         sys.executable, "-m", "adrctl.cli", "sweep", str(tmp_path / "sweep.toml"),
         "--out", str(out), "--address", ray_address, "--no-plot",
     ]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None:
-            logged = [len(_rows(p)) for p in out.glob("runs/*/*/*/seed*/progress.csv")]
-            if any(n >= 5 for n in logged):
-                break
-            time.sleep(0.2)
-        assert proc.poll() is None, "the sweep ended before it could be interrupted"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=30)
-        if proc.stderr is not None:
-            proc.stderr.close()
+    _signal_midway(cmd, out, signal.SIGKILL)
     _wait_until_quiet(out)  # the killed driver's trials stop with it
     unfinished = [p for p in out.glob("runs/*/*/*/seed*/progress.csv") if len(_rows(p)) < episodes]
     assert unfinished, "every run had finished before the kill"
@@ -631,22 +635,8 @@ def test_sigterm_stops_the_sweep_with_143_and_a_summary_and_json_stays_json(
         sys.executable, "-m", "adrctl.cli", "sweep", str(tmp_path / "sweep.toml"),
         "--out", str(out), "--address", ray_address, "--no-plot",
     ]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None:
-            logged = [len(_rows(p)) for p in out.glob("runs/*/*/*/seed*/progress.csv")]
-            if any(n >= 5 for n in logged):
-                break
-            time.sleep(0.2)
-        assert proc.poll() is None, "the sweep ended before it could be interrupted"
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=30)
-    assert proc.returncode == 143, err
+    status, err = _signal_midway(cmd, out, signal.SIGTERM)
+    assert status == 143, err
     assert "SIGTERM received" not in err
     assert "Incomplete sweep" in (out / "summary.md").read_text()
     _wait_until_quiet(out)

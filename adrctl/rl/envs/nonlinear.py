@@ -20,6 +20,7 @@ from adrctl._validation import FloatArray, check_array
 from adrctl.errors import DimensionError, ModelError
 from adrctl.models.cartpole import cartpole
 from adrctl.models.constraints import ConstraintSchedule
+from adrctl.models.horizon import check_model_and_schedule
 from adrctl.models.quadrotor import hover_thrust, planar_quadrotor
 from adrctl.models.symbolic import SymbolicModel
 from adrctl.models.tasks import cartpole_upright, quadrotor_altitude
@@ -57,16 +58,7 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
         render_mode: str | None = None,
     ) -> None:
         check_render_mode(render_mode)
-        if not isinstance(model, SymbolicModel):
-            raise ModelError(f"model: expected a SymbolicModel, got {type(model).__name__}")
-        if not isinstance(schedule, ConstraintSchedule):
-            raise ModelError(
-                f"schedule: expected a ConstraintSchedule, got {type(schedule).__name__}"
-            )
-        if schedule.model is not model:
-            raise ModelError(
-                f"schedule: built on another model object ({schedule.model!r}), not on {model!r}"
-            )
+        check_model_and_schedule(model, schedule)
         self.render_mode = render_mode
         self.model, self.schedule, self.horizon = model, schedule, schedule.horizon
         self.action_space = spaces.Box(
