@@ -198,6 +198,14 @@ def test_bad_rl_configuration_raises_config_error_naming_the_field():
         parse_seeds("zero-four")
 
 
+def test_ddpg_config_takes_integers_beyond_floats_range_without_overflow():
+    """The finiteness check of the positive options must not convert ints: 10**400 raised
+    Python's OverflowError (a traceback) instead of reaching the buffer's own check."""
+    from adrctl.rl.ddpg import DDPGConfig
+
+    assert DDPGConfig(buffer_size=10**400).buffer_size == 10**400
+
+
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [

@@ -192,7 +192,8 @@ class DDPGConfig:
             "action_scale": self.action_scale,
         }
         for name, value in positive.items():
-            if not (value > 0 and math.isfinite(value)):
+            # (ints are finite; `math.isfinite` of one beyond float's range would overflow)
+            if not (value > 0 and (isinstance(value, (int, np.integer)) or math.isfinite(value))):
                 raise ConfigError(
                     f"DDPGConfig.{name}: expected a finite positive value, got {value!r}"
                 )
