@@ -275,6 +275,16 @@ def test_bad_arguments_raise_typed_errors_naming_them():
         KeepStraightEnv(render_mode="human")
     with pytest.raises(ModelError, match="action_bounds"):
         KeepStraightEnv(action_bounds=(1.0, 0.0))
+    # non-integer states were truncated (1.5 -> 1), a bare number was a TypeError, bounds of
+    # the wrong size were numpy's broadcast error
+    with pytest.raises(ModelError, match=r"steps: expected integer states 1\.\.26, got \[1\.5\]"):
+        KeepStraightEnv(steps=[1.5])
+    with pytest.raises(ModelError, match="steps: expected the constrained states"):
+        KeepStraightEnv(steps=5)
+    with pytest.raises(DimensionError, match=r"action_bounds\[0\]: expected a number or shape"):
+        KeepStraightEnv(action_bounds=(np.zeros(4), 1.0))
+    with pytest.raises(DimensionError, match=r"action_bounds\[1\]: expected numbers or infin"):
+        KeepStraightEnv(action_bounds=(0.0, np.nan))
     env = KeepStraightEnv()
     env.reset(seed=0)
     with pytest.raises(DimensionError, match=r"action: expected shape \(5,\), got \(4,\)"):
@@ -320,3 +330,18 @@ def test_nonlinear_envs_refuse_reset_options_other_than_the_state():
         ModelError, match=r"options: expected the key 'state' only, got \['agent'\]"
     ):
         env.reset(seed=0, options={"agent": (0, 0)})
+
+
+def test_a_half_bounded_action_box_is_built_and_the_wrapper_keeps_its_bound():
+    """`action_bounds=(0, inf)` was refused ("expected finite values") while None gives the
+    fully infinite Box: a half-bounded space could not be made."""
+    from adrctl.rl import ADRSafetyWrapper
+
+    env = ADRSafetyWrapper(KeepStraightEnv(action_bounds=(0.0, np.inf)))
+    assert np.all(env.action_space.low == 0) and np.all(np.isinf(env.action_space.high))
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(26):
+        *_, info = env.step(rng.uniform(0.0, 2.0, 5))
+        assert np.all(info["corrected_action"] >= -1e-9)
+        assert info["constraint_violation"] <= 1e-12

@@ -88,7 +88,8 @@ class IntermediateStationEnv(ParticleWorldEnv):
     ## Arguments
 
     - `variant`: "openai" (the paper's original integrator) or "mpe2".
-    - `action_bounds`: `(low, high)` of the action Box, or None for unbounded actions.
+    - `action_bounds`: `(low, high)` of the action Box (numbers or 5 of them; infinities
+      allowed, e.g. `(0, inf)`), or None for unbounded actions.
     - `offset`: the station's position relative to the goal [m].
     - `at`: the constrained state (stage index) of the station.
     - `announce_at`: the step after which the constraint is posted (0: known from reset); at

@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any, Literal
 
+import numpy as np
+
 from adrctl._validation import FloatArray
 from adrctl.errors import ModelError
 from adrctl.models.linear import LinearConstraints
@@ -80,7 +82,8 @@ class KeepStraightEnv(ParticleWorldEnv):
     ## Arguments
 
     - `variant`: "openai" (the paper's original integrator) or "mpe2".
-    - `action_bounds`: `(low, high)` of the action Box, or None for unbounded actions.
+    - `action_bounds`: `(low, high)` of the action Box (numbers or 5 of them; infinities
+      allowed, e.g. `(0, inf)`), or None for unbounded actions.
     - `steps`: the constrained states (stage indices) of `v_y = 0`.
     - `keep_weight`, `control_weight`: weights of r_keep and r_control.
     - `render_mode`: only None.
@@ -97,7 +100,15 @@ class KeepStraightEnv(ParticleWorldEnv):
         render_mode: str | None = None,
     ) -> None:
         super().__init__(variant=variant, action_bounds=action_bounds, render_mode=render_mode)
-        self.steps = tuple(sorted({int(s) for s in steps}))
+        try:
+            given = list(steps)
+        except TypeError:
+            raise ModelError(
+                f"steps: expected the constrained states, e.g. range(1, 6), got {steps!r}"
+            ) from None
+        if not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) for s in given):
+            raise ModelError(f"steps: expected integer states 1..{self.horizon}, got {given!r}")
+        self.steps = tuple(sorted({int(s) for s in given}))
         if not self.steps or not all(1 <= s <= self.horizon for s in self.steps):
             raise ModelError(
                 f"steps: expected states 1..{self.horizon} (reached by a move), got {self.steps}"

@@ -28,6 +28,20 @@ ActionBounds = tuple[Any, Any] | None
 NX, NU = 4, 5
 
 
+def _bound(name: str, value: Any) -> FloatArray:
+    """One side of `action_bounds`: a number or NU of them, finite or infinite, never NaN.
+
+    Raises:
+        DimensionError: naming `name`: not real, another shape, or NaN.
+    """
+    bound = check_array(name, value, None, finite=False)
+    if bound.ndim > 1 or bound.size not in (1, NU):
+        raise DimensionError(f"{name}: expected a number or shape ({NU},), got {bound.shape}")
+    if np.isnan(bound).any():
+        raise DimensionError(f"{name}: expected numbers or infinities, found NaN")
+    return np.broadcast_to(bound.reshape(-1), (NU,))
+
+
 def _split_rows(Ga: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Masks of the rows that involve the action and of the state-only rows (Ga row == 0)."""
     state_only = ~np.any(Ga != 0.0, axis=1)
@@ -81,8 +95,7 @@ class ParticleWorldEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
                 raise ModelError(
                     f"action_bounds: expected None or a pair (low, high), got {action_bounds!r}"
                 )
-            low = np.broadcast_to(check_array("action_bounds[0]", action_bounds[0]), (NU,))
-            high = np.broadcast_to(check_array("action_bounds[1]", action_bounds[1]), (NU,))
+            low, high = (_bound(f"action_bounds[{i}]", action_bounds[i]) for i in (0, 1))
             if not np.all(low < high):
                 raise ModelError(f"action_bounds: expected low < high, got low={low}, high={high}")
         self.action_bounds = action_bounds
