@@ -120,6 +120,30 @@ CASES: list[tuple[str, list[str], int, str]] = [
         r"--seed: expected an integer >= 0, got -1",
     ),
     (
+        "validate more seeds than memory holds",
+        ["validate", "--model", "quadrotor", "--seeds", "1000000000000"],
+        2,
+        r"^adrctl validate: --seeds: expected an integer <= 10,000, got 1000000000000",
+    ),
+    (
+        "demo more episodes than memory holds",
+        ["demo", "--no-train", "--episodes", "1000000000000"],
+        2,
+        r"^adrctl demo: --episodes: expected an integer <= 10,000,000, got 1000000000000",
+    ),
+    (
+        "bench more threads than an int holds",
+        ["bench", "--tiny", "--only", "online", "--threads", "5000000000"],
+        2,
+        r"^adrctl bench: --threads: expected an integer in 0\.\.1024",
+    ),
+    (
+        "bench json and markdown to one file",
+        ["bench", "--tiny", "--only", "online", "--output", "{RUNS}.x", "--markdown", "{RUNS}.x"],
+        2,
+        r"^adrctl bench: --markdown: the same file as --output",
+    ),
+    (
         "demo negative seed",
         ["demo", "--seed", "-1", "--no-train"],
         2,

@@ -168,10 +168,12 @@ def option_names(names: dict[str, str]) -> Iterator[None]:
         raise
 
 
-def check_int(option: str, value: int, minimum: int) -> int:
-    """`value` if it is at least `minimum`, else a `ConfigError` naming the `option`."""
+def check_int(option: str, value: int, minimum: int, maximum: int | None = None) -> int:
+    """`value` if it is at least `minimum` (and at most `maximum`), else a `ConfigError`."""
     if value < minimum:
         raise ConfigError(f"{option}: expected an integer >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ConfigError(f"{option}: expected an integer <= {maximum:,}, got {value}")
     return value
 
 

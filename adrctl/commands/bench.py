@@ -154,6 +154,10 @@ def parse_only(text: str | None) -> list[str] | None:
     return names
 
 
+#: The most threads `--threads` asks the libraries for (OpenBLAS caps at 64 anyway).
+MAX_THREADS = 1024
+
+
 def check_output_path(option: str, path: Path | None) -> None:
     """Refuse an output path that cannot be written, before any benchmark runs.
 
@@ -180,12 +184,18 @@ def command(args: argparse.Namespace) -> int:
     size = "quick" if args.quick else "tiny" if args.tiny else "full"
     try:
         figures = parse_only(args.only)
-        if args.threads < 0:
+        if not 0 <= args.threads <= MAX_THREADS:
             raise ConfigError(
-                f"--threads: expected an integer >= 0 (0: library defaults), got {args.threads}"
+                f"--threads: expected an integer in 0..{MAX_THREADS} (0: library defaults), "
+                f"got {args.threads}"
             )
         check_output_path("--output", args.output)
         check_output_path("--markdown", args.markdown)
+        if args.output and args.markdown and args.output.resolve() == args.markdown.resolve():
+            raise ConfigError(
+                f"--markdown: the same file as --output ({str(args.output)!r}); the tables "
+                "would replace the JSON"
+            )
     except AdrctlError as exc:
         print(f"adrctl bench: {exc}", file=sys.stderr)
         return 2

@@ -107,6 +107,7 @@ def command(args: argparse.Namespace) -> int:
     from adrctl.solvers.validate import validate
 
     check_int("--seed", args.seed, 0)
+    check_int("--episodes", args.episodes, 1, 10_000_000)  # its states are held in memory
     if not args.no_train:
         check_output_dir("--out", args.out)
     start = time.perf_counter()
@@ -124,7 +125,7 @@ def command(args: argparse.Namespace) -> int:
     print("              worst constraint violation")
     print(f"              {'without ADR':>12} {figs.worst_uncorrected:10.3e}")
     print(f"              {'with ADR':>12} {figs.worst_corrected:10.3e}")
-    report = validate("particle", "keep-straight", seeds=1, seed=args.seed)
+    report = validate("particle", "keep-straight", seeds=1, seed=args.seed, variant=args.variant)
     print("4. validation ADR vs equality-constrained LQR vs full KKT solve")
     print("\n".join("   " + line for line in report.table().splitlines()))
     ok = figs.worst_corrected <= 1e-12 and report.passed

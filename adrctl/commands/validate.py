@@ -6,7 +6,7 @@ import argparse
 
 from adrctl.commands import check_int, json_text, reports_errors
 from adrctl.errors import ConfigError
-from adrctl.solvers.validate import INJECTIONS, MODELS, TASKS, validate
+from adrctl.solvers.validate import INJECTIONS, MAX_SEEDS, MODELS, TASKS, validate
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,7 +52,7 @@ def command(args: argparse.Namespace) -> int:
     report = validate(
         model=args.model,
         task=args.task or "keep-straight",
-        seeds=check_int("--seeds", args.seeds, 1),
+        seeds=check_int("--seeds", args.seeds, 1, MAX_SEEDS),
         seed=check_int("--seed", args.seed, 0),
         inject_error=args.inject_error,
     )

@@ -110,6 +110,10 @@ class Problem:
     us_ref: FloatArray | None = None
 
 
+#: The most seeds one validation takes (`validate_builtin`, `adrctl validate --seeds`).
+MAX_SEEDS = 10_000
+
+
 def _generator(seed: int | np.random.Generator) -> np.random.Generator:
     if isinstance(seed, np.random.Generator):
         return seed
@@ -224,7 +228,7 @@ def random_problem(
     return Problem(dynamics, lc, Q, R, Qf, x0, N=N, xs_ref=xs, us_ref=us)
 
 
-def physical_problem(model: str, task: str, seed: int) -> Problem:
+def physical_problem(model: str, task: str, seed: int, variant: str = "openai") -> Problem:
     """The particle or double-integrator model under a paper task, with a random start (and goal).
 
     Cost: `Q = diag(1, 1, 0.1, 0.1)`, `Qf = 10 Q`, and a non-diagonal positive definite
@@ -235,7 +239,7 @@ def physical_problem(model: str, task: str, seed: int) -> Problem:
 
     rng = _generator(seed)
     if model == "particle":
-        m = particle(variant="openai")
+        m = particle(variant=variant)  # type: ignore[arg-type]  # checked by particle()
     elif model == "double-integrator":
         m = double_integrator(n=2, dt=0.1)
     else:
@@ -360,7 +364,7 @@ class ValidationReport:
         for f in self.figures:
             label = f.description or f.name
             lines.append(
-                f"{label:<{width}}  {f.value:>10.3g}  {f.tolerance:>9.1g}  "
+                f"{label:<{width}}  {f.value:>10.3g}  {f.tolerance:>9.3g}  "
                 f"{'ok' if f.passed else 'FAIL'}"
             )
         lines.extend(f"note: {n}" for n in self.notes)
@@ -459,6 +463,7 @@ def validate_builtin(
     inject_error: str | None = None,
     rollouts: int = 5,
     tolerances: Mapping[str, float] | None = None,
+    variant: str = "openai",
 ) -> ValidationReport:
     """Compare ADR, ConstrainedLQR and solve_kkt on a model and task over several seeds.
 
@@ -474,6 +479,7 @@ def validate_builtin(
             inconsistent data (see the module docstring); the report must then fail.
         rollouts: ADR-corrected random-action rollouts per seed.
         tolerances: overrides of `TOLERANCES` entries.
+        variant: the particle model's variant ("openai" or "mpe2"; `adrctl demo --variant`).
 
     Returns:
         A `ValidationReport` with every figure as the maximum over seeds. A solver error on a
@@ -488,8 +494,12 @@ def validate_builtin(
         raise DimensionError(
             f"inject_error: expected None or one of {INJECTIONS}, got {inject_error!r}"
         )
-    if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 1:
-        raise DimensionError(f"seeds: expected a positive integer, got {seeds!r}")
+    if (
+        isinstance(seeds, bool)
+        or not isinstance(seeds, (int, np.integer))
+        or not 1 <= seeds <= MAX_SEEDS
+    ):
+        raise DimensionError(f"seeds: expected an integer in 1..{MAX_SEEDS:,}, got {seeds!r}")
     seeds = int(seeds)
     check_integer("seed", seed, low=0, error=ConfigError)
     check_integer("rollouts", rollouts, low=1, error=ConfigError)
@@ -510,7 +520,9 @@ def validate_builtin(
     worst = dict.fromkeys(TOLERANCES, 0.0)
     notes: list[str] = []
     for s in range(seed, seed + seeds):
-        problem = random_problem(s) if model == "random" else physical_problem(model, task, s)
+        problem = (
+            random_problem(s) if model == "random" else physical_problem(model, task, s, variant)
+        )
         rng = np.random.default_rng(10_000 + s)
         figures, seed_notes = _seed_figures(problem, inject_error, rng, rollouts)
         notes.extend(f"seed {s}: {n}" for n in seed_notes)
@@ -586,6 +598,8 @@ def validate_problem(
     """
     from adrctl.models.linear import expand_dynamics
 
+    check_integer("seed", seed, low=0, error=ConfigError)
+    check_integer("rollouts", rollouts, low=1, error=ConfigError)
     if not isinstance(constraints, LinearConstraints):
         raise DimensionError(
             f"constraints: expected LinearConstraints, got {type(constraints).__name__}"
@@ -710,6 +724,9 @@ def validate_nonlinear(
     from adrctl.models.horizon import HorizonFunctions
     from adrctl.solvers.nonlinear import NonlinearSafetyLayer
 
+    check_integer("seed", seed, low=0, error=ConfigError)
+    check_integer("rollouts", rollouts, low=1, error=ConfigError)
+    check_number("action_noise", action_noise, low=0.0, error=ConfigError)
     functions = HorizonFunctions(model, schedule)
     starts = _initial_states(x0s, model.nx)
     tol = _tolerances(NONLINEAR_TOLERANCES, tolerances)

@@ -100,3 +100,42 @@ def test_cli_validate_quadrotor_passes(capsys):
     assert main(["validate", "--model", "quadrotor", "--seeds", "1"]) == 0
     out = capsys.readouterr().out
     assert "nonlinear layer fixed point" in out and "PASSED" in out
+
+
+def test_counts_and_noise_that_would_check_nothing_are_refused():
+    """`rollouts=0` (and -3) passed figures that never ran (value 0.0); a negative seed was
+    numpy's bare error and a NaN noise was blamed on an internal action."""
+    model, schedule = my_cart()
+    dyn, lc, x0 = model.linearize(), schedule.linearize(), np.zeros(2)
+    eye = (np.eye(2), np.eye(1), np.eye(2))
+    for bad in (0, -3):
+        with pytest.raises(ConfigError, match=r"rollouts: expected an integer >= 1"):
+            validate_problem(dyn, lc, *eye, x0, rollouts=bad)
+    with pytest.raises(ConfigError, match=r"seed: expected an integer >= 0, got -1"):
+        validate_problem(dyn, lc, *eye, x0, seed=-1)
+    from adrctl.solvers.validate import validate_nonlinear
+
+    with pytest.raises(ConfigError, match=r"rollouts: expected an integer >= 1"):
+        validate_nonlinear(model, schedule, *eye, x0, rollouts=0)
+    with pytest.raises(ConfigError, match=r"action_noise: expected a finite number"):
+        validate_nonlinear(model, schedule, *eye, x0, action_noise=float("nan"))
+
+
+def test_the_table_prints_each_tolerance_at_the_values_precision():
+    """Tolerances were rounded to one digit: "4.48e-15   4e-15  ok" read as a failed check."""
+    report = validate("particle", "keep-straight", seeds=1, tolerances={"lqr_kkt_us": 4.49e-15})
+    row = next(line for line in report.table().splitlines() if "4.49e-15" in line)
+    assert ("ok" in row) == (report.figure("lqr_kkt_us").value <= 4.49e-15)
+
+
+def test_the_particle_validation_takes_the_variant_the_demo_asks_for():
+    """`adrctl demo --variant mpe2` validated the openai particle model."""
+    from adrctl.solvers.validate import physical_problem
+
+    mpe2 = physical_problem("particle", "keep-straight", 0, "mpe2")
+    openai = physical_problem("particle", "keep-straight", 0)
+    steps = [
+        p.dynamics if not isinstance(p.dynamics, list) else p.dynamics[0] for p in (mpe2, openai)
+    ]
+    assert not np.array_equal(steps[0].Fa, steps[1].Fa)
+    assert validate("particle", "keep-straight", seeds=1, variant="mpe2").passed
