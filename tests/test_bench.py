@@ -269,7 +269,7 @@ def test_cli_tiny_json_prints_one_object(capsys):
     [
         (["--only", ","], "--only: expected comma-separated names from"),
         (["--only", "batch,nope"], r"--only: expected names from .*\['nope'\]"),
-        (["--threads", "-3"], r"--threads: expected an integer >= 0 .*got -3"),
+        (["--threads", "-3"], r"--threads: expected an integer in 0\.\.1024 .*got -3"),
         (["--output", "MISSING/out.json"], r"--output: the folder .*MISSING' does not exist"),
         (["--markdown", "MISSING/out.md"], r"--markdown: the folder .*MISSING' does not exist"),
     ],
