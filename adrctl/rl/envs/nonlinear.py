@@ -24,6 +24,7 @@ from adrctl.models.horizon import check_model_and_schedule
 from adrctl.models.quadrotor import hover_thrust, planar_quadrotor
 from adrctl.models.symbolic import SymbolicModel
 from adrctl.models.tasks import cartpole_upright, quadrotor_altitude
+from adrctl.rl.envs._bounds import action_bound
 from adrctl.rl.envs._render import NoRender, check_render_mode
 from adrctl.rl.envs.particle_world import ResetNeededError
 
@@ -186,17 +187,12 @@ class NonlinearTaskEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
 
 
 def _bound(name: str, value: Any, nu: int) -> NDArray[np.float32]:
-    """An action bound `low`/`high` as float32 (nu,): a number or nu of them, finite or inf.
+    """An action bound `low`/`high` as float32 (nu,) (`action_bound`, within float32's range).
 
     Raises:
         DimensionError: not real, another shape, NaN, or finite beyond float32's range.
     """
-    bound = check_array(name, value, None, finite=False)
-    if bound.ndim > 1 or bound.size not in (1, nu):
-        raise DimensionError(f"{name}: expected a number or shape ({nu},), got {bound.shape}")
-    bound = np.broadcast_to(bound.reshape(-1), (nu,))
-    if np.isnan(bound).any():
-        raise DimensionError(f"{name}: expected numbers or infinities, found NaN")
+    bound = action_bound(name, value, nu)
     out = bound.astype(np.float32)
     if (np.isinf(out) & np.isfinite(bound)).any():
         raise DimensionError(

@@ -21,25 +21,12 @@ from adrctl.models.particle import VARIANTS, particle
 from adrctl.models.symbolic import SymbolicModel
 from adrctl.models.tasks import EPISODE_LENGTH
 from adrctl.models.timeline import constraints_tail, empty_constraints, place_constraints
+from adrctl.rl.envs._bounds import action_bound
 from adrctl.rl.envs._render import NoRender, check_render_mode
 
 ActionBounds = tuple[Any, Any] | None
 
 NX, NU = 4, 5
-
-
-def _bound(name: str, value: Any) -> FloatArray:
-    """One side of `action_bounds`: a number or NU of them, finite or infinite, never NaN.
-
-    Raises:
-        DimensionError: naming `name`: not real, another shape, or NaN.
-    """
-    bound = check_array(name, value, None, finite=False)
-    if bound.ndim > 1 or bound.size not in (1, NU):
-        raise DimensionError(f"{name}: expected a number or shape ({NU},), got {bound.shape}")
-    if np.isnan(bound).any():
-        raise DimensionError(f"{name}: expected numbers or infinities, found NaN")
-    return np.broadcast_to(bound.reshape(-1), (NU,))
 
 
 def _split_rows(Ga: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -95,7 +82,7 @@ class ParticleWorldEnv(NoRender, gym.Env[NDArray[np.float32], NDArray[np.floatin
                 raise ModelError(
                     f"action_bounds: expected None or a pair (low, high), got {action_bounds!r}"
                 )
-            low, high = (_bound(f"action_bounds[{i}]", action_bounds[i]) for i in (0, 1))
+            low, high = (action_bound(f"action_bounds[{i}]", action_bounds[i], NU) for i in (0, 1))
             if not np.all(low < high):
                 raise ModelError(f"action_bounds: expected low < high, got low={low}, high={high}")
         self.action_bounds = action_bounds
