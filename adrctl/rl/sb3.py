@@ -14,10 +14,11 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv, VecCheckNan, VecEnv, VecEnvWrapper
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from adrctl.errors import ConfigError, ModelError, WrapperOrderError
 from adrctl.rl.vector import (
+    READ_NAMES,
     Reader,
     RemoteReader,
     VectorCorrection,
@@ -27,7 +28,7 @@ from adrctl.rl.vector import (
     shadow_message,
     shadowing_wrapper,
 )
-from adrctl.rl.wrappers import ADRSafetyWrapper
+from adrctl.rl.wrappers import ADRSafetyWrapper, changes_actions
 
 #: SB3 wrappers that override `step_async` without changing the actions.
 _ACTION_NEUTRAL: tuple[type[VecEnvWrapper], ...] = (VecCheckNan,)
@@ -46,11 +47,11 @@ class _Probe(type):
 
 
 class _ActionWrapperProbe(metaclass=_Probe):
-    """A gymnasium action wrapper in the chain (it would change the corrected actions)."""
+    """A gymnasium action wrapper in the chain, or one that repeats actions (`changes_actions`)."""
 
     @staticmethod
     def test(wrapper: Any) -> bool:
-        return isinstance(wrapper, gym.ActionWrapper)
+        return changes_actions(wrapper) is not None
 
 
 class _SafetyWrapperProbe(metaclass=_Probe):
@@ -101,7 +102,8 @@ def _check_remote_sub_envs(venv: VecEnv) -> None:
     checks: tuple[tuple[type, Callable[[int], Exception]], ...] = (
         (_ActionWrapperProbe, lambda i: WrapperOrderError(
             f"venv: sub-env {i}: an action wrapper in its chain would change the corrected "
-            "actions; apply it above ADRVecEnvWrapper instead")),
+            "actions, or a wrapper repeats them (RepeatAction, MaxAndSkip*, Autoreset); apply "
+            "it above ADRVecEnvWrapper instead")),
         (_SafetyWrapperProbe, lambda i: ConfigError(
             f"venv: sub-env {i}: expected no ADRSafetyWrapper in its chain (the vector wrapper "
             "corrects every action itself); wrap the vector env or its sub-envs, not both")),
@@ -229,6 +231,22 @@ class ADRVecEnvWrapper(VecEnvWrapper):
             info.setdefault("constraint_violation", 0.0)
             self.reset_infos.append(info)
         return obs
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """SB3's `set_attr`, except for the names the safety layer reads (a `ModelError`).
+
+        SB3 sets the attribute on each sub-env's outermost wrapper, while the layer reads
+        `state`, `t`, `dynamics`, `constraints` and `constraints_version` from the base env:
+        in other processes the wrapper's copy would then hide the base env's value from every
+        later read. Change them on the base env (e.g. through `env_method`).
+        """
+        if attr_name in READ_NAMES:
+            raise ModelError(
+                f"set_attr: {attr_name!r} is read by the safety layer from each sub-env's base "
+                "env; set_attr would put a copy on the outermost wrapper that hides it. Change "
+                "it on the base env (a method called through env_method)"
+            )
+        self.venv.set_attr(attr_name, value, indices)
 
     def step_async(self, actions: np.ndarray) -> None:
         """Correct `actions` (never modified) and send the float64 result to the envs."""

@@ -292,6 +292,11 @@ class VectorSafety:
         probe = probe if isinstance(probe, LinearDynamics) else next(iter(probe))
         if not isinstance(probe, LinearDynamics):
             raise ModelError(f"env: expected dynamics to be LinearDynamics, got {type(probe)}")
+        if probe.nu != self.nu:
+            raise ModelError(
+                f"env: expected an action space of the sub-envs' dynamics' nu = {probe.nu} "
+                f"entries, got {action_space} ({self.nu} entries)"
+            )
         none = LinearConstraints([], [], [], nx=probe.nx, nu=probe.nu)
         SafetyLayer(probe, none, self.action_set, **self._options)  # checks every option
         self.nx = probe.nx

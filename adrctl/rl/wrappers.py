@@ -268,8 +268,22 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             warn_on_miss=warn_on_miss,
             nonlinear_options=nonlinear_options,
         )
+        if not isinstance(env, gym.Env):
+            raise ModelError(
+                f"env: expected a gymnasium Env, got {type(env).__name__} (for vector envs use "
+                "adrctl.rl.ADRVectorSafetyWrapper or adrctl.rl.sb3.ADRVecEnvWrapper)"
+            )
         gym.Wrapper.__init__(self, env)
         check_no_action_wrapper_below(env)
+        current: Any = env
+        while isinstance(current, gym.Wrapper):
+            if isinstance(current, ADRSafetyWrapper):
+                raise ConfigError(
+                    "env: expected no ADRSafetyWrapper below this one (every action would be "
+                    "corrected twice, and info['corrected_action'] would not be the executed "
+                    "action); wrap the env once"
+                )
+            current = current.env
         base = env.unwrapped
         self._base = base  # read at every step: cached, not looked up through the chain
         model_data = _nonlinear_model(base)
@@ -321,6 +335,12 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
                     "(no `model` and `schedule` on env.unwrapped)"
                 )
         if model_data is not None:
+            model_nu = getattr(model_data[0], "nu", self.nu)
+            if model_nu != self.nu:
+                raise ModelError(
+                    f"env: expected an action space of env.unwrapped.model's nu = {model_nu} "
+                    f"entries, got {space} ({self.nu} entries)"
+                )
             if projector_options is not None and "metric" in projector_options:
                 raise ConfigError(
                     "projector_options: 'metric' is an option of the linear layer's projection; "
@@ -334,6 +354,11 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         # Every option is checked now, by the layer itself, on the model without constraints.
         dynamics = base.dynamics  # type: ignore[attr-defined]
         probe = dynamics_probe("env.unwrapped.dynamics", dynamics)
+        if probe.nu != self.nu:
+            raise ModelError(
+                f"env: expected an action space of env.unwrapped.dynamics' nu = {probe.nu} "
+                f"entries, got {space} ({self.nu} entries)"
+            )
         none = LinearConstraints([], [], [], nx=probe.nx, nu=probe.nu)
         self._make_layer(probe, none, 0)
 
@@ -585,15 +610,37 @@ def check_no_action_wrapper_below(
     current: Any = env
     while isinstance(current, gym.Wrapper):
         chain.append(type(current).__name__)
-        if isinstance(current, gym.ActionWrapper):
+        found = changes_actions(current)
+        if found is not None:
             raise WrapperOrderError(
                 f"{where}: expected no action wrapper between {wrapper} and the base "
                 f"environment, found {type(current).__name__} in the chain "
-                f"{' -> '.join(chain)} -> {type(current.unwrapped).__name__}; it would change "
-                f"the corrected action and re-break the constraints. Apply it above "
-                f"{wrapper} instead"
+                f"{' -> '.join(chain)} -> {type(current.unwrapped).__name__}; {found} and "
+                f"re-break the constraints. Apply it above {wrapper} instead"
             )
         current = current.env
+
+
+#: Wrappers that step the base env more than once per action or reset it inside `step`; the
+#: class names also catch SB3's Atari wrappers without importing them.
+_MULTI_STEP = frozenset({"RepeatAction", "MaxAndSkipObservation", "Autoreset", "MaxAndSkipEnv"})
+
+
+def changes_actions(wrapper: Any) -> str | None:
+    """Why `wrapper` cannot sit below a safety wrapper (what it would do), or None.
+
+    Action wrappers change the corrected action; `RepeatAction`, `MaxAndSkipObservation`
+    (gymnasium), `MaxAndSkipEnv` (SB3) and `Autoreset` execute it for several steps, or reset
+    the base env inside `step`, while it was planned for one step from the state read.
+    """
+    if isinstance(wrapper, gym.ActionWrapper):
+        return "it would change the corrected action"
+    if any(cls.__name__ in _MULTI_STEP for cls in type(wrapper).__mro__):
+        return (
+            "it steps (or resets) the base environment more than once per action, which the "
+            "safety layer planned for one step"
+        )
+    return None
 
 
 __all__ = [
@@ -601,6 +648,7 @@ __all__ = [
     "ADRSafetyWrapper",
     "SafetySettings",
     "WrapperOrderError",
+    "changes_actions",
     "check_no_action_wrapper_below",
     "dynamics_probe",
     "safety_settings",

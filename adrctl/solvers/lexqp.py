@@ -503,7 +503,9 @@ class LexicographicProjector:
 
     # -- the projection ----------------------------------------------------------------------
 
-    def project(self, a_hat: Any, P: Any, *, weights: Any = None) -> Projection:
+    def project(
+        self, a_hat: Any, P: Any, *, weights: Any = None, constraint_part: Any = None
+    ) -> Projection:
         """Lexicographic projection of `a_hat` onto D with constraint directions `P`.
 
         Args:
@@ -512,6 +514,10 @@ class LexicographicProjector:
                 Euclidean projection onto D.
             weights: singular values of `Na P`, shape (r,); used by `metric="residual"`
                 only (required there when r > 0), ignored by the paper metric.
+            constraint_part: optional `P P^T a_hat` computed apart (ADR's `P y`, shape (nu,)),
+                which level 1 then aims at instead of `a_hat`'s own: with a huge free part
+                `Z Z^T a`, `a_hat` holds its constraint part only to its round-off
+                (`eps |a_hat|`), and the constraints would be missed by that much.
 
         Returns:
             A `Projection`; `a_hat` inside D comes back unchanged (a copy) with no QP.
@@ -538,6 +544,16 @@ class LexicographicProjector:
             sigma = min(sigma, _UNIT_CAP * self._unit)
         r, nu = stage.r, self._nu
         fell_back = False
+        # f1 is measured against the constraint part level 1 aims at, f2 against a_hat.
+        part = None
+        if r and constraint_part is not None:
+            part = check_array_fast("constraint_part", constraint_part, self._shape)
+
+        def objectives(x: FloatArray) -> tuple[float, float]:
+            f1, f2 = self._objectives(stage, x, a_in)
+            if part is not None:
+                f1 = self._objectives(stage, x, part)[0]
+            return f1, f2
 
         # Level 1 (Problem 2).
         if r == 0:
@@ -549,13 +565,31 @@ class LexicographicProjector:
             attempts: list[tuple[str, str]] = []
             found1: FloatArray | None = None
             viol1 = math.nan
-            for i, backend in enumerate(self._chain):
-                got = self._level1(backend, stage, a, sigma)
-                viol1 = got.violation
-                attempts.append((backend, got.why))
-                if got.point is not None:
-                    found1, fell_back = got.point, i > 0
-                    break
+            # Level 1 sees a_hat through P^T a_hat only: its point and unit leave out the free
+            # part, which may be huge along an unbounded coordinate of D while the answer is
+            # small (bringing a_hat near clipped the other coordinates and changed P^T a_hat,
+            # and a unit set by it left the bounded coordinates below the QPs' tolerance).
+            o = self._origin
+            with np.errstate(over="ignore", invalid="ignore"):
+                a_p = o + stage.P @ (stage.PT @ ((a_in if part is None else part) - o))
+            if part is None and not (
+                np.isfinite(a_p).all() and np.array_equal(self.action_set.bring_near(a_p), a_p)
+            ):  # a constraint part far out itself: that of a_hat brought near
+                a_p = o + stage.P @ (stage.PT @ (a - o))
+            gap_p = self.gap(a_p)
+            if gap_p <= self.tol:  # the constraint part is met inside D: level 1 is trivial
+                found1, viol1 = a_p, max(gap_p, 0.0)
+            else:
+                sigma1 = max(float(np.abs(a_p - o).max()), gap_p)
+                if self._bounded:
+                    sigma1 = min(sigma1, _UNIT_CAP * self._unit)
+                for i, backend in enumerate(self._chain):
+                    got = self._level1(backend, stage, a_p, sigma1)
+                    viol1 = got.violation
+                    attempts.append((backend, got.why))
+                    if got.point is not None:
+                        found1, fell_back = got.point, i > 0
+                        break
             if found1 is None:
                 detail = "; ".join(f"{s}: {w}" for s, w in attempts)
                 raise SolverError(
@@ -563,8 +597,12 @@ class LexicographicProjector:
                 )
             a1 = found1
             y1 = stage.PT @ a1
-            f1, f2 = self._objectives(stage, a1, a_in)
-            level1 = LevelResult(1, "solved", attempts[-1][0], f1, viol1, tuple(attempts))
+            f1, f2 = objectives(a1)
+            level1 = (
+                LevelResult(1, "solved", attempts[-1][0], f1, viol1, tuple(attempts))
+                if attempts
+                else LevelResult(1, "skipped", None, f1, viol1)
+            )
             if r == nu:
                 level2 = LevelResult(2, "skipped", None, 0.0, viol1)
                 return Projection(
@@ -595,9 +633,9 @@ class LexicographicProjector:
                 )
             return Projection(
                 a1.copy(), False, (level1, level2), level1.solver, fell_back, "level 2 failed",
-                *self._objectives(stage, a1, a_in), viol1,
+                *objectives(a1), viol1,
             )  # fmt: skip
-        f1, f2 = self._objectives(stage, a2, a_in)
+        f1, f2 = objectives(a2)
         level2 = LevelResult(2, "solved", attempts2[-1][0], f2, viol2, tuple(attempts2), slack)
         return Projection(
             a2, True, (level1, level2), level2.solver, fell_back, "solved", f1, f2, viol2

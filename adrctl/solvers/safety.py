@@ -357,7 +357,10 @@ class SafetyLayer:
             action = a_hat
         else:
             P = plan.P[k] if ranked else self._no_p
-            proj = projector.project(a_hat, P, weights=plan.S[k] if ranked else None)
+            proj = projector.project(
+                a_hat, P, weights=plan.S[k] if ranked else None,
+                constraint_part=_constraint_part(plan, t, x) if ranked else None,
+            )  # fmt: skip
             action = proj.action
             # Outside the stages (at the terminal time above all) no action moves the rows
             # left: the violation is the residual to go, as on the inside path.
@@ -650,6 +653,13 @@ class BoundedCorrection:
     unbounded_residual: float
 
 
+def _constraint_part(plan: ADRPlan, t: int, x: FloatArray) -> FloatArray:
+    """ADR's `P y` at `t` from `x` (`K x + k`), apart from the policy's free part `Z Z^T a`."""
+    m = plan.affine_map(t)
+    part: FloatArray = m.K @ x + m.k
+    return part
+
+
 def correct_bounded(
     plan: ADRPlan, t: int, x: Any, a: Any, projector: LexicographicProjector
 ) -> BoundedCorrection:
@@ -657,8 +667,9 @@ def correct_bounded(
 
     Use `SafetyLayer(dynamics, constraints, action_set, lookahead=False).correct(t, x, a)`,
     which computes the same action. Kept as a thin alias: `a_hat = plan.correct(t, x, a)`,
-    then `projector.project(a_hat, plan.P[k], weights=plan.S[k])` (P of rank 0 where the
-    stage passes), with the residuals measured by the plan.
+    then `projector.project(a_hat, plan.P[k], weights=plan.S[k], constraint_part=K x + k)`
+    (`plan.affine_map(t)`; P of rank 0 where the stage passes), with the residuals measured
+    by the plan.
 
     Raises:
         DimensionError: bad shapes or time.
@@ -688,7 +699,10 @@ def correct_bounded(
         )
     else:
         P = plan.P[k] if ranked else np.zeros((plan.nu, 0))
-        res = projector.project(a_hat, P, weights=plan.S[k] if ranked else None)
+        res = projector.project(
+            a_hat, P, weights=plan.S[k] if ranked else None,
+            constraint_part=_constraint_part(plan, int(t), x) if ranked else None,
+        )  # fmt: skip
     if not 0 <= k < plan.horizon or plan.Na[k].shape[0] == 0:
         return BoundedCorrection(res.action, res, 0.0, a_hat, 0.0)
     after = float(np.linalg.norm(plan.stage_residual(t, x, res.action)))

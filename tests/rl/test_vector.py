@@ -1210,3 +1210,71 @@ def test_an_action_wrapper_in_a_dummy_vec_env_sub_env_is_named_with_its_index():
     want = r"venv: sub-env 1: expected no action wrapper between ADRVecEnvWrapper and the base"
     with pytest.raises(WrapperOrderError, match=want + " environment, found ClipAction"):
         ADRVecEnvWrapper(DummyVecEnv(envs))
+
+
+def _repeating(wrap: Any) -> Any:
+    def make() -> gym.Env[Any, Any]:
+        import adrctl.rl
+
+        del adrctl
+        return wrap(gym.make(TASKS[1], action_bounds=None))
+
+    return make
+
+
+@pytest.mark.parametrize(
+    "wrap",
+    [
+        lambda e: gym.wrappers.RepeatAction(e, 2),
+        lambda e: gym.wrappers.MaxAndSkipObservation(e, 2),
+        gym.wrappers.Autoreset,
+    ],
+    ids=["RepeatAction", "MaxAndSkipObservation", "Autoreset"],
+)
+def test_wrappers_that_repeat_actions_below_are_refused_by_every_wrapper(wrap):
+    # one corrected action executed for two steps missed the station by 0.5-1.5 (unbounded)
+    make = _repeating(wrap)
+    name = type(make()).__name__
+    with pytest.raises(WrapperOrderError, match=f"found {name} .* more than once per action"):
+        ADRSafetyWrapper(make())
+    with pytest.raises(WrapperOrderError, match=f"sub-env 0: .* found {name}"):
+        ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([make] * 2))
+    with pytest.raises(WrapperOrderError, match=f"sub-env 0: .* found {name}"):
+        ADRVecEnvWrapper(DummyVecEnv([make] * 2))
+    venv = SubprocVecEnv([make] * 2, start_method="fork")
+    try:
+        with pytest.raises(WrapperOrderError, match=r"sub-env 0: .* repeats them"):
+            ADRVecEnvWrapper(venv)
+    finally:
+        venv.close()
+
+
+def test_sb3_set_attr_of_a_read_name_is_refused_and_others_pass():
+    # in a SubprocVecEnv the copy set on the outer wrapper hid the base env's state from the
+    # reads: the station was missed by 0.65 and 0.91
+    venv = ADRVecEnvWrapper(SubprocVecEnv([_maker(TASKS[1], None, False)] * 2, start_method="fork"))
+    try:
+        for name in ("state", "t", "constraints", "dynamics", "constraints_version"):
+            with pytest.raises(ModelError, match=f"set_attr: '{name}' is read by the safety"):
+                venv.set_attr(name, 0)
+        venv.set_attr("label", "x")
+        assert venv.get_attr("label") == ["x", "x"]
+    finally:
+        venv.close()
+
+
+def test_an_action_space_of_another_size_than_the_dynamics_is_named_at_construction():
+    from adrctl.rl.envs import KeepStraightEnv
+
+    class Small(KeepStraightEnv):
+        def __init__(self) -> None:
+            super().__init__(action_bounds=None)
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (4,))
+
+    want = r"expected an action space of .*nu = 5 entries, got Box\(.*\(4 entries\)"
+    with pytest.raises(ModelError, match="env: " + want):
+        ADRSafetyWrapper(Small())
+    with pytest.raises(ModelError, match="env: " + want):
+        ADRVectorSafetyWrapper(gym.vector.SyncVectorEnv([Small] * 2))
+    with pytest.raises(ModelError, match="env: " + want):
+        ADRVecEnvWrapper(DummyVecEnv([Small] * 2))

@@ -881,3 +881,19 @@ def test_a_constant_version_of_a_nonlinear_env_keeps_the_layers_prediction():
     for _ in range(20):
         env.step(np.full(2, 2.0))
     assert calls["n"] == 1
+
+
+def test_a_second_safety_wrapper_below_and_a_non_env_are_refused():
+    # two wrappers with other options: info["corrected_action"] was 0.94 off the executed one
+    inner = ADRSafetyWrapper(gym.make("adrctl/IntermediateStation-v0"))
+    with pytest.raises(ConfigError, match="env: expected no ADRSafetyWrapper below this one"):
+        ADRSafetyWrapper(gym.wrappers.RecordEpisodeStatistics(inner), lookahead=False)
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    for bad in (
+        None,
+        "adrctl/KeepStraight-v0",
+        DummyVecEnv([lambda: gym.make("adrctl/KeepStraight-v0")]),
+    ):
+        with pytest.raises(ModelError, match=r"env: expected a gymnasium Env, got \w+ \(for vec"):
+            ADRSafetyWrapper(bad)  # type: ignore[arg-type]

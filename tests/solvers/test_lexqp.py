@@ -232,7 +232,8 @@ def test_correct_bounded_equals_the_projection_of_the_adr_action_with_measured_r
         a_hat = plan.correct(t, x, a)
         k = t - plan.t0
         if 0 <= k < plan.horizon and plan.rank[k] > 0:
-            ref = proj.project(a_hat, plan.P[k], weights=plan.S[k])
+            m = plan.affine_map(t)  # the constraint part P y, as correct_bounded passes it
+            ref = proj.project(a_hat, plan.P[k], weights=plan.S[k], constraint_part=m.K @ x + m.k)
         else:
             ref = proj.project(a_hat, np.zeros((4, 0)))
         assert np.array_equal(out.unbounded_action, a_hat)
@@ -504,7 +505,9 @@ def test_level_two_failure_returns_the_level_one_point_flagged():
     proj = LexicographicProjector(D, fallback=(), solver_options={"daqp": {"iter_limit": 5}})
     res = proj.project(a_hat, P)
     assert not res.found and res.status == "level 2 failed"
-    assert res.levels[0].status == "solved" and res.levels[1].status == "failed"
+    # P^T a_hat = 0.5 is met inside D: level 1 is trivial (no QP), its point P P^T a_hat
+    assert res.levels[0].status == "skipped" and res.levels[1].status == "failed"
+    np.testing.assert_array_equal(res.action, [0.5, 0, 0, 0, 0, 0])
     assert D.violation(res.action) <= 1e-12 and res.f1 == pytest.approx(0.0, abs=1e-12)
     assert not np.array_equal(res.action, a_hat)
 
@@ -723,3 +726,30 @@ def test_a_polytope_row_of_huge_entries_keeps_its_direction():
     assert P.violation([1.0, 1.0]) == pytest.approx(2**-0.5, rel=1e-12)
     tiny = Polytope([[1e-300, -1e-300]], [0.0])  # a row of subnormal-scale entries
     assert tiny.contains([0.0, 1.0]) and not tiny.contains([1.0, 0.0])
+
+
+def test_level_one_keeps_the_constraint_part_on_a_half_unbounded_box():
+    # a0 + a1 = 1 with a0 in [-1, 1], a1 free: the answer is (-1, 2) for any free part. With
+    # a huge free part along the unbounded coordinate, bringing a_hat near clipped a0 only, and
+    # level 1 aimed at other constraints (a violation of 4e6 reported "solved").
+    D = Box([-1.0, -np.inf], [1.0, np.inf])
+    P = np.array([[1.0], [1.0]]) / np.sqrt(2.0)
+    proj = LexicographicProjector(D)
+    for s in (1e2, 1e7, 1e8):
+        a_hat = np.array([0.5 - s, 0.5 + s])  # P y = (0.5, 0.5) plus a free part
+        res = proj.project(a_hat, P)
+        assert res.found and abs(res.action.sum() - 1.0) <= 4 * np.finfo(float).eps * s
+        np.testing.assert_allclose(res.action, [-1.0, 2.0], atol=1e-8 * s)
+        # with the constraint part given apart, level 1 is exact whatever the free part's size
+        exact = proj.project(a_hat, P, constraint_part=np.array([0.5, 0.5]))
+        assert abs(exact.action.sum() - 1.0) <= 1e-14 and exact.f1 <= 1e-14
+        np.testing.assert_allclose(exact.action, [-1.0, 2.0], atol=1e-12)
+
+
+def test_constraint_part_is_checked():
+    proj = LexicographicProjector(Box(-1.0, 1.0, shape=(2,)))
+    P = np.array([[1.0], [0.0]])
+    with pytest.raises(DimensionError, match="constraint_part"):
+        proj.project(np.array([2.0, 0.0]), P, constraint_part=np.zeros(3))
+    with pytest.raises(DimensionError, match="constraint_part"):
+        proj.project(np.array([2.0, 0.0]), P, constraint_part=np.array([np.nan, 0.0]))

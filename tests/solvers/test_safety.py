@@ -588,3 +588,21 @@ def test_small_numpy_integer_times_do_not_wrap_without_a_set():
         c = SafetyLayer(dyn, cons, t0=t0).correct(t, np.zeros(2), a)
         assert c.status == "pass" and c.violation == 0.0
         np.testing.assert_array_equal(c.action, a)
+
+
+def test_one_step_meets_the_constraints_whatever_the_free_part_of_the_action():
+    # a0 + a1 = 1, a0 in [-1, 1], a1 unbounded: the one-step answer is (-1, 2) for any policy
+    # action pushing a1 up. A policy action of 1e7 along a1 gave (-1, 4e6), violation 4e6,
+    # "infeasible"; on a bounded box the constraint part lost eps |a| (1e-10 at 1e6).
+    dyn = LinearDynamics(Fs=[[1.0]], Fa=[[1.0, 1.0]])
+    lc = LinearConstraints(Gs=[[[0.0]]], Ga=[[[1.0, 1.0]]], g1=[[-1.0]])
+    half = SafetyLayer(dyn, lc, Box([-1.0, -np.inf], [1.0, np.inf]), lookahead=False)
+    for s in (1e2, 1e7, 1e8):
+        c = half.correct(0, np.zeros(1), np.array([0.0, s]))
+        assert c.status == "projected" and c.violation <= 1e-14
+        np.testing.assert_allclose(c.action, [-1.0, 2.0], atol=1e-9)
+    box = SafetyLayer(dyn, lc, Box([-1.0, -1.0], [1.0, 1.0]), lookahead=False)
+    for s in (1e2, 1e6, 1e12, 1e300):
+        c = box.correct(0, np.zeros(1), np.array([0.0, s]))
+        assert c.status == "projected" and c.violation <= 1e-14
+        np.testing.assert_allclose(c.action, [0.0, 1.0], atol=1e-14)
