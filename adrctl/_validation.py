@@ -225,3 +225,23 @@ def check_integer(
     if low is not None and int(value) < low:
         raise error(f"{name}: expected {expected}, got {int(value)}")
     return int(value)
+
+
+def restore_frozen(obj: Any, state: dict[str, Any]) -> None:
+    """`__setstate__` of objects whose arrays are read-only: `state` restored, arrays frozen.
+
+    numpy unpickles arrays writable; this makes every array in `state` (directly, or in a
+    list or tuple) read-only again, as the original object holds them.
+    """
+
+    def freeze(value: Any) -> None:
+        if isinstance(value, np.ndarray):
+            value.flags.writeable = False
+        elif isinstance(value, (list, tuple)):
+            for item in value:
+                if isinstance(item, np.ndarray):
+                    item.flags.writeable = False
+
+    for value in state.values():
+        freeze(value)
+    obj.__dict__.update(state)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -39,6 +40,7 @@ from typing import Any
 
 import casadi as cs
 
+from adrctl._validation import check_integer
 from adrctl.errors import ConfigError, ModelError
 
 #: Instructions above which `compile_functions` warns of a long build (`CompileTimeWarning`).
@@ -171,12 +173,34 @@ def compile_functions(
         `{function name: compiled casadi.Function}`.
 
     Raises:
-        ConfigError: no C compiler, or `flags` not a list or tuple of strings.
-        ModelError: duplicate names, or the compiler failed (its last lines are in the message).
+        ConfigError: no C compiler, `flags` not a list or tuple of strings, `name` not a C
+            identifier, `jobs` not an integer >= 1.
+        ModelError: `groups` not non-empty lists of functions, duplicate names, or the
+            compiler failed (its last lines are in the message).
     """
     if not isinstance(flags, (list, tuple)) or not all(isinstance(f, str) for f in flags):
         raise ConfigError(
             f"flags: expected a sequence of compiler flags such as ['-O2'], got {flags!r}"
+        )
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+        raise ConfigError(
+            f"name: expected a C identifier such as 'quadrotor' (it names C files and "
+            f"symbols), got {name!r}"
+        )
+    if jobs is not None:
+        jobs = check_integer("jobs", jobs, low=1, error=ConfigError)
+    groups = list(groups) if isinstance(groups, (list, tuple)) else groups
+    if (
+        not isinstance(groups, list)
+        or not groups
+        or not all(
+            isinstance(g, (list, tuple)) and g and all(isinstance(f, cs.Function) for f in g)
+            for g in groups
+        )
+    ):
+        raise ModelError(
+            "groups: expected a non-empty list of non-empty lists of casadi.Function, got "
+            f"{groups!r:.200}"
         )
     names = [f.name() for group in groups for f in group]
     if len(set(names)) != len(names):

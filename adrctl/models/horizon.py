@@ -136,8 +136,8 @@ class HorizonFunctions:
         return self._stage[self.horizon](x, np.zeros(self.model.nu))
 
     def remaining_rows(self, k: int) -> int:
-        """Number of constraint rows of the stages k..T."""
-        return sum(self.rows[k:])
+        """Number of constraint rows of the stages k..T (`k` a start stage in 0..T-1)."""
+        return sum(self.rows[self._start(k) :])
 
     def residual(self, k: int) -> Any:
         """The function `(x, U) -> (c, J, X)` for start stage `k` (0 <= k < T); see module doc."""

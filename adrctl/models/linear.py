@@ -11,7 +11,13 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_integer, check_time
+from adrctl._validation import (
+    FloatArray,
+    check_array,
+    check_integer,
+    check_time,
+    restore_frozen,
+)
 from adrctl.errors import DimensionError
 
 ROW_SCALE_RATIO = 1e-3
@@ -54,6 +60,10 @@ class LinearDynamics:
     Fs: FloatArray
     Fa: FloatArray
     f1: FloatArray = None  # type: ignore[assignment]
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickling: its arrays read-only again, as in the original."""
+        restore_frozen(self, state)
 
     def __post_init__(self) -> None:
         Fs = check_array("Fs", self.Fs, (None, None), copy=True)
@@ -122,6 +132,10 @@ class LinearConstraints:
     `nx` and `nu` are read from the arrays, or given when every stage is empty and T = 0.
     All arrays are copied to read-only float64.
     """
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickling: its arrays read-only again, as in the original."""
+        restore_frozen(self, state)
 
     def __init__(
         self,

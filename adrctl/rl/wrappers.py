@@ -42,7 +42,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_flag
+from adrctl._validation import FloatArray, check_array, check_flag, check_time
 from adrctl.errors import (
     ConfigError,
     ConstraintMissWarning,
@@ -349,6 +349,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             layer_options = {**self._options, **(nonlinear_options or {})}
             if spread is None:
                 layer_options.pop("spread")
+            self._nonlinear_options = layer_options
             self.nonlinear = SafetyLayer.from_model(*model_data, self.action_set, **layer_options)
             return
         # Every option is checked now, by the layer itself, on the model without constraints.
@@ -390,6 +391,8 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         base = self._base
         previous, self._version = self._version, getattr(base, "constraints_version", None)
         if self.nonlinear is not None:  # one layer for every episode; it forgets its plan
+            if self._stale_schedule():
+                self._rebuild_nonlinear()
             self.nonlinear.reset()
             self.layer = self.nonlinear
             return
@@ -413,6 +416,21 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         tail = constraints_tail(constraints, t)
         previous = self.layer if isinstance(self.layer, SafetyLayer) else None
         self.layer = self._make_layer(dynamics, tail, t, reuse=previous)
+
+    def _stale_schedule(self) -> bool:
+        """Whether constraints were added to the env's schedule after the nonlinear layer."""
+        functions = getattr(self.nonlinear, "functions", None)
+        return functions is not None and functions.version != functions.schedule.version
+
+    def _rebuild_nonlinear(self) -> None:
+        """A new nonlinear layer from the env's model and schedule (rows added since)."""
+        model_data = _nonlinear_model(self._base)
+        if model_data is None:  # pragma: no cover - the env was nonlinear at construction
+            raise ModelError("env: the nonlinear env no longer provides model and schedule")
+        self.nonlinear = SafetyLayer.from_model(
+            *model_data, self.action_set, **self._nonlinear_options
+        )
+        self.layer = self.nonlinear
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -462,6 +480,9 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         if layer is None:
             raise ResetNeededError("ADRSafetyWrapper: call reset() before step()")
         base = self._base
+        if self.nonlinear is not None and self._stale_schedule():  # rows added: plan them
+            self._rebuild_nonlinear()
+            layer = self.nonlinear
         version = getattr(base, "constraints_version", None)
         planned = self._planned
         if version != self._version or (
@@ -486,6 +507,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         except DimensionError:
             check_array("action", a, self._shape)  # name the action if it is the culprit
             _check_state(x, layer.nx)  # or the env's state
+            check_time("env.unwrapped.t", t, -(2**62), 2**62)  # or its time
             raise
         except SolverError:
             if self.on_failure == "raise" or not isinstance(layer, SafetyLayer):

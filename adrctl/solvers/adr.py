@@ -97,7 +97,15 @@ from typing import Any
 
 import numpy as np
 
-from adrctl._validation import FloatArray, check_array, check_number, check_time, finite, norm
+from adrctl._validation import (
+    FloatArray,
+    check_array,
+    check_number,
+    check_time,
+    finite,
+    norm,
+    restore_frozen,
+)
 from adrctl.errors import ConfigError, DimensionError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.solvers.trajectory import Trajectory
@@ -197,6 +205,10 @@ class ADRPlan:
     Raises:
         DimensionError: dynamics and constraints of different sizes, or a bad `rtol` or `t0`.
     """
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickling: its arrays read-only again, as in the original."""
+        restore_frozen(self, state)
 
     def __init__(
         self,
@@ -461,6 +473,8 @@ class ADRPlan:
             raise
         if out.dtype is not _F64 or not finite(out):
             self._check_inputs(x, a)  # finite inputs: the products overflowed, see `_rescaled`
+            if finite(out):  # a wider input type (longdouble): the documented float64
+                return out.astype(_F64)
             out = _rescaled(W, a[None, :], x[None, :])[0]
         return out
 
@@ -576,6 +590,12 @@ class ADRPlan:
         0 when every constraint can be met from `x0` at t0. The constraint-to-go keeps the
         squared residual exactly, so this is the least-squares optimum over all action
         sequences, and a corrected rollout from `x0` attains it whatever the policy does.
+
+        The residuals are those of the plan's rows, equilibrated (see the module doc): a row
+        smaller than `ROW_SCALE_RATIO` times the largest is scaled up, so with such rows the
+        number is in their scaled units, not the rows as given (a stage row `a = 1` and a
+        terminal row `1e-6 x = 5e-6`, x0 = 0: 0.004 here, a rollout's violations of the given
+        rows are 4e-6 each).
         """
         return self.expected_residual(self.t0, check_array("x0", x0, self._xshape))
 

@@ -279,9 +279,14 @@ class SafetyLayer:
         """
         if type(t) is not int:  # the callers inside pass checked ints
             t = check_time("t", t, -(2**62), 2**62)
+        if type(x) is not np.ndarray or x.dtype is not _F64 or x.shape != self._xshape:
+            x = check_array("x", x, self._xshape)
         k = t - self.t0
         size = self._size[k] if 0 <= k < self.horizon else 1.0
-        return self.tol * size * max(self._action_size, float(np.abs(x).max(initial=0.0)))
+        scale = float(np.abs(x).max(initial=0.0))
+        if not scale < math.inf:  # NaN or inf (named by the check): off the hot path
+            check_array("x", x, self._xshape)
+        return self.tol * size * max(self._action_size, scale)
 
     def _inputs(self, t: Any, x: Any, a: Any) -> tuple[int, FloatArray, FloatArray]:
         """`t`, `x`, `a` checked; float64 arrays of the right shape and finite take no copy."""
@@ -491,7 +496,9 @@ class SafetyLayer:
         h_rows: FloatArray | None = None
         sizes: FloatArray | None = None
         if layers is not None:
-            rows = X.shape[0] if isinstance(X, np.ndarray) and X.ndim == 2 else len(X)
+            if not (isinstance(X, np.ndarray) and X.ndim == 2):
+                X = check_array("X", X, (None, self.nx))
+            rows = X.shape[0]
             if len(layers) != rows:
                 raise DimensionError(
                     f"layers: expected one layer per row ({rows}), got {len(layers)}"

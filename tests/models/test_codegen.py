@@ -208,3 +208,18 @@ def test_an_unwritable_cache_and_a_bad_cc_are_typed_errors_before_any_build(
     cache.unlink()
     with pytest.raises(ModelError, match=r"(?s)exit status 3; .*silentcc.*\(no output\)"):
         compile_functions([[f]], name="demo")
+
+
+def test_bad_groups_names_and_jobs_are_named_before_any_build(cache):
+    x = cs.SX.sym("x")
+    f = cs.Function("h", [x], [x + 1])
+    for groups in ([], [[]], [[f, "g"]], "h"):  # the linker ran on [] ("no input files")
+        with pytest.raises(ModelError, match="groups: expected a non-empty list"):
+            compile_functions(groups, name="demo")  # type: ignore[arg-type]
+    for name in ("sub/t9", "", "9lives", 3):  # "sub/t9" was CasADi's RuntimeError
+        with pytest.raises(ConfigError, match="name: expected a C identifier"):
+            compile_functions([[f]], name=name)  # type: ignore[arg-type]
+    for jobs in ("2", 0, 1.5, True):  # "2" was a raw TypeError
+        with pytest.raises(ConfigError, match="jobs: expected an integer >= 1"):
+            compile_functions([[f]], name="demo", jobs=jobs)  # type: ignore[arg-type]
+    assert not cache.exists() or not list(cache.glob("*.so"))

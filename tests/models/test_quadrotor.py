@@ -131,3 +131,12 @@ def test_small_horizon_functions_get_cse_and_large_ones_keep_their_plain_build(m
     assert small.n_instructions() < 0.95 * plain.n_instructions()
     for got, want in zip(small(x, U, lam), plain(x, U, lam), strict=True):
         np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-12, atol=1e-12)
+
+
+def test_remaining_rows_refuses_a_stage_outside_the_horizon():
+    m = planar_quadrotor()
+    H = HorizonFunctions(m, quadrotor_altitude(m))
+    assert H.remaining_rows(0) == sum(H.rows)
+    for k in (-1, 20, 1.5, True):  # -1 counted the last stage's rows (1) before
+        with pytest.raises(ModelError, match="k: expected"):
+            H.remaining_rows(k)

@@ -319,3 +319,24 @@ def test_bad_task_env_arguments_are_typed_errors_naming_them():
         NonlinearTaskEnv(model, schedule, np.nan, 1.0)
     env = NonlinearTaskEnv(model, schedule, -np.inf, np.inf)
     assert np.isinf(env.action_space.low).all() and np.isinf(env.action_space.high).all()
+
+
+def test_the_nonlinear_wrapper_plans_constraints_added_to_the_schedule_mid_episode():
+    # the layer kept the rows of its construction and every later step raised "build a new
+    # layer", even after reset (the wrapper builds the layer itself)
+    env = ADRSafetyWrapper(gym.make("adrctl/PlanarQuadrotor-v0"))
+    env.reset(seed=0)
+    base = env.unwrapped
+    for _ in range(2):
+        env.step(np.full(2, hover_thrust()))
+    first = env.layer
+    base.schedule.add(base.model.x[0] - 0.05, at=15)  # px = 5 cm at t = 15
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        while base.t < 15:
+            *_, info = env.step(np.full(2, hover_thrust()))
+    assert env.layer is not first and info["constrained"]
+    assert abs(base.state[0] - 0.05) <= 1e-9
+    env.reset(seed=1)
+    *_, info = env.step(np.full(2, hover_thrust()))
+    assert env.layer is env.nonlinear and info["safety_status"] != "failed"

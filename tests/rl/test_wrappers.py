@@ -897,3 +897,12 @@ def test_a_second_safety_wrapper_below_and_a_non_env_are_refused():
     ):
         with pytest.raises(ModelError, match=r"env: expected a gymnasium Env, got \w+ \(for vec"):
             ADRSafetyWrapper(bad)  # type: ignore[arg-type]
+
+
+def test_a_non_integer_env_time_is_named_as_the_envs():
+    env = ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0"))
+    env.reset(seed=0)
+    for bad in (1.5, "3", None):
+        env.unwrapped.t = bad  # type: ignore[attr-defined]
+        with pytest.raises(DimensionError, match=r"^env\.unwrapped\.t: expected an integer"):
+            env.step(np.zeros(5, np.float32))

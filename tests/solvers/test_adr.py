@@ -846,3 +846,30 @@ def test_retarget_equilibrated_rows_applies_the_row_weights():
     target = _shifted(lc, rng, 1e-6)
     got, fresh = plan.retarget(target), ADRPlan(d, target)
     assert_plans_equal(got, fresh)
+
+
+def test_unpickled_and_copied_plans_and_models_keep_their_arrays_read_only():
+    # numpy unpickles arrays writable: a clone's M accepted a write that changed its actions
+    import copy
+    import pickle
+
+    dyn = LinearDynamics(np.eye(2), np.eye(2))
+    lc = LinearConstraints([np.ones((1, 2))] * 2, [np.ones((1, 2))] * 2, [[1.0], [0.5]])
+    plan = ADRPlan(dyn, lc)
+    for clone_of in (lambda o: pickle.loads(pickle.dumps(o)), copy.deepcopy):
+        d, c, p = clone_of(dyn), clone_of(lc), clone_of(plan)
+        for arr in (d.Fs, d.f1, c.Gs[0], c.g1[0], c.GsT, p.affine_map(0).M, p.P[0], p.H[0]):
+            with pytest.raises(ValueError, match="read-only"):
+                arr[...] = 5.0
+        x, a = np.array([0.3, -1.0]), np.array([2.0, 0.5])
+        np.testing.assert_array_equal(p.correct(0, x, a), plan.correct(0, x, a))
+
+
+def test_correct_returns_float64_for_wider_input_types():
+    plan = ADRPlan(
+        LinearDynamics(np.eye(1), np.eye(1, 2)),
+        LinearConstraints([[[1.0]]], [[[1.0, 1.0]]], [[0.0]]),
+    )
+    out = plan.correct(0, np.zeros(1), np.ones(2, dtype=np.longdouble))
+    assert out.dtype == np.float64
+    np.testing.assert_allclose(out, [0.0, 0.0], atol=1e-15)

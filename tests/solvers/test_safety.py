@@ -606,3 +606,16 @@ def test_one_step_meets_the_constraints_whatever_the_free_part_of_the_action():
         c = box.correct(0, np.zeros(1), np.array([0.0, s]))
         assert c.status == "projected" and c.violation <= 1e-14
         np.testing.assert_allclose(c.action, [0.0, 1.0], atol=1e-14)
+
+
+def test_threshold_and_correct_rows_with_layers_check_their_states():
+    m = particle("openai")
+    layer = SafetyLayer(m.linearize(), keep_straight(m).linearize())
+    assert layer.threshold(3, [0.0, 0.0, 0.0, 0.0]) == layer.threshold(3, np.zeros(4))
+    for bad, want in (("abc", "a real array"), ([np.nan] * 4, "finite"), ([np.inf] * 4, "finite"),
+                      (np.zeros(3), r"shape \(4,\)")):  # fmt: skip
+        with pytest.raises(DimensionError, match="x: expected " + want):
+            layer.threshold(3, bad)
+    for X in (None, 1.0, np.zeros((2, 3))):  # a raw TypeError with `layers` before
+        with pytest.raises(DimensionError, match="X: expected"):
+            layer.correct_rows(1, X, np.zeros((2, 5)), [layer, layer])
