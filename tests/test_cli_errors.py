@@ -578,3 +578,15 @@ def test_a_repeating_warning_category_stops_after_its_limit_with_one_line() -> N
     assert other == "adrctl reproduce: UserWarning: other\n"
     with one_line_warnings("adrctl train"):  # a new command counts afresh
         assert show("again", ConstraintMissWarning).endswith("again\n")
+
+
+def test_the_train_summarys_plot_hint_is_quoted_for_a_shell(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shlex
+
+    out = tmp_path / "my runs" / "ünï"
+    status, stdout, _ = _run_main([*TRAIN, "--out", str(out)], capsys)
+    assert status == 0
+    hint = stdout.split("plot them with: ", 1)[1].strip()
+    assert shlex.split(hint) == ["adrctl", "plot", str(out), "-o", "fig.png"]

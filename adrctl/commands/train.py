@@ -8,6 +8,7 @@ spec per pair.
 from __future__ import annotations
 
 import argparse
+import shlex
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -220,4 +221,5 @@ def _print_summary(args: argparse.Namespace, dirs: list[Path]) -> None:
         print(json_text([asdict(s) for s in summaries], indent=2))
     else:
         print(summary_table(summaries))
-        print(f"\nruns in {Path(args.out)}; plot them with: adrctl plot {args.out} -o fig.png")
+        hint = f"adrctl plot {shlex.quote(str(args.out))} -o fig.png"  # pasted into a shell
+        print(f"\nruns in {Path(args.out)}; plot them with: {hint}")

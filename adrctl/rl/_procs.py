@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import errno
 import multiprocessing as mp
 import multiprocessing.connection
 import os
 import signal
+import stat
 import sys
 import threading
 from collections.abc import Iterator
@@ -187,6 +189,33 @@ def _refused(directory: Path) -> RunLockedError:
     )
 
 
+def _open_lock(path: Path, flags: int) -> int:
+    """Open the lock file itself: never through a symlink, and only a regular file.
+
+    A `run.lock` that is a symlink would have the lock's writes empty its target (even when
+    the command is then refused), a FIFO or a device would block or fail without a name.
+
+    Raises:
+        FileExistsError: `path` is a symlink or not a regular file, naming it.
+    """
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise FileExistsError(
+                f"{path}: expected the run's lock file, found a symlink; remove it (it is "
+                "made anew)"
+            ) from exc
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise FileExistsError(
+            f"{path}: expected the run's lock file, found a special file; remove it (it is "
+            "made anew)"
+        )
+    return fd
+
+
 @contextlib.contextmanager
 def run_lock(directory: str | os.PathLike[str]) -> Iterator[None]:
     """Hold the exclusive lock of a run folder (created if needed) while the block runs.
@@ -201,7 +230,7 @@ def run_lock(directory: str | os.PathLike[str]) -> Iterator[None]:
     if sys.platform == "win32":  # no flock: runs are not locked there
         yield
         return
-    fd = os.open(directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _open_lock(directory / LOCK_NAME, os.O_RDWR | os.O_CREAT)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -222,7 +251,7 @@ def check_unlocked(directory: str | os.PathLike[str]) -> None:
     path = Path(directory) / LOCK_NAME
     if sys.platform == "win32" or not path.exists():
         return
-    fd = os.open(path, os.O_RDONLY)
+    fd = _open_lock(path, os.O_RDONLY)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

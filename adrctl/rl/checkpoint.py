@@ -36,6 +36,7 @@ from typing import Any
 import torch
 
 from adrctl.errors import CheckpointError
+from adrctl.rl.runs import check_regular_file
 
 CHECKPOINT_FORMAT = 3
 """Format version written and read (2 was adrctl 0.1's unverified torch file)."""
@@ -143,7 +144,34 @@ def read_header(path: str | os.PathLike[str]) -> dict[str, Any]:
     return header
 
 
+def _check_header_types(header: dict[str, Any]) -> None:
+    """Raise `ValueError` for header fields of the wrong type (a forged, checksummed file).
+
+    Side files must be plain names in the run folder (no path separators, not `..`).
+    """
+    count = header["episodes"]
+    if type(count) is not int or count < 0:
+        raise ValueError(f"episodes: expected an integer >= 0, got {count!r}")
+    if type(header["payload_bytes"]) is not int:
+        raise ValueError(f"payload_bytes: expected an integer, got {header['payload_bytes']!r}")
+    if not isinstance(header["wall_time"], (int, float)) or isinstance(header["wall_time"], bool):
+        raise ValueError(f"wall_time: expected a number, got {header['wall_time']!r}")
+    if not isinstance(header["meta"], dict):
+        raise ValueError(f"meta: expected an object, got {type(header['meta']).__name__}")
+    if not isinstance(header["sha256"], str):
+        raise ValueError("sha256: expected a text")
+    sides = header["side_files"]
+    if not isinstance(sides, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in sides.items()
+    ):
+        raise ValueError("side_files: expected an object of file names to SHA-256 texts")
+    bad = [k for k in sides if k in ("", ".", "..") or "/" in k or os.sep in k]
+    if bad:
+        raise ValueError(f"side_files: expected names in the run folder, got {bad[0]!r}")
+
+
 def _verified(path: Path) -> tuple[dict[str, Any], bytes]:
+    check_regular_file(path, CheckpointError, "a checkpoint")
     raw = path.read_bytes()
     if not raw:
         raise _refuse(path, "empty file (0 bytes), not a checkpoint")
@@ -160,6 +188,7 @@ def _verified(path: Path) -> tuple[dict[str, Any], bytes]:
         missing = [k for k in (*_HEADER_KEYS, "sha256") if k not in header]
         if missing:
             raise ValueError(f"missing {', '.join(missing)}")
+        _check_header_types(header)
     except ValueError as exc:  # also UnicodeDecodeError and json.JSONDecodeError
         raise _refuse(path, f"damaged header ({exc})") from exc
     if header["format"] != CHECKPOINT_FORMAT:
@@ -173,7 +202,7 @@ def _verified(path: Path) -> tuple[dict[str, Any], bytes]:
         )
     if _digest(header, payload) != header["sha256"]:
         raise _refuse(path, "SHA-256 checksum mismatch (the file is damaged)")
-    for name, digest in dict(header["side_files"]).items():
+    for name, digest in header["side_files"].items():
         side = path.parent / str(name)
         if not side.is_file():
             raise _refuse(path, f"its side file {name} is missing")

@@ -310,7 +310,8 @@ def plot_runs(
     Args:
         runs_dir: a run layout ``<task>/<method>/seed<k>/progress.csv`` or one task of it,
             or the runs already read (as `make_figure`).
-        out: output file, .png, .pdf or .svg (its directory is created).
+        out: output file, .png, .pdf or .svg (its directory is created; written through a
+            temporary file beside it, so a failed write leaves an earlier figure whole).
         task: the task to plot; None plots every task found.
         smooth: moving-average window [episodes]; None: 1/50 of the longest run.
         reward_scale: "auto", "linear" or "symlog" (see `make_figure`).
@@ -328,7 +329,13 @@ def plot_runs(
         raise ConfigError(f"out: cannot make the folder {path.parent}: {blocking} is a file")
     fig = make_figure(runs_dir, task=task, smooth=smooth, reward_scale=reward_scale)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    # Through a temporary file: a failed write (a full disk) keeps an earlier figure whole.
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        fig.savefig(tmp, dpi=120)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 

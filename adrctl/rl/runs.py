@@ -159,16 +159,36 @@ class RunLog:
         )
 
 
+def check_regular_file(path: Path, error: type[Exception], what: str) -> None:
+    """Refuse a `path` that exists but is no regular file (a device, FIFO or folder).
+
+    Reading one would never end (/dev/zero: memory filled), block (a FIFO) or fail without
+    a name. A symlink to a regular file is followed.
+
+    Raises:
+        error: naming `path`, what was expected and what was found.
+    """
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        return
+    if not stat.S_ISREG(mode):
+        kind = "folder" if stat.S_ISDIR(mode) else "device, FIFO or socket"
+        raise error(f"{path}: expected {what} (a regular file), found a {kind}")
+
+
 def read_progress(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """The columns of a progress.csv as float arrays (header names as keys).
 
     A last line without its line end (a row being written) is left out; any other row
-    that is not one number per column is refused.
+    that is not one number per column is refused. An empty file, or one whose header is
+    still being written, has no rows (a run killed before its first episode).
 
     Raises:
         CheckpointError: the file is not a progress log (binary, no header, malformed rows).
     """
     path = Path(path)
+    check_regular_file(path, CheckpointError, "a progress log")
     try:
         text = path.read_text()
     except UnicodeDecodeError as exc:
@@ -178,7 +198,9 @@ def read_progress(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         lines = lines[:-1]  # torn last row: still being written, or the writer died
     rows = list(csv.reader(lines))
     if not rows:
-        raise CheckpointError(f"{path}: expected a CSV header, found an empty file")
+        if PROGRESS_HEADER.startswith(text):  # empty, or the header being written
+            return {name: np.empty(0) for name in CSV_COLUMNS}  # no episode logged yet
+        raise CheckpointError(f"{path}: expected a CSV header, found no complete line")
     header, body = rows[0], rows[1:]
     missing = [c for c in CSV_COLUMNS if c not in header]
     if missing:
@@ -201,6 +223,7 @@ def read_progress(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
 
 def read_json_object(path: Path, what: str = "the run's config") -> dict[str, Any]:
     """A JSON file holding one object (a run's config.json, ...), or a `ConfigError` naming it."""
+    check_regular_file(path, ConfigError, what)
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:  # unreadable, not UTF-8, not JSON
@@ -259,10 +282,15 @@ def read_run(directory: str | os.PathLike[str]) -> RunLog | None:
     if (d / "config.json").exists():
         meta = read_json_object(d / "config.json")
     cols = read_progress(d / "progress.csv")
-    try:
-        seed = int(meta.get("seed", d.name.removeprefix("seed")))
-    except ValueError:
-        return None
+    if "seed" in meta:
+        seed = meta["seed"]
+        if type(seed) is not int or seed < 0:
+            raise ConfigError(f"{d / 'config.json'}: seed: expected an integer >= 0, got {seed!r}")
+    else:
+        try:
+            seed = int(d.name.removeprefix("seed"))
+        except ValueError:
+            return None
     return RunLog(
         task=str(meta.get("task", d.parent.parent.name)),
         method=str(meta.get("method", d.parent.name)),

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -110,11 +111,20 @@ def _seeds(value: Any) -> tuple[int, ...]:
     if isinstance(value, int):
         value = [value]
     try:
-        seeds = [int(s) for s in value]
-    except (TypeError, ValueError) as exc:
+        items = list(value)
+    except TypeError as exc:
         raise ConfigError(f"seeds: expected a list of integers, got {value!r}") from exc
-    if not seeds or min(seeds) < 0 or any(isinstance(s, bool) for s in value):
+    if not all(
+        isinstance(s, (int, np.integer)) and not isinstance(s, (bool, np.bool_)) for s in items
+    ):  # 1.5 ran seed 1 before
+        raise ConfigError(f"seeds: expected a list of integers, got {value!r}")
+    seeds = [int(s) for s in items]
+    if not seeds or min(seeds) < 0:
         raise ConfigError(f"seeds: expected one or more integers >= 0, got {value!r}")
+    if max(seeds) > MAX_SEED:  # as `parse_seeds` (the command line's --seeds)
+        raise ConfigError(f"seeds: expected seeds <= {MAX_SEED}, got {max(seeds)}")
+    if len(seeds) > MAX_SEEDS:
+        raise ConfigError(f"seeds: expected at most {MAX_SEEDS} seeds, got {len(seeds)}")
     if len(set(seeds)) != len(seeds):
         raise ConfigError(f"seeds: expected distinct seeds, got {value!r}")
     return tuple(seeds)
@@ -246,10 +256,21 @@ class RunSpec:
                         f"{where}: unknown key 'ddpg.{key}'; expected one of "
                         f"{', '.join(sorted(fields))}"
                     )
-            d["ddpg"] = DDPGConfig.from_dict(table)
+            try:
+                d["ddpg"] = DDPGConfig.from_dict(table)
+            except ConfigError as exc:
+                raise _located(exc, where) from exc
         if "imports" in d and isinstance(d["imports"], list):
             d["imports"] = tuple(d["imports"])
-        return cls(**d)
+        try:
+            return cls(**d)
+        except ConfigError as exc:  # a bad value: named with the file it came from
+            raise _located(exc, where) from exc
+
+
+def _located(exc: ConfigError, where: str) -> ConfigError:
+    """`exc` with `where` (a file) in front of its message; as it is for the default "spec"."""
+    return exc if where == "spec" else ConfigError(f"{where}: {exc}")
 
 
 def _set_dotted(base: dict[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
@@ -315,7 +336,10 @@ def load_spec(
             f"{p}: expected {', '.join(missing)} in the file (or on the command line: "
             f"{', '.join('--' + k for k in missing)}); it sets {', '.join(sorted(merged))}"
         )
-    return RunSpec.from_dict(merged, where=str(p))
+    # A bad value may come from the file or from `overrides` (the command line): say both.
+    return RunSpec.from_dict(
+        merged, where=f"{p} (with the command line's settings)" if overrides else str(p)
+    )
 
 
 def import_modules(modules: Iterable[str]) -> None:

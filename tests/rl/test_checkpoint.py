@@ -277,3 +277,41 @@ def test_reading_a_log_refuses_garbage_and_leaves_out_a_torn_last_row(tmp_path: 
     path.write_text("a,b\r\n1,2\r\n")
     with pytest.raises(CheckpointError, match="lacks episode, return"):
         read_progress(path)
+
+
+def _forged(path: Path, **fields: object) -> None:
+    """Rewrite the header of checkpoint `path` with `fields`, checksum recomputed (a forgery)."""
+    from adrctl.rl import checkpoint as ck
+
+    raw = path.read_bytes()
+    end = raw.find(b"\n", len(ck._MAGIC))
+    header = {**json.loads(raw[len(ck._MAGIC) : end]), **fields}
+    payload = raw[end + 1 :]
+    header["sha256"] = ck._digest(header, payload)
+    path.write_bytes(ck._MAGIC + json.dumps(header).encode() + b"\n" + payload)
+
+
+def test_forged_header_fields_and_special_files_are_refused_naming_the_file(
+    tmp_path: Path,
+) -> None:
+    # a checksummed header with meta as a list gave an AttributeError traceback, side files
+    # as a text a message naming no file; /dev/zero as the checkpoint filled the memory
+    path = tmp_path / "checkpoint.pt"
+    args = dict(episodes=1, wall_time=0.5, meta={"seed": 0}, learner={"x": torch.arange(3)})
+    for fields, want in (
+        ({"meta": [1]}, "meta: expected an object"),
+        ({"side_files": "abc"}, "side_files: expected an object"),
+        ({"side_files": {"../other/model.zip": "0" * 64}}, "side_files: expected names in the run"),
+        ({"episodes": -1}, "episodes: expected an integer >= 0"),
+        ({"wall_time": "late"}, "wall_time: expected a number"),
+    ):
+        write_checkpoint(path, progress="", **args)  # type: ignore[arg-type]
+        _forged(path, **fields)
+        with pytest.raises(CheckpointError, match=rf"checkpoint\.pt.*damaged header \({want}"):
+            read_checkpoint(path)
+    path.unlink()
+    path.symlink_to("/dev/zero")
+    with pytest.raises(
+        CheckpointError, match=r"expected a checkpoint \(a regular file\), found a device"
+    ):
+        read_checkpoint(path)

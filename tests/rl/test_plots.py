@@ -280,3 +280,63 @@ def test_an_output_that_is_a_folder_or_below_a_file_is_refused_naming_out(
     (tmp_path / "afile").write_text("x")
     with pytest.raises(ConfigError, match=r"out: cannot make the folder .*afile is a file"):
         plot_runs(tmp_path, tmp_path / "afile" / "sub" / "x.png")
+
+
+def test_special_files_and_bad_seeds_in_a_runs_folder_are_named(tmp_path: Path, runs) -> None:
+    # /dev/zero as a progress.csv filled the memory, a FIFO hung the plot; a "seed": null in
+    # config.json was a TypeError traceback, "one" dropped the run silently
+    import os
+
+    from adrctl.errors import CheckpointError, ConfigError
+
+    d = run_dir(tmp_path, "keep-straight", "ddpg", 0)
+    (d / "progress.csv").unlink()
+    os.mkfifo(d / "progress.csv")
+    with pytest.raises(
+        CheckpointError, match=r"seed0/progress\.csv: expected a progress log \(a regular"
+    ):
+        make_figure(tmp_path)
+    (d / "progress.csv").unlink()
+    _write_run(tmp_path / "b", "keep-straight", "ddpg", 0, [1.0], [0.0])
+    d = run_dir(tmp_path / "b", "keep-straight", "ddpg", 0)
+    for seed in (None, [0], "one", 1.7, True, -1):
+        (d / "config.json").write_text(json.dumps({"seed": seed}))
+        with pytest.raises(
+            ConfigError, match=r"seed0/config\.json: seed: expected an integer >= 0"
+        ):
+            make_figure(tmp_path / "b")
+    (d / "config.json").unlink()
+    (d / "config.json").symlink_to("/dev/zero")
+    with pytest.raises(
+        ConfigError, match=r"config\.json: expected the run's config \(a regular file\)"
+    ):
+        make_figure(tmp_path / "b")
+
+
+@pytest.mark.parametrize("text", ["", "episode,return,viol"])
+def test_a_progress_log_empty_or_with_its_header_being_written_is_left_out(
+    tmp_path: Path, runs, text: str
+) -> None:
+    # both were "expected a CSV header, found an empty file", and the whole plot failed
+    from adrctl.errors import CheckpointError
+
+    d = run_dir(tmp_path, "keep-straight", "ddpg", 1)
+    (d / "progress.csv").write_text(text)
+    with pytest.warns(
+        UserWarning, match=r"no episode logged yet in .*seed 1|no episode logged yet"
+    ):
+        fig = make_figure(tmp_path)
+    assert fig.axes
+    (d / "progress.csv").write_text("not,a,header")
+    with pytest.raises(CheckpointError, match=r"expected a CSV header, found no complete line"):
+        make_figure(tmp_path)
+
+
+def test_a_failed_write_keeps_the_earlier_figure_whole(tmp_path: Path, runs) -> None:
+    out = tmp_path / "fig.svg"
+    plot_runs(tmp_path, out)
+    before = out.read_bytes()
+    (tmp_path / ".fig.tmp.svg").mkdir()  # the temporary file cannot be written
+    with pytest.raises(OSError):
+        plot_runs(tmp_path, out, smooth=1)
+    assert out.read_bytes() == before

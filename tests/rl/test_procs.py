@@ -438,3 +438,31 @@ def test_a_second_signal_stops_at_once_with_its_own_exit_status_and_resume_advic
     assert "second SIGTERM; continue with --resume" in str(exc)
     assert report_error("train", exc) == 143
     assert stop_requested() == 0  # the handlers are restored, the request cleared
+
+
+def test_a_lock_file_that_is_a_symlink_or_a_fifo_is_refused_and_its_target_kept(
+    tmp_path: Path,
+) -> None:
+    # os.open followed the link, and the lock's ftruncate emptied the target, even when the
+    # command was then refused; a FIFO gave "[Errno 22] Invalid argument" naming no file
+    from adrctl.rl._procs import run_lock
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("important")
+    (folder / "run.lock").symlink_to(victim)
+    for call in (lambda: run_lock(folder).__enter__(), lambda: check_unlocked(folder)):
+        with pytest.raises(
+            FileExistsError, match=r"run\.lock: expected the run's lock file, found a symlink"
+        ):
+            call()
+    assert victim.read_text() == "important"
+    (folder / "run.lock").unlink()
+    os.mkfifo(folder / "run.lock")
+    for call in (lambda: run_lock(folder).__enter__(), lambda: check_unlocked(folder)):
+        with pytest.raises(FileExistsError, match="found a special file"):
+            call()
+    (folder / "run.lock").unlink()
+    with run_lock(folder):  # a regular lock file is made anew
+        assert (folder / "run.lock").read_text() == f"{os.getpid()}\n"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -401,3 +402,27 @@ def test_a_config_file_without_env_method_or_episodes_is_refused_unless_given(
     err = capsys.readouterr().err
     assert f"run.toml: expected {missing} in the file" in err
     assert not out.exists()
+
+
+def test_a_spec_files_seeds_are_checked_as_the_command_lines():
+    # seeds = [1.5] ran seed 1; 2**40 passed while --seeds 4294967296 is refused
+    base = dict(env="keep-straight", method="ddpg", episodes=3)
+    cases = [([1.5], "expected a list of integers"), ([True], "expected a list of"),
+             ([2**40], "expected seeds <= 4294967295"), ([0, 0], "expected distinct")]  # fmt: skip
+    for seeds, want in cases:
+        with pytest.raises(ConfigError, match="seeds: " + want):
+            RunSpec(**base, seeds=seeds)
+    assert RunSpec(**base, seeds=range(3)).seeds == (0, 1, 2)
+    assert RunSpec(**base, seeds=np.arange(2)).seeds == (0, 1)
+
+
+def test_a_bad_value_in_a_config_file_names_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "run.toml"
+    for body, want in (
+        ('episodes = "30"', r"episodes: expected an integer >= 1, got '30'"),
+        ("episodes = 3\n[ddpg]\nbatch_size = 0", r"DDPGConfig\.batch_size: expected"),
+        ("episodes = 3\nseeds = [1.5]", "seeds: expected a list of integers"),
+    ):
+        path.write_text(f'env = "keep-straight"\nmethod = "ddpg"\n{body}\n')
+        with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: {want}"):
+            load_spec(path)
