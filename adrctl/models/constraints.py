@@ -20,6 +20,7 @@ from adrctl._validation import FloatArray, check_array
 from adrctl.errors import DimensionError, ModelError
 from adrctl.models.linear import LinearConstraints
 from adrctl.models.symbolic import (
+    NotPicklable,
     Symbolic,
     SymbolicModel,
     as_expression,
@@ -62,16 +63,16 @@ def _check_linearisation(
         )
 
 
-class ConstraintSchedule:
+class ConstraintSchedule(NotPicklable):
     """Equality constraints of a model over a horizon of T steps.
 
     Stage t (0..T-1) constrains (x_t, u_t); the terminal stage (t = T) constrains x_T alone.
     Several constraints at one stage are stacked in the order they were added.
 
     Objects built from a schedule use the constraints it has at that moment: the data of
-    `linearize()`, and the nonlinear layer (`HorizonFunctions`), which raises a `ModelError` if
-    `add` is called on its schedule later (build a new layer then). `version` counts the
-    constraints added.
+    `linearize()`, and the nonlinear layer and its `HorizonFunctions`, which raise a
+    `ModelError` if `add` is called on its schedule later (build a new layer then;
+    `ADRSafetyWrapper` does so itself). `version` counts the constraints added.
     """
 
     def __init__(self, model: SymbolicModel, horizon: int) -> None:

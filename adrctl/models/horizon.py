@@ -40,7 +40,7 @@ import casadi as cs
 import numpy as np
 
 from adrctl._validation import check_array
-from adrctl.errors import ModelError
+from adrctl.errors import DimensionError, ModelError
 from adrctl.models.codegen import compile_functions
 from adrctl.models.constraints import ConstraintSchedule
 from adrctl.models.symbolic import SymbolicModel, function_name
@@ -121,7 +121,11 @@ class HorizonFunctions:
             )
 
     def _start(self, k: Any) -> int:
-        """`k` as an int start stage in 0..T-1 (Python or numpy integer), else `ModelError`."""
+        """`k` as an int start stage in 0..T-1 (Python or numpy integer), else `ModelError`.
+
+        Also `check_current`: every per-stage function refuses a schedule grown since.
+        """
+        self.check_current()
         if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)):
             raise ModelError(
                 f"k: expected an integer start stage in 0..{self.horizon - 1}, got {k!r}"
@@ -257,9 +261,15 @@ class Evaluator:
         Each argument is a vector of the input's size (or an array of its shape, read
         column-major like CasADi).
         """
-        for flat, value in zip(self._flat, args, strict=True):
+        if len(args) != len(self._flat):
+            raise DimensionError(f"evaluate: expected {len(self._flat)} arguments, got {len(args)}")
+        for i, (flat, value) in enumerate(zip(self._flat, args, strict=True)):
             if getattr(value, "ndim", 0) != 1:
                 value = np.ravel(value, order="F")
+            if value.shape != flat.shape:  # a scalar was broadcast, other sizes numpy's error
+                raise DimensionError(
+                    f"evaluate: argument {i}: expected {flat.size} values, got {value.size}"
+                )
             np.copyto(flat, value)
         self._run()
         return self.outputs

@@ -8,6 +8,7 @@ exact (`f1 = f(0, 0)`), whatever the point.
 
 from __future__ import annotations
 
+import copy
 import re
 from collections import Counter
 from collections.abc import Callable
@@ -169,7 +170,28 @@ def _column(name: str, expr: Symbolic, rows: int | None) -> Symbolic:
     return expr
 
 
-class SymbolicModel:
+class NotPicklable:
+    """Mixin of objects holding CasADi SX expressions: `pickle` refused with a `ModelError`.
+
+    SX expressions pickle only inside CasADi's pickle contexts, and CasADi's own error does not
+    say what to do. `copy.deepcopy` still copies the object (SX expressions copy in memory).
+    """
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        raise ModelError(
+            f"{type(self).__name__}: cannot be pickled (it holds CasADi SX expressions); "
+            "copy.deepcopy works in one process, and other processes should build it "
+            "themselves (pass a function that makes it, as gymnasium's env makers do)"
+        )
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> Any:
+        new = type(self).__new__(type(self))
+        memo[id(self)] = new
+        new.__dict__.update(copy.deepcopy(self.__dict__, memo))
+        return new
+
+
+class SymbolicModel(NotPicklable):
     """Discrete-time dynamics `x_{t+1} = f(x_t, u_t)` from CasADi symbols.
 
     Build one with `SymbolicModel.discrete` or `SymbolicModel.continuous`.

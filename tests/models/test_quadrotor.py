@@ -140,3 +140,24 @@ def test_remaining_rows_refuses_a_stage_outside_the_horizon():
     for k in (-1, 20, 1.5, True):  # -1 counted the last stage's rows (1) before
         with pytest.raises(ModelError, match="k: expected"):
             H.remaining_rows(k)
+
+
+def test_horizon_functions_refuse_a_grown_schedule_and_evaluators_bad_arguments():
+    from adrctl.errors import DimensionError
+    from adrctl.models.horizon import Evaluator
+
+    m = planar_quadrotor()
+    s = quadrotor_altitude(m)
+    H = HorizonFunctions(m, s)
+    H.residual(0)
+    s.add(m.x[0], at=5)  # residual(k) returned the stale function silently
+    for call in (lambda: H.residual(0), lambda: H.remaining_rows(0)):
+        with pytest.raises(ModelError, match="schedule: 1 constraint"):
+            call()
+    f = cs.Function("f", [cs.SX.sym("a", 3)], [cs.SX.sym("a", 3) * 0 + 1])
+    ev = Evaluator(f)
+    for args, want in (((1.0,), "argument 0: expected 3 values, got 1"),
+                       ((np.zeros(2),), "argument 0: expected 3 values, got 2"),
+                       ((), "expected 1 arguments, got 0")):  # fmt: skip
+        with pytest.raises(DimensionError, match="evaluate: " + want):
+            ev.evaluate(*args)

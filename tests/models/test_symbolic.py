@@ -414,3 +414,22 @@ def test_linearize_along_checks_trajectory_lengths() -> None:
         m.linearize_along(np.zeros((6, 2)), np.zeros((3, 1)))
     with pytest.raises(DimensionError, match=r"^us: expected shape \(any, 1\), got \(3, 2\)"):
         m.linearize_along(np.zeros((4, 2)), np.zeros((3, 2)))
+
+
+def test_models_and_schedules_refuse_pickling_by_name_and_deep_copy():
+    # pickle raised CasADi's bare Exception ("Cannot pickle SX objects without a casadi
+    # context"), naming neither the object nor what to do
+    import copy
+    import pickle
+
+    from adrctl.models import keep_straight, particle
+
+    m = particle("openai")
+    s = keep_straight(m)
+    for obj, name in ((m, "SymbolicModel"), (s, "ConstraintSchedule")):
+        with pytest.raises(ModelError, match=f"^{name}: cannot be pickled .* copy.deepcopy works"):
+            pickle.dumps(obj)
+    clone = copy.deepcopy(s)
+    assert clone is not s and clone.model is not m
+    np.testing.assert_array_equal(clone.linearize().Ga[0], s.linearize().Ga[0])
+    np.testing.assert_array_equal(copy.deepcopy(m).linearize().Fs, m.linearize().Fs)
