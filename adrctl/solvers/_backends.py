@@ -97,12 +97,19 @@ def backend_options(
     """Per backend of `chain`, `DEFAULT_OPTIONS` updated with the user's `solver_options`.
 
     Raises:
-        SolverError: `solver_options` is not a mapping of backend names to mappings.
+        SolverError: `solver_options` is not a mapping of backend names to mappings, or it
+            names a backend outside `chain` (a misspelt name; options that would never run).
     """
     if solver_options is not None and not isinstance(solver_options, Mapping):
         raise SolverError(
             "solver_options: expected a mapping {backend: {option: value}}, "
             f"got {type(solver_options).__name__}"
+        )
+    unused = [name for name in solver_options or {} if name not in chain]
+    if unused:  # a misspelt name, or a backend that never runs: its options would be ignored
+        raise SolverError(
+            f"solver_options: backends {unused} are not in the chain {list(chain)} (solver "
+            "and fallback); their options would never be used"
         )
     out: dict[str, dict[str, Any]] = {}
     for name in chain:

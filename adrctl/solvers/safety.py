@@ -34,7 +34,7 @@ from adrctl._validation import (
 )
 from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models.linear import LinearConstraints, LinearDynamics
-from adrctl.solvers._backends import backend_chain, readonly
+from adrctl.solvers._backends import backend_chain, backend_options, readonly
 from adrctl.solvers.action_sets import FAR, ActionSet
 from adrctl.solvers.adr import DEFAULT_RTOL, ADRPlan
 from adrctl.solvers.correction import (
@@ -155,7 +155,7 @@ class SafetyLayer:
                 solver_options=solver_options,
             )
         elif reuse is None:  # no QP to run, but a wrong name is wrong with or without a set
-            backend_chain(solver, fallback)
+            backend_options(backend_chain(solver, fallback), solver_options)
         self.solver = self.projector.solver if self.projector is not None else solver
         # Per stage: the rows' size behind the "infeasible" threshold, and the lookahead QPs.
         # `||Ns||` depends on the matrices only: shared with `reuse` when its plan was retargeted.

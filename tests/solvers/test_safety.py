@@ -10,7 +10,7 @@ import pytest
 import qpsolvers
 from scipy.optimize import lsq_linear
 
-from adrctl.errors import ConfigError, DimensionError
+from adrctl.errors import ConfigError, DimensionError, SolverError
 from adrctl.models import keep_straight, particle
 from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.tasks import intermediate_station
@@ -619,3 +619,20 @@ def test_threshold_and_correct_rows_with_layers_check_their_states():
     for X in (None, 1.0, np.zeros((2, 3))):  # a raw TypeError with `layers` before
         with pytest.raises(DimensionError, match="X: expected"):
             layer.correct_rows(1, X, np.zeros((2, 5)), [layer, layer])
+
+
+@pytest.mark.parametrize("bounded", [True, False], ids=["set", "no set"])
+def test_solver_options_of_backends_that_never_run_are_refused(bounded):
+    # options for a backend outside the chain (or misspelt) were ignored silently; without a
+    # set, solver_options=[1] was accepted
+    m = particle("openai")
+    dyn, lc = m.linearize(), keep_straight(m).linearize()
+    box = Box(np.zeros(5), np.ones(5)) if bounded else None
+    for kw in ({"solver_options": {"osqp": {}}, "fallback": ()}, {"solver_options": {"DAQP": {}}}):
+        with pytest.raises(
+            SolverError, match=r"solver_options: backends \['(osqp|DAQP)'\] are not"
+        ):
+            SafetyLayer(dyn, lc, box, **kw)
+    with pytest.raises(SolverError, match="solver_options: expected a mapping"):
+        SafetyLayer(dyn, lc, box, solver_options=[1])  # type: ignore[arg-type]
+    SafetyLayer(dyn, lc, box, solver_options={"daqp": {"eps_prox": 0.0}}, fallback=())
