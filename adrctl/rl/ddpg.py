@@ -68,6 +68,7 @@ thread count is left to the caller (results are bitwise reproducible for a fixed
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -174,9 +175,15 @@ class DDPGConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise ConfigError(f"DDPGConfig.{name}: expected an integer, got {value!r}")
-        for name in ("actor_lr", "critic_lr", "gamma", "tau", "exploration_noise", "actor_reg"):
+        numbers = ["actor_lr", "critic_lr", "gamma", "tau", "exploration_noise", "actor_reg",
+                   "action_scale"]  # fmt: skip
+        if self.grad_clip is not None:
+            numbers.append("grad_clip")
+        for name in numbers:
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+            if isinstance(value, bool) or not isinstance(
+                value, (int, float, np.integer, np.floating)
+            ):
                 raise ConfigError(f"DDPGConfig.{name}: expected a number, got {value!r}")
         if not isinstance(self.hidden_sizes, (tuple, list)):
             raise ConfigError(
@@ -251,6 +258,14 @@ class DDPGConfig:
                 f"got {widths!r}"
             )
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in widths))
+        # numpy scalars as Python numbers: config.json and torch.load(weights_only=True) of a
+        # state_dict holding them failed (int64 is not JSON, numpy scalars are not weights)
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.integer):
+                object.__setattr__(self, f.name, int(value))
+            elif isinstance(value, np.floating):
+                object.__setattr__(self, f.name, float(value))
         weights = sum(a * b for a, b in itertools.pairwise(self.hidden_sizes))
         if max(self.hidden_sizes) > MAX_WIDTH or weights > MAX_HIDDEN_WEIGHTS:
             raise ConfigError(
@@ -395,11 +410,18 @@ class ReplayBuffer:
     def __init__(self, obs_dim: int, act_dim: int, capacity: int, *, safety: bool = False) -> None:
         self.capacity = int(capacity)
         # np.zeros maps lazily: untouched pages of a 1e6-transition buffer cost no memory.
-        self.obs = np.zeros((self.capacity, obs_dim), np.float32)
-        self.actions = np.zeros((self.capacity, act_dim), np.float32)
-        self.rewards = np.zeros(self.capacity, np.float32)
-        self.next_obs = np.zeros((self.capacity, obs_dim), np.float32)
-        self.dones = np.zeros(self.capacity, np.float32)
+        try:
+            self.obs = np.zeros((self.capacity, obs_dim), np.float32)
+            self.actions = np.zeros((self.capacity, act_dim), np.float32)
+            self.rewards = np.zeros(self.capacity, np.float32)
+            self.next_obs = np.zeros((self.capacity, obs_dim), np.float32)
+            self.dones = np.zeros(self.capacity, np.float32)
+        except MemoryError as exc:
+            size = 4 * self.capacity * (2 * obs_dim + act_dim + 2)
+            raise ConfigError(
+                f"DDPGConfig.buffer_size: {self.capacity:,} transitions need {size / 2**30:,.0f} "
+                "GiB, more than this machine can map; choose a smaller buffer"
+            ) from exc
         self.safety = bool(safety)
         if self.safety:
             self.t = np.zeros(self.capacity, np.int64)
@@ -546,6 +568,13 @@ class DDPG:
         self.high: NDArray[np.float32] | None
         if finite.all():
             self.low, self.high = low.astype(np.float32), high.astype(np.float32)
+            with np.errstate(over="ignore"):
+                width = self.high - self.low
+            if not np.isfinite(width).all():  # the float32 actor's high - low would be inf
+                raise DimensionError(
+                    "action_space: expected bounds whose width high - low is finite in "
+                    f"float32 (the actor's precision), got low={act_box.low}, high={act_box.high}"
+                )
             self.noise_scale = self.config.exploration_noise * (high - low) / 2.0
         elif not (np.isfinite(low) | np.isfinite(high)).any():
             self.low = self.high = None
@@ -556,6 +585,14 @@ class DDPG:
                 "action_space: expected all bounds finite or all infinite, got "
                 f"low={act_box.low}, high={act_box.high}"
             )
+        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+            raise ConfigError(f"seed: expected an integer, got {seed!r}")
+        if not 0 <= int(seed) < 2**63:
+            raise ConfigError(f"seed: expected an integer in 0..2**63 - 1, got {int(seed)}")
+        #: float64 action spaces get float64 actions clipped to their own bounds (a float32
+        #: clip could round beyond them: 0.1 as float32 is above 0.1)
+        self._wide = act_box.dtype == np.float64 and self.low is not None
+        self._low64, self._high64 = low, high
         self.seed = int(seed)
         self.torch_generator = torch.Generator().manual_seed(self.seed)
         self.rng = np.random.default_rng([self.seed, _RNG_SALT])
@@ -600,7 +637,8 @@ class DDPG:
     def act(self, obs: Any, explore: bool = True) -> NDArray[np.float32]:
         """Action for one observation: mu(obs), plus clipped Gaussian noise when `explore`.
 
-        Returns a new float32 array of shape (act_dim,) inside the action space.
+        Returns a new float32 array of shape (act_dim,) inside the action space (float64 for a
+        float64 action space, clipped to its own bounds).
         """
         x = check_array("obs", obs).reshape(-1)
         if x.size != self.obs_dim:
@@ -608,6 +646,9 @@ class DDPG:
         a = self._numpy_actor(x.astype(np.float32)).astype(np.float64)
         if explore and self.config.exploration_noise > 0:
             a = a + self.noise_scale * self.rng.standard_normal(self.act_dim)
+        if self._wide:
+            wide: NDArray[Any] = np.minimum(np.maximum(a, self._low64), self._high64)
+            return wide
         if self.low is not None and self.high is not None:
             return np.minimum(np.maximum(a.astype(np.float32), self.low), self.high)
         return a.astype(np.float32)
@@ -664,14 +705,27 @@ class DDPG:
                 f'observe: safety: expected SafetyInputs with safety="in-actor" and none with '
                 f'"wrapper" (DDPGConfig.safety={self.config.safety!r}), got {type(safety).__name__}'
             )
-        self.buffer.add(
-            np.asarray(obs, np.float32).reshape(-1),
-            np.asarray(action, np.float32).reshape(-1),
-            float(reward),
-            np.asarray(next_obs, np.float32).reshape(-1),
-            bool(terminated),
-            safety,
-        )
+        reward = float(reward)
+        if not math.isfinite(reward):  # one NaN would make every later loss NaN
+            raise DimensionError(f"reward: expected a finite number, got {reward}")
+        try:
+            self.buffer.add(
+                np.asarray(obs, np.float32).reshape(-1),
+                np.asarray(action, np.float32).reshape(-1),
+                reward,
+                np.asarray(next_obs, np.float32).reshape(-1),
+                bool(terminated),
+                safety,
+            )
+        except ValueError as exc:  # numpy's broadcast error: name the argument
+            sizes = {"obs": (obs, self.obs_dim), "action": (action, self.act_dim),
+                     "next_obs": (next_obs, self.obs_dim)}  # fmt: skip
+            for name, (value, n) in sizes.items():
+                if np.size(value) != n:
+                    raise DimensionError(
+                        f"{name}: expected {n} entries, got {np.size(value)}"
+                    ) from exc
+            raise
         self.steps += 1
         if len(self.buffer) >= self.config.warmup and self.steps % self.config.update_every == 0:
             return self.update()
@@ -687,6 +741,11 @@ class DDPG:
         if len(self.buffer) == 0:
             raise ConfigError("update: the replay buffer is empty; observe transitions first")
         b = self.buffer.sample(self.rng, cfg.batch_size)
+        if not all(bool(torch.isfinite(b[k]).all()) for k in ("obs", "actions", "next_obs")):
+            raise DimensionError(
+                "update: the replay buffer holds a non-finite observation or action (NaN or "
+                "inf passed to observe); the losses and then the actor would become NaN"
+            )
 
         # Critic: regress Q(s, a) on r + gamma * (1 - terminated) * Q'(s', mu'(s')); in-actor,
         # mu'(s') through the safety layer at s'.
@@ -856,7 +915,20 @@ class DDPG:
                 "state: its DDPGConfig differs from this agent's; build the agent with "
                 f"DDPGConfig.from_dict(state['config']) (found {state['config']})"
             )
-        self.actor.load_state_dict(state["actor"])
+        for name in ("low", "high"):  # the action box lives in the actor's buffers
+            saved = state["actor"].get(name)
+            own = getattr(self.actor, name)
+            if saved is None or saved.shape != own.shape or not torch.equal(saved, own):
+                raise ConfigError(
+                    f"state: saved for another action space (actor {name} "
+                    f"{None if saved is None else saved.tolist()}, this agent's {own.tolist()})"
+                )
+        try:
+            self.actor.load_state_dict(state["actor"])
+        except RuntimeError as exc:  # torch's size mismatch: another observation size
+            raise ConfigError(
+                f"state: saved for another observation or action size: {str(exc)[:300]}"
+            ) from exc
         self.critic.load_state_dict(state["critic"])
         self.actor_target.load_state_dict(state["actor_target"])
         self.critic_target.load_state_dict(state["critic_target"])
@@ -878,6 +950,30 @@ class DDPG:
 
 
 # ---------------------------------------------------------------------- episode loop
+
+
+def _check_action_space(action: NDArray[Any], info: dict[str, Any]) -> None:
+    """Refuse an action wrapper between the agent and the safety wrapper (first step).
+
+    The buffer stores `info["corrected_action"]`, in the safety wrapper's action space; with
+    `RescaleAction` (or another action wrapper) above it, the agent acts in another space,
+    and the critic would learn Q of actions the actor never outputs.
+
+    Raises:
+        ConfigError: the safety wrapper received another action than the agent's.
+    """
+    received = info.get("policy_action")
+    if received is None or "corrected_action" not in info:
+        return
+    sent = np.asarray(action, dtype=np.float64)
+    if np.shape(received) != sent.shape or not np.array_equal(received, sent):
+        raise ConfigError(
+            "env: an action wrapper above the safety wrapper changed the agent's action "
+            f"({sent.tolist()} arrived as {np.asarray(received).tolist()}); the buffer stores "
+            "the executed action in the safety wrapper's action space, which the critic would "
+            "then learn in another space than the actor's. Train on the safety wrapper's own "
+            "action space (the actor is scaled to any Box), or DDPGConfig(store='policy')"
+        )
 
 
 @dataclass(frozen=True)
@@ -940,6 +1036,8 @@ def run_episode(
         violation_sum += violation
         max_violation = max(max_violation, violation)
         length += 1
+        if learn and length == 1 and (store_executed or in_actor):
+            _check_action_space(action, info)
         if learn:
             stored = info.get("corrected_action", action) if store_executed else action
             safety = agent.safety_inputs(env, t, x) if in_actor else None

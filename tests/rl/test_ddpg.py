@@ -289,3 +289,80 @@ def test_a_buffer_smaller_than_the_warm_up_is_refused(options: dict, warmup: int
     ):
         DDPGConfig(**options)
     assert DDPGConfig(**{**options, "buffer_size": warmup}).warmup == warmup  # equal is fine
+
+
+def test_an_action_wrapper_above_the_safety_wrapper_is_refused_at_the_first_step():
+    # RescaleAction above it: the buffer stored [0, 1] actions for a [-1, 1] actor (0.71 off)
+    import warnings
+
+    import adrctl.rl  # noqa: F401  (registers the environments)
+    from adrctl.rl.wrappers import ADRSafetyWrapper
+
+    env = gym.wrappers.RescaleAction(
+        ADRSafetyWrapper(gym.make("adrctl/KeepStraight-v0")), -1.0, 1.0
+    )
+    for safety in ("wrapper", "in-actor"):
+        agent = DDPG(env.observation_space, env.action_space, DDPGConfig(safety=safety), seed=0)
+        with pytest.raises(ConfigError, match="an action wrapper above the safety wrapper changed"):
+            run_episode(env, agent, seed=0)
+        assert len(agent.buffer) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        agent = DDPG(env.observation_space, env.action_space, DDPGConfig(store="policy"), seed=0)
+        assert run_episode(env, agent, seed=0).length == 26  # its own actions: one space
+
+
+def test_numpy_scalars_in_the_config_become_python_numbers_and_bad_types_are_named():
+    cfg = DDPGConfig(
+        exploration_noise=np.float32(0.2), batch_size=np.int64(16), learning_starts=np.int64(20)
+    )
+    assert type(cfg.exploration_noise) is float and type(cfg.batch_size) is int
+    assert cfg.to_dict()["batch_size"] == 16
+    agent = DDPG(gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (2,)), cfg, seed=0)
+    buffer = io.BytesIO()
+    torch.save(agent.state_dict(), buffer)  # weights_only load failed on numpy scalars
+    buffer.seek(0)
+    torch.load(buffer, weights_only=True)
+    for name, value in (("grad_clip", "abc"), ("grad_clip", True), ("action_scale", "x"),
+                        ("action_scale", True)):  # fmt: skip
+        with pytest.raises(ConfigError, match=f"DDPGConfig.{name}: expected a number"):
+            DDPGConfig(**{name: value})
+
+
+def test_a_float64_box_gets_actions_inside_its_own_bounds():
+    # a float32 clip gave 0.1f > 0.1: 165 of 200 noisy actions were outside the box
+    space = gym.spaces.Box(np.array([-0.1, 0.3]), np.array([0.1, 0.7]), dtype=np.float64)
+    agent = DDPG(gym.spaces.Box(-1, 1, (3,)), space, DDPGConfig(exploration_noise=5.0), seed=0)
+    rng = np.random.default_rng(0)
+    assert all(space.contains(agent.act(rng.standard_normal(3))) for _ in range(200))
+
+
+def test_bad_seeds_bounds_buffers_transitions_and_states_are_named():
+    B = gym.spaces.Box
+    obs, act = B(-1, 1, (3,)), B(-1, 1, (2,))
+    big = np.finfo(np.float32).max
+    with pytest.raises(DimensionError, match="high - low is finite in float32"):
+        DDPG(obs, B(-big, big, (2,)), DDPGConfig(), seed=0)  # the actor gave inf
+    for seed in (-1, 3.7, True, "5", 2**64):
+        with pytest.raises(ConfigError, match="seed: expected an integer"):
+            DDPG(obs, act, DDPGConfig(), seed=seed)  # type: ignore[arg-type]
+    with pytest.raises(
+        ConfigError, match=r"DDPGConfig\.buffer_size: 10,000,000,000,000 transitions"
+    ):
+        DDPG(obs, act, DDPGConfig(buffer_size=10**13, learning_starts=5), seed=0)
+    agent = DDPG(obs, act, DDPGConfig(), seed=0)
+    with pytest.raises(DimensionError, match="reward: expected a finite number, got nan"):
+        agent.observe(np.zeros(3), np.zeros(2), float("nan"), np.zeros(3), False, False)
+    with pytest.raises(DimensionError, match="obs: expected 3 entries, got 4"):
+        agent.observe(np.zeros(4), np.zeros(2), 0.0, np.zeros(3), False, False)
+    with pytest.raises(DimensionError, match="action: expected 2 entries, got 3"):
+        agent.observe(np.zeros(3), np.zeros(3), 0.0, np.zeros(3), False, False)
+    assert len(agent.buffer) == 0
+    agent.observe(np.zeros(3), np.zeros(2), 0.0, np.full(3, np.inf), True, False)
+    with pytest.raises(DimensionError, match="update: the replay buffer holds a non-finite"):
+        agent.update()
+    unit = DDPG(obs, B(0, 1, (2,)), DDPGConfig(), seed=0)
+    with pytest.raises(ConfigError, match=r"state: saved for another action space \(actor low"):
+        DDPG(obs, B(-5, 5, (2,)), DDPGConfig(), seed=0).load_state_dict(unit.state_dict())
+    with pytest.raises(ConfigError, match="state: saved for another observation or action size"):
+        DDPG(B(-1, 1, (4,)), B(0, 1, (2,)), DDPGConfig(), seed=0).load_state_dict(unit.state_dict())
