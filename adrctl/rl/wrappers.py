@@ -22,7 +22,11 @@ gymnasium's and SB3's subprocess vector envs do.
 
 It must be the last action transform before the base environment: an action wrapper below it
 (`ClipAction`, `RescaleAction`, any `gym.ActionWrapper`) would change the corrected action and
-re-break the equality, so construction raises `WrapperOrderError`. Put such wrappers above it.
+re-break the equality, and a wrapper that repeats actions (`RepeatAction`,
+`MaxAndSkipObservation`, `Autoreset`) would execute it for steps it was not planned for, so
+construction raises `WrapperOrderError`. Put such wrappers above it. `info["corrected_action"]`
+is then in this wrapper's action space, not the agent's: a learner that stores it (adrctl's
+DDPG does) must act in this wrapper's space, and adrctl's DDPG refuses a changed action.
 
 It works per environment inside vector environments (gymnasium's `SyncVectorEnv` and
 `AsyncVectorEnv`, Stable-Baselines3's `DummyVecEnv` and `SubprocVecEnv`): its `info` values are
