@@ -1,7 +1,7 @@
 """adrctl: Action Decomposition Regular, exact linear equality constraints for any RL policy.
 
-`import adrctl` loads the models only (`adrctl.solvers` on first use); `adrctl.rl` brings
-gymnasium and torch.
+`import adrctl` loads the models only (`import adrctl.solvers` for the solvers); `adrctl.rl`
+brings gymnasium and torch.
 """
 
 from __future__ import annotations

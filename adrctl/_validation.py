@@ -230,17 +230,21 @@ def check_integer(
 def restore_frozen(obj: Any, state: dict[str, Any]) -> None:
     """`__setstate__` of objects whose arrays are read-only: `state` restored, arrays frozen.
 
-    numpy unpickles arrays writable; this makes every array in `state` (directly, or in a
-    list or tuple) read-only again, as the original object holds them.
+    numpy unpickles arrays writable; this makes every array in `state` (directly, or nested in
+    lists, tuples and dicts) read-only again, as the original object holds them. Objects in
+    `state` restore their own arrays (their classes' `__setstate__`).
     """
 
     def freeze(value: Any) -> None:
         if isinstance(value, np.ndarray):
-            value.flags.writeable = False
+            if value.dtype != object:
+                value.flags.writeable = False
         elif isinstance(value, (list, tuple)):
             for item in value:
-                if isinstance(item, np.ndarray):
-                    item.flags.writeable = False
+                freeze(item)
+        elif isinstance(value, dict):
+            for item in value.values():
+                freeze(item)
 
     for value in state.values():
         freeze(value)

@@ -174,7 +174,8 @@ class NotPicklable:
     """Mixin of objects holding CasADi SX expressions: `pickle` refused with a `ModelError`.
 
     SX expressions pickle only inside CasADi's pickle contexts, and CasADi's own error does not
-    say what to do. `copy.deepcopy` still copies the object (SX expressions copy in memory).
+    say what to do. `copy.copy` and `copy.deepcopy` still copy the object (SX expressions
+    copy in memory).
     """
 
     def __reduce_ex__(self, protocol: Any) -> Any:
@@ -183,6 +184,11 @@ class NotPicklable:
             "copy.deepcopy works in one process, and other processes should build it "
             "themselves (pass a function that makes it, as gymnasium's env makers do)"
         )
+
+    def __copy__(self) -> Any:
+        new = type(self).__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        return new
 
     def __deepcopy__(self, memo: dict[int, Any]) -> Any:
         new = type(self).__new__(type(self))

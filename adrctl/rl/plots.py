@@ -329,11 +329,13 @@ def plot_runs(
         raise ConfigError(f"out: cannot make the folder {path.parent}: {blocking} is a file")
     fig = make_figure(runs_dir, task=task, smooth=smooth, reward_scale=reward_scale)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # Through a temporary file: a failed write (a full disk) keeps an earlier figure whole.
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    # Through a temporary file: a failed write (a full disk) keeps an earlier figure whole
+    # (beside a symlink's target, which is written, the link kept).
+    real = Path(os.path.realpath(path))
+    tmp = real.with_name(f".{real.stem}.tmp{real.suffix}")
     try:
         fig.savefig(tmp, dpi=120)
-        os.replace(tmp, path)
+        os.replace(tmp, real)
     finally:
         tmp.unlink(missing_ok=True)
     return path

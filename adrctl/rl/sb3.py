@@ -233,18 +233,19 @@ class ADRVecEnvWrapper(VecEnvWrapper):
         return obs
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        """SB3's `set_attr`, except for the names the safety layer reads (a `ModelError`).
+        """SB3's `set_attr`, except for the names the safety layer reads, on wrapped sub-envs.
 
         SB3 sets the attribute on each sub-env's outermost wrapper, while the layer reads
         `state`, `t`, `dynamics`, `constraints` and `constraints_version` from the base env:
         in other processes the wrapper's copy would then hide the base env's value from every
         later read. Change them on the base env (e.g. through `env_method`).
         """
-        if attr_name in READ_NAMES:
+        if attr_name in READ_NAMES and any(self.venv.env_is_wrapped(gym.Wrapper, indices)):
             raise ModelError(
                 f"set_attr: {attr_name!r} is read by the safety layer from each sub-env's base "
-                "env; set_attr would put a copy on the outermost wrapper that hides it. Change "
-                "it on the base env (a method called through env_method)"
+                "env; set_attr would put a copy on the sub-env's outermost wrapper, ignored here "
+                "and hiding the base env's value in other processes. Change it on the base env "
+                "(a method called through env_method)"
             )
         self.venv.set_attr(attr_name, value, indices)
 

@@ -105,8 +105,10 @@ def backend_options(
             "solver_options: expected a mapping {backend: {option: value}}, "
             f"got {type(solver_options).__name__}"
         )
-    unused = [name for name in solver_options or {} if name not in chain]
-    if unused:  # a misspelt name, or a backend that never runs: its options would be ignored
+    # A misspelt name, or a backend that never runs, would have its options ignored; the
+    # default fallbacks are allowed when not installed (one config serves several machines).
+    unused = [n for n in solver_options or {} if n not in chain and n not in DEFAULT_FALLBACK]
+    if unused:
         raise SolverError(
             f"solver_options: backends {unused} are not in the chain {list(chain)} (solver "
             "and fallback); their options would never be used"

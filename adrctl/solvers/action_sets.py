@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from adrctl._validation import FloatArray, check_array, check_number, norm
+from adrctl._validation import FloatArray, check_array, check_number, norm, restore_frozen
 from adrctl.errors import DimensionError
 from adrctl.solvers._backends import readonly
 
@@ -62,6 +62,10 @@ class ActionSet:
     `lower`/`upper` hold the box part (entries may be infinite), `A`/`b` the general rows.
     Build one with `Box`, `Polytope` or `&` (intersection); the arrays are read-only.
     """
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickling: its arrays read-only again, as in the original."""
+        restore_frozen(self, state)
 
     lower: FloatArray
     upper: FloatArray

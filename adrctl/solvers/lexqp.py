@@ -222,9 +222,12 @@ class LexicographicProjector:
     its direction from the box's centre for other bounded sets). This keeps every QP's data
     finite and well scaled up to the float64 maximum; for the Euclidean projection onto a box,
     r = 0, the result is unchanged (to round-off) since the projection is separable and
-    1-Lipschitz, and for other sets it keeps the projection's limit along that direction;
-    with r > 0 the level-1 residual `P^T a_hat` of such an input changes with it. For an
-    unbounded D the units are not capped (the answer may be as large as the input).
+    1-Lipschitz, and for other sets it keeps the projection's limit along that direction.
+    Level 1 (r > 0) sees only the constraint part `P P^T a_hat` (or `constraint_part`), in
+    its own units: a huge free part along an unbounded coordinate no longer sets them. Only
+    a constraint part itself beyond that distance is replaced by that of the input brought
+    near, which then changes it. For an unbounded D the units are not capped (the answer may
+    be as large as the input).
 
     Acceptance. A backend's point is accepted only if it violates no row of D by more than
     `10 tol s`, where `s` is the set's own scale (`ActionSet.scale`, at least 1), beyond the
@@ -572,9 +575,9 @@ class LexicographicProjector:
             o = self._origin
             with np.errstate(over="ignore", invalid="ignore"):
                 a_p = o + stage.P @ (stage.PT @ ((a_in if part is None else part) - o))
-            if part is None and not (
+            if not (
                 np.isfinite(a_p).all() and np.array_equal(self.action_set.bring_near(a_p), a_p)
-            ):  # a constraint part far out itself: that of a_hat brought near
+            ):  # a constraint part far out itself: that of a_hat brought near (QP data finite)
                 a_p = o + stage.P @ (stage.PT @ (a - o))
             gap_p = self.gap(a_p)
             if gap_p <= self.tol:  # the constraint part is met inside D: level 1 is trivial

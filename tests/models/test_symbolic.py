@@ -433,3 +433,5 @@ def test_models_and_schedules_refuse_pickling_by_name_and_deep_copy():
     assert clone is not s and clone.model is not m
     np.testing.assert_array_equal(clone.linearize().Ga[0], s.linearize().Ga[0])
     np.testing.assert_array_equal(copy.deepcopy(m).linearize().Fs, m.linearize().Fs)
+    shallow = copy.copy(s)  # copy.copy goes through __reduce_ex__ too: it still copies
+    assert shallow is not s and shallow.model is m

@@ -340,3 +340,13 @@ def test_a_failed_write_keeps_the_earlier_figure_whole(tmp_path: Path, runs) -> 
     with pytest.raises(OSError):
         plot_runs(tmp_path, out, smooth=1)
     assert out.read_bytes() == before
+
+
+def test_a_symlinked_figure_is_written_through_its_link(tmp_path: Path, runs) -> None:
+    target = tmp_path / "target"
+    target.mkdir()
+    (target / "fig.png").write_bytes(b"old")
+    link = tmp_path / "fig.png"
+    link.symlink_to(target / "fig.png")
+    plot_runs(tmp_path, link)
+    assert link.is_symlink() and (target / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1261,6 +1261,13 @@ def test_sb3_set_attr_of_a_read_name_is_refused_and_others_pass():
         assert venv.get_attr("label") == ["x", "x"]
     finally:
         venv.close()
+    # sub-envs without wrappers: set_attr sets the base env itself, which the layer reads
+    bare = ADRVecEnvWrapper(
+        DummyVecEnv([lambda: gym.make(TASKS[1], action_bounds=None).unwrapped] * 2)
+    )
+    bare.reset()
+    bare.set_attr("t", 5)
+    assert [env.t for env in bare.unwrapped.envs] == [5, 5]
 
 
 def test_an_action_space_of_another_size_than_the_dynamics_is_named_at_construction():

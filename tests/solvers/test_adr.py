@@ -873,3 +873,17 @@ def test_correct_returns_float64_for_wider_input_types():
     out = plan.correct(0, np.zeros(1), np.ones(2, dtype=np.longdouble))
     assert out.dtype == np.float64
     np.testing.assert_allclose(out, [0.0, 0.0], atol=1e-15)
+
+
+def test_unpickled_layers_keep_their_action_sets_read_only():
+    # the action set's rows were writable in a clone: a write moved its actions out of the box
+    import pickle
+
+    from adrctl.solvers import Box, SafetyLayer
+
+    dyn = LinearDynamics(np.eye(2), np.eye(2))
+    lc = LinearConstraints([np.ones((1, 2))] * 2, [np.ones((1, 2))] * 2, [[1.0], [0.5]])
+    clone = pickle.loads(pickle.dumps(SafetyLayer(dyn, lc, Box(0.0, 1.0, (2,)), lookahead=False)))
+    for arr in (clone.action_set.lower, clone.action_set.upper, *clone.action_set.rows):
+        with pytest.raises(ValueError, match="read-only"):
+            arr[...] = 3.0

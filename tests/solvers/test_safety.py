@@ -636,3 +636,17 @@ def test_solver_options_of_backends_that_never_run_are_refused(bounded):
     with pytest.raises(SolverError, match="solver_options: expected a mapping"):
         SafetyLayer(dyn, lc, box, solver_options=[1])  # type: ignore[arg-type]
     SafetyLayer(dyn, lc, box, solver_options={"daqp": {"eps_prox": 0.0}}, fallback=())
+
+
+def test_one_step_with_a_far_constraint_part_keeps_the_answer_of_the_set_brought_near():
+    # the constraint part given apart was not brought near: from x = 1e17 every backend
+    # failed (SolverError), and 1e16 gave another action than before
+    m = particle("openai")
+    lc = intermediate_station(m, goal=np.array([0.5, 0.5])).linearize()
+    layer = SafetyLayer(m.linearize(), lc, Box(np.zeros(5), np.ones(5)), lookahead=False)
+    near = layer.correct(11, np.array([1e3, 0.0, 0.0, 0.0]), np.full(5, 0.5)).action
+    for s in (1e16, 1e17, 1e50):
+        c = layer.correct(11, np.array([s, 0.0, 0.0, 0.0]), np.full(5, 0.5))
+        box = Box(np.zeros(5), np.ones(5))  # within the projector's acceptance (10 tol)
+        assert c.status == "infeasible" and box.violation(c.action) <= 1e-8
+        np.testing.assert_allclose(c.action, near, atol=1e-6)
