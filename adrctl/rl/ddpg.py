@@ -81,7 +81,7 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from adrctl._validation import check_array
+from adrctl._validation import check_array, check_integer
 from adrctl.errors import ConfigError, DimensionError
 from adrctl.rl.torch import ADRLayer
 
@@ -585,9 +585,7 @@ class DDPG:
                 "action_space: expected all bounds finite or all infinite, got "
                 f"low={act_box.low}, high={act_box.high}"
             )
-        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
-            raise ConfigError(f"seed: expected an integer, got {seed!r}")
-        if not 0 <= int(seed) < 2**63:
+        if check_integer("seed", seed, low=0, error=ConfigError) >= 2**63:
             raise ConfigError(f"seed: expected an integer in 0..2**63 - 1, got {int(seed)}")
         #: float64 action spaces get float64 actions clipped to their own bounds (a float32
         #: clip could round beyond them: 0.1 as float32 is above 0.1)

@@ -83,10 +83,11 @@ from adrctl.models.linear import LinearConstraints, LinearDynamics
 from adrctl.models.timeline import constraints_tail
 from adrctl.rl.wrappers import (
     QP_STATUS,
-    ADRSafetyWrapper,
+    check_action_size,
     check_no_action_wrapper_below,
     dynamics_probe,
     safety_settings,
+    safety_wrapper_in_chain,
 )
 from adrctl.solvers.action_sets import Box
 from adrctl.solvers.safety import BatchCorrection, Correction, SafetyLayer
@@ -292,11 +293,7 @@ class VectorSafety:
         probe = probe if isinstance(probe, LinearDynamics) else next(iter(probe))
         if not isinstance(probe, LinearDynamics):
             raise ModelError(f"env: expected dynamics to be LinearDynamics, got {type(probe)}")
-        if probe.nu != self.nu:
-            raise ModelError(
-                f"env: expected an action space of the sub-envs' dynamics' nu = {probe.nu} "
-                f"entries, got {action_space} ({self.nu} entries)"
-            )
+        check_action_size(action_space, probe.nu, "the sub-envs' dynamics'")
         none = LinearConstraints([], [], [], nx=probe.nx, nu=probe.nu)
         SafetyLayer(probe, none, self.action_set, **self._options)  # checks every option
         self.nx = probe.nx
@@ -794,15 +791,12 @@ def check_sub_env(
         ConfigError: an `ADRSafetyWrapper` in its chain (every action would be corrected twice).
     """
     check_no_action_wrapper_below(env, wrapper, f"{arg}: sub-env {index}")
-    current: Any = env
-    while isinstance(current, gym.Wrapper):
-        if isinstance(current, ADRSafetyWrapper):
-            raise ConfigError(
-                f"{arg}: sub-env {index}: expected no ADRSafetyWrapper in its chain (the vector "
-                "wrapper corrects every action itself); wrap the vector env or its sub-envs, not "
-                "both"
-            )
-        current = current.env
+    if safety_wrapper_in_chain(env):
+        raise ConfigError(
+            f"{arg}: sub-env {index}: expected no ADRSafetyWrapper in its chain (the vector "
+            "wrapper corrects every action itself); wrap the vector env or its sub-envs, not "
+            "both"
+        )
 
 
 def shadowing_wrapper(env: gym.Env[Any, Any]) -> tuple[str, str] | None:

@@ -279,15 +279,12 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
             )
         gym.Wrapper.__init__(self, env)
         check_no_action_wrapper_below(env)
-        current: Any = env
-        while isinstance(current, gym.Wrapper):
-            if isinstance(current, ADRSafetyWrapper):
-                raise ConfigError(
-                    "env: expected no ADRSafetyWrapper below this one (every action would be "
-                    "corrected twice, and info['corrected_action'] would not be the executed "
-                    "action); wrap the env once"
-                )
-            current = current.env
+        if safety_wrapper_in_chain(env):
+            raise ConfigError(
+                "env: expected no ADRSafetyWrapper below this one (every action would be "
+                "corrected twice, and info['corrected_action'] would not be the executed "
+                "action); wrap the env once"
+            )
         base = env.unwrapped
         self._base = base  # read at every step: cached, not looked up through the chain
         model_data = _nonlinear_model(base)
@@ -339,12 +336,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
                     "(no `model` and `schedule` on env.unwrapped)"
                 )
         if model_data is not None:
-            model_nu = getattr(model_data[0], "nu", self.nu)
-            if model_nu != self.nu:
-                raise ModelError(
-                    f"env: expected an action space of env.unwrapped.model's nu = {model_nu} "
-                    f"entries, got {space} ({self.nu} entries)"
-                )
+            check_action_size(space, getattr(model_data[0], "nu", self.nu), "env.unwrapped.model's")
             if projector_options is not None and "metric" in projector_options:
                 raise ConfigError(
                     "projector_options: 'metric' is an option of the linear layer's projection; "
@@ -359,11 +351,7 @@ class ADRSafetyWrapper(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstruc
         # Every option is checked now, by the layer itself, on the model without constraints.
         dynamics = base.dynamics  # type: ignore[attr-defined]
         probe = dynamics_probe("env.unwrapped.dynamics", dynamics)
-        if probe.nu != self.nu:
-            raise ModelError(
-                f"env: expected an action space of env.unwrapped.dynamics' nu = {probe.nu} "
-                f"entries, got {space} ({self.nu} entries)"
-            )
+        check_action_size(space, probe.nu, "env.unwrapped.dynamics'")
         none = LinearConstraints([], [], [], nx=probe.nx, nu=probe.nu)
         self._make_layer(probe, none, 0)
 
@@ -647,6 +635,25 @@ def check_no_action_wrapper_below(
         current = current.env
 
 
+def safety_wrapper_in_chain(env: Any) -> bool:
+    """Whether an `ADRSafetyWrapper` is in `env`'s wrapper chain (actions corrected twice)."""
+    current: Any = env
+    while isinstance(current, gym.Wrapper):
+        if isinstance(current, ADRSafetyWrapper):
+            return True
+        current = current.env
+    return False
+
+
+def check_action_size(space: gym.spaces.Box, nu: int, source: str) -> None:
+    """Raise `ModelError` if the 1-D Box `space` has not the `nu` entries of `source`'s model."""
+    if int(space.shape[0]) != nu:
+        raise ModelError(
+            f"env: expected an action space of {source} nu = {nu} entries, got {space} "
+            f"({space.shape[0]} entries)"
+        )
+
+
 #: Wrappers that step the base env more than once per action or reset it inside `step`; the
 #: class names also catch SB3's Atari wrappers without importing them.
 _MULTI_STEP = frozenset({"RepeatAction", "MaxAndSkipObservation", "Autoreset", "MaxAndSkipEnv"})
@@ -675,7 +682,9 @@ __all__ = [
     "SafetySettings",
     "WrapperOrderError",
     "changes_actions",
+    "check_action_size",
     "check_no_action_wrapper_below",
     "dynamics_probe",
     "safety_settings",
+    "safety_wrapper_in_chain",
 ]
